@@ -1,0 +1,80 @@
+"""``dualnav-companion``: the companion-computer service.
+
+    dualnav-companion --mission missions/detour.toml --connect udpout:127.0.0.1:14600
+
+It runs the particle filter and the chosen policy against any MAVLink vehicle that follows the
+contract of DESIGN section 9 and sends acceleration setpoints back. User errors (a bad mission, a
+missing map, a connection that cannot be opened) print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from missions import MissionError, load_mission
+from missions.schema import POLICY_NAMES
+
+log = logging.getLogger("companion")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dualnav-companion", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--mission", required=True, help="mission TOML file or built-in name (detour, jacksboro)")
+    parser.add_argument("--connect", required=True,
+                        help="MAVLink URL of the vehicle, e.g. udpout:127.0.0.1:14600 (pymavlink syntax)")
+    parser.add_argument("--seed", type=int, help="override the mission seed")
+    parser.add_argument("--policy", choices=POLICY_NAMES, help="override the mission policy")
+    parser.add_argument("--log-dir", type=Path, help="write the log and particle snapshots here")
+    parser.add_argument("--idle-timeout", type=float, default=None,
+                        help="stop after this many wall seconds without vehicle traffic (default: never)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if args.log_dir is not None:
+        args.log_dir.mkdir(parents=True, exist_ok=True)
+        handlers.append(logging.FileHandler(args.log_dir / "companion.log", mode="w"))
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=handlers,
+                        format="%(asctime)s companion %(levelname)s %(message)s")
+    # Heavy imports after argument parsing so that --help is fast.
+    from companion.mavlink_io import CompanionLink
+    from companion.service import CompanionService
+    from terrain import TerrainError, load_map
+
+    try:
+        mission = load_mission(args.mission)
+        overrides = {}
+        if args.seed is not None:
+            overrides["seed"] = args.seed
+        if args.policy is not None:
+            overrides["policy__name"] = args.policy
+        if overrides:
+            mission = mission.with_overrides(**overrides)
+        terrain = load_map(mission.resolve_map_path())
+        lk = mission.link
+        link = CompanionLink(args.connect, lk.companion_system_id, lk.companion_component_id,
+                             vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id))
+        service = CompanionService(mission, terrain, link, log_dir=args.log_dir)
+    except (MissionError, TerrainError, ConnectionError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    signal.signal(signal.SIGTERM, lambda *_: service.stop())
+    signal.signal(signal.SIGINT, lambda *_: service.stop())
+    log.info("companion up: mission %s, policy %s, %d particles, link %s", mission.name, service.policy.name,
+             mission.filter.n_particles, args.connect)
+    try:
+        service.run(idle_timeout_s=args.idle_timeout)
+    finally:
+        link.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

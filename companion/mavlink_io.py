@@ -1,0 +1,131 @@
+"""The companion's MAVLink endpoint (system 1, component 191, ``MAV_COMP_ID_ONBOARD_COMPUTER``).
+
+Built on pymavlink's ``mavutil.mavlink_connection``, so the companion runs against any vehicle that
+follows the contract of DESIGN section 9, over any link pymavlink knows (``udpout:HOST:PORT``,
+``udpin:HOST:PORT``, ``tcp:HOST:PORT``, a serial device). MAVLink 2 only: ``MAVLINK20=1`` is set
+before pymavlink is imported.
+
+Wire formats are converted here and nowhere else: the rest of the companion sees numpy arrays in
+SI units and NED.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["MAVLINK20"] = "1"
+
+import logging
+import math
+
+import numpy as np
+from pymavlink import mavutil
+
+__all__ = ["CompanionLink", "ACCEL_ONLY_TYPE_MASK", "covariance_upper_triangle"]
+
+log = logging.getLogger(__name__)
+
+mavlink = mavutil.mavlink
+#: ``type_mask`` that ignores position, velocity, yaw and yaw rate: acceleration only.
+ACCEL_ONLY_TYPE_MASK = 3135
+
+
+def covariance_upper_triangle(cov: np.ndarray) -> list[float]:
+    """The 21 floats of a 6x6 covariance's upper triangle, row-major, as ODOMETRY carries them."""
+    cov = np.asarray(cov, dtype=float)
+    return [float(v) for v in cov[np.triu_indices(6)]]
+
+
+class CompanionLink:
+    """A MAVLink 2 connection with typed senders and a non-blocking drain."""
+
+    def __init__(self, url: str, system_id: int = 1, component_id: int = 191,
+                 vehicle_ids: tuple[int, int] = (1, 1)):
+        try:
+            self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
+                                                   dialect="common", autoreconnect=True)
+        except Exception as exc:  # pymavlink raises assorted types for bad URLs and busy ports
+            raise ConnectionError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+        self.mav = self.conn.mav
+        self.vehicle_ids = vehicle_ids
+        self.bad_packets = 0
+
+    def wait(self, timeout_s: float) -> None:
+        """Block until traffic arrives or ``timeout_s`` passes."""
+        try:
+            self.conn.select(timeout_s)
+        except (OSError, ValueError):
+            pass
+
+    def drain(self) -> list:
+        """Every message that is waiting, in arrival order (bad packets are counted and dropped)."""
+        messages = []
+        while True:
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ConnectionError):
+                break
+            except Exception as exc:  # a corrupt packet must not stop the companion
+                self.bad_packets += 1
+                log.debug("undecodable input: %s", exc)
+                continue
+            if msg is None:
+                break
+            if msg.get_type() == "BAD_DATA":
+                self.bad_packets += 1
+                continue
+            messages.append(msg)
+        return messages
+
+    def from_vehicle(self, msg) -> bool:
+        return (msg.get_srcSystem(), msg.get_srcComponent()) == self.vehicle_ids
+
+    # ------------------------------------------------------------------ senders
+
+    def send_heartbeat(self) -> None:
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                mavlink.MAV_STATE_ACTIVE)
+
+    def send_setpoint(self, stamp_ms: int, u_ned: np.ndarray) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, acceleration only. Refuses non-finite values (caller's bug)."""
+        u = np.asarray(u_ned, dtype=float)
+        if u.shape != (3,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"refusing to send a non-finite setpoint {u!r}")
+        nan = float("nan")
+        self.mav.set_position_target_local_ned_send(
+            int(stamp_ms), self.vehicle_ids[0], self.vehicle_ids[1], mavlink.MAV_FRAME_LOCAL_NED,
+            ACCEL_ONLY_TYPE_MASK, nan, nan, nan, nan, nan, nan, float(u[0]), float(u[1]), float(u[2]), nan, nan)
+
+    def send_odometry(self, t_s: float, mean: np.ndarray, cov: np.ndarray) -> None:
+        """ODOMETRY in ``MAV_FRAME_LOCAL_NED`` (pose and NED velocity) with the filter's covariance.
+
+        Orientation is not estimated: its variances are NaN (the field's "unknown" convention
+        applies to the first element only, so the position block stays usable).
+        """
+        pose = np.zeros((6, 6))
+        pose[:3, :3] = cov[:3, :3]
+        pose[3:, 3:] = np.eye(3) * float("nan")
+        vel = np.zeros((6, 6))
+        vel[:3, :3] = cov[3:, 3:]
+        vel[3:, 3:] = np.eye(3) * float("nan")
+        self.mav.odometry_send(
+            int(round(t_s * 1e6)), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+            *map(float, mean[:3]), [1.0, 0.0, 0.0, 0.0], *map(float, mean[3:6]),
+            float("nan"), float("nan"), float("nan"),
+            covariance_upper_triangle(pose), covariance_upper_triangle(vel), 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 0)
+
+    def send_named_float(self, stamp_ms: int, name: str, value: float) -> None:
+        if len(name) > 10:
+            raise ValueError(f"NAMED_VALUE_FLOAT name {name!r} is longer than 10 characters")
+        self.mav.named_value_float_send(int(stamp_ms), name.encode("ascii"),
+                                        float(value) if math.isfinite(value) else float("nan"))
+
+    def send_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        log.info("%s", text)
+        self.mav.statustext_send(severity, text.encode("ascii", "replace")[:50])
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass

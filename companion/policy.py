@@ -1,0 +1,82 @@
+"""Control policies: one verb, ``result = policy.step(posterior)``.
+
+A policy turns the filter's posterior (mean, covariance, particles) into the acceleration to hold
+over the next control period. Every policy returns a :class:`PolicyResult` carrying its own verdict
+(``success``, ``status``, counters, solve time); the service decides what a failure means (it applies
+``α(x̂)``, which is always admissible). Nothing silently returns a stale input.
+
+Policies are chosen by name from :data:`POLICIES`; the MPC policies register themselves there too.
+Inside the target set ``C`` every policy applies ``α(x̂)`` (no probing, as in the paper).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from companion.lyapunov import StabilisingFeedback
+from companion.particle_filter import Posterior
+
+__all__ = ["PolicyResult", "Policy", "AlphaPolicy", "POLICIES", "make_policy", "MODE_CODES"]
+
+#: Numeric codes of the policy modes, as published in NAMED_VALUE_FLOAT ``mode``.
+MODE_CODES = {"alpha": 0.0, "inside_target": 1.0, "mpc": 2.0, "fallback": 3.0}
+
+
+@dataclass(frozen=True)
+class PolicyResult:
+    """What a policy decided for one control period.
+
+    u_ned: (3,) acceleration in m/s², ``||u|| <= U_max``; mode: one of :data:`MODE_CODES`;
+    success: the policy produced its intended control (False means the caller should fall back);
+    status: solver or policy status text; iterations: solver iterations (0 for feedback laws);
+    solve_time_s: wall time spent in ``step``.
+    """
+
+    u_ned: np.ndarray
+    mode: str
+    success: bool = True
+    status: str = "ok"
+    iterations: int = 0
+    solve_time_s: float = 0.0
+
+
+class Policy(Protocol):
+    """The policy interface: a name and ``step(posterior) -> PolicyResult``."""
+
+    name: str
+
+    def step(self, posterior: Posterior) -> PolicyResult: ...
+
+
+class AlphaPolicy:
+    """Certainty-equivalent stabilising feedback: ``u = α(x̂)`` (DESIGN section 6)."""
+
+    name = "alpha"
+
+    def __init__(self, feedback: StabilisingFeedback):
+        self.feedback = feedback
+
+    def step(self, posterior: Posterior) -> PolicyResult:
+        start = time.perf_counter()
+        u = self.feedback.control(posterior.mean)
+        mode = "inside_target" if self.feedback.in_target_set(posterior.mean) else "alpha"
+        return PolicyResult(u_ned=u, mode=mode, solve_time_s=time.perf_counter() - start)
+
+
+#: Policy factories by name: ``factory(mission, feedback, terrain) -> Policy``.
+POLICIES: dict[str, Callable[..., Policy]] = {
+    "alpha": lambda mission, feedback, terrain: AlphaPolicy(feedback),
+}
+
+
+def make_policy(name: str, mission, feedback: StabilisingFeedback, terrain) -> Policy:
+    """Build the named policy once per flight (solvers are built here, not per step)."""
+    try:
+        factory = POLICIES[name]
+    except KeyError:
+        raise ValueError(f"unknown policy {name!r} (known: {', '.join(POLICIES)})") from None
+    return factory(mission, feedback, terrain)

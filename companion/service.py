@@ -1,0 +1,251 @@
+"""The companion service: MAVLink in, particle filter, policy, MAVLink out.
+
+The loop, in prose: drain the socket; feed each new ALTITUDE and VISION_SPEED_ESTIMATE to the filter
+(predicting over the true interval between measurement timestamps with the acceleration the vehicle
+echoed as in force); when a measurement reaches a control tick (every ``Δ`` of measurement time),
+ask the policy for the next acceleration and publish the estimate; after every new measurement time,
+(re-)send the setpoint in force, stamped with that time, so the vehicle's lockstep sees its answer.
+
+Stale and duplicated measurements (timestamp not newer than the last one of their kind) are ignored.
+``bottom_clearance < 0`` means "no measurement": the filter only predicts. The companion never sends
+a non-finite setpoint: a policy result that is not finite falls back to ``α(x̂)``, and if even that
+is not finite (a broken estimate) it sends zero acceleration.
+
+Truth never reaches this process: it reads the mission's prior, plant, sensor, filter and policy
+settings, never ``[start]``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.lyapunov import StabilisingFeedback
+from companion.mavlink_io import CompanionLink
+from companion.particle_filter import ParticleFilter, Posterior
+from companion.plant_model import PlantModel
+from companion.policy import MODE_CODES, PolicyResult, make_policy
+from missions import Mission, seed_streams
+
+__all__ = ["CompanionService", "ServiceStats", "build_filter", "build_feedback"]
+
+log = logging.getLogger(__name__)
+
+
+def build_feedback(mission: Mission) -> StabilisingFeedback:
+    """The stabilising feedback and target set from the mission's plant and policy settings."""
+    p = mission.plant
+    return StabilisingFeedback.from_parameters(mission.target.position_ned_m, p.damping_c, p.control_period_s,
+                                               p.u_max_m_s2, mission.policy.r_m, mission.policy.kappa_s)
+
+
+def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> ParticleFilter:
+    """The particle filter of DESIGN section 5 from the mission's prior, plant and filter settings."""
+    p, f = mission.plant, mission.filter
+    model = PlantModel(damping_c=p.damping_c, control_period_s=p.control_period_s, u_max=p.u_max_m_s2,
+                       sigma_p=p.sigma_p_m, sigma_v=p.sigma_v_m_s)
+    return ParticleFilter(model, terrain, f.n_particles, mission.prior.mean, mission.prior.std, rng,
+                          sigma_alt_m=mission.sensors.altimeter_sigma_m, resample_threshold=f.resample_threshold,
+                          regularise=f.regularise, resampling=f.resampling)
+
+
+@dataclass
+class ServiceStats:
+    """Counters the service keeps (logged at the end, published where useful)."""
+
+    altimeter_updates: int = 0
+    velocity_updates: int = 0
+    no_measurement: int = 0
+    stale_measurements: int = 0
+    control_steps: int = 0
+    fallbacks: int = 0
+    policy_failures: int = 0
+    setpoints_sent: int = 0
+    solve_times_s: list = field(default_factory=list)
+
+
+class CompanionService:
+    """Runs the filter and the policy against one MAVLink vehicle."""
+
+    def __init__(self, mission: Mission, terrain, link: CompanionLink, policy_name: str | None = None,
+                 log_dir: str | Path | None = None, snapshot_every_s: float = 30.0, snapshot_size: int = 1000):
+        self.mission = mission
+        self.link = link
+        rng = seed_streams(mission.seed)["companion"]
+        self.filter = build_filter(mission, terrain, rng)
+        self.feedback = build_feedback(mission)
+        self.policy = make_policy(policy_name or mission.policy.name, mission, self.feedback, terrain)
+        self.control_period_ms = round(mission.plant.control_period_s * 1000)
+        self.u_cmd = np.zeros(3)
+        self.u_in_force = np.zeros(3)
+        self.last_alt_us = -1
+        self.last_vel_us = -1
+        self.last_meas_ms = -1
+        self.last_sent_ms = -1
+        self.next_control_ms = 0
+        self.last_result: PolicyResult | None = None
+        self.posterior: Posterior | None = None
+        self.stats = ServiceStats()
+        self.log_dir = Path(log_dir) if log_dir else None
+        self.snapshot_every_ms = round(snapshot_every_s * 1000)
+        self.snapshot_size = snapshot_size
+        self._snap_rng = np.random.default_rng(0)  # subsampling for plots only; never touches the filter
+        self._next_snapshot_ms = 0
+        self._last_heartbeat = -1e9
+        self._stop = False
+        if self.log_dir is not None:
+            (self.log_dir / "particles").mkdir(parents=True, exist_ok=True)
+
+    def stop(self) -> None:
+        """Ask the loop to finish after the current iteration (signal handlers call this)."""
+        self._stop = True
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self, idle_timeout_s: float | None = None) -> None:
+        """Serve until :meth:`stop` (or ``idle_timeout_s`` of wall time without vehicle traffic)."""
+        self.link.send_heartbeat()
+        self._last_heartbeat = time.monotonic()
+        last_traffic = time.monotonic()
+        while not self._stop:
+            self.link.wait(0.2)
+            messages = self.link.drain()
+            now = time.monotonic()
+            if messages:
+                last_traffic = now
+            new_time = False
+            for msg in messages:
+                new_time |= self.handle(msg)
+            if new_time:
+                self._after_measurements()
+            if now - self._last_heartbeat >= 1.0:
+                self.link.send_heartbeat()
+                self._last_heartbeat = now
+            if idle_timeout_s is not None and now - last_traffic > idle_timeout_s:
+                log.info("no traffic from the vehicle for %.0f s: stopping", idle_timeout_s)
+                break
+        self.finish()
+
+    def handle(self, msg) -> bool:
+        """Act on one message; True when it brought a measurement newer than any processed."""
+        if not self.link.from_vehicle(msg):
+            return False
+        kind = msg.get_type()
+        if kind == "ALTITUDE":
+            if msg.time_usec <= self.last_alt_us:
+                self.stats.stale_measurements += 1
+                return False
+            self.last_alt_us = msg.time_usec
+            t_s = msg.time_usec / 1e6
+            if not np.isfinite(msg.bottom_clearance) or msg.bottom_clearance < 0:
+                self.stats.no_measurement += 1
+                self._predict(t_s)
+            else:
+                self.posterior = self.filter.update_altitude(t_s, float(msg.bottom_clearance), self.u_in_force)
+                self.stats.altimeter_updates += 1
+            return self._note_time(msg.time_usec // 1000)
+        if kind == "VISION_SPEED_ESTIMATE":
+            if msg.usec <= self.last_vel_us:
+                self.stats.stale_measurements += 1
+                return False
+            v = np.array([msg.x, msg.y, msg.z], dtype=float)
+            cov = np.asarray(msg.covariance, dtype=float).reshape(3, 3)
+            if not np.all(np.isfinite(v)):
+                self.stats.no_measurement += 1
+                return False
+            if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) <= 0):
+                cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
+            self.last_vel_us = msg.usec
+            self.posterior = self.filter.update_velocity(msg.usec / 1e6, v, cov, self.u_in_force)
+            self.stats.velocity_updates += 1
+            return self._note_time(msg.usec // 1000)
+        if kind == "POSITION_TARGET_LOCAL_NED":
+            u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+            if np.all(np.isfinite(u)):
+                self.u_in_force = u
+            return False
+        if kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+            log.info("vehicle: %s", text.rstrip("\x00"))
+        return False
+
+    def _predict(self, t_s: float) -> None:
+        if t_s > self.filter.time_s:
+            self.filter.predict(t_s, self.u_in_force)
+        self.posterior = self.filter.posterior()
+
+    def _note_time(self, t_ms: int) -> bool:
+        if t_ms > self.last_meas_ms:
+            self.last_meas_ms = t_ms
+            return True
+        return False
+
+    def _after_measurements(self) -> None:
+        t_ms = self.last_meas_ms
+        if t_ms >= self.next_control_ms and self.posterior is not None:
+            self._control_step(t_ms)
+            self.next_control_ms = (t_ms // self.control_period_ms + 1) * self.control_period_ms
+        if t_ms > self.last_sent_ms:
+            self.link.send_setpoint(t_ms, self.u_cmd)
+            self.stats.setpoints_sent += 1
+            self.last_sent_ms = t_ms
+            self.u_in_force = self.u_cmd.copy()
+
+    def _control_step(self, t_ms: int) -> None:
+        posterior = self.posterior
+        result = self.policy.step(posterior)
+        u = np.asarray(result.u_ned, dtype=float)
+        mode = result.mode
+        if not result.success or u.shape != (3,) or not np.all(np.isfinite(u)):
+            self.stats.fallbacks += 1
+            if not result.success:
+                self.stats.policy_failures += 1
+            u = self.feedback.control(posterior.mean)
+            mode = "fallback"
+            if not np.all(np.isfinite(u)):
+                log.error("t=%.1f s: estimate is not finite; commanding zero acceleration", t_ms / 1000)
+                u = np.zeros(3)
+        norm = float(np.linalg.norm(u))
+        u_max = self.mission.plant.u_max_m_s2
+        if norm > u_max:
+            u = u * (u_max / norm)
+        self.u_cmd = u
+        self.last_result = result
+        self.stats.control_steps += 1
+        self.stats.solve_times_s.append(result.solve_time_s)
+        in_target = bool(self.feedback.in_target_set(posterior.mean))
+        self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
+        sigma_h = float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
+        for name, value in (("ess", posterior.ess), ("mode", MODE_CODES[mode]), ("s_m", float(self.feedback.s(posterior.mean))),
+                            ("sigma_h_m", sigma_h), ("solve_ms", result.solve_time_s * 1000.0),
+                            ("in_target", 1.0 if in_target else 0.0)):
+            self.link.send_named_float(t_ms, name, value)
+        if t_ms >= self._next_snapshot_ms:
+            self.write_snapshot(posterior)
+            self._next_snapshot_ms = t_ms + self.snapshot_every_ms
+        if in_target:
+            self.write_snapshot(posterior)
+
+    def write_snapshot(self, posterior: Posterior | None = None) -> None:
+        """Save a weighted resample of the cloud (for plots) to ``log_dir/particles/t_XXXXXXXXX.npz`` (ms)."""
+        posterior = posterior or self.posterior
+        if self.log_dir is None or posterior is None:
+            return
+        particles, weights = posterior.particles, np.asarray(posterior.weights, dtype=float)
+        n = min(self.snapshot_size, len(particles))
+        idx = self._snap_rng.choice(len(particles), size=n, replace=True, p=weights / weights.sum())
+        path = self.log_dir / "particles" / f"t_{int(round(posterior.time_s * 1000)):09d}.npz"
+        np.savez_compressed(path, time_s=posterior.time_s, particles=particles[idx], mean=posterior.mean,
+                            cov=posterior.cov)
+
+    def finish(self) -> None:
+        """Final snapshot and counters to the log."""
+        self.write_snapshot()
+        s = self.stats
+        log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks, "
+                 "%d stale, %d no-measurement, %d setpoints", s.altimeter_updates, s.velocity_updates,
+                 s.control_steps, s.fallbacks, s.stale_measurements, s.no_measurement, s.setpoints_sent)

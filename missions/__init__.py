@@ -1,0 +1,25 @@
+"""Mission files (TOML) and their schema, shared by the vehicle side and the companion."""
+
+from missions.schema import (
+    POLICY_NAMES,
+    STREAMS,
+    Mission,
+    MissionError,
+    builtin_missions,
+    dump_mission,
+    load_mission,
+    parse_mission,
+    seed_streams,
+)
+
+__all__ = [
+    "POLICY_NAMES",
+    "STREAMS",
+    "Mission",
+    "MissionError",
+    "builtin_missions",
+    "dump_mission",
+    "load_mission",
+    "parse_mission",
+    "seed_streams",
+]

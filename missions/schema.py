@@ -1,0 +1,508 @@
+"""Mission files: a TOML schema read into frozen, validated dataclasses.
+
+A mission states everything one flight needs: the map, the true start (the sim's side only), the
+companion's prior, the target, plant and sensor parameters, filter and policy settings, the link and
+the time limit. Both processes read the same file; the companion ignores ``[start]`` (truth never
+reaches it except through MAVLink sensor messages).
+
+Every unknown key and every bad value is a :class:`MissionError` whose one-line message names the
+file and the dotted key, e.g. ``missions/x.toml: plant.u_max_m_s2: must be > 0 (got -1)``.
+
+Usage::
+
+    from missions import load_mission
+    mission = load_mission("detour")          # a built-in name, or a path to a .toml file
+    mission.plant.damping_c                   # 0.1
+
+Random streams (determinism): :func:`seed_streams` derives independent generators from the single
+mission seed, one per consumer, so that run ``j`` of a campaign sees the same truth, process noise and
+sensor noise whatever the policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "MissionError",
+    "Mission",
+    "MapSpec",
+    "StartSpec",
+    "PriorSpec",
+    "TargetSpec",
+    "PlantSpec",
+    "SensorSpec",
+    "FilterSpec",
+    "PolicySpec",
+    "LinkSpec",
+    "SimSpec",
+    "load_mission",
+    "parse_mission",
+    "dump_mission",
+    "builtin_missions",
+    "seed_streams",
+    "STREAMS",
+    "POLICY_NAMES",
+]
+
+
+#: Policies a mission may name; the companion's registry (``companion.policy``) implements each.
+POLICY_NAMES = ("alpha",)
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be flown; the message names the file and the key."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Sections
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MapSpec:
+    """``[map]``: a built-in map name or a file (relative paths are relative to the mission file)."""
+
+    name: str | None = None
+    file: str | None = None
+
+    @property
+    def spec(self) -> str:
+        """What :func:`terrain.load_map` takes."""
+        return self.name if self.name is not None else str(self.file)
+
+
+@dataclass(frozen=True)
+class StartSpec:
+    """``[start]``: the true initial state (sim only). Either explicit, or drawn from the prior."""
+
+    position_ned_m: tuple[float, float, float] | None = None
+    velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sample_from_prior: bool = False
+
+
+@dataclass(frozen=True)
+class PriorSpec:
+    """``[prior]``: the companion's initial belief, an independent Gaussian on the 6-D state."""
+
+    position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_std_m: tuple[float, float, float] = (300.0, 300.0, 20.0)
+    velocity_std_m_s: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Prior mean, shape (6,)."""
+        return np.array(self.position_ned_m + self.velocity_ned_m_s, dtype=float)
+
+    @property
+    def std(self) -> np.ndarray:
+        """Prior standard deviations, shape (6,)."""
+        return np.array(self.position_std_m + self.velocity_std_m_s, dtype=float)
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """``[target]``: the target position ``p*`` (velocity target is zero)."""
+
+    position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """``[plant]``: the plant model of DESIGN section 3 (``p' = v``, ``v' = u - c v + w``)."""
+
+    control_period_s: float = 1.0
+    damping_c: float = 0.1
+    u_max_m_s2: float = 2.0
+    sigma_p_m: float = 1.0
+    sigma_v_m_s: float = 0.1
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """``[sensors]``: radar altimeter and velocity sensor noise and rates."""
+
+    altimeter_sigma_m: float = 2.0
+    altimeter_rate_hz: float = 10.0
+    velocity_sigma_m_s: float = 0.1
+    velocity_rate_hz: float = 10.0
+
+
+@dataclass(frozen=True)
+class FilterSpec:
+    """``[filter]``: particle filter settings (DESIGN section 5)."""
+
+    n_particles: int = 5000
+    resample_threshold: float = 0.5
+    regularise: bool = True
+    resampling: str = "systematic"
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """``[policy]``: which policy flies and the stabilising feedback's parameters.
+
+    ``r_m`` is the saturation radius of ``alpha(x) = -(1/b_z) sat_r(z)`` (needs ``r <= b_z U_max``);
+    ``kappa_s`` weighs the velocity in ``s(x) = ||z|| + kappa ||v||`` (default ``0.5/c``).
+    """
+
+    name: str = "alpha"
+    r_m: float = 20.0
+    kappa_s: float | None = None
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """``[link]``: the vehicle-companion MAVLink link and the vehicle's failsafe timing."""
+
+    port: int = 0  # 0: the runner picks a free port on 127.0.0.1
+    vehicle_system_id: int = 1
+    vehicle_component_id: int = 1
+    companion_system_id: int = 1
+    companion_component_id: int = 191
+    setpoint_timeout_s: float = 1.0
+    lockstep_timeout_s: float = 5.0
+    connect_timeout_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """``[sim]``: how the vehicle side runs."""
+
+    mode: str = "lockstep"  # or "realtime"
+    realtime_factor: float = 1.0
+    jsbsim_dt_s: float = 0.01
+    origin_lat_deg: float | None = None  # geodetic origin override for maps without one
+    origin_lon_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A whole mission, validated."""
+
+    name: str
+    map: MapSpec
+    start: StartSpec
+    prior: PriorSpec
+    target: TargetSpec
+    plant: PlantSpec = field(default_factory=PlantSpec)
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+    filter: FilterSpec = field(default_factory=FilterSpec)
+    policy: PolicySpec = field(default_factory=PolicySpec)
+    link: LinkSpec = field(default_factory=LinkSpec)
+    sim: SimSpec = field(default_factory=SimSpec)
+    description: str = ""
+    seed: int = 0
+    time_limit_s: float = 900.0
+    source: str = "<memory>"  # where it was read from; not a TOML key
+
+    def with_overrides(self, **changes: Any) -> "Mission":
+        """A copy with top-level fields or ``section__field`` entries replaced, validated again.
+
+        ``mission.with_overrides(seed=3, policy__name="alpha", sim__mode="realtime")``
+        """
+        top: dict[str, Any] = {}
+        sections: dict[str, dict[str, Any]] = {}
+        for key, value in changes.items():
+            if "__" in key:
+                sec, fld = key.split("__", 1)
+                sections.setdefault(sec, {})[fld] = value
+            else:
+                top[key] = value
+        for sec, fields in sections.items():
+            top[sec] = dataclasses.replace(getattr(self, sec), **fields)
+        new = dataclasses.replace(self, **top)
+        _validate(new, self.source)
+        return new
+
+    def resolve_map_path(self) -> str:
+        """The map spec with a relative file path made relative to the mission file."""
+        if self.map.file is None:
+            return str(self.map.name)
+        path = Path(self.map.file)
+        if not path.is_absolute() and self.source not in ("<memory>",) and not self.source.startswith("builtin:"):
+            path = Path(self.source).parent / path
+        return str(path)
+
+
+# ----------------------------------------------------------------------------------------------
+# Parsing
+# ----------------------------------------------------------------------------------------------
+
+_SECTIONS: dict[str, type] = {
+    "map": MapSpec,
+    "start": StartSpec,
+    "prior": PriorSpec,
+    "target": TargetSpec,
+    "plant": PlantSpec,
+    "sensors": SensorSpec,
+    "filter": FilterSpec,
+    "policy": PolicySpec,
+    "link": LinkSpec,
+    "sim": SimSpec,
+}
+_TOP_LEVEL = {"name", "description", "seed", "time_limit_s"}
+
+
+def _err(source: str, key: str, problem: str) -> MissionError:
+    return MissionError(f"{source}: {key}: {problem}")
+
+
+def _coerce(source: str, key: str, value: Any, annotation: str) -> Any:
+    """Convert one TOML value to the dataclass field's type, or raise naming the key."""
+    optional = annotation.endswith("| None")
+    base = annotation.replace("| None", "").strip()
+    if value is None:
+        if optional:
+            return None
+        raise _err(source, key, "must be given")
+    if base == "bool":
+        if not isinstance(value, bool):
+            raise _err(source, key, f"must be true or false (got {value!r})")
+        return value
+    if base == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _err(source, key, f"must be an integer (got {value!r})")
+        return value
+    if base == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _err(source, key, f"must be a number (got {value!r})")
+        value = float(value)
+        if not math.isfinite(value):
+            raise _err(source, key, f"must be finite (got {value!r})")
+        return value
+    if base == "str":
+        if not isinstance(value, str):
+            raise _err(source, key, f"must be a string (got {value!r})")
+        return value
+    if base.startswith("tuple[float"):
+        if not isinstance(value, list) or len(value) != 3:
+            raise _err(source, key, f"must be a list of 3 numbers (got {value!r})")
+        out = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                raise _err(source, key, f"must be a list of 3 finite numbers (got {value!r})")
+            out.append(float(v))
+        return tuple(out)
+    raise AssertionError(f"unhandled annotation {annotation}")  # programming error, not user input
+
+
+def _section(source: str, name: str, cls: type, table: Any) -> Any:
+    if not isinstance(table, dict):
+        raise _err(source, name, "must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in table.items():
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise _err(source, f"{name}.{key}", f"unknown key (known: {known})")
+        kwargs[key] = _coerce(source, f"{name}.{key}", value, str(fields[key].type))
+    return cls(**kwargs)
+
+
+def parse_mission(data: dict[str, Any], source: str = "<memory>") -> Mission:
+    """Build a validated :class:`Mission` from a parsed TOML table."""
+    for key in data:
+        if key not in _TOP_LEVEL and key not in _SECTIONS:
+            known = ", ".join(sorted(_TOP_LEVEL | set(_SECTIONS)))
+            raise _err(source, key, f"unknown key (known: {known})")
+    for required in ("map", "prior", "target"):
+        if required not in data:
+            raise _err(source, required, "section is required")
+    sections = {name: _section(source, name, cls, data.get(name, {})) for name, cls in _SECTIONS.items()}
+    top = {}
+    for key, annotation in (("name", "str"), ("description", "str"), ("seed", "int"), ("time_limit_s", "float")):
+        if key in data:
+            top[key] = _coerce(source, key, data[key], annotation)
+    top.setdefault("name", Path(source).stem if source != "<memory>" else "mission")
+    mission = Mission(**top, **sections, source=source)
+    _validate(mission, source)
+    return mission
+
+
+def _check(cond: bool, source: str, key: str, problem: str) -> None:
+    if not cond:
+        raise _err(source, key, problem)
+
+
+def _validate(m: Mission, source: str) -> None:
+    """Value checks that need more than a type; each names the offending key."""
+    _check((m.map.name is None) != (m.map.file is None), source, "map", "give exactly one of name or file")
+    if m.start.sample_from_prior:
+        _check(m.start.position_ned_m is None, source, "start.position_ned_m",
+               "give either position_ned_m or sample_from_prior = true, not both")
+    else:
+        _check(m.start.position_ned_m is not None, source, "start.position_ned_m",
+               "must be given (or set sample_from_prior = true)")
+    _check(0 <= m.seed < 2**63, source, "seed", f"must be a non-negative integer (got {m.seed})")
+    _check(m.time_limit_s > 0, source, "time_limit_s", f"must be > 0 (got {m.time_limit_s})")
+    for key, value in (("prior.position_std_m", m.prior.position_std_m), ("prior.velocity_std_m_s", m.prior.velocity_std_m_s)):
+        _check(all(v > 0 for v in value), source, key, f"must be > 0 (got {list(value)})")
+    p = m.plant
+    _check(p.control_period_s > 0, source, "plant.control_period_s", f"must be > 0 (got {p.control_period_s})")
+    _check(p.damping_c > 0, source, "plant.damping_c", f"must be > 0 (got {p.damping_c})")
+    _check(p.u_max_m_s2 > 0, source, "plant.u_max_m_s2", f"must be > 0 (got {p.u_max_m_s2})")
+    _check(p.sigma_p_m >= 0, source, "plant.sigma_p_m", f"must be >= 0 (got {p.sigma_p_m})")
+    _check(p.sigma_v_m_s >= 0, source, "plant.sigma_v_m_s", f"must be >= 0 (got {p.sigma_v_m_s})")
+    s = m.sensors
+    _check(s.altimeter_sigma_m > 0, source, "sensors.altimeter_sigma_m", f"must be > 0 (got {s.altimeter_sigma_m})")
+    _check(s.velocity_sigma_m_s > 0, source, "sensors.velocity_sigma_m_s", f"must be > 0 (got {s.velocity_sigma_m_s})")
+    dt_ms = round(m.sim.jsbsim_dt_s * 1000)
+    _check(m.sim.jsbsim_dt_s > 0 and abs(dt_ms - m.sim.jsbsim_dt_s * 1000) < 1e-9 and dt_ms >= 1, source,
+           "sim.jsbsim_dt_s", f"must be a positive whole number of milliseconds (got {m.sim.jsbsim_dt_s})")
+    for key, rate in (("sensors.altimeter_rate_hz", s.altimeter_rate_hz), ("sensors.velocity_rate_hz", s.velocity_rate_hz)):
+        _check(rate > 0, source, key, f"must be > 0 (got {rate})")
+        period_ms = 1000.0 / rate
+        _check(abs(period_ms - round(period_ms)) < 1e-6 and round(period_ms) % dt_ms == 0, source, key,
+               f"its period ({period_ms:g} ms) must be a whole multiple of sim.jsbsim_dt_s ({dt_ms} ms)")
+    ctrl_ms = p.control_period_s * 1000
+    _check(abs(ctrl_ms - round(ctrl_ms)) < 1e-6 and round(ctrl_ms) % dt_ms == 0, source, "plant.control_period_s",
+           f"must be a whole multiple of sim.jsbsim_dt_s ({dt_ms} ms)")
+    f = m.filter
+    _check(f.n_particles >= 10, source, "filter.n_particles", f"must be >= 10 (got {f.n_particles})")
+    _check(0 < f.resample_threshold <= 1, source, "filter.resample_threshold",
+           f"must be in (0, 1] (got {f.resample_threshold})")
+    _check(f.resampling in ("systematic", "multinomial"), source, "filter.resampling",
+           f"must be 'systematic' or 'multinomial' (got {f.resampling!r})")
+    pol = m.policy
+    _check(pol.name in POLICY_NAMES, source, "policy.name",
+           f"unknown policy {pol.name!r} (known: {', '.join(POLICY_NAMES)})")
+    b_z = p.control_period_s / p.damping_c
+    _check(pol.r_m > 0, source, "policy.r_m", f"must be > 0 (got {pol.r_m})")
+    _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",
+           f"must be <= b_z U_max = {b_z * p.u_max_m_s2:g} m so that alpha is admissible "
+           f"(lower policy.r_m or raise plant.u_max_m_s2) (got {pol.r_m:g})")
+    if pol.kappa_s is not None:
+        a = math.exp(-p.damping_c * p.control_period_s)
+        d_u = (1 - a) / p.damping_c
+        _check(0 < pol.kappa_s < b_z / d_u, source, "policy.kappa_s",
+               f"must be in (0, b_z/d_u = {b_z / d_u:.4g}) (got {pol.kappa_s})")
+    lk = m.link
+    _check(0 <= lk.port <= 65535, source, "link.port", f"must be in 0..65535 (got {lk.port})")
+    for key in ("vehicle_system_id", "companion_system_id"):
+        v = getattr(lk, key)
+        _check(1 <= v <= 255, source, f"link.{key}", f"must be in 1..255 (got {v})")
+    for key in ("vehicle_component_id", "companion_component_id"):
+        v = getattr(lk, key)
+        _check(1 <= v <= 255, source, f"link.{key}", f"must be in 1..255 (got {v})")
+    _check((lk.vehicle_system_id, lk.vehicle_component_id) != (lk.companion_system_id, lk.companion_component_id),
+           source, "link.companion_component_id", "the companion needs ids distinct from the vehicle's")
+    for key in ("setpoint_timeout_s", "lockstep_timeout_s", "connect_timeout_s"):
+        v = getattr(lk, key)
+        _check(v > 0, source, f"link.{key}", f"must be > 0 (got {v})")
+    _check(m.sim.mode in ("lockstep", "realtime"), source, "sim.mode",
+           f"must be 'lockstep' or 'realtime' (got {m.sim.mode!r})")
+    _check(m.sim.realtime_factor > 0, source, "sim.realtime_factor", f"must be > 0 (got {m.sim.realtime_factor})")
+    _check((m.sim.origin_lat_deg is None) == (m.sim.origin_lon_deg is None), source, "sim.origin_lat_deg",
+           "give both origin_lat_deg and origin_lon_deg or neither")
+    if m.sim.origin_lat_deg is not None:
+        _check(-89 <= m.sim.origin_lat_deg <= 89, source, "sim.origin_lat_deg", "must be in [-89, 89]")
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------------
+
+
+def builtin_missions() -> dict[str, str]:
+    """Built-in mission names and their package resource file names."""
+    names = {}
+    for entry in resources.files("missions").iterdir():
+        if entry.name.endswith(".toml"):
+            names[entry.name[: -len(".toml")]] = entry.name
+    return dict(sorted(names.items()))
+
+
+def load_mission(spec: str | Path | None = None) -> Mission:
+    """Load a mission by built-in name (``"detour"``, ``"jacksboro"``) or from a ``.toml`` path.
+
+    ``None`` gives the default mission (``detour``).
+    """
+    spec = "detour" if spec is None else spec
+    builtin = builtin_missions()
+    if isinstance(spec, str) and spec in builtin:
+        text = resources.files("missions").joinpath(builtin[spec]).read_text(encoding="utf-8")
+        source = f"builtin:{spec}"
+    else:
+        path = Path(spec)
+        if not path.exists():
+            raise MissionError(f"{path}: no such mission file (built-in missions: {', '.join(builtin)})")
+        if path.is_dir():
+            raise MissionError(f"{path}: is a directory, not a mission file")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise MissionError(f"{path}: cannot read ({exc})") from None
+        source = str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MissionError(f"{source}: not valid TOML ({exc})") from None
+    return parse_mission(data, source)
+
+
+# ----------------------------------------------------------------------------------------------
+# Random streams
+# ----------------------------------------------------------------------------------------------
+
+STREAMS = ("truth_start", "process_noise", "altimeter", "velocity_sensor", "companion", "link")
+
+
+def seed_streams(seed: int) -> dict[str, np.random.Generator]:
+    """Independent generators for each consumer, derived from the mission seed.
+
+    ``numpy.random.SeedSequence(seed).spawn(len(STREAMS))``: the sim uses ``truth_start``,
+    ``process_noise``, ``altimeter``, ``velocity_sensor`` and ``link``; the companion uses
+    ``companion``. A consumer's stream does not depend on how many draws the others make, which is
+    what gives common random numbers across policies.
+    """
+    children = np.random.SeedSequence(seed).spawn(len(STREAMS))
+    return {name: np.random.default_rng(child) for name, child in zip(STREAMS, children)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing
+# ----------------------------------------------------------------------------------------------
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def dump_mission(mission: Mission) -> str:
+    """The mission as TOML text that :func:`load_mission` reads back to an equal mission.
+
+    A map file is written as an absolute path so the text stands on its own (the runner writes the
+    mission it actually flew next to the flight's logs and hands that file to the companion).
+    """
+    lines = [f"# mission flown, as read from {mission.source}"]
+    for key in ("name", "description", "seed", "time_limit_s"):
+        lines.append(f"{key} = {_toml_value(getattr(mission, key))}")
+    for section in _SECTIONS:
+        spec = getattr(mission, section)
+        lines.append("")
+        lines.append(f"[{section}]")
+        for fld in dataclasses.fields(spec):
+            value = getattr(spec, fld.name)
+            if section == "map" and fld.name == "file" and value is not None:
+                value = str(Path(mission.resolve_map_path()).resolve())
+            if value is not None:
+                lines.append(f"{fld.name} = {_toml_value(value)}")
+    return "\n".join(lines) + "\n"

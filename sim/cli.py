@@ -1,0 +1,95 @@
+"""``dualnav-sim``: the vehicle side and the mission runner.
+
+    dualnav-sim fly                          # the default mission (detour map, alpha policy)
+    dualnav-sim fly jacksboro --out runs/j1 --seed 3
+    dualnav-sim fly missions/my.toml --realtime 1 --gcs udpout:127.0.0.1:14550
+    dualnav-sim missions                     # list the built-in missions
+
+User errors (a bad mission, a missing map, a busy port, a companion that never connects) print one
+line and exit with status 2; the logs written so far stay in the output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from missions import MissionError, builtin_missions, load_mission
+from missions.schema import POLICY_NAMES
+
+log = logging.getLogger("sim")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dualnav-sim", description="dualnav SITL vehicle and mission runner")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    fly = sub.add_parser("fly", help="fly one mission headless and write logs, a summary and plots")
+    fly.add_argument("mission", nargs="?", default="detour",
+                     help="built-in mission name or TOML file (default: detour)")
+    fly.add_argument("--out", type=Path, help="output folder (default: flights/MISSION-POLICY-sSEED)")
+    fly.add_argument("--seed", type=int, help="override the mission seed")
+    fly.add_argument("--policy", choices=POLICY_NAMES, help="override the mission policy")
+    fly.add_argument("--realtime", type=float, metavar="FACTOR",
+                     help="fly in real time at this speed factor instead of lockstep")
+    fly.add_argument("--time-limit", type=float, metavar="S", help="override the mission time limit")
+    fly.add_argument("--gcs", metavar="URL", help="GCS output, e.g. udpout:127.0.0.1:14550 (MAVProxy, QGC)")
+    fly.add_argument("--external-companion", action="store_true",
+                     help="do not spawn the companion; wait for one to connect (use --port)")
+    fly.add_argument("--port", type=int, help="UDP port on 127.0.0.1 for the companion (default: any free)")
+    fly.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sub.add_parser("missions", help="list the built-in missions")
+    return parser
+
+
+def _fly(args) -> int:
+    from sim.runner import FlightError, fly
+    from terrain import TerrainError, load_map
+
+    try:
+        mission = load_mission(args.mission)
+        overrides = {}
+        if args.seed is not None:
+            overrides["seed"] = args.seed
+        if args.policy is not None:
+            overrides["policy__name"] = args.policy
+        if args.realtime is not None:
+            overrides["sim__mode"] = "realtime"
+            overrides["sim__realtime_factor"] = args.realtime
+        if args.time_limit is not None:
+            overrides["time_limit_s"] = args.time_limit
+        if overrides:
+            mission = mission.with_overrides(**overrides)
+        out = args.out or Path("flights") / f"{mission.name}-{mission.policy.name}-s{mission.seed}"
+        terrain = load_map(mission.resolve_map_path())
+        summary = fly(mission, out, terrain, gcs_url=args.gcs, external_companion=args.external_companion,
+                      port=args.port, plots=not args.no_plots)
+    except (MissionError, TerrainError, FlightError, OSError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    except KeyboardInterrupt:
+        log.error("interrupted; logs so far are in the output folder")
+        return 130
+    keys = ("end_reason", "reached_target", "crashed", "sim_time_s", "wall_time_s", "realtime_factor",
+            "final_horizontal_error_m", "horizontal_rmse_m", "final_miss_distance_m", "failsafes")
+    log.info("flight done -> %s\n%s", out, json.dumps({k: summary[k] for k in keys}, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    if args.command == "missions":
+        for name in builtin_missions():
+            m = load_mission(name)
+            log.info("%-12s %s", name, m.description)
+        return 0
+    return _fly(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,256 @@
+"""One SITL flight: JSBSim truth, sensors, the vehicle's MAVLink endpoint, lockstep or real time.
+
+The loop advances in frames (the greatest common divisor of the sensor and control periods, 100 ms
+by default). At the start of each frame, at sim time ``t``:
+
+1. echo the acceleration that was in force over the previous frame (POSITION_TARGET_LOCAL_NED),
+   then send the sensor readings due at ``t`` (ALTITUDE, VISION_SPEED_ESTIMATE), and the 1 Hz
+   HEARTBEAT;
+2. at a control tick (every ``Δ``): in lockstep, wait (up to ``link.lockstep_timeout_s`` of wall
+   time) until the companion has answered with a setpoint stamped ``>= t``, so results do not
+   depend on machine speed; draw the process noise of the period; log the truth;
+3. drain the socket and act on what arrived; stop if the companion reports the estimate inside
+   the target set ``C``, if the vehicle hit the ground, or at the time limit;
+4. let the autopilot choose the acceleration (setpoint, or the failsafe's brake and hold) and let
+   JSBSim integrate the frame.
+
+A companion that misses a lockstep deadline is flown around: the sim stops waiting until the
+companion answers again, and the setpoint-loss failsafe does its work in sim time.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import select
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from missions import Mission, seed_streams
+from sim.autopilot import Autopilot
+from sim.disturbance import draw_process_noise, two_piece_disturbance
+from sim.jsbsim_plant import JSBSimPlant
+from sim.mavlink_endpoint import UdpEndpoint
+from sim.sensors import altimeter_reading, height_above_terrain, velocity_reading
+from sim.tlog import TlogWriter
+from sim.vehicle import VehicleProtocol
+
+__all__ = ["Flight", "FlightOutcome", "true_start_state", "DEFAULT_ORIGIN", "TRUTH_COLUMNS"]
+
+log = logging.getLogger(__name__)
+
+#: Geodetic origin used for JSBSim when neither the map nor the mission gives one.
+DEFAULT_ORIGIN = (45.0, 6.0, 0.0)
+
+TRUTH_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
+                 "un_m_s2", "ue_m_s2", "ud_m_s2", "failsafe", "height_above_terrain_m")
+
+
+def true_start_state(mission: Mission, rng: np.random.Generator) -> np.ndarray:
+    """The true initial state (6,): explicit, or ``mean + std · ε`` drawn from the prior."""
+    if mission.start.sample_from_prior:
+        return mission.prior.mean + mission.prior.std * rng.standard_normal(6)
+    return np.array(mission.start.position_ned_m + mission.start.velocity_ned_m_s, dtype=float)
+
+
+@dataclass
+class FlightOutcome:
+    """How a flight ended and what it recorded (the summary is built from this)."""
+
+    end_reason: str = "time_limit"
+    reached_target: bool = False
+    crashed: bool = False
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    truth: list = field(default_factory=list)  # rows of TRUTH_COLUMNS
+    lockstep_timeouts: int = 0
+
+
+class Flight:
+    """The vehicle side of one flight. ``run()`` flies it; the caller owns the companion process."""
+
+    def __init__(self, mission: Mission, terrain, out_dir: str | Path, port: int = 0,
+                 gcs_url: str | None = None):
+        self.mission = mission
+        self.terrain = terrain
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.streams = seed_streams(mission.seed)
+        self.t_s = 0.0
+        self.tlog = TlogWriter(self.out_dir / "flight.tlog")
+        lk = mission.link
+        self.link = UdpEndpoint(f"udpin:127.0.0.1:{port}", lk.vehicle_system_id, lk.vehicle_component_id,
+                                clock=lambda: self.t_s, tlog=self.tlog, name="companion link")
+        self.gcs = (UdpEndpoint(gcs_url, lk.vehicle_system_id, lk.vehicle_component_id,
+                                clock=lambda: self.t_s, name="GCS output") if gcs_url else None)
+        self.autopilot = Autopilot(mission.plant.u_max_m_s2, lk.setpoint_timeout_s)
+        self.vehicle = VehicleProtocol(self.link, self.autopilot,
+                                       (lk.companion_system_id, lk.companion_component_id),
+                                       (lk.vehicle_system_id, lk.vehicle_component_id),
+                                       mission.plant.damping_c, gcs=self.gcs)
+        self.start_state = true_start_state(mission, self.streams["truth_start"])
+        origin = self._origin()
+        self.plant = JSBSimPlant(*origin, self.start_state, mission.plant.damping_c, dt_s=mission.sim.jsbsim_dt_s)
+        self.outcome = FlightOutcome()
+        self._truth_file = open(self.out_dir / "truth.csv", "w", newline="")
+        self._truth_csv = csv.writer(self._truth_file)
+        self._truth_csv.writerow(TRUTH_COLUMNS)
+
+    @property
+    def port(self) -> int:
+        """The UDP port the vehicle listens on for the companion (127.0.0.1)."""
+        return self.link.port
+
+    def _origin(self) -> tuple[float, float, float]:
+        sim = self.mission.sim
+        if sim.origin_lat_deg is not None:
+            return (sim.origin_lat_deg, sim.origin_lon_deg, 0.0)
+        origin = getattr(self.terrain, "origin", None)
+        if origin is not None:
+            return (origin.lat_deg, origin.lon_deg, origin.alt_m)
+        return DEFAULT_ORIGIN
+
+    # ------------------------------------------------------------------ helpers
+
+    def _poll(self, timeout_s: float = 0.0) -> None:
+        """Wait up to ``timeout_s`` for traffic, then drain both sockets and act on it."""
+        fds = [self.link.fileno()] + ([self.gcs.fileno()] if self.gcs else [])
+        if timeout_s > 0:
+            select.select(fds, [], [], timeout_s)
+        wall = time.monotonic()
+        self.vehicle.handle_link(self.t_s, wall, self.link.poll())
+        if self.gcs is not None:
+            self.vehicle.handle_gcs(self.t_s, wall, self.gcs.poll())
+
+    def wait_for_companion(self, timeout_s: float, alive=lambda: True) -> bool:
+        """Block until the companion's first HEARTBEAT (wall time); False on timeout or if ``alive()`` fails."""
+        deadline = time.monotonic() + timeout_s
+        while self.vehicle.companion.heartbeat_wall_s is None:
+            if time.monotonic() > deadline or not alive():
+                return False
+            self._poll(0.05)
+        return True
+
+    def _write_truth(self, row) -> None:
+        self.outcome.truth.append(row)
+        self._truth_csv.writerow([f"{v:.6f}" if isinstance(v, float) else v for v in row])
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self, alive=lambda: True, progress=None) -> FlightOutcome:
+        """Fly until the target set, a crash or the time limit; returns the outcome (logs stay open)."""
+        m = self.mission
+        dt_ms = round(m.sim.jsbsim_dt_s * 1000)
+        alt_ms = round(1000 / m.sensors.altimeter_rate_hz)
+        vel_ms = round(1000 / m.sensors.velocity_rate_hz)
+        ctrl_ms = round(m.plant.control_period_s * 1000)
+        frame_ms = math.gcd(math.gcd(alt_ms, vel_ms), ctrl_ms)
+        frame_s = frame_ms / 1000.0
+        limit_ms = round(m.time_limit_s * 1000)
+        lockstep = m.sim.mode == "lockstep"
+        lockstep_engaged = lockstep
+        rng_process = self.streams["process_noise"]
+        rng_alt = self.streams["altimeter"]
+        rng_vel = self.streams["velocity_sensor"]
+        half_period = m.plant.control_period_s / 2.0
+        w1 = w2 = np.zeros(3)
+        tick_start_s = 0.0
+        u = np.zeros(3)
+        u_prev_frame_start = None
+        wall_start = time.monotonic()
+        t_ms = 0
+        while True:
+            self.t_s = t = t_ms / 1000.0
+            state = self.plant.state
+            # 1. telemetry due now
+            if u_prev_frame_start is not None:
+                self.vehicle.send_setpoint_echo(u_prev_frame_start, u)
+            amsl = -float(state[2])
+            if t_ms % alt_ms == 0:
+                self.vehicle.send_altitude(t, altimeter_reading(state, self.terrain, m.sensors.altimeter_sigma_m,
+                                                                rng_alt), amsl)
+            if t_ms % vel_ms == 0:
+                self.vehicle.send_velocity(t, velocity_reading(state, m.sensors.velocity_sigma_m_s, rng_vel),
+                                           m.sensors.velocity_sigma_m_s)
+            if t_ms % 1000 == 0:
+                self.vehicle.send_heartbeat()
+            hat = height_above_terrain(state, self.terrain)
+            if math.isfinite(hat) and hat < 0.0:
+                self.vehicle.crashed = True
+                self.outcome.crashed = True
+                self.outcome.end_reason = "crash"
+                self.vehicle.send_statustext(t, f"CRASH: hit the ground at t={t:.1f} s",
+                                             severity=0)
+                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.failsafe), hat])
+                self.vehicle.send_heartbeat()
+                break
+            control_tick = t_ms % ctrl_ms == 0
+            # 2. control tick: lockstep wait, process noise, truth
+            if control_tick:
+                if lockstep_engaged:
+                    deadline = time.monotonic() + m.link.lockstep_timeout_s
+                    while self.vehicle.companion.last_setpoint_stamp_ms < t_ms:
+                        remaining = deadline - time.monotonic()
+                        if remaining <= 0 or not alive():
+                            self.outcome.lockstep_timeouts += 1
+                            lockstep_engaged = False
+                            log.warning("t=%.1f s: no answer from the companion within %.1f s (wall); "
+                                        "flying on without lockstep until it answers", t,
+                                        m.link.lockstep_timeout_s)
+                            break
+                        self._poll(min(remaining, 0.05))
+                elif lockstep and self.vehicle.companion.last_setpoint_stamp_ms >= t_ms - ctrl_ms:
+                    lockstep_engaged = True
+                    log.info("t=%.1f s: companion answering again, lockstep re-engaged", t)
+                xi_p, xi_v = draw_process_noise(rng_process, m.plant.sigma_p_m, m.plant.sigma_v_m_s)
+                w1, w2 = two_piece_disturbance(xi_p, xi_v, m.plant.damping_c, m.plant.control_period_s)
+                tick_start_s = t
+            # 3. traffic and end conditions
+            self._poll(0.0)
+            if self.vehicle.companion.in_target:
+                self.outcome.reached_target = True
+                self.outcome.end_reason = "target_set"
+            # 4. autopilot decides; JSBSim integrates the frame
+            u, events = self.autopilot.command(t, state)
+            for event in events:
+                self.vehicle.send_statustext(t, event.text, severity=2 if event.kind == "failsafe" else 6)
+                self.vehicle.send_heartbeat()
+            if control_tick:
+                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.failsafe), hat])
+                if progress is not None:
+                    progress(self, t, state)
+            if self.outcome.reached_target:
+                self.vehicle.send_statustext(t, f"arrival: estimate inside the target set at t={t:.1f} s")
+                break
+            if t_ms >= limit_ms:
+                self.vehicle.send_statustext(t, f"time limit {m.time_limit_s:.0f} s reached")
+                break
+            offset = tick_start_s
+
+            def disturbance(t_rel: float, _t0=t, _w1=w1, _w2=w2, _offset=offset) -> np.ndarray:
+                return _w1 if (_t0 + t_rel - _offset) < half_period - 1e-9 else _w2
+
+            self.plant.step(u, frame_s, disturbance=disturbance)
+            u_prev_frame_start = t
+            t_ms += frame_ms
+            if not lockstep:
+                target_wall = wall_start + (t_ms / 1000.0) / m.sim.realtime_factor
+                while (remaining := target_wall - time.monotonic()) > 0:
+                    self._poll(remaining)
+        self.outcome.sim_time_s = self.t_s
+        self.outcome.wall_time_s = time.monotonic() - wall_start
+        self._poll(0.0)
+        return self.outcome
+
+    def close(self) -> None:
+        """Flush and close every log; close the sockets."""
+        self._truth_file.flush()
+        self._truth_file.close()
+        self.tlog.close()
+        self.link.close()
+        if self.gcs is not None:
+            self.gcs.close()

@@ -1,0 +1,122 @@
+"""What a flight's logs say: estimation errors, the summary, and reading a flight folder back.
+
+Figures of merit (DESIGN section 10):
+
+- estimation error ``e(t) = ||p̂_ne(t) - p_ne(t)||``: the companion's published estimate (ODOMETRY)
+  against the truth at the same sim time;
+- the filter's own 2-sigma bound on it, ``2 sqrt(P_nn + P_ee)``;
+- miss distance ``||p_ne - p*_ne||`` at the end of the flight;
+- horizontal RMSE ``sqrt(mean_t e(t)²)`` over the control ticks that have an estimate.
+
+Only what an outsider could read is used: the ``.tlog`` and ``truth.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["ErrorSeries", "estimation_errors", "read_truth_csv", "read_estimates_from_tlog",
+           "read_particle_snapshots", "tlog_message_counts"]
+
+
+@dataclass(frozen=True)
+class ErrorSeries:
+    """Estimation error against time. t_s, error_m, sigma2_m: (K,) arrays; truth_ne, estimate_ne: (K, 2)."""
+
+    t_s: np.ndarray
+    error_m: np.ndarray
+    sigma2_m: np.ndarray
+    truth_ne: np.ndarray
+    estimate_ne: np.ndarray
+
+    @property
+    def rmse_m(self) -> float:
+        """``sqrt(mean e²)``; NaN for an empty series."""
+        return float(np.sqrt(np.mean(self.error_m ** 2))) if len(self.error_m) else float("nan")
+
+
+def estimation_errors(truth_t: np.ndarray, truth_ne: np.ndarray, est_t: np.ndarray, est_mean: np.ndarray,
+                      est_cov: np.ndarray) -> ErrorSeries:
+    """Pair each estimate with the truth at the same sim time (to the millisecond) and measure.
+
+    truth_t (K,), truth_ne (K, 2); est_t (M,), est_mean (M, 6), est_cov (M, 6, 6).
+    """
+    truth_index = {int(round(t * 1000)): i for i, t in enumerate(truth_t)}
+    rows = [(i, truth_index[int(round(t * 1000))]) for i, t in enumerate(est_t) if int(round(t * 1000)) in truth_index]
+    if not rows:
+        empty = np.zeros(0)
+        return ErrorSeries(empty, empty, empty, np.zeros((0, 2)), np.zeros((0, 2)))
+    ei, ti = (np.array(v) for v in zip(*rows))
+    est_ne = est_mean[ei, :2]
+    tru_ne = truth_ne[ti]
+    err = np.linalg.norm(est_ne - tru_ne, axis=1)
+    sigma2 = 2.0 * np.sqrt(np.maximum(est_cov[ei, 0, 0] + est_cov[ei, 1, 1], 0.0))
+    return ErrorSeries(np.asarray(est_t)[ei], err, sigma2, tru_ne, est_ne)
+
+
+def read_truth_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """``truth.csv`` as a dict of column arrays."""
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader)
+        rows = [list(map(float, row)) for row in reader if row]
+    data = np.array(rows, dtype=float).reshape(-1, len(header))
+    return {name: data[:, i] for i, name in enumerate(header)}
+
+
+def _tlog(path):
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    return mavutil.mavlink_connection(str(path), dialect="common")
+
+
+def read_estimates_from_tlog(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every ODOMETRY in a ``.tlog``: ``(t_s (M,), mean (M, 6), cov (M, 6, 6))``."""
+    from sim.vehicle import odometry_to_arrays
+
+    conn = _tlog(path)
+    times, means, covs = [], [], []
+    while True:
+        msg = conn.recv_match(type="ODOMETRY")
+        if msg is None:
+            break
+        t, mean, cov = odometry_to_arrays(msg)
+        times.append(t)
+        means.append(mean)
+        covs.append(cov)
+    conn.close()
+    return np.array(times), np.array(means).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
+
+
+def tlog_message_counts(path: str | os.PathLike) -> dict[str, dict[str, int]]:
+    """Message counts in a ``.tlog`` by ``"sys/comp"`` source and type."""
+    conn = _tlog(path)
+    counts: dict[str, dict[str, int]] = {}
+    while True:
+        msg = conn.recv_msg()
+        if msg is None:
+            break
+        if msg.get_type() == "BAD_DATA":
+            continue
+        src = f"{msg.get_srcSystem()}/{msg.get_srcComponent()}"
+        counts.setdefault(src, {})
+        counts[src][msg.get_type()] = counts[src].get(msg.get_type(), 0) + 1
+    conn.close()
+    return counts
+
+
+def read_particle_snapshots(folder: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
+    """The companion's particle snapshots ``(t_s, particles (n, 6))``, in time order."""
+    folder = Path(folder)
+    out = []
+    for path in sorted(folder.glob("t_*.npz")):
+        with np.load(path) as data:
+            out.append((float(data["time_s"]), np.array(data["particles"])))
+    out.sort(key=lambda item: item[0])
+    return out

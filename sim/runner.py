@@ -1,0 +1,181 @@
+"""The mission runner: one ``fly`` from a mission to a folder of logs, a summary and plots.
+
+It starts the vehicle (:class:`sim.flight.Flight`), spawns ``dualnav-companion`` as a separate OS
+process talking MAVLink over UDP on 127.0.0.1 (or waits for an external one), flies, stops the
+companion, and writes into the output folder:
+
+- ``flight.tlog``: every packet of the vehicle-companion link, both directions, sim-time stamps;
+- ``truth.csv``: the true state at every control tick;
+- ``mission.toml``: the mission actually flown (after command-line overrides);
+- ``summary.json``; ``trajectory.png``; ``errors.png``;
+- ``companion.log``, ``companion.stderr`` and ``particles/`` from the companion.
+
+Logs are flushed and closed whatever happens (a failed companion, Ctrl-C, a crash of the loop).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from missions import Mission, dump_mission
+from sim.flight import Flight
+from sim.flight_report import estimation_errors, read_particle_snapshots
+from sim.plots import plot_errors, plot_trajectory
+
+__all__ = ["fly", "FlightError", "write_plots"]
+
+log = logging.getLogger(__name__)
+
+
+class FlightError(RuntimeError):
+    """A flight that could not be flown (one line for the user; logs so far are kept)."""
+
+
+def _companion_command(mission_path: Path, port: int, out_dir: Path) -> list[str]:
+    return [sys.executable, "-m", "companion.cli", "--mission", str(mission_path),
+            "--connect", f"udpout:127.0.0.1:{port}", "--log-dir", str(out_dir)]
+
+
+def _stop(proc: subprocess.Popen | None) -> int | None:
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
+class _Progress:
+    """Logs a progress line every ``every_s`` of sim time (and a tty line when interactive)."""
+
+    def __init__(self, mission: Mission, every_s: float = 30.0):
+        self.mission = mission
+        self.every_s = every_s
+        self.next_t = 0.0
+        self.target = np.array(mission.target.position_ned_m)
+
+    def __call__(self, flight: Flight, t: float, state: np.ndarray) -> None:
+        if t + 1e-9 < self.next_t:
+            return
+        self.next_t = t + self.every_s
+        distance = float(np.linalg.norm(state[:2] - self.target[:2]))
+        diag = flight.vehicle.companion.diagnostics
+        estimates = flight.vehicle.companion.estimates
+        err = float(np.linalg.norm(estimates[-1][1][:2] - state[:2])) if estimates else float("nan")
+        log.info("t=%6.0f/%0.f s  distance to target %7.0f m  filter 1σ %6.1f m  true error %6.1f m  ESS %6.0f",
+                 t, self.mission.time_limit_s, distance, diag.get("sigma_h_m", float("nan")), err,
+                 diag.get("ess", float("nan")))
+
+
+def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = None,
+        external_companion: bool = False, port: int | None = None, plots: bool = True) -> dict:
+    """Fly one mission; return the summary (also written to ``out_dir/summary.json``)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mission_path = out_dir / "mission.toml"
+    mission_path.write_text(dump_mission(mission))
+    port = mission.link.port if port is None else port
+    flight = Flight(mission, terrain, out_dir, port=port, gcs_url=gcs_url)
+    proc = None
+    stderr_file = None
+    outcome = None
+    companion_exit = None
+    try:
+        if external_companion:
+            log.info("waiting for a companion on udp 127.0.0.1:%d (mission file for it: %s)", flight.port,
+                     mission_path)
+            alive = lambda: True  # noqa: E731
+        else:
+            stderr_file = open(out_dir / "companion.stderr", "w")
+            proc = subprocess.Popen(_companion_command(mission_path, flight.port, out_dir),
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=stderr_file)
+            alive = lambda: proc.poll() is None  # noqa: E731
+            log.info("companion started (pid %d) on udp 127.0.0.1:%d", proc.pid, flight.port)
+        if not flight.wait_for_companion(mission.link.connect_timeout_s, alive):
+            if proc is not None and proc.poll() is not None:
+                raise FlightError(f"the companion exited with status {proc.returncode} before connecting "
+                                  f"(see {out_dir / 'companion.stderr'})")
+            raise FlightError(f"no companion heartbeat on udp 127.0.0.1:{flight.port} within "
+                              f"{mission.link.connect_timeout_s:.0f} s (link.connect_timeout_s)")
+        log.info("companion connected; flying %s (%s, policy %s, seed %d)", mission.name, mission.sim.mode,
+                 mission.policy.name, mission.seed)
+        outcome = flight.run(alive=alive, progress=_Progress(mission))
+    finally:
+        flight.close()
+        companion_exit = _stop(proc)
+        if stderr_file is not None:
+            stderr_file.close()
+    summary = build_summary(mission, flight, outcome, companion_exit)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if plots:
+        write_plots(out_dir, mission, terrain, flight)
+    return summary
+
+
+def _errors_of(flight: Flight):
+    truth = np.array(flight.outcome.truth, dtype=float).reshape(-1, 12)
+    est = flight.vehicle.companion.estimates
+    est_t = np.array([e[0] for e in est])
+    est_mean = np.array([e[1] for e in est]).reshape(-1, 6)
+    est_cov = np.array([e[2] for e in est]).reshape(-1, 6, 6)
+    return truth, est_mean, estimation_errors(truth[:, 0], truth[:, 1:3], est_t, est_mean, est_cov)
+
+
+def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int | None) -> dict:
+    """The ``summary.json`` fields (figures of merit named as in DESIGN section 10)."""
+    truth, est_mean, series = _errors_of(flight)
+    target = np.array(mission.target.position_ned_m)
+    final_state = flight.plant.state
+    est = flight.vehicle.companion.estimates
+    final_err = float(np.linalg.norm(est[-1][1][:2] - final_state[:2])) if est else None
+    diag_log = flight.vehicle.companion.diagnostics_log
+    ess = [v for _, name, v in diag_log if name == "ess"]
+    return {
+        "mission": mission.name,
+        "policy": mission.policy.name,
+        "seed": mission.seed,
+        "map": mission.map.spec,
+        "mode": mission.sim.mode,
+        "end_reason": outcome.end_reason,
+        "reached_target": bool(outcome.reached_target),
+        "crashed": bool(outcome.crashed),
+        "sim_time_s": round(outcome.sim_time_s, 3),
+        "wall_time_s": round(outcome.wall_time_s, 3),
+        "realtime_factor": round(outcome.sim_time_s / outcome.wall_time_s, 2) if outcome.wall_time_s > 0 else None,
+        "time_to_target_s": round(outcome.sim_time_s, 3) if outcome.reached_target else None,
+        "final_horizontal_error_m": None if final_err is None else round(final_err, 3),
+        "horizontal_rmse_m": None if not len(series.t_s) else round(series.rmse_m, 3),
+        "final_miss_distance_m": round(float(np.linalg.norm(final_state[:2] - target[:2])), 3),
+        "final_filter_2sigma_m": None if not len(series.t_s) else round(float(series.sigma2_m[-1]), 3),
+        "min_height_above_terrain_m": round(float(np.nanmin(truth[:, 11])), 3) if len(truth) else None,
+        "min_ess": round(min(ess), 1) if ess else None,
+        "failsafes": flight.autopilot.failsafe_count,
+        "lockstep_timeouts": outcome.lockstep_timeouts,
+        "rejected_setpoints": dict(flight.vehicle.rejections),
+        "bad_packets": flight.link.bad_packets,
+        "companion_exit_code": companion_exit,
+        "messages": {"sent": dict(sorted(flight.link.sent.items())),
+                     "received": dict(sorted(flight.link.received.items()))},
+        "events": [{"t_s": round(t, 3), "text": text} for t, text in flight.vehicle.statustexts],
+    }
+
+
+def write_plots(out_dir: Path, mission: Mission, terrain, flight: Flight) -> None:
+    """``trajectory.png`` and ``errors.png`` of one flight."""
+    truth, est_mean, series = _errors_of(flight)
+    snapshots = read_particle_snapshots(out_dir / "particles")
+    title = f"{mission.name}: policy {mission.policy.name}, seed {mission.seed}"
+    plot_trajectory(out_dir / "trajectory.png", terrain, truth[:, 1:3], est_mean[:, :2], snapshots,
+                    mission.target.position_ned_m, prior_ne=np.array(mission.prior.position_ned_m[:2]), title=title)
+    plot_errors(out_dir / "errors.png", series, title=title)

@@ -1,0 +1,217 @@
+"""The vehicle's MAVLink behaviour (system 1, component 1), as the contract of DESIGN section 9 says.
+
+Sends: HEARTBEAT (1 Hz sim time; ``system_status`` ACTIVE, CRITICAL in failsafe, EMERGENCY after a
+crash), ALTITUDE (``bottom_clearance``, -1 = no measurement), VISION_SPEED_ESTIMATE (NED velocity with
+covariance), POSITION_TARGET_LOCAL_NED (echo of the acceleration in force), STATUSTEXT (events),
+TIMESYNC answers, PARAM_VALUE / MISSION_COUNT / COMMAND_ACK answers so that a ground station
+finishes connecting.
+
+Accepts SET_POSITION_TARGET_LOCAL_NED only from the configured companion ids, addressed to this
+vehicle, in ``MAV_FRAME_LOCAL_NED`` with ``type_mask = 3135`` (acceleration only) and finite
+accelerations; anything else is rejected with a (rate-limited) STATUSTEXT and counted, and the
+vehicle keeps flying on what it had.
+
+Every MAVLink timestamp is sim time since the start of the flight.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.autopilot import Autopilot
+from sim.mavlink_endpoint import UdpEndpoint, mavlink
+
+__all__ = ["VehicleProtocol", "CompanionView", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
+
+log = logging.getLogger(__name__)
+
+#: ``type_mask`` that ignores position, velocity, yaw and yaw rate: acceleration only (bits 0-5, 10, 11).
+ACCEL_ONLY_TYPE_MASK = 3135
+
+MODE_OFFBOARD = 0
+MODE_FAILSAFE = 1
+
+
+@dataclass
+class CompanionView:
+    """What the vehicle side has heard from the companion (for lockstep, progress and the summary)."""
+
+    heartbeat_wall_s: float | None = None
+    last_setpoint_stamp_ms: int = -1
+    in_target: bool = False
+    in_target_stamp_ms: int = -1
+    estimates: list = field(default_factory=list)  # (t_s, mean (6,), cov (6,6))
+    diagnostics: dict = field(default_factory=dict)  # latest NAMED_VALUE_FLOAT by name
+    diagnostics_log: list = field(default_factory=list)  # (t_s, name, value)
+
+
+def odometry_to_arrays(msg) -> tuple[float, np.ndarray, np.ndarray]:
+    """ODOMETRY (331) -> ``(t_s, mean (6,), cov (6,6))``; pose covariance is the upper triangle, row-major."""
+    mean = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=float)
+    cov = np.zeros((6, 6))
+    iu = np.triu_indices(6)
+    pose = np.zeros((6, 6))
+    pose[iu] = msg.pose_covariance
+    vel = np.zeros((6, 6))
+    vel[iu] = msg.velocity_covariance
+    cov[:3, :3] = np.triu(pose[:3, :3]) + np.triu(pose[:3, :3], 1).T
+    cov[3:, 3:] = np.triu(vel[:3, :3]) + np.triu(vel[:3, :3], 1).T
+    return msg.time_usec / 1e6, mean, cov
+
+
+#: Parameters the vehicle reports to a ground station (name -> getter on the protocol).
+VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "U_MAX", "DAMPING_C")
+
+
+class VehicleProtocol:
+    """Handles the vehicle side of the link and of the optional GCS output."""
+
+    def __init__(self, link: UdpEndpoint, autopilot: Autopilot, companion_ids: tuple[int, int],
+                 vehicle_ids: tuple[int, int], damping_c: float, gcs: UdpEndpoint | None = None):
+        self.link = link
+        self.gcs = gcs
+        self.autopilot = autopilot
+        self.companion_ids = companion_ids
+        self.vehicle_ids = vehicle_ids
+        self.damping_c = damping_c
+        self.companion = CompanionView()
+        self.rejections: Counter[str] = Counter()
+        self.statustexts: list[tuple[float, str]] = []
+        self.crashed = False
+
+    # ------------------------------------------------------------------ sending
+
+    def _both(self, msg) -> None:
+        self.link.send(msg)
+        if self.gcs is not None:
+            self.gcs.send(msg)
+
+    def send_heartbeat(self) -> None:
+        failsafe = self.autopilot.failsafe
+        status = (mavlink.MAV_STATE_EMERGENCY if self.crashed
+                  else mavlink.MAV_STATE_CRITICAL if failsafe else mavlink.MAV_STATE_ACTIVE)
+        base_mode = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+                     | (0 if self.crashed else mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
+        self._both(self.link.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base_mode,
+            MODE_FAILSAFE if failsafe else MODE_OFFBOARD, status))
+
+    def send_statustext(self, t_s: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        self.statustexts.append((t_s, text))
+        log.info("t=%7.1f s  %s", t_s, text)
+        self._both(self.link.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+
+    def send_altitude(self, t_s: float, clearance_m: float | None, altitude_amsl_m: float) -> None:
+        """ALTITUDE at sim time ``t_s``; ``clearance_m = None`` (off the map) goes out as -1: no measurement."""
+        clearance = -1.0 if clearance_m is None or not math.isfinite(clearance_m) else float(clearance_m)
+        amsl = float(altitude_amsl_m)
+        self._both(self.link.mav.altitude_encode(int(round(t_s * 1e6)), amsl, amsl, amsl, amsl,
+                                                 float("nan"), clearance))
+
+    def send_velocity(self, t_s: float, velocity_ned: np.ndarray, sigma_m_s: float) -> None:
+        """VISION_SPEED_ESTIMATE at sim time ``t_s``: NED velocity and its covariance (row-major 3x3)."""
+        var = float(sigma_m_s) ** 2
+        cov = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
+        self._both(self.link.mav.vision_speed_estimate_encode(int(round(t_s * 1e6)), *map(float, velocity_ned), cov))
+
+    def send_setpoint_echo(self, t_s: float, u_ned: np.ndarray) -> None:
+        """POSITION_TARGET_LOCAL_NED: the acceleration in force from ``t_s`` (the start of the last frame)."""
+        nan = float("nan")
+        self._both(self.link.mav.position_target_local_ned_encode(
+            int(round(t_s * 1000)), mavlink.MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK,
+            nan, nan, nan, nan, nan, nan, *map(float, u_ned), nan, nan))
+
+    # ------------------------------------------------------------------ receiving
+
+    def handle_link(self, t_s: float, wall_s: float, messages: list) -> None:
+        for msg in messages:
+            self._handle(t_s, wall_s, msg, from_gcs=False)
+            if self.gcs is not None and (msg.get_srcSystem(), msg.get_srcComponent()) == self.companion_ids:
+                kind = msg.get_type()
+                if kind in ("HEARTBEAT", "ODOMETRY", "NAMED_VALUE_FLOAT", "STATUSTEXT"):
+                    self.gcs.forward(msg)
+
+    def handle_gcs(self, t_s: float, wall_s: float, messages: list) -> None:
+        for msg in messages:
+            self._handle(t_s, wall_s, msg, from_gcs=True)
+
+    def _reply(self, from_gcs: bool, msg) -> None:
+        (self.gcs if from_gcs and self.gcs is not None else self.link).send(msg)
+
+    def _reject(self, t_s: float, reason: str) -> None:
+        self.rejections[reason] += 1
+        count = self.rejections[reason]
+        if count in (1, 10, 100) or count % 1000 == 0:
+            self.send_statustext(t_s, f"rejected setpoint: {reason} (x{count})", mavlink.MAV_SEVERITY_WARNING)
+
+    def _handle(self, t_s: float, wall_s: float, msg, from_gcs: bool) -> None:
+        kind = msg.get_type()
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        from_companion = source == self.companion_ids and not from_gcs
+        mav = self.link.mav
+        if kind == "HEARTBEAT":
+            if from_companion:
+                self.companion.heartbeat_wall_s = wall_s
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._handle_setpoint(t_s, msg, from_companion)
+        elif kind == "ODOMETRY" and from_companion:
+            self.companion.estimates.append(odometry_to_arrays(msg))
+        elif kind == "NAMED_VALUE_FLOAT" and from_companion:
+            name = msg.name if isinstance(msg.name, str) else msg.name.decode("ascii", "replace")
+            name = name.rstrip("\x00")
+            self.companion.diagnostics[name] = float(msg.value)
+            self.companion.diagnostics_log.append((msg.time_boot_ms / 1000.0, name, float(msg.value)))
+            if name == "in_target" and msg.value >= 0.5:
+                self.companion.in_target = True
+                self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, msg.time_boot_ms)
+        elif kind == "STATUSTEXT" and from_companion:
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+            log.info("companion: %s", text.rstrip("\x00"))
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:
+                self._reply(from_gcs, mav.timesync_encode(int(round(t_s * 1e9)), msg.ts1))
+        elif kind == "PARAM_REQUEST_LIST":
+            for index, name in enumerate(VEHICLE_PARAMS):
+                self._reply(from_gcs, mav.param_value_encode(name.encode(), self._param(name),
+                                                             mavlink.MAV_PARAM_TYPE_REAL32, len(VEHICLE_PARAMS), index))
+        elif kind == "PARAM_REQUEST_READ":
+            pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+            pid = pid.rstrip("\x00")
+            if pid in VEHICLE_PARAMS:
+                self._reply(from_gcs, mav.param_value_encode(pid.encode(), self._param(pid),
+                                                             mavlink.MAV_PARAM_TYPE_REAL32, len(VEHICLE_PARAMS),
+                                                             VEHICLE_PARAMS.index(pid)))
+        elif kind == "MISSION_REQUEST_LIST":
+            self._reply(from_gcs, mav.mission_count_encode(source[0], source[1], 0,
+                                                           getattr(msg, "mission_type", 0)))
+        elif kind == "COMMAND_LONG":
+            self._reply(from_gcs, mav.command_ack_encode(msg.command, mavlink.MAV_RESULT_UNSUPPORTED))
+
+    def _param(self, name: str) -> float:
+        return {"FS_SP_TIMEOUT": self.autopilot.setpoint_timeout_s, "U_MAX": self.autopilot.u_max,
+                "DAMPING_C": self.damping_c}[name]
+
+    def _handle_setpoint(self, t_s: float, msg, from_companion: bool) -> None:
+        if not from_companion:
+            self._reject(t_s, f"from {msg.get_srcSystem()}/{msg.get_srcComponent()}, not the companion")
+            return
+        if msg.target_system not in (0, self.vehicle_ids[0]) or msg.target_component not in (0, self.vehicle_ids[1]):
+            self._reject(t_s, f"addressed to {msg.target_system}/{msg.target_component}")
+            return
+        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+            self._reject(t_s, f"frame {msg.coordinate_frame} is not MAV_FRAME_LOCAL_NED")
+            return
+        if msg.type_mask != ACCEL_ONLY_TYPE_MASK:
+            self._reject(t_s, f"type_mask {msg.type_mask} is not {ACCEL_ONLY_TYPE_MASK}")
+            return
+        u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+        if not np.all(np.isfinite(u)):
+            self._reject(t_s, "non-finite acceleration")
+            return
+        self.autopilot.accept_setpoint(t_s, u)
+        self.companion.last_setpoint_stamp_ms = max(self.companion.last_setpoint_stamp_ms, msg.time_boot_ms)

@@ -1,0 +1,185 @@
+"""End to end: the sim and the companion as separate OS processes over real UDP on 127.0.0.1.
+
+Real JSBSim, real pymavlink, the real particle filter; nothing faked. Each flight is a
+``dualnav-sim fly`` subprocess that spawns ``dualnav-companion`` (or, for the kill test, a companion
+this test starts and kills itself).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+FLY_TIMEOUT_S = 600
+
+
+def run_sim(*args, timeout=FLY_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sim.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def read_tlog(path: Path) -> list:
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    messages = []
+    while (msg := conn.recv_msg()) is not None:
+        if msg.get_type() != "BAD_DATA":
+            messages.append(msg)
+    conn.close()
+    return messages
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def jacksboro_flight(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("jacksboro")
+    proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 1)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def test_jacksboro_flight_reaches_target_and_localises(jacksboro_flight):
+    summary = json.loads((jacksboro_flight / "summary.json").read_text())
+    mission = (jacksboro_flight / "mission.toml").read_text()
+    assert "position_std_m = [300.0, 300.0" in mission
+    assert summary["reached_target"] is True
+    assert summary["crashed"] is False
+    assert summary["final_horizontal_error_m"] < 30.0
+    assert summary["failsafes"] == 0
+    assert summary["lockstep_timeouts"] == 0
+    for key in ("mission", "policy", "seed", "sim_time_s", "wall_time_s", "realtime_factor",
+                "horizontal_rmse_m", "messages"):
+        assert key in summary
+    for name in ("trajectory.png", "errors.png", "truth.csv", "flight.tlog"):
+        path = jacksboro_flight / name
+        assert path.exists() and path.stat().st_size > 1000, name
+
+
+def test_tlog_holds_the_contract(jacksboro_flight):
+    messages = read_tlog(jacksboro_flight / "flight.tlog")
+    kinds = {}
+    for msg in messages:
+        kinds.setdefault((msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type()), []).append(msg)
+    assert (1, 1, "HEARTBEAT") in kinds
+    assert (1, 191, "HEARTBEAT") in kinds
+    hb = kinds[(1, 191, "HEARTBEAT")][0]
+    assert hb.type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+    assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID
+    assert len(kinds[(1, 1, "ALTITUDE")]) > 100
+    assert len(kinds[(1, 1, "VISION_SPEED_ESTIMATE")]) > 100
+    assert len(kinds[(1, 191, "ODOMETRY")]) > 10
+    setpoints = kinds[(1, 191, "SET_POSITION_TARGET_LOCAL_NED")]
+    assert setpoints and all(m.type_mask == 3135 for m in setpoints)
+    assert all(m.coordinate_frame == mavutil.mavlink.MAV_FRAME_LOCAL_NED for m in setpoints)
+    accels = np.array([[m.afx, m.afy, m.afz] for m in setpoints])
+    assert np.all(np.isfinite(accels)) and np.all(np.linalg.norm(accels, axis=1) <= 2.0 + 1e-6)
+    assert (1, 1, "POSITION_TARGET_LOCAL_NED") in kinds
+    # Timestamps are sim time: the last ALTITUDE is at the flight's end, not at a wall-clock date.
+    summary = json.loads((jacksboro_flight / "summary.json").read_text())
+    assert kinds[(1, 1, "ALTITUDE")][-1].time_usec / 1e6 == pytest.approx(summary["sim_time_s"], abs=0.2)
+
+
+def test_stock_mavlogdump_reads_the_tlog(jacksboro_flight):
+    proc = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "ODOMETRY",
+                           str(jacksboro_flight / "flight.tlog")], capture_output=True, text=True, timeout=120)
+    if proc.returncode != 0 and "No module named" in proc.stderr:
+        pytest.skip("pymavlink.tools.mavlogdump not importable as a module in this install")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.count("ODOMETRY") > 10
+
+
+def test_same_seed_same_truth(tmp_path):
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 60, "--no-plots")
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        outs.append((out / "truth.csv").read_bytes())
+    assert outs[0] == outs[1]
+    assert outs[0].count(b"\n") > 50
+    other = tmp_path / "c"
+    proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 60, "--no-plots")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (other / "truth.csv").read_bytes() != outs[0]
+
+
+def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
+    port = free_udp_port()
+    out = tmp_path / "killed"
+    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out),
+                            "--external-companion", "--port", str(port), "--time-limit", "400", "--no-plots"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not (out / "mission.toml").exists():
+            assert time.monotonic() < deadline, "sim did not start"
+            time.sleep(0.1)
+        companion = subprocess.Popen([sys.executable, "-m", "companion.cli", "--mission", str(out / "mission.toml"),
+                                      "--connect", f"udpout:127.0.0.1:{port}"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        truth = out / "truth.csv"
+        deadline = time.monotonic() + 120
+        while not truth.exists() or truth.read_text().count("\n") < 40:
+            assert time.monotonic() < deadline, "flight did not progress"
+            assert sim.poll() is None, sim.communicate()[1][-3000:]
+            time.sleep(0.05)
+        companion.send_signal(signal.SIGKILL)
+        companion.wait(10)
+        _, stderr = sim.communicate(timeout=300)
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+    assert sim.returncode == 0, stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failsafes"] == 1
+    assert summary["reached_target"] is False
+    assert any("FAILSAFE" in e["text"] for e in summary["events"])
+    messages = read_tlog(out / "flight.tlog")
+    setpoint_times = [m._timestamp for m in messages if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    failsafe_times = [m._timestamp for m in messages if m.get_type() == "STATUSTEXT" and "FAILSAFE" in m.text]
+    assert failsafe_times, "no FAILSAFE STATUSTEXT in the tlog"
+    # tlog stamps are sim time: the brake starts within 1.1 s of the last setpoint received.
+    assert 1.0 <= failsafe_times[0] - max(setpoint_times) <= 1.1 + 1e-6
+    heartbeats = [m for m in messages if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+    assert heartbeats[-1].system_status == mavutil.mavlink.MAV_STATE_CRITICAL
+    rows = (out / "truth.csv").read_text().strip().splitlines()
+    assert float(rows[-1].split(",")[0]) == pytest.approx(400.0)
+    final_speed = np.linalg.norm([float(v) for v in rows[-1].split(",")[4:7]])
+    assert final_speed < 1.0
+
+
+def test_default_mission_flies(tmp_path):
+    """The README's fly command: no argument flies the built-in detour mission with alpha."""
+    out = tmp_path / "default"
+    proc = run_sim("fly", "--out", out)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mission"] == "detour" and summary["policy"] == "alpha"
+    assert summary["reached_target"] is True and summary["crashed"] is False
+    assert (out / "trajectory.png").stat().st_size > 1000
+
+
+def test_bad_mission_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[map]\nname = "detour"\n[start]\nposition_ned_m = [0.0, 0.0, -500.0]\n'
+                   '[prior]\n[target]\n[plant]\nu_max_m_s2 = -3\n')
+    proc = run_sim("fly", bad, "--out", tmp_path / "o", timeout=60)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.strip().splitlines() if line]
+    assert len(lines) == 1 and "plant.u_max_m_s2" in lines[0] and "Traceback" not in proc.stderr

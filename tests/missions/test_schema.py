@@ -1,0 +1,107 @@
+"""Mission schema: built-ins load, round trips, and every bad value names its key."""
+
+import tomllib
+
+import pytest
+
+from missions import MissionError, builtin_missions, dump_mission, load_mission, parse_mission, seed_streams
+
+
+def _base() -> dict:
+    return tomllib.loads(dump_mission(load_mission("detour")))
+
+
+def test_builtin_missions_load():
+    names = builtin_missions()
+    assert "detour" in names and "jacksboro" in names
+    for name in names:
+        mission = load_mission(name)
+        assert mission.map.spec
+        assert mission.time_limit_s > 0
+
+
+def test_default_mission_is_detour_alpha():
+    mission = load_mission(None)
+    assert mission.map.name == "detour"
+    assert mission.policy.name == "alpha"
+
+
+def test_dump_round_trip():
+    mission = load_mission("detour")
+    again = parse_mission(tomllib.loads(dump_mission(mission)), source=mission.source)
+    assert again == mission
+
+
+@pytest.mark.parametrize("section,key,value,expected", [
+    (None, "bogus", 1, "bogus: unknown key"),
+    ("plant", "u_max_m_s2", -1.0, "plant.u_max_m_s2: must be > 0"),
+    ("plant", "dampnig_c", 0.1, "plant.dampnig_c: unknown key"),
+    ("filter", "n_particles", 2.5, "filter.n_particles: must be an integer"),
+    ("filter", "resampling", "stratified", "filter.resampling"),
+    ("prior", "position_std_m", [1.0, 2.0], "prior.position_std_m: must be a list of 3 numbers"),
+    ("prior", "position_std_m", [1.0, -2.0, 3.0], "prior.position_std_m: must be > 0"),
+    ("policy", "name", "magic", "policy.name: unknown policy 'magic'"),
+    ("policy", "r_m", 50.0, "policy.r_m: must be <= b_z U_max = 20"),
+    ("sensors", "altimeter_rate_hz", 3.0, "sensors.altimeter_rate_hz"),
+    ("sim", "mode", "fast", "sim.mode"),
+    ("link", "port", 70000, "link.port"),
+    (None, "time_limit_s", "long", "time_limit_s: must be a number"),
+    ("filter", "regularise", "yes", "filter.regularise: must be true or false"),
+])
+def test_bad_values_name_the_key(section, key, value, expected):
+    data = _base()
+    (data if section is None else data[section])[key] = value
+    with pytest.raises(MissionError) as info:
+        parse_mission(data, source="m.toml")
+    message = str(info.value)
+    assert message.startswith("m.toml: ")
+    assert expected in message
+    assert "\n" not in message
+
+
+def test_missing_required_section():
+    data = _base()
+    del data["target"]
+    with pytest.raises(MissionError, match="target: section is required"):
+        parse_mission(data, source="m.toml")
+
+
+def test_start_needs_position_or_sampling():
+    data = _base()
+    del data["start"]["position_ned_m"]
+    with pytest.raises(MissionError, match="start.position_ned_m"):
+        parse_mission(data, source="m.toml")
+    data["start"]["sample_from_prior"] = True
+    assert parse_mission(data, source="m.toml").start.sample_from_prior
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(MissionError, match="no such mission file"):
+        load_mission(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant\nx = 1\n")
+    with pytest.raises(MissionError, match="bad.toml: not valid TOML"):
+        load_mission(bad)
+
+
+def test_map_file_relative_to_mission(tmp_path):
+    data = _base()
+    data["map"] = {"file": "maps/m.npz"}
+    mission = parse_mission(data, source=str(tmp_path / "x.toml"))
+    assert mission.resolve_map_path() == str(tmp_path / "maps" / "m.npz")
+
+
+def test_overrides_are_validated():
+    mission = load_mission("detour")
+    assert mission.with_overrides(seed=5, policy__name="alpha").seed == 5
+    with pytest.raises(MissionError, match="sim.mode"):
+        mission.with_overrides(sim__mode="warp")
+
+
+def test_seed_streams_are_independent_and_reproducible():
+    a, b = seed_streams(7), seed_streams(7)
+    assert a["process_noise"].normal() == b["process_noise"].normal()
+    # Draws on one stream do not shift another.
+    a["altimeter"].normal(size=1000)
+    assert a["velocity_sensor"].normal() == b["velocity_sensor"].normal()
+    assert seed_streams(8)["process_noise"].normal() != seed_streams(7)["process_noise"].normal()
