@@ -1,0 +1,26 @@
+"""Terrain maps shared by the vehicle side (``sim``) and the companion: loaders, smooth interpolation.
+
+- :class:`TerrainMap`: elevation on a local NED grid with a C² bicubic spline; numpy evaluation (NaN
+  off the map) and a CasADi function of the same spline (inputs clamped to the map).
+- :func:`load_map`: built-in names (``BUILTIN_MAPS``: ``"detour"``, ``"jacksboro"``) or ``.npz``,
+  ``.asc``, ``.hgt`` files.
+- :func:`synthetic_map`, :func:`detour_map`: smooth random relief and the default mission's map.
+- :func:`geodetic_to_local`, :func:`local_to_geodetic`: the equirectangular projection the loaders use.
+"""
+
+from terrain.builtin import BUILTIN_MAPS
+from terrain.loaders import load_map
+from terrain.synthetic import detour_map, synthetic_map
+from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local, local_to_geodetic
+
+__all__ = [
+    "BUILTIN_MAPS",
+    "GeodeticOrigin",
+    "TerrainError",
+    "TerrainMap",
+    "detour_map",
+    "geodetic_to_local",
+    "load_map",
+    "local_to_geodetic",
+    "synthetic_map",
+]
