@@ -50,7 +50,7 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                        sigma_p=p.sigma_p_m, sigma_v=p.sigma_v_m_s)
     return ParticleFilter(model, terrain, f.n_particles, mission.prior.mean, mission.prior.std, rng,
                           sigma_alt_m=mission.sensors.altimeter_sigma_m, resample_threshold=f.resample_threshold,
-                          regularise=f.regularise, resampling=f.resampling)
+                          regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap)
 
 
 @dataclass

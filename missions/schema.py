@@ -145,6 +145,7 @@ class FilterSpec:
     resample_threshold: float = 0.5
     regularise: bool = True
     resampling: str = "systematic"
+    jitter_cap: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -371,8 +372,9 @@ def _validate(m: Mission, source: str) -> None:
     _check(f.n_particles >= 10, source, "filter.n_particles", f"must be >= 10 (got {f.n_particles})")
     _check(0 < f.resample_threshold <= 1, source, "filter.resample_threshold",
            f"must be in (0, 1] (got {f.resample_threshold})")
-    _check(f.resampling in ("systematic", "multinomial"), source, "filter.resampling",
-           f"must be 'systematic' or 'multinomial' (got {f.resampling!r})")
+    _check(f.resampling in ("systematic", "multinomial", "stratified"), source, "filter.resampling",
+           f"must be 'systematic', 'multinomial' or 'stratified' (got {f.resampling!r})")
+    _check(f.jitter_cap >= 0, source, "filter.jitter_cap", f"must be >= 0 (got {f.jitter_cap})")
     pol = m.policy
     _check(pol.name in POLICY_NAMES, source, "policy.name",
            f"unknown policy {pol.name!r} (known: {', '.join(POLICY_NAMES)})")

@@ -1,4 +1,4 @@
-"""Process noise of the truth simulator: a discrete draw realised as a piecewise-constant acceleration.
+"""Process noise of the truth simulator: discrete draws added to the state.
 
 The plant (DESIGN section 3) is, per axis,
 
@@ -14,48 +14,24 @@ and the companion's model of it is the exact zero-order-hold discretisation over
     x^+ = A(Δ)\\,x + B(Δ)\\,u + \\xi, \\qquad
     \\xi = (\\xi_p, \\xi_v) \\sim N\\big(0, \\operatorname{diag}(\\sigma_p^2 I_3, \\sigma_v^2 I_3)\\big).
 
-The truth simulator integrates continuous dynamics, so it cannot add ``xi`` to the state directly.
-Instead, once per control period it draws ``(xi_p, xi_v)`` (:func:`draw_process_noise`) and turns
-them into an acceleration ``w`` held at ``w1`` over ``[0, Δ/2)`` and at ``w2`` over ``[Δ/2, Δ)``
-(:func:`two_piece_disturbance`). The dynamics are linear, so the response to ``w`` adds to the
-noise-free response; started from rest at zero, the response to the two pieces after ``Δ`` is
-exactly ``(xi_p, xi_v)``, hence the truth obeys the discrete model above exactly.
+The truth simulator adds the discrete noise to JSBSim's state directly, as a state increment
+(:meth:`sim.jsbsim_plant.JSBSimPlant.perturb`) at the end of every frame of ``δ`` seconds (100 ms by
+default), drawn with the per-frame covariance ``(δ/Δ) diag(σp² I₃, σv² I₃)``, the same ``Q(δ)`` the
+companion's filter assumes between two readings. Over a control period the increments add up to
+``ξ ~ N(0, diag(σp², σv²))``.
 
-The two-piece equations. Over an interval ``h`` with a constant acceleration ``w`` (zero-order
-hold, ``a(h) = exp(-c h)``):
-
-.. math::
-
-    v(h) = a(h)\\,v_0 + d(h)\\,w, \\qquad p(h) = p_0 + d(h)\\,v_0 + e(h)\\,w,
-
-    d(h) = \\frac{1 - e^{-ch}}{c}, \\qquad e(h) = \\frac{h - d(h)}{c}
-    \\qquad (d \\to h,\\ e \\to h^2/2 \\text{ as } c \\to 0).
-
-With ``h = Δ/2``, from rest, ``w1`` then ``w2``:
-
-.. math::
-
-    \\xi_v = a\\,d\\,w_1 + d\\,w_2, \\qquad \\xi_p = (e + d^2)\\,w_1 + e\\,w_2 .
-
-The determinant of this 2×2 system is ``d (e + d²) - a d e = d² (c e + d) = d² h`` (since
-``c e + d = h``), never zero for ``h > 0``, so
-
-.. math::
-
-    w_1 = \\frac{d\\,\\xi_p - e\\,\\xi_v}{d^2 h}, \\qquad
-    w_2 = \\frac{(e + d^2)\\,\\xi_v - a\\,d\\,\\xi_p}{d^2 h},
-
-axis by axis (the three axes are independent). With ``c = 0`` and ``Δ = 1 s``, ``xi = (1 m, 0)``
-gives ``w1 = +4``, ``w2 = -4`` m/s².
-
-Shapes: ``xi_p``, ``xi_v``, ``w1``, ``w2`` are ``(3,)`` arrays (any equal shapes broadcast: the
-formulas are elementwise).
+(An earlier version realised ``ξ`` once per period as a piecewise-constant acceleration. That is
+exact at the period's ends, but a 1 m position increment with only 0.1 m/s of velocity increment
+needs about 4 m/s² for half a period and -4 m/s² for the other half, so the velocity swings by
+about 2 m/s inside the period: the 10 Hz velocity sensor saw those swings, which no filter using
+the discrete model could explain, and closed-loop flights lost their position by hundreds of
+metres.)
 
 Usage::
 
-    from sim.disturbance import draw_process_noise, two_piece_disturbance
-    xi_p, xi_v = draw_process_noise(rng, sigma_p=1.0, sigma_v=0.1)
-    w1, w2 = two_piece_disturbance(xi_p, xi_v, damping_c=0.1, period_s=1.0)
+    from sim.disturbance import draw_process_noise
+    xi_p, xi_v = draw_process_noise(rng, sigma_p=1.0 * (0.1 / 1.0) ** 0.5, sigma_v=0.1 * (0.1 / 1.0) ** 0.5)
+    plant.perturb(np.concatenate([xi_p, xi_v]))
 """
 
 from __future__ import annotations
@@ -68,7 +44,6 @@ __all__ = [
     "DisturbanceError",
     "zoh_gains",
     "draw_process_noise",
-    "two_piece_disturbance",
 ]
 
 # Below this |c h| the ZOH gains use their Taylor series: the truncation error (x^6/7!, x^6/8!)
@@ -130,27 +105,3 @@ def draw_process_noise(
     xi_v = float(sigma_v) * rng.standard_normal(3)
     return xi_p, xi_v
 
-
-def two_piece_disturbance(xi_p, xi_v, damping_c: float, period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Accelerations ``w1`` over ``[0, Δ/2)`` and ``w2`` over ``[Δ/2, Δ)`` that move the plant by ``xi``.
-
-    Solves, per axis, with ``h = Δ/2`` and ``(a, d, e) = zoh_gains(c, h)``:
-    ``xi_v = a d w1 + d w2`` and ``xi_p = (e + d²) w1 + e w2``, i.e.
-    ``w1 = (d xi_p - e xi_v)/(d² h)``, ``w2 = ((e + d²) xi_v - a d xi_p)/(d² h)``.
-    ``xi_p`` (m) and ``xi_v`` (m/s) are ``(3,)`` (or any equal shapes); returns two arrays of that
-    shape in m/s². ``period_s`` must be > 0.
-    """
-    p = np.asarray(xi_p, dtype=float)
-    v = np.asarray(xi_v, dtype=float)
-    if p.shape != v.shape:
-        raise DisturbanceError(f"xi_p, xi_v: shapes differ, {p.shape} and {v.shape}")
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
-        raise DisturbanceError("xi_p, xi_v: must be finite")
-    if not math.isfinite(float(period_s)) or float(period_s) <= 0.0:
-        raise DisturbanceError(f"period_s: must be finite and > 0, got {period_s!r}")
-    h = 0.5 * float(period_s)
-    a, d, e = zoh_gains(damping_c, h)
-    det = d * d * h
-    w1 = (d * p - e * v) / det
-    w2 = ((e + d * d) * v - a * d * p) / det
-    return w1, w2

@@ -8,11 +8,12 @@ by default). At the start of each frame, at sim time ``t``:
    HEARTBEAT;
 2. at a control tick (every ``Δ``): in lockstep, wait (up to ``link.lockstep_timeout_s`` of wall
    time) until the companion has answered with a setpoint stamped ``>= t``, so results do not
-   depend on machine speed; draw the process noise of the period; log the truth;
+   depend on machine speed; log the truth;
 3. drain the socket and act on what arrived; stop if the companion reports the estimate inside
    the target set ``C``, if the vehicle hit the ground, or at the time limit;
-4. let the autopilot choose the acceleration (setpoint, or the failsafe's brake and hold) and let
-   JSBSim integrate the frame.
+4. let the autopilot choose the acceleration (setpoint, or the failsafe's brake and hold), let
+   JSBSim integrate the frame, and add the frame's process noise ``ξ ~ N(0, (δ/Δ) diag(σp², σv²))``
+   to the state (see :mod:`sim.disturbance`).
 
 A companion that misses a lockstep deadline is flown around: the sim stops waiting until the
 companion answers again, and the setpoint-loss failsafe does its work in sim time.
@@ -32,7 +33,7 @@ import numpy as np
 
 from missions import Mission, seed_streams
 from sim.autopilot import Autopilot
-from sim.disturbance import draw_process_noise, two_piece_disturbance
+from sim.disturbance import draw_process_noise
 from sim.jsbsim_plant import JSBSimPlant
 from sim.mavlink_endpoint import UdpEndpoint
 from sim.sensors import altimeter_reading, height_above_terrain, velocity_reading
@@ -156,9 +157,8 @@ class Flight:
         rng_process = self.streams["process_noise"]
         rng_alt = self.streams["altimeter"]
         rng_vel = self.streams["velocity_sensor"]
-        half_period = m.plant.control_period_s / 2.0
-        w1 = w2 = np.zeros(3)
-        tick_start_s = 0.0
+        noise_scale = math.sqrt(frame_s / m.plant.control_period_s)
+        sigma_p_frame, sigma_v_frame = m.plant.sigma_p_m * noise_scale, m.plant.sigma_v_m_s * noise_scale
         u = np.zeros(3)
         u_prev_frame_start = None
         wall_start = time.monotonic()
@@ -189,7 +189,7 @@ class Flight:
                 self.vehicle.send_heartbeat()
                 break
             control_tick = t_ms % ctrl_ms == 0
-            # 2. control tick: lockstep wait, process noise, truth
+            # 2. control tick: lockstep wait, truth
             if control_tick:
                 if lockstep_engaged:
                     deadline = time.monotonic() + m.link.lockstep_timeout_s
@@ -206,9 +206,6 @@ class Flight:
                 elif lockstep and self.vehicle.companion.last_setpoint_stamp_ms >= t_ms - ctrl_ms:
                     lockstep_engaged = True
                     log.info("t=%.1f s: companion answering again, lockstep re-engaged", t)
-                xi_p, xi_v = draw_process_noise(rng_process, m.plant.sigma_p_m, m.plant.sigma_v_m_s)
-                w1, w2 = two_piece_disturbance(xi_p, xi_v, m.plant.damping_c, m.plant.control_period_s)
-                tick_start_s = t
             # 3. traffic and end conditions
             self._poll(0.0)
             if self.vehicle.companion.in_target:
@@ -229,12 +226,9 @@ class Flight:
             if t_ms >= limit_ms:
                 self.vehicle.send_statustext(t, f"time limit {m.time_limit_s:.0f} s reached")
                 break
-            offset = tick_start_s
-
-            def disturbance(t_rel: float, _t0=t, _w1=w1, _w2=w2, _offset=offset) -> np.ndarray:
-                return _w1 if (_t0 + t_rel - _offset) < half_period - 1e-9 else _w2
-
-            self.plant.step(u, frame_s, disturbance=disturbance)
+            self.plant.step(u, frame_s)
+            xi_p, xi_v = draw_process_noise(rng_process, sigma_p_frame, sigma_v_frame)
+            self.plant.perturb(np.concatenate([xi_p, xi_v]))
             u_prev_frame_start = t
             t_ms += frame_ms
             if not lockstep:

@@ -295,16 +295,8 @@ class JSBSimPlant:
         )
         self._R0 = ecef_to_ned_rotation(self._r0)
 
-        r_start = self._r0 + self._R0.T @ (start[:3] / FT_M)
-        v_start = self._R0.T @ (start[3:] / FT_M)
-        rho = math.hypot(r_start[0], r_start[1])
-        fdm["ic/lat-gc-rad"] = math.atan2(r_start[2], rho)
-        fdm["ic/long-gc-rad"] = math.atan2(r_start[1], r_start[0])
-        fdm["ic/h-sl-ft"] = float(np.linalg.norm(r_start)) - sea_level_radius_ft
-        v_local = ecef_to_ned_rotation(r_start) @ v_start
-        fdm["ic/vn-fps"], fdm["ic/ve-fps"], fdm["ic/vd-fps"] = (float(c) for c in v_local)
-        if not fdm.run_ic():
-            raise PlantError(f"{_AIRCRAFT_FILE}: JSBSim rejected the initial conditions")
+        self._sea_level_radius_ft = sea_level_radius_ft
+        self._initial_conditions(start)
         for path, value in _SETTINGS.items():  # the one-step-ahead prediction relies on these
             if fdm[path] != value:
                 raise PlantError(f"{_AIRCRAFT_FILE}: JSBSim did not keep {path} = {value}")
@@ -340,6 +332,36 @@ class JSBSimPlant:
         )
         if start_error > 1e-6:
             raise PlantError(f"start_state_ned: JSBSim placed the vehicle {start_error:.3g} off the request")
+
+    def _initial_conditions(self, state_ned: np.ndarray) -> None:
+        """Place JSBSim at ``state_ned`` (6,) of the flat frame (``ic/`` properties, ``run_ic``)."""
+        fdm = self._fdm
+        r_start = self._r0 + self._R0.T @ (state_ned[:3] / FT_M)
+        v_start = self._R0.T @ (state_ned[3:] / FT_M)
+        rho = math.hypot(r_start[0], r_start[1])
+        fdm["ic/lat-gc-rad"] = math.atan2(r_start[2], rho)
+        fdm["ic/long-gc-rad"] = math.atan2(r_start[1], r_start[0])
+        fdm["ic/h-sl-ft"] = float(np.linalg.norm(r_start)) - self._sea_level_radius_ft
+        v_local = ecef_to_ned_rotation(r_start) @ v_start
+        fdm["ic/vn-fps"], fdm["ic/ve-fps"], fdm["ic/vd-fps"] = (float(c) for c in v_local)
+        if not fdm.run_ic():
+            raise PlantError(f"{_AIRCRAFT_FILE}: JSBSim rejected the initial conditions")
+
+    def perturb(self, delta_state_ned) -> None:
+        """Add ``delta`` (6,) to the truth at once: ``x <- x + delta`` (a process-noise increment).
+
+        JSBSim is re-initialised at the new state (its integrator history restarts, as at
+        construction); sim time and the command in force are kept.
+        """
+        delta = _finite_vector(delta_state_ned, "delta_state_ned", 6)
+        target = self.state + delta
+        command = getattr(self, "_last_command", [0.0, 0.0, 0.0])
+        self._initial_conditions(target)
+        self._r = [f() for f in self._read_r]
+        self._v = [f() for f in self._read_v]
+        self._v_prev = list(self._v)
+        self._state_cache = None
+        self._latch(command)
 
     @property
     def time_s(self) -> float:
@@ -421,6 +443,7 @@ class JSBSimPlant:
         Returns the ECEF acceleration ``φ (u + w - c v)`` now in JSBSim's derivatives (ft/s²).
         """
         qx, qy, qz = command_ecef
+        self._last_command = list(command_ecef)
         vx, vy, vz = self._v
         phi, c = self._phi, self._c
         ax, ay, az = phi * (qx - c * vx), phi * (qy - c * vy), phi * (qz - c * vz)
@@ -470,5 +493,6 @@ class JSBSimPlant:
         self._r = [x, y, z]
         self._v = [vx, vy, vz]
         self._v_prev = [px, py, pz]
+        self._last_command = list(commands[last])
         self._n_steps += n
         self._state_cache = None

@@ -7,7 +7,7 @@ import jsbsim
 import numpy as np
 import pytest
 
-from sim.disturbance import draw_process_noise, two_piece_disturbance
+from sim.disturbance import draw_process_noise
 from sim.jsbsim_plant import JSBSIM_ROOT, JSBSimPlant, PlantError, _silence_jsbsim
 
 C = 0.1  # damping (1/s), DESIGN section 10
@@ -106,38 +106,6 @@ def test_without_damping_it_is_a_double_integrator():
     assert worst_p < 0.01 and worst_v < 1e-6
 
 
-@pytest.mark.parametrize("as_callable", [False, True])
-def test_two_piece_disturbance_moves_the_truth_by_xi(as_callable):
-    # Once per period Δ = 1 s: (xi_p, xi_v) -> (w1, w2). With the same commands, the difference between a
-    # disturbed and an undisturbed plant obeys diff+ = A(Δ) diff + xi.
-    period, half_steps = 1.0, 5
-    rng = np.random.default_rng(17)
-    start = np.array([0.0, 0.0, -100.0, 2.0, 0.0, 0.0])
-    calm = JSBSimPlant(45.0, 7.0, 500.0, start, C)
-    noisy = JSBSimPlant(45.0, 7.0, 500.0, start, C)
-    A_period, _ = discrete_model(C, period)
-    diff = np.zeros(6)
-    worst_p = worst_v = 0.0
-    for _ in range(10):
-        u = random_command(rng)
-        xi_p, xi_v = draw_process_noise(rng, 1.0, 0.1)
-        w1, w2 = two_piece_disturbance(xi_p, xi_v, C, period)
-        calm.step(u, period)
-        if as_callable:
-            noisy.step(u, period, lambda t_rel: w1 if t_rel < period / 2 - 1e-9 else w2)
-        else:
-            for w in [w1] * half_steps + [w2] * half_steps:
-                noisy.step(u, STEP_S, w)
-        new_diff = noisy.state - calm.state
-        realised = new_diff - A_period @ diff
-        worst_p = max(worst_p, float(np.max(np.abs(realised[:3] - xi_p))))
-        worst_v = max(worst_v, float(np.max(np.abs(realised[3:] - xi_v))))
-        diff = new_diff
-    # Position: the AB2 lag at the three jumps of w per period (~1e-4 m); velocity exact.
-    assert worst_p < 2e-3
-    assert worst_v < 1e-8
-
-
 def test_constant_callable_equals_constant_disturbance():
     start = np.array([0.0, 0.0, -100.0, 1.0, 1.0, 0.0])
     a = JSBSimPlant(45.0, 7.0, 500.0, start, C)
@@ -233,3 +201,24 @@ def test_step_rejects_bad_values():
         plant.step(np.zeros(3), STEP_S, lambda t_rel: np.zeros(2))
     np.testing.assert_array_equal(plant.state, before)  # nothing ran
     assert plant.time_s == 0.0
+
+
+def test_perturb_adds_the_increment_and_the_model_continues_from_there():
+    """x <- x + delta at once; afterwards the trajectory is the discrete model from the new state."""
+    start = np.array([300.0, -200.0, -600.0, 12.0, -4.0, 0.5])
+    plant = JSBSimPlant(45.0, 6.0, 0.0, start, C)
+    u = np.array([0.8, -1.1, 0.2])
+    plant.step(u, 1.0)
+    delta = np.array([0.7, -1.3, 0.4, 0.05, -0.08, 0.02])
+    before = plant.state
+    t_before = plant.time_s
+    plant.perturb(delta)
+    np.testing.assert_allclose(plant.state, before + delta, atol=1e-6)
+    assert plant.time_s == t_before
+    A, B = discrete_model(C, 1.0)
+    expected = before + delta
+    for _ in range(20):
+        expected = A @ expected + B @ u
+        plant.step(u, 1.0)
+    np.testing.assert_allclose(plant.state[:3], expected[:3], atol=0.01)
+    np.testing.assert_allclose(plant.state[3:], expected[3:], atol=1e-6)

@@ -1,0 +1,621 @@
+"""Regularised bootstrap particle filter for terrain-aided navigation (the paper's Algorithm 2).
+
+The posterior of the state ``X = (n, e, d, vn, ve, vd)`` is approximated by N weighted particles,
+``mu^N = sum_l w_l delta_{x_l}``, with the estimate ``x_hat = sum_l w_l x_l`` (normalised weights;
+the paper prints a stray ``1/N``, DESIGN section 2). Arrays: particles (N, 6), weights (N,).
+
+One cycle, for a measurement ``y`` at time ``t``:
+
+1. **Prediction** from the filter's time to ``t`` with the interval ``dt`` actually elapsed
+   (DESIGN section 3): ``x_l <- A(dt) x_l + B(dt) u + xi_l``, ``xi_l ~ N(0, Q(dt))``, vectorised as
+   ``A S + L E + (B u) 1^T`` on the state-major cloud ``S = X^T`` (6, N), with ``E`` (6, N)
+   standard normal draws and ``L L^T = Q(dt)``; ``u`` is the control held over the interval.
+2. **Correction** in log space (DESIGN section 5): ``log w_l += -1/2 r_l^T R^-1 r_l`` with the
+   residual ``r_l = y - h(x_l)``; then subtract the maximum, exponentiate and normalise. Two
+   measurement functions:
+
+   - radar altimeter, scalar: ``h(x) = -d - h_m(n, e)``, ``R = sigma_alt²``;
+   - velocity sensor: ``h(x) = (vn, ve, vd)``, ``R`` the (3, 3) covariance sent with it.
+
+3. **Adaptive resampling**: when ``ESS = 1 / sum w_l² < threshold · N`` (threshold 1/2), draw N
+   ancestors (systematic resampling by default, :mod:`companion.resampling`) and reset the
+   weights to ``1/N``.
+4. **Regularisation** (Musso, Oudjane, Le Gland 2001), after a resampling only: jitter the
+   *position* of every particle, ``p_l <- p_l + h D eps_l``, ``eps_l ~ N(0, I_3)``, where
+   ``D D^T`` is the weighted position covariance computed *before* resampling and
+   ``h = (4/(n+2))^(1/(n+4)) N^(-1/(n+4))`` with ``n = 3`` the jittered dimension (the optimal
+   Gaussian-kernel bandwidth). Velocity is measured directly and is not jittered. The jitter
+   restores diversity after resampling at the price of inflating the position covariance by
+   about ``(1 + h²)`` (h² ≈ 0.08 at N = 5000, 0.035 at N = 100000).
+
+   **Kernel cap** (ours, measured): at 10 Hz the filter resamples on most updates, and while the
+   position is still spread over hundreds of metres the plain kernel (``h·σ`` ≈ 86 m for
+   σ = 300 m at N = 5000) random-walks the cloud far faster than the dynamics allow; offline
+   closed-loop runs on the jacksboro map diverged by kilometres. The kernel is therefore
+   ``K = h² P`` scaled so that its largest variance is at most ``jitter_cap`` (default 4) times
+   the position process-noise variance accumulated since the previous resampling
+   (:func:`capped_kernel_covariance`): diversity is restored at the scale the dynamics
+   themselves would add, never faster.
+
+**First readings** (exact): until the first prediction, the prior's velocity and its down
+position are independent Gaussian draws, so the first velocity reading and the first altimeter
+reading are assimilated in closed form on those components (optimal importance distribution)
+instead of by reweighting, which would otherwise keep about 0.1 % of the particles (velocity
+prior 1 m/s against a 0.1 m/s sensor) and, with them, 0.1 % of the horizontal positions; see
+``_first_velocity_update`` and ``_first_altitude_update``.
+
+Out-of-map particles. Where the terrain map returns NaN (outside its extent) the altimeter
+cannot be predicted, and a particle there cannot explain an altimeter reading: its
+log-likelihood is ``-inf`` and its weight becomes exactly zero (it is never resampled). Velocity
+updates do not involve the map and leave such weights as they are (zero stays zero).
+
+Degenerate updates. If a correction would leave no usable weight, either because no particle
+with non-zero weight has a finite likelihood (the whole cloud is off the map) or because every
+product ``w_l rho_l`` underflows double precision (``max_l (log w_l + log rho_l) <
+log(2.2e-308) ≈ -708``: the reading is tens of standard deviations away from every particle), the
+update is skipped: the prediction stands, the previous weights are kept,
+``n_degenerate_updates`` is incremented and a warning is logged. The filter never produces NaN
+weights or a NaN estimate; a growing ``n_degenerate_updates`` is the sign of a lost filter.
+
+Determinism: all randomness comes from the ``numpy.random.Generator`` passed in, in a fixed
+order (prediction noise, then resampling, then jitter), so the same seed and inputs give
+bit-identical particles.
+
+Storage: the cloud is kept state-major, (6, N) C-contiguous, so that each component is one
+contiguous row (the terrain lookup gets contiguous north and east arrays, and every elementwise
+operation runs over long rows); :attr:`ParticleFilter.particles` is its (N, 6) transpose view.
+
+Snapshots: the particle and weight arrays are never modified in place once published (each
+prediction and each resampling builds new arrays, which are then made read-only), so a
+:class:`Posterior` holds references to them without copying and stays valid after the filter
+moves on.
+
+Usage::
+
+    from companion.particle_filter import ParticleFilter
+    from companion.plant_model import PlantModel
+    pf = ParticleFilter(PlantModel(), terrain_map, 5000, prior_mean, prior_std, rng)
+    posterior = pf.update_altitude(t, height_above_terrain_m, u_ned)
+    posterior = pf.update_velocity(t, v_ned, v_cov, u_ned)
+    posterior.mean, posterior.cov            # (6,), (6, 6)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel, height_above_terrain
+from companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
+
+__all__ = [
+    "ParticleFilterError",
+    "TerrainLike",
+    "Posterior",
+    "ParticleFilter",
+    "LOG_WEIGHT_UNDERFLOW",
+    "weighted_mean_and_covariance",
+    "regularisation_bandwidth",
+    "psd_factor",
+]
+
+logger = logging.getLogger(__name__)
+
+#: log of the smallest normal double: below it every ``w_l rho_l`` underflows.
+LOG_WEIGHT_UNDERFLOW = math.log(np.finfo(float).tiny)
+
+#: Dimension jittered by the regularisation: position (n, e, d).
+_JITTERED_DIM = 3
+
+
+class ParticleFilterError(ValueError):
+    """A bad setting or measurement given to the particle filter; the message names it."""
+
+
+class TerrainLike(Protocol):
+    """What the filter needs from a map: ``elevation(north, east)``, metres above mean sea level,
+    same shape as the inputs, NaN outside the map (e.g. :class:`terrain.TerrainMap`)."""
+
+    def elevation(self, north: np.ndarray, east: np.ndarray) -> np.ndarray: ...
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure functions
+# ----------------------------------------------------------------------------------------------
+
+
+def weighted_mean_and_covariance(
+    particles: np.ndarray,
+    weights: np.ndarray,
+    workspace: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted moments ``m = sum_l w_l x_l`` and ``P = sum_l w_l (x_l - m)(x_l - m)^T``.
+
+    Args:
+        particles: shape (N, d); fastest when column-major (``particles.T`` C-contiguous, as the
+            filter stores them).
+        weights: normalised weights, shape (N,).
+        workspace: optional pair of scratch arrays of shape (d, N) (float), to avoid two
+            temporary allocations.
+
+    Returns:
+        ``m`` (d,) and the symmetric ``P`` (d, d) (the plug-in estimate, without the
+        ``1 / (1 - sum w²)`` bias correction).
+    """
+    by_row = particles.T  # (d, N)
+    mean = by_row @ weights
+    if workspace is None:
+        centred = by_row - mean[:, None]
+        scaled = centred * weights
+    else:
+        centred, scaled = workspace
+        np.subtract(by_row, mean[:, None], out=centred)
+        np.multiply(centred, weights, out=scaled)
+    cov = scaled @ centred.T
+    return mean, 0.5 * (cov + cov.T)
+
+
+def regularisation_bandwidth(n_particles: int, dim: int = _JITTERED_DIM) -> float:
+    """Optimal Gaussian-kernel bandwidth ``h = (4/(n+2))^(1/(n+4)) N^(-1/(n+4))``, ``n = dim``."""
+    if n_particles < 1 or dim < 1:
+        raise ParticleFilterError(f"regularisation_bandwidth: need N >= 1 and dim >= 1 (got {n_particles}, {dim})")
+    return (4.0 / (dim + 2)) ** (1.0 / (dim + 4)) * float(n_particles) ** (-1.0 / (dim + 4))
+
+
+def capped_kernel_covariance(position_cov: np.ndarray, bandwidth: float, max_variance: float) -> np.ndarray:
+    """Regularisation kernel ``K = h² P``, scaled down so that its largest eigenvalue is ``<= max_variance``.
+
+    ``K = h² P · min(1, max_variance / lambda_max(h² P))``: the kernel keeps the shape of the weighted
+    covariance ``P`` (3, 3) but never adds more spread than ``max_variance`` (m²) in any direction.
+    """
+    kernel = bandwidth * bandwidth * np.asarray(position_cov, dtype=float)
+    largest = float(np.max(np.linalg.eigvalsh(0.5 * (kernel + kernel.T))))
+    if largest > max_variance:
+        kernel = kernel * (max_variance / largest)
+    return kernel
+
+
+def psd_factor(cov: np.ndarray) -> np.ndarray:
+    """A square root ``L`` (d, d) with ``L L^T = cov`` for a symmetric positive semi-definite ``cov``.
+
+    Diagonal matrices get the exact ``diag(sqrt(cov_ii))`` (zeros allowed). Otherwise the
+    Cholesky factor; if ``cov`` is singular to rounding, a jitter ``eps I`` is added with ``eps``
+    growing from ``1e-12`` to ``1e-6`` times the mean variance until the factorisation succeeds
+    (a weighted sample covariance is PSD up to rounding of order 1e-16, so this always succeeds
+    for one).
+    """
+    cov = np.asarray(cov, dtype=float)
+    diagonal = np.diagonal(cov)
+    if not np.all(np.isfinite(cov)) or np.any(diagonal < 0.0):
+        raise ParticleFilterError("covariance: must be finite with a non-negative diagonal")
+    if np.count_nonzero(cov - np.diag(diagonal)) == 0:
+        return np.diag(np.sqrt(diagonal))
+    scale = max(float(np.mean(diagonal)), np.finfo(float).tiny)
+    eye = np.eye(cov.shape[0])
+    for relative_jitter in (0.0, 1e-12, 1e-10, 1e-8, 1e-6):
+        try:
+            return np.linalg.cholesky(cov + relative_jitter * scale * eye)
+        except np.linalg.LinAlgError:
+            continue
+    raise ParticleFilterError("covariance: not positive semi-definite (Cholesky failed with jitter 1e-6)")
+
+
+def _as_vector(value, size: int, name: str) -> np.ndarray:
+    """``value`` as a finite float array of shape (size,), or :class:`ParticleFilterError`."""
+    array = np.asarray(value, dtype=float)
+    if array.shape != (size,) or not np.all(np.isfinite(array)):
+        raise ParticleFilterError(f"{name}: expected {size} finite numbers (got {value!r})")
+    return array
+
+
+def _as_finite(value, name: str) -> float:
+    if not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ParticleFilterError(f"{name}: expected a finite number (got {value!r})")
+    return float(value)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+# ----------------------------------------------------------------------------------------------
+# Posterior
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Posterior:
+    """The filter's belief at ``time_s``: moments plus the weighted cloud itself.
+
+    Compared by identity (``eq=False``): its fields are arrays.
+
+    Attributes:
+        time_s: sim time of the belief, s.
+        mean: ``x_hat = sum_l w_l x_l``, shape (6,).
+        cov: weighted covariance, shape (6, 6).
+        ess: effective sample size ``1 / sum w²`` of the weights the last correction produced,
+            *before* any resampling it triggered (after a resampling the cloud's own weights are
+            uniform, ESS = N); for a belief with no correction since the last prediction, the
+            ESS of the current weights.
+        n_particles: N.
+        resampled: whether the correction that produced this belief resampled the cloud.
+        particles: the cloud, shape (N, 6), read-only (shared with the filter, never modified).
+        weights: normalised weights, shape (N,), read-only.
+    """
+
+    time_s: float
+    mean: np.ndarray
+    cov: np.ndarray
+    ess: float
+    n_particles: int
+    resampled: bool
+    particles: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def from_particles(
+        cls,
+        time_s: float,
+        particles: np.ndarray,
+        weights: np.ndarray | None = None,
+        *,
+        resampled: bool = False,
+        ess: float | None = None,
+    ) -> Posterior:
+        """Summarise a weighted cloud (N, 6) (uniform weights if ``weights`` is None).
+
+        ``ess`` defaults to the ESS of ``weights``. Weights are normalised here.
+        """
+        particles = np.asarray(particles, dtype=float)
+        if particles.ndim != 2 or particles.shape[1] != STATE_DIM or particles.shape[0] == 0:
+            raise ParticleFilterError(f"particles: expected shape (N, 6) with N >= 1 (got {particles.shape})")
+        n = particles.shape[0]
+        if weights is None:
+            weights = np.full(n, 1.0 / n)
+        else:
+            weights = np.asarray(weights, dtype=float)
+            total = float(np.sum(weights))
+            if weights.shape != (n,) or not np.isfinite(total) or total <= 0.0 or weights.min() < 0.0:
+                raise ParticleFilterError("weights: expected N finite non-negative numbers with a positive sum")
+            weights = weights / total
+        mean, cov = weighted_mean_and_covariance(particles, weights)
+        return cls(
+            time_s=float(time_s),
+            mean=_read_only(mean),
+            cov=_read_only(cov),
+            ess=effective_sample_size(weights) if ess is None else float(ess),
+            n_particles=n,
+            resampled=bool(resampled),
+            particles=particles,
+            weights=weights,
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# The filter
+# ----------------------------------------------------------------------------------------------
+
+
+class ParticleFilter:
+    """Regularised bootstrap particle filter with adaptive resampling (see the module docstring).
+
+    Args:
+        model: the plant (``A(dt)``, ``B(dt)``, ``Q(dt)``).
+        terrain: any object with ``elevation(north, east)`` returning NaN outside the map.
+        n_particles: N >= 1.
+        prior_mean: shape (6,), mean of the independent Gaussian prior.
+        prior_std: shape (6,), its standard deviations (>= 0).
+        rng: the only source of randomness.
+        sigma_alt_m: default altimeter noise standard deviation, m (> 0).
+        resample_threshold: resample when ``ESS < resample_threshold · N``; in [0, 1]
+            (0 never resamples).
+        regularise: jitter the positions after each resampling.
+        resampling: name of a scheme in :data:`companion.resampling.RESAMPLING_SCHEMES`.
+        time_s: time of the prior, s.
+        jitter_cap: the regularisation kernel's variance is capped at ``jitter_cap`` times the
+            position process-noise variance accumulated since the previous resampling
+            (0: no cap, the plain Musso-Oudjane-Le Gland kernel).
+
+    Attributes:
+        time_s: time of the current cloud, s.
+        n_resamples: number of resamplings so far.
+        n_degenerate_updates: number of corrections skipped (see the module docstring).
+        n_updates: number of corrections attempted (skipped ones included).
+    """
+
+    def __init__(
+        self,
+        model: PlantModel,
+        terrain: TerrainLike,
+        n_particles: int,
+        prior_mean,
+        prior_std,
+        rng: np.random.Generator,
+        sigma_alt_m: float = 2.0,
+        resample_threshold: float = 0.5,
+        regularise: bool = True,
+        resampling: str = "systematic",
+        time_s: float = 0.0,
+        jitter_cap: float = 4.0,
+    ) -> None:
+        if not isinstance(model, PlantModel):
+            raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
+        if not callable(getattr(terrain, "elevation", None)):
+            raise ParticleFilterError(f"terrain: needs an elevation(north, east) method (got {type(terrain).__name__})")
+        if isinstance(n_particles, bool) or not isinstance(n_particles, numbers.Integral) or n_particles < 1:
+            raise ParticleFilterError(f"n_particles: expected an integer >= 1 (got {n_particles!r})")
+        if not isinstance(rng, np.random.Generator):
+            raise ParticleFilterError(f"rng: expected a numpy.random.Generator (got {type(rng).__name__})")
+        mean = _as_vector(prior_mean, STATE_DIM, "prior_mean")
+        std = _as_vector(prior_std, STATE_DIM, "prior_std")
+        if np.any(std < 0.0):
+            raise ParticleFilterError(f"prior_std: must be >= 0 (got {prior_std!r})")
+        self.sigma_alt_m = _as_finite(sigma_alt_m, "sigma_alt_m")
+        if self.sigma_alt_m <= 0.0:
+            raise ParticleFilterError(f"sigma_alt_m: must be > 0 (got {sigma_alt_m!r})")
+        self.resample_threshold = _as_finite(resample_threshold, "resample_threshold")
+        if not 0.0 <= self.resample_threshold <= 1.0:
+            raise ParticleFilterError(f"resample_threshold: must be in [0, 1] (got {resample_threshold!r})")
+        if resampling not in RESAMPLING_SCHEMES:
+            known = ", ".join(RESAMPLING_SCHEMES)
+            raise ParticleFilterError(f"resampling: unknown scheme {resampling!r} (known: {known})")
+
+        self.model = model
+        self.terrain = terrain
+        self.rng = rng
+        self.n_particles = int(n_particles)
+        self.regularise = bool(regularise)
+        self.jitter_cap = _as_finite(jitter_cap, "jitter_cap")
+        if self.jitter_cap < 0.0:
+            raise ParticleFilterError(f"jitter_cap: must be >= 0 (got {jitter_cap!r})")
+        self.resampling = resampling
+        self._resample_scheme = RESAMPLING_SCHEMES[resampling]
+        self.bandwidth = regularisation_bandwidth(self.n_particles, _JITTERED_DIM)
+        self.time_s = _as_finite(time_s, "time_s")
+        self.n_resamples = 0
+        self._last_resample_time = self.time_s
+        self.n_degenerate_updates = 0
+        self.n_updates = 0
+
+        # The cloud is stored state-major, shape (6, N) C-contiguous, so that every per-component
+        # operation runs over a contiguous row; ``particles`` is its (N, 6) transpose view.
+        n = self.n_particles
+        self._noise = np.empty((STATE_DIM, n))  # scratch: prediction noise
+        self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))  # scratch: moments
+        self._state = _read_only(mean[:, None] + std[:, None] * rng.standard_normal((STATE_DIM, n)))
+        self._set_uniform_weights()
+        # While no prediction has mixed the components, the cloud's velocity and its down
+        # position are i.i.d. Gaussian draws independent of everything else (the prior):
+        # the first velocity and altimeter readings are then assimilated exactly (see
+        # ``_first_velocity_update`` and ``_first_altitude_update``).
+        self._prior_mean = mean
+        self._prior_std = std
+        self._velocity_from_prior = bool(np.all(std[3:] > 0.0))
+        self._down_from_prior = bool(std[2] > 0.0)
+        self._posterior: Posterior | None = None
+
+    # -- state -----------------------------------------------------------------------------------
+
+    @property
+    def particles(self) -> np.ndarray:
+        """The cloud, shape (N, 6) (a column-major, read-only view)."""
+        return self._state.T
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Normalised weights, shape (N,), read-only."""
+        return self._weights
+
+    @property
+    def log_weights(self) -> np.ndarray:
+        """Normalised log weights, shape (N,), read-only (``-inf`` for impossible particles)."""
+        return self._log_weights
+
+    def _set_uniform_weights(self) -> None:
+        n = self.n_particles
+        self._weights = _read_only(np.full(n, 1.0 / n))
+        self._log_weights = _read_only(np.full(n, -math.log(n)))
+
+    def posterior(self) -> Posterior:
+        """The current belief; the same object the last correction returned if nothing moved since."""
+        if self._posterior is None:
+            self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
+        return self._posterior
+
+    def _summarise(self, resampled: bool, ess: float) -> Posterior:
+        mean, cov = weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+        return Posterior(
+            time_s=self.time_s,
+            mean=_read_only(mean),
+            cov=_read_only(cov),
+            ess=float(ess),
+            n_particles=self.n_particles,
+            resampled=resampled,
+            particles=self.particles,
+            weights=self._weights,
+        )
+
+    # -- prediction ------------------------------------------------------------------------------
+
+    def predict(self, to_time_s: float, u_ned) -> None:
+        """Propagate every particle from ``time_s`` to ``to_time_s`` under the held control ``u_ned`` (3,).
+
+        ``x_l <- A(dt) x_l + B(dt) u + xi_l`` with ``xi_l ~ N(0, Q(dt))``, ``dt = to_time_s - time_s``.
+        ``dt = 0`` is a no-op (no random draw); ``dt < 0`` raises :class:`ParticleFilterError`.
+        """
+        to_time = _as_finite(to_time_s, "to_time_s")
+        u = _as_vector(u_ned, CONTROL_DIM, "u_ned")
+        dt = to_time - self.time_s
+        if dt < 0.0:
+            raise ParticleFilterError(f"to_time_s: {to_time} s is before the filter's time {self.time_s} s")
+        if dt == 0.0:
+            return
+        self._velocity_from_prior = False
+        self._down_from_prior = False
+        transition, control = self.model.transition(dt)
+        noise_factor = psd_factor(self.model.process_noise_cov(dt))
+        self.rng.standard_normal(out=self._noise)
+        predicted = transition @ self._state  # (6, N), a new array: published snapshots stay valid
+        scaled_noise = np.matmul(noise_factor, self._noise, out=self._workspace[0])
+        predicted += scaled_noise
+        predicted += (control @ u)[:, None]
+        self._state = _read_only(predicted)
+        self.time_s = to_time
+        self._posterior = None
+
+    # -- corrections -----------------------------------------------------------------------------
+
+    def update_altitude(
+        self, time_s: float, height_above_terrain_m: float, u_ned, sigma_m: float | None = None
+    ) -> Posterior:
+        """Predict to ``time_s``, then correct with a radar-altimeter reading.
+
+        ``log w_l += -1/2 (r_l / sigma)²``, ``r_l = y - (-d_l - h_m(n_l, e_l))``; particles off the map
+        get ``-inf``. Then resample if ``ESS < threshold · N`` and regularise.
+
+        Args:
+            time_s: time of the reading, s (>= the filter's time).
+            height_above_terrain_m: the reading ``y``, m.
+            u_ned: control held since the filter's time, shape (3,), m/s².
+            sigma_m: noise standard deviation of this reading (> 0); ``sigma_alt_m`` if None.
+        """
+        reading = _as_finite(height_above_terrain_m, "height_above_terrain_m")
+        sigma = self.sigma_alt_m if sigma_m is None else _as_finite(sigma_m, "sigma_m")
+        if sigma <= 0.0:
+            raise ParticleFilterError(f"sigma_m: must be > 0 (got {sigma_m!r})")
+        self.predict(time_s, u_ned)
+        if self._down_from_prior:
+            log_likelihood = self._first_altitude_update(reading, sigma)
+        else:
+            residual = reading - height_above_terrain(self.particles, self.terrain)
+            residual /= sigma
+            log_likelihood = -0.5 * residual * residual
+        log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
+        return self._correct(log_likelihood, "altitude")
+
+    def update_velocity(self, time_s: float, v_ned, cov, u_ned) -> Posterior:
+        """Predict to ``time_s``, then correct with a velocity reading ``v_ned`` (3,) of covariance ``cov`` (3, 3).
+
+        ``log w_l += -1/2 r_l^T R^-1 r_l``, ``r_l = y - (vn_l, ve_l, vd_l)``, evaluated as
+        ``|L^-1 r_l|²`` with ``L L^T = R`` (Cholesky; ``R`` must be symmetric positive definite).
+        """
+        reading = _as_vector(v_ned, 3, "v_ned")
+        covariance = np.asarray(cov, dtype=float)
+        if covariance.shape != (3, 3) or not np.all(np.isfinite(covariance)):
+            raise ParticleFilterError(f"cov: expected a finite (3, 3) matrix (got {cov!r})")
+        if not np.allclose(covariance, covariance.T, rtol=1e-6, atol=0.0):
+            raise ParticleFilterError("cov: must be symmetric")
+        try:
+            cholesky = np.linalg.cholesky(0.5 * (covariance + covariance.T))
+        except np.linalg.LinAlgError:
+            raise ParticleFilterError("cov: must be positive definite") from None
+        whitening = np.linalg.inv(cholesky)
+        self.predict(time_s, u_ned)
+        if self._velocity_from_prior:
+            return self._first_velocity_update(reading, covariance)
+        whitened = whitening @ (reading[:, None] - self._state[3:])  # (3, N)
+        log_likelihood = -0.5 * np.einsum("ij,ij->j", whitened, whitened)
+        return self._correct(log_likelihood, "velocity")
+
+    def _first_velocity_update(self, reading: np.ndarray, covariance: np.ndarray) -> Posterior:
+        """Exact assimilation of the first velocity reading while velocities are still prior draws.
+
+        The prior velocity ``v ~ N(m, P0)`` is independent of the rest of the state, and the
+        reading ``y = v + eps``, ``eps ~ N(0, R)``, is linear-Gaussian, so the posterior of ``v`` is
+        ``N(mu, S)``, ``S = (P0^-1 + R^-1)^-1``, ``mu = S (P0^-1 m + R^-1 y)``, the same for every
+        particle, and the marginal likelihood ``N(y; m, P0 + R)`` is a constant: the weights do not
+        change and each particle's velocity is drawn afresh from ``N(mu, S)`` (the optimal
+        importance distribution). A plain reweighting would instead keep only the ~0.1 % of
+        particles whose prior velocity happens to fit, and with them ~0.1 % of the positions.
+        """
+        prior_precision = np.diag(1.0 / self._prior_std[3:] ** 2)
+        measurement_precision = np.linalg.inv(0.5 * (covariance + covariance.T))
+        posterior_cov = np.linalg.inv(prior_precision + measurement_precision)
+        posterior_mean = posterior_cov @ (prior_precision @ self._prior_mean[3:] + measurement_precision @ reading)
+        state = np.array(self._state)
+        draws = self.rng.standard_normal((3, self.n_particles))
+        state[3:] = posterior_mean[:, None] + psd_factor(0.5 * (posterior_cov + posterior_cov.T)) @ draws
+        self._state = _read_only(state)
+        self._velocity_from_prior = False
+        self.n_updates += 1
+        self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
+        return self._posterior
+
+    def _first_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
+        """Exact assimilation of the first altimeter reading in ``d`` while ``d`` is still a prior draw.
+
+        For a particle at ``(n_l, e_l)`` the reading is ``y = -d - h_m(n_l, e_l) + eps``, linear in
+        ``d ~ N(m_d, s_d²)`` (independent of the horizontal position in the prior). So ``d`` is
+        marginalised exactly: the particle's weight is multiplied by the predictive likelihood
+        ``N(y; -m_d - h_l, s_d² + sigma²)`` and its ``d`` is drawn from the conditional posterior
+        ``N(mu_l, s²)``, ``s² = (1/s_d² + 1/sigma²)^-1``, ``mu_l = s² (m_d/s_d² - (y + h_l)/sigma²)``.
+        Returns the log predictive likelihood (N,) (``-inf`` off the map).
+        """
+        m_d, s_d = float(self._prior_mean[2]), float(self._prior_std[2])
+        north, east = self._state[0], self._state[1]
+        terrain_height = np.asarray(self.terrain.elevation(north, east), dtype=float)
+        predictive_var = s_d * s_d + sigma * sigma
+        residual = reading - (-m_d - terrain_height)
+        log_likelihood = -0.5 * residual * residual / predictive_var
+        log_likelihood[np.isnan(log_likelihood)] = -np.inf
+        post_var = 1.0 / (1.0 / (s_d * s_d) + 1.0 / (sigma * sigma))
+        post_mean = post_var * (m_d / (s_d * s_d) - (reading + terrain_height) / (sigma * sigma))
+        post_mean = np.where(np.isfinite(post_mean), post_mean, self._state[2])
+        state = np.array(self._state)
+        state[2] = post_mean + math.sqrt(post_var) * self.rng.standard_normal(self.n_particles)
+        self._state = _read_only(state)
+        self._down_from_prior = False
+        return log_likelihood
+
+    def _correct(self, log_likelihood: np.ndarray, label: str) -> Posterior:
+        """Reweight by ``log_likelihood`` (N,), resample and regularise if needed, summarise."""
+        self.n_updates += 1
+        candidate = self._log_weights + log_likelihood
+        peak = float(np.max(candidate))
+        if not peak >= LOG_WEIGHT_UNDERFLOW:
+            self.n_degenerate_updates += 1
+            reason = "every particle is off the map" if peak == -np.inf else "the reading is far from every particle"
+            logger.warning(
+                "%s update at t=%.3f s skipped (%s); keeping the previous weights (%d skipped so far)",
+                label,
+                self.time_s,
+                reason,
+                self.n_degenerate_updates,
+            )
+            self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
+            return self._posterior
+        weights, log_weights = normalise_log_weights(candidate)
+        ess = effective_sample_size(weights)
+        resampled = ess < self.resample_threshold * self.n_particles
+        if resampled:
+            self._resample(weights)
+        else:
+            self._weights = _read_only(weights)
+            self._log_weights = _read_only(log_weights)
+        self._posterior = self._summarise(resampled=resampled, ess=ess)
+        return self._posterior
+
+    def _resample(self, weights: np.ndarray) -> None:
+        """Draw N ancestors from ``weights``, reset to uniform weights, jitter positions if regularising."""
+        if self.regularise:
+            workspace = (self._workspace[0][:_JITTERED_DIM], self._workspace[1][:_JITTERED_DIM])
+            _, position_cov = weighted_mean_and_covariance(self.particles[:, :_JITTERED_DIM], weights, workspace)
+            elapsed = self.time_s - self._last_resample_time
+            cap = self.jitter_cap * self.model.process_noise_cov(elapsed)[0, 0] if self.jitter_cap > 0 else math.inf
+            kernel_factor = psd_factor(capped_kernel_covariance(position_cov, self.bandwidth, cap))
+        ancestors = self._resample_scheme(weights, self.rng)
+        resampled = np.take(self._state, ancestors, axis=1)  # (6, N)
+        if self.regularise:
+            jitter = self.rng.standard_normal((_JITTERED_DIM, self.n_particles))
+            resampled[:_JITTERED_DIM] += kernel_factor @ jitter
+        self._state = _read_only(resampled)
+        self._set_uniform_weights()
+        self._last_resample_time = self.time_s
+        self.n_resamples += 1
+        logger.debug("t=%.3f s: resampled (%d so far)", self.time_s, self.n_resamples)
