@@ -53,6 +53,17 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                           regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap)
 
 
+def _is_covariance(cov: np.ndarray) -> bool:
+    """Finite, symmetric and positive definite (else the mission's sensor sigma is used instead)."""
+    if not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+        return False
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
 @dataclass
 class ServiceStats:
     """Counters the service keeps (logged at the end, published where useful)."""
@@ -139,8 +150,11 @@ class CompanionService:
             if msg.time_usec <= self.last_alt_us:
                 self.stats.stale_measurements += 1
                 return False
-            self.last_alt_us = msg.time_usec
             t_s = msg.time_usec / 1e6
+            if t_s < self.filter.time_s:  # older than a reading of the other sensor already used
+                self.stats.stale_measurements += 1
+                return False
+            self.last_alt_us = msg.time_usec
             if not np.isfinite(msg.bottom_clearance) or msg.bottom_clearance < 0:
                 self.stats.no_measurement += 1
                 self._predict(t_s)
@@ -157,7 +171,10 @@ class CompanionService:
             if not np.all(np.isfinite(v)):
                 self.stats.no_measurement += 1
                 return False
-            if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) <= 0):
+            if msg.usec / 1e6 < self.filter.time_s:
+                self.stats.stale_measurements += 1
+                return False
+            if not _is_covariance(cov):
                 cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
             self.last_vel_us = msg.usec
             self.posterior = self.filter.update_velocity(msg.usec / 1e6, v, cov, self.u_in_force)

@@ -1,0 +1,103 @@
+"""The companion service's message handling, with a fake link (no sockets) and real pymavlink messages."""
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.service import CompanionService
+from missions import load_mission
+from terrain import load_map
+
+
+class FakeLink:
+    """Records what the service sends; messages are real pymavlink objects from the vehicle's ids."""
+
+    def __init__(self):
+        self.sent = []
+        self.vehicle_ids = (1, 1)
+
+    def from_vehicle(self, msg):
+        return (msg.get_srcSystem(), msg.get_srcComponent()) == self.vehicle_ids
+
+    def __getattr__(self, name):
+        if name.startswith("send_"):
+            return lambda *args, **kw: self.sent.append((name, args))
+        raise AttributeError(name)
+
+
+VEHICLE = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+STRANGER = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+
+
+def decoded(mav, msg):
+    """Encode with ``mav`` and decode again, as the link would deliver it."""
+    buf = msg.pack(mav)
+    return mavlink.MAVLink(None).parse_buffer(buf)[0]
+
+
+def altitude(t_s, clearance, mav=VEHICLE):
+    return decoded(mav, mav.altitude_encode(int(t_s * 1e6), 0, 0, 0, 0, 0, clearance))
+
+
+def velocity(t_s, v, cov=(0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01)):
+    return decoded(VEHICLE, VEHICLE.vision_speed_estimate_encode(int(t_s * 1e6), *v, list(cov)))
+
+
+@pytest.fixture
+def service():
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
+    return CompanionService(mission, load_map("jacksboro"), FakeLink())
+
+
+def test_new_readings_update_the_filter_and_answer(service):
+    assert service.handle(altitude(0.0, 400.0)) is True
+    assert service.handle(velocity(0.0, (0.0, 0.0, 0.0))) is False  # same time stamp: no new time
+    service._after_measurements()
+    kinds = [name for name, _ in service.link.sent]
+    assert kinds.count("send_setpoint") == 1 and "send_odometry" in kinds
+    stamp, u = service.link.sent[[n for n, _ in service.link.sent].index("send_setpoint")][1]
+    assert stamp == 0 and np.all(np.isfinite(u)) and np.linalg.norm(u) <= 2.0 + 1e-9
+    assert service.stats.altimeter_updates == 1 and service.stats.velocity_updates == 1
+
+
+def test_stale_duplicate_and_foreign_readings_are_ignored(service):
+    service.handle(altitude(1.0, 400.0))
+    service.handle(velocity(1.0, (0.0, 0.0, 0.0)))
+    assert service.handle(altitude(1.0, 400.0)) is False  # duplicate
+    assert service.handle(altitude(0.5, 400.0)) is False  # older than the last
+    assert service.handle(velocity(0.9, (0.0, 0.0, 0.0))) is False
+    assert service.stats.stale_measurements == 3
+    assert service.handle(altitude(2.0, 400.0, mav=STRANGER)) is False  # not the vehicle
+    assert service.stats.altimeter_updates == 1
+
+
+def test_no_measurement_only_predicts(service):
+    service.handle(altitude(0.0, 400.0))
+    assert service.handle(altitude(0.5, -1.0)) is True
+    assert service.stats.no_measurement == 1 and service.filter.time_s == pytest.approx(0.5)
+
+
+def test_bad_velocity_covariance_falls_back_to_the_mission_sigma(service):
+    assert service.handle(velocity(0.0, (1.0, 0.0, 0.0), cov=(1, 5, 0, 0, 1, 0, 0, 0, 1))) is True
+    assert service.handle(velocity(0.1, (1.0, 0.0, 0.0), cov=(float("nan"),) * 9)) is True
+    assert service.stats.velocity_updates == 2
+
+
+def test_non_finite_policy_output_falls_back_to_alpha(service):
+    class Broken:
+        name = "broken"
+
+        def step(self, posterior):
+            from companion.policy import PolicyResult
+
+            return PolicyResult(u_ned=np.array([np.nan, 0.0, 0.0]), mode="mpc")
+
+    service.policy = Broken()
+    service.handle(altitude(0.0, 400.0))
+    service._after_measurements()
+    assert service.stats.fallbacks == 1
+    np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean))
