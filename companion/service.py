@@ -108,6 +108,10 @@ class CompanionService:
         self._next_snapshot_ms = 0
         self._last_heartbeat = -1e9
         self._stop = False
+        self._control_due_since: float | None = None  # wall time a tick's first reading arrived
+        self.readings_wait_s = 0.25
+        self._alt_period_ms = round(1000 / mission.sensors.altimeter_rate_hz)
+        self._vel_period_ms = round(1000 / mission.sensors.velocity_rate_hz)
         if self.log_dir is not None:
             (self.log_dir / "particles").mkdir(parents=True, exist_ok=True)
 
@@ -123,7 +127,7 @@ class CompanionService:
         self._last_heartbeat = time.monotonic()
         last_traffic = time.monotonic()
         while not self._stop:
-            self.link.wait(0.2)
+            self.link.wait(0.002 if self._control_due_since is not None else 0.2)
             messages = self.link.drain()
             now = time.monotonic()
             if messages:
@@ -131,7 +135,7 @@ class CompanionService:
             new_time = False
             for msg in messages:
                 new_time |= self.handle(msg)
-            if new_time:
+            if new_time or self._control_due_since is not None:
                 self._after_measurements()
             if now - self._last_heartbeat >= 1.0:
                 self.link.send_heartbeat()
@@ -201,9 +205,29 @@ class CompanionService:
             return True
         return False
 
+    def _readings_complete(self, t_ms: int) -> bool:
+        """Have both sensors' readings due at ``t_ms`` been processed? (Both are sent at a tick.)"""
+        altitude_due = t_ms % self._alt_period_ms == 0
+        velocity_due = t_ms % self._vel_period_ms == 0
+        return ((not altitude_due or self.last_alt_us // 1000 >= t_ms)
+                and (not velocity_due or self.last_vel_us // 1000 >= t_ms))
+
     def _after_measurements(self) -> None:
+        """At a control tick, decide once every reading of that tick is in; then (re-)send the setpoint.
+
+        Waiting for both sensors' readings of the tick (up to ``readings_wait_s`` of wall time, in
+        case one was lost) makes the decision independent of how the datagrams were batched, so a
+        lockstep flight is reproducible.
+        """
         t_ms = self.last_meas_ms
         if t_ms >= self.next_control_ms and self.posterior is not None:
+            if t_ms == self.next_control_ms and not self._readings_complete(t_ms):
+                now = time.monotonic()
+                if self._control_due_since is None:
+                    self._control_due_since = now
+                if now - self._control_due_since < self.readings_wait_s:
+                    return
+            self._control_due_since = None
             self._control_step(t_ms)
             self.next_control_ms = (t_ms // self.control_period_ms + 1) * self.control_period_ms
         if t_ms > self.last_sent_ms:

@@ -98,6 +98,24 @@ def test_non_finite_policy_output_falls_back_to_alpha(service):
 
     service.policy = Broken()
     service.handle(altitude(0.0, 400.0))
+    service.handle(velocity(0.0, (0.0, 0.0, 0.0)))
     service._after_measurements()
     assert service.stats.fallbacks == 1
     np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean))
+
+
+def test_control_waits_for_every_reading_of_the_tick(service):
+    """A tick's decision is taken only once both sensors' readings of that tick are in."""
+    service.handle(altitude(0.0, 400.0))
+    service._after_measurements()
+    assert service.stats.control_steps == 0 and not service.link.sent
+    service.handle(velocity(0.0, (0.0, 0.0, 0.0)))
+    service._after_measurements()
+    assert service.stats.control_steps == 1
+
+
+def test_control_goes_ahead_when_a_reading_is_lost(service):
+    service.readings_wait_s = 0.0
+    service.handle(altitude(0.0, 400.0))
+    service._after_measurements()
+    assert service.stats.control_steps == 1
