@@ -32,10 +32,11 @@ One cycle, for a measurement ``y`` at time ``t``:
    position is still spread over hundreds of metres the plain kernel (``h·σ`` ≈ 86 m for
    σ = 300 m at N = 5000) random-walks the cloud far faster than the dynamics allow; offline
    closed-loop runs on the jacksboro map diverged by kilometres. The kernel is therefore
-   ``K = h² P`` scaled so that its largest variance is at most ``jitter_cap`` (default 4) times
+   ``K = h² P`` scaled so that its largest variance is at most ``jitter_cap`` (default 16) times
    the position process-noise variance accumulated since the previous resampling
-   (:func:`capped_kernel_covariance`): diversity is restored at the scale the dynamics
-   themselves would add, never faster.
+   (:func:`capped_kernel_covariance`): diversity is restored at a scale tied to the dynamics.
+   Measured on the jacksboro mission, 8 seeds, N = 5000 (final error under 35 m): cap 4, 5 of 8;
+   cap 16, 7 of 8; cap 64, 4 of 7; the failures lock on a wrong mode 300-700 m away early on.
 
 **First readings** (exact): until the first prediction, the prior's velocity and its down
 position are independent Gaussian draws, so the first velocity reading and the first altimeter
@@ -342,7 +343,7 @@ class ParticleFilter:
         regularise: bool = True,
         resampling: str = "systematic",
         time_s: float = 0.0,
-        jitter_cap: float = 4.0,
+        jitter_cap: float = 16.0,
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")

@@ -53,6 +53,23 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                           regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap)
 
 
+def wire_setpoint(u: np.ndarray, u_max: float) -> np.ndarray:
+    """The acceleration exactly as it will travel: clamped to ``||u|| <= U_max (1 - 1e-6)``, then
+    rounded to float32 (the field type of SET_POSITION_TARGET_LOCAL_NED).
+
+    The filter predicts with this value until the vehicle's echo arrives, and the echo carries the
+    same bits (the small margin keeps float32 rounding from pushing the norm over ``U_max``, which
+    would make the vehicle clamp it), so the prediction does not depend on which of the two came
+    first: a lockstep flight is bit-reproducible.
+    """
+    u = np.asarray(u, dtype=float)
+    limit = u_max * (1.0 - 1e-6)
+    norm = float(np.linalg.norm(u))
+    if norm > limit:
+        u = u * (limit / norm)
+    return u.astype(np.float32).astype(float)
+
+
 def _is_covariance(cov: np.ndarray) -> bool:
     """Finite, symmetric and positive definite (else the mission's sensor sigma is used instead)."""
     if not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
@@ -187,7 +204,7 @@ class CompanionService:
         if kind == "POSITION_TARGET_LOCAL_NED":
             u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
             if np.all(np.isfinite(u)):
-                self.u_in_force = u
+                self.u_in_force = u  # float32 on the wire, as wire_setpoint() rounds the command
             return False
         if kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
@@ -250,11 +267,7 @@ class CompanionService:
             if not np.all(np.isfinite(u)):
                 log.error("t=%.1f s: estimate is not finite; commanding zero acceleration", t_ms / 1000)
                 u = np.zeros(3)
-        norm = float(np.linalg.norm(u))
-        u_max = self.mission.plant.u_max_m_s2
-        if norm > u_max:
-            u = u * (u_max / norm)
-        self.u_cmd = u
+        self.u_cmd = wire_setpoint(u, self.mission.plant.u_max_m_s2)
         self.last_result = result
         self.stats.control_steps += 1
         self.stats.solve_times_s.append(result.solve_time_s)

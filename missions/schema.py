@@ -145,7 +145,7 @@ class FilterSpec:
     resample_threshold: float = 0.5
     regularise: bool = True
     resampling: str = "systematic"
-    jitter_cap: float = 4.0
+    jitter_cap: float = 16.0
 
 
 @dataclass(frozen=True)

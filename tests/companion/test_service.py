@@ -101,7 +101,7 @@ def test_non_finite_policy_output_falls_back_to_alpha(service):
     service.handle(velocity(0.0, (0.0, 0.0, 0.0)))
     service._after_measurements()
     assert service.stats.fallbacks == 1
-    np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean))
+    np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean), rtol=2e-6)
 
 
 def test_control_waits_for_every_reading_of_the_tick(service):

@@ -49,7 +49,7 @@ def free_udp_port() -> int:
 @pytest.fixture(scope="module")
 def jacksboro_flight(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("jacksboro")
-    proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 1)
+    proc = run_sim("fly", "jacksboro", "--out", out)  # the mission's own seed
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
