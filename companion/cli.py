@@ -49,14 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     from terrain import TerrainError, load_map
 
     try:
-        mission = load_mission(args.mission)
-        overrides = {}
-        if args.seed is not None:
-            overrides["seed"] = args.seed
-        if args.policy is not None:
-            overrides["policy__name"] = args.policy
-        if overrides:
-            mission = mission.with_overrides(**overrides)
+        mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy)
         terrain = load_map(mission.resolve_map_path())
         lk = mission.link
         link = CompanionLink(args.connect, lk.companion_system_id, lk.companion_component_id,

@@ -322,6 +322,12 @@ class ParticleFilter:
         jitter_cap: the regularisation kernel's variance is capped at ``jitter_cap`` times the
             position process-noise variance accumulated since the previous resampling
             (0: no cap, the plain Musso-Oudjane-Le Gland kernel).
+        n_acquisition: particles to start with (>= n_particles; None: n_particles). The cloud is
+            cut down to ``n_particles`` at the first resampling where its horizontal spread (square
+            root of the largest eigenvalue of the weighted north-east covariance) is below
+            ``acquisition_radius_m``, or at the first resampling after ``acquisition_max_s``.
+        velocity_update: ``"ensemble"`` moves the particles by an ensemble Kalman update for the
+            (linear-Gaussian) velocity reading, ``"weights"`` reweights them like the altimeter.
 
     Attributes:
         time_s: time of the current cloud, s.
@@ -344,6 +350,10 @@ class ParticleFilter:
         resampling: str = "systematic",
         time_s: float = 0.0,
         jitter_cap: float = 16.0,
+        velocity_update: str = "ensemble",
+        n_acquisition: int | None = None,
+        acquisition_radius_m: float = 30.0,
+        acquisition_max_s: float = 60.0,
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
@@ -367,11 +377,20 @@ class ParticleFilter:
             known = ", ".join(RESAMPLING_SCHEMES)
             raise ParticleFilterError(f"resampling: unknown scheme {resampling!r} (known: {known})")
 
+        if n_acquisition is not None and (isinstance(n_acquisition, bool) or not isinstance(n_acquisition, numbers.Integral)
+                                          or n_acquisition < n_particles):
+            raise ParticleFilterError(f"n_acquisition: expected an integer >= n_particles (got {n_acquisition!r})")
         self.model = model
         self.terrain = terrain
         self.rng = rng
-        self.n_particles = int(n_particles)
+        self.target_n_particles = int(n_particles)
+        self.n_particles = int(n_acquisition or n_particles)
+        self.acquisition_radius_m = _as_finite(acquisition_radius_m, "acquisition_radius_m")
+        self.acquisition_max_s = _as_finite(acquisition_max_s, "acquisition_max_s")
         self.regularise = bool(regularise)
+        if velocity_update not in ("ensemble", "weights"):
+            raise ParticleFilterError(f"velocity_update: must be 'ensemble' or 'weights' (got {velocity_update!r})")
+        self.velocity_update = velocity_update
         self.jitter_cap = _as_finite(jitter_cap, "jitter_cap")
         if self.jitter_cap < 0.0:
             raise ParticleFilterError(f"jitter_cap: must be >= 0 (got {jitter_cap!r})")
@@ -379,6 +398,7 @@ class ParticleFilter:
         self._resample_scheme = RESAMPLING_SCHEMES[resampling]
         self.bandwidth = regularisation_bandwidth(self.n_particles, _JITTERED_DIM)
         self.time_s = _as_finite(time_s, "time_s")
+        self._start_time_s = self.time_s
         self.n_resamples = 0
         self._last_resample_time = self.time_s
         self.n_degenerate_updates = 0
@@ -417,6 +437,13 @@ class ParticleFilter:
     def log_weights(self) -> np.ndarray:
         """Normalised log weights, shape (N,), read-only (``-inf`` for impossible particles)."""
         return self._log_weights
+
+    def _resize(self, n: int) -> None:
+        """Change the particle count (after the acquisition phase): scratch arrays and bandwidth."""
+        self.n_particles = n
+        self._noise = np.empty((STATE_DIM, n))
+        self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))
+        self.bandwidth = regularisation_bandwidth(n, _JITTERED_DIM)
 
     def _set_uniform_weights(self) -> None:
         n = self.n_particles
@@ -520,9 +547,38 @@ class ParticleFilter:
         self.predict(time_s, u_ned)
         if self._velocity_from_prior:
             return self._first_velocity_update(reading, covariance)
+        if self.velocity_update == "ensemble":
+            return self._ensemble_velocity_update(reading, covariance, cholesky)
         whitened = whitening @ (reading[:, None] - self._state[3:])  # (3, N)
         log_likelihood = -0.5 * np.einsum("ij,ij->j", whitened, whitened)
         return self._correct(log_likelihood, "velocity")
+
+    def _ensemble_velocity_update(self, reading: np.ndarray, covariance: np.ndarray, noise_factor: np.ndarray) -> Posterior:
+        """Velocity reading assimilated by moving the particles (ensemble Kalman update), not by weights.
+
+        The velocity sensor is linear and Gaussian, ``y = H x + eps``, ``H = [0 I₃]``,
+        ``eps ~ N(0, R)``. With the weighted cloud's covariance ``P`` (6, 6):
+
+        ``K = P Hᵀ (H P Hᵀ + R)^-1``,  ``x_l <- x_l + K (y + eps_l - H x_l)``,  ``eps_l ~ N(0, R)``
+
+        (stochastic EnKF with perturbed observations; weights unchanged). For a Gaussian cloud
+        this gives the Kalman posterior in distribution; positions move only through their
+        correlation with velocity. Reweighting instead would, at 10 Hz with a 0.1 m/s sensor,
+        halve the ESS every few readings and force a resampling each time, and the resulting
+        drift collapses the horizontal cloud even over flat ground where nothing is learnt about
+        position (measured: a 300 m cloud fell to a 25 m one over the flat detour plateau in 60 s,
+        600 m from the truth). The hybrid of Frei and Künsch (2013, "Bridging the ensemble Kalman
+        and particle filters") uses the same idea for the linear part of the observation.
+        """
+        weights = self._weights
+        mean, cov = weighted_mean_and_covariance(self.particles, weights, self._workspace)
+        gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3)
+        perturbation = noise_factor @ self.rng.standard_normal((3, self.n_particles))
+        innovation = reading[:, None] + perturbation - self._state[3:]
+        self._state = _read_only(self._state + gain @ innovation)
+        self.n_updates += 1
+        self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
+        return self._posterior
 
     def _first_velocity_update(self, reading: np.ndarray, covariance: np.ndarray) -> Posterior:
         """Exact assimilation of the first velocity reading while velocities are still prior draws.
@@ -604,14 +660,23 @@ class ParticleFilter:
 
     def _resample(self, weights: np.ndarray) -> None:
         """Draw N ancestors from ``weights``, reset to uniform weights, jitter positions if regularising."""
+        workspace = (self._workspace[0][:_JITTERED_DIM], self._workspace[1][:_JITTERED_DIM])
+        _, position_cov = weighted_mean_and_covariance(self.particles[:, :_JITTERED_DIM], weights, workspace)
+        n_out = self.n_particles
+        if self.n_particles > self.target_n_particles:
+            spread = math.sqrt(max(float(np.max(np.linalg.eigvalsh(position_cov[:2, :2]))), 0.0))
+            if spread < self.acquisition_radius_m or self.time_s - self._start_time_s >= self.acquisition_max_s:
+                n_out = self.target_n_particles
+                logger.info("t=%.1f s: acquisition over (horizontal spread %.1f m), %d -> %d particles",
+                            self.time_s, spread, self.n_particles, n_out)
         if self.regularise:
-            workspace = (self._workspace[0][:_JITTERED_DIM], self._workspace[1][:_JITTERED_DIM])
-            _, position_cov = weighted_mean_and_covariance(self.particles[:, :_JITTERED_DIM], weights, workspace)
             elapsed = self.time_s - self._last_resample_time
             cap = self.jitter_cap * self.model.process_noise_cov(elapsed)[0, 0] if self.jitter_cap > 0 else math.inf
             kernel_factor = psd_factor(capped_kernel_covariance(position_cov, self.bandwidth, cap))
-        ancestors = self._resample_scheme(weights, self.rng)
+        ancestors = self._resample_scheme(weights, self.rng, n_out)
         resampled = np.take(self._state, ancestors, axis=1)  # (6, N)
+        if n_out != self.n_particles:
+            self._resize(n_out)
         if self.regularise:
             jitter = self.rng.standard_normal((_JITTERED_DIM, self.n_particles))
             resampled[:_JITTERED_DIM] += kernel_factor @ jitter

@@ -86,8 +86,8 @@ def _inverse_cdf(cumulative: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.searchsorted(cumulative, points, side="right")
 
 
-def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Systematic resampling: one uniform ``U``, points ``p_k = (k + U)/N``, k = 0..N-1.
+def systematic_resample(weights: np.ndarray, rng: np.random.Generator, n_out: int | None = None) -> np.ndarray:
+    """Systematic resampling: one uniform ``U``, points ``p_k = (k + U)/M``, k = 0..M-1 (``M = n_out or N``).
 
     Args:
         weights: shape (N,), finite, >= 0, positive sum (normalised or not).
@@ -97,24 +97,24 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
         ancestor indices, shape (N,), integer, sorted.
     """
     cumulative = _guarded_cumulative_weights(weights)
-    n = cumulative.size
+    n = cumulative.size if n_out is None else int(n_out)
     points = (np.arange(n) + rng.random()) / n
     return _inverse_cdf(cumulative, points)
 
 
-def stratified_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Stratified resampling: points ``p_k = (k + U_k)/N`` with N independent uniforms ``U_k``.
+def stratified_resample(weights: np.ndarray, rng: np.random.Generator, n_out: int | None = None) -> np.ndarray:
+    """Stratified resampling: points ``p_k = (k + U_k)/M`` with M independent uniforms ``U_k`` (``M = n_out or N``).
 
     Args and returns as :func:`systematic_resample` (N uniform draws).
     """
     cumulative = _guarded_cumulative_weights(weights)
-    n = cumulative.size
+    n = cumulative.size if n_out is None else int(n_out)
     points = (np.arange(n) + rng.random(n)) / n
     return _inverse_cdf(cumulative, points)
 
 
-def multinomial_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Multinomial resampling: N independent draws from the categorical law ``w``.
+def multinomial_resample(weights: np.ndarray, rng: np.random.Generator, n_out: int | None = None) -> np.ndarray:
+    """Multinomial resampling: M independent draws from the categorical law ``w`` (``M = n_out or N``).
 
     Args:
         weights: shape (N,), finite, >= 0, positive sum (normalised or not).
@@ -124,7 +124,7 @@ def multinomial_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nd
         ancestor indices, shape (N,), integer, in draw order (not sorted).
     """
     cumulative = _guarded_cumulative_weights(weights)
-    return _inverse_cdf(cumulative, rng.random(cumulative.size))
+    return _inverse_cdf(cumulative, rng.random(cumulative.size if n_out is None else int(n_out)))
 
 
 RESAMPLING_SCHEMES: dict[str, Callable[[np.ndarray, np.random.Generator], np.ndarray]] = {

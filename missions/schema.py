@@ -146,6 +146,10 @@ class FilterSpec:
     regularise: bool = True
     resampling: str = "systematic"
     jitter_cap: float = 16.0
+    velocity_update: str = "ensemble"
+    n_particles_acquisition: int = 50000
+    acquisition_radius_m: float = 30.0
+    acquisition_max_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -209,11 +213,14 @@ class Mission:
     def with_overrides(self, **changes: Any) -> "Mission":
         """A copy with top-level fields or ``section__field`` entries replaced, validated again.
 
-        ``mission.with_overrides(seed=3, policy__name="alpha", sim__mode="realtime")``
+        ``mission.with_overrides(seed=3, policy__name="alpha", sim__mode="realtime")``; a value of
+        ``None`` means "keep" (so command-line options that were not given can be passed as they are).
         """
         top: dict[str, Any] = {}
         sections: dict[str, dict[str, Any]] = {}
         for key, value in changes.items():
+            if value is None:
+                continue
             if "__" in key:
                 sec, fld = key.split("__", 1)
                 sections.setdefault(sec, {})[fld] = value
@@ -375,6 +382,13 @@ def _validate(m: Mission, source: str) -> None:
     _check(f.resampling in ("systematic", "multinomial", "stratified"), source, "filter.resampling",
            f"must be 'systematic', 'multinomial' or 'stratified' (got {f.resampling!r})")
     _check(f.jitter_cap >= 0, source, "filter.jitter_cap", f"must be >= 0 (got {f.jitter_cap})")
+    _check(f.n_particles_acquisition >= 1, source, "filter.n_particles_acquisition",
+           f"must be >= 1 (got {f.n_particles_acquisition})")
+    _check(f.acquisition_radius_m > 0, source, "filter.acquisition_radius_m",
+           f"must be > 0 (got {f.acquisition_radius_m})")
+    _check(f.acquisition_max_s >= 0, source, "filter.acquisition_max_s", f"must be >= 0 (got {f.acquisition_max_s})")
+    _check(f.velocity_update in ("ensemble", "weights"), source, "filter.velocity_update",
+           f"must be 'ensemble' or 'weights' (got {f.velocity_update!r})")
     pol = m.policy
     _check(pol.name in POLICY_NAMES, source, "policy.name",
            f"unknown policy {pol.name!r} (known: {', '.join(POLICY_NAMES)})")

@@ -50,19 +50,10 @@ def _fly(args) -> int:
     from terrain import TerrainError, load_map
 
     try:
-        mission = load_mission(args.mission)
-        overrides = {}
-        if args.seed is not None:
-            overrides["seed"] = args.seed
-        if args.policy is not None:
-            overrides["policy__name"] = args.policy
-        if args.realtime is not None:
-            overrides["sim__mode"] = "realtime"
-            overrides["sim__realtime_factor"] = args.realtime
-        if args.time_limit is not None:
-            overrides["time_limit_s"] = args.time_limit
-        if overrides:
-            mission = mission.with_overrides(**overrides)
+        realtime = args.realtime is not None
+        mission = load_mission(args.mission).with_overrides(
+            seed=args.seed, policy__name=args.policy, time_limit_s=args.time_limit,
+            sim__mode="realtime" if realtime else None, sim__realtime_factor=args.realtime)
         out = args.out or Path("flights") / f"{mission.name}-{mission.policy.name}-s{mission.seed}"
         terrain = load_map(mission.resolve_map_path())
         summary = fly(mission, out, terrain, gcs_url=args.gcs, external_companion=args.external_companion,

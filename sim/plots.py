@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib import patheffects
 from matplotlib.colors import LightSource
 
 from sim.flight_report import ErrorSeries
@@ -47,10 +48,14 @@ def pick_snapshots(snapshots: list, count: int = 5) -> list:
 
 
 def _window(terrain, points: list[np.ndarray], margin_m: float = 500.0):
+    """A square window (north_min, north_max, east_min, east_max) around the points, inside the map."""
     pts = np.vstack([p.reshape(-1, 2) for p in points if p.size])
     n0, n1, e0, e1 = terrain.extent
-    lo = np.maximum(pts.min(axis=0) - margin_m, [n0, e0])
-    hi = np.minimum(pts.max(axis=0) + margin_m, [n1, e1])
+    lo = pts.min(axis=0) - margin_m
+    hi = pts.max(axis=0) + margin_m
+    centre, half = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo))
+    lo = np.maximum(centre - half, [n0, e0])
+    hi = np.minimum(centre + half, [n1, e1])
     return lo[0], hi[0], lo[1], hi[1]
 
 
@@ -63,7 +68,7 @@ def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray
     """
     own = ax is None
     if own:
-        fig, ax = plt.subplots(figsize=(9, 8), dpi=110)
+        fig, ax = plt.subplots(figsize=(11, 7.5), dpi=110)
     chosen = pick_snapshots(snapshots)
     clouds = [p[:, :2] for _, p in chosen]
     target_ne = np.asarray(target_ne, dtype=float)[:2]
@@ -74,7 +79,8 @@ def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray
         ax.scatter(particles[:, 1], particles[:, 0], s=2, color=colour, alpha=0.35, linewidths=0,
                    label=f"particles t={t:.0f} s")
     if len(truth_ne):
-        ax.plot(truth_ne[:, 1], truth_ne[:, 0], "-", color="white", lw=2.2, label="true path")
+        ax.plot(truth_ne[:, 1], truth_ne[:, 0], "-", color="white", lw=2.2, label="true path",
+                path_effects=[patheffects.Stroke(linewidth=4, foreground="black"), patheffects.Normal()])
         ax.plot(truth_ne[:1, 1], truth_ne[:1, 0], "o", color="white", mec="k", ms=8, label="true start")
     if len(estimate_ne):
         ax.plot(estimate_ne[:, 1], estimate_ne[:, 0], "--", color="red", lw=1.6, label="estimated path")
@@ -87,7 +93,11 @@ def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title(title)
-    ax.legend(loc="upper left", fontsize=7, markerscale=2, framealpha=0.8)
+    legend = ax.legend(loc="upper left", bbox_to_anchor=(1.25, 1.0), fontsize=8, framealpha=0.9)
+    for handle in legend.legend_handles:
+        if hasattr(handle, "set_sizes"):  # particle clouds: visible dots in the legend
+            handle.set_sizes([25])
+            handle.set_alpha(1.0)
     if own:
         fig.tight_layout()
         fig.savefig(path)

@@ -179,7 +179,7 @@ def test_importance_sampling_matches_kalman(measurements, kalman):
 
 
 def test_resampling_filter_matches_kalman(measurements, kalman):
-    posterior, pf = run_filter(measurements, seed=2, n_particles=20_000, regularise=False)
+    posterior, pf = run_filter(measurements, seed=2, n_particles=20_000, regularise=False, velocity_update="weights")
     assert pf.n_resamples >= 2  # the default threshold 0.5 does trigger here
     z, w = whitened_errors(posterior, *kalman)
     scale = math.sqrt(pf.n_particles)
@@ -187,11 +187,32 @@ def test_resampling_filter_matches_kalman(measurements, kalman):
     assert np.max(np.abs(scale * w)) < 25.0, scale * w
 
 
+def test_ensemble_velocity_update_matches_kalman(measurements, kalman):
+    """The default: velocity readings move the particles (EnKF), altimeter readings reweight them."""
+    posterior, pf = run_filter(measurements, seed=5, n_particles=20_000, regularise=True)
+    assert pf.velocity_update == "ensemble"
+    z, w = whitened_errors(posterior, *kalman)
+    scale = math.sqrt(pf.n_particles)
+    assert np.max(np.abs(scale * z)) < 16.0, scale * z
+    assert np.max(np.abs(scale * w)) < 25.0, scale * w
+
+
+def test_ensemble_velocity_update_keeps_weights_and_ess():
+    pf = ParticleFilter(MODEL, PlaneTerrain(), 3000, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(6))
+    pf.predict(0.5, np.zeros(3))
+    weights = pf.weights.copy()
+    before = pf.posterior().mean[3:].copy()
+    posterior = pf.update_velocity(0.5, PRIOR_MEAN[3:] + 0.5, np.eye(3) * 0.01, np.zeros(3))
+    np.testing.assert_array_equal(pf.weights, weights)
+    assert pf.n_resamples == 0 and posterior.ess == pytest.approx(3000)
+    assert np.all(posterior.mean[3:] - before > 0.4)  # moved most of the way to the reading
+
+
 def test_regularised_filter_mean_matches_kalman(measurements, kalman):
     # The jitter inflates the position covariance by about (1 + h²) per resampling, but it has zero
     # mean: the estimate still agrees (measured std of sqrt(N) z up to 3.8 over 40 seeds; the
     # whitened position variances come out about 12-24 % above the KF's after 4 resamplings).
-    posterior, pf = run_filter(measurements, seed=3, n_particles=20_000, regularise=True)
+    posterior, pf = run_filter(measurements, seed=3, n_particles=20_000, regularise=True, velocity_update="weights")
     assert pf.n_resamples >= 2
     z, w = whitened_errors(posterior, *kalman)
     assert np.max(np.abs(math.sqrt(pf.n_particles) * z)) < 16.0, z
@@ -245,7 +266,7 @@ def test_jitter_never_outruns_the_process_noise():
     for cap, bound in ((4.0, 1.0), (0.0, None)):
         pf = ParticleFilter(MODEL, terrain, 4000, PRIOR_MEAN, np.array([300.0, 300.0, 5.0, 0.3, 0.3, 0.3]),
                             np.random.default_rng(9), sigma_alt_m=SIGMA_ALT, resample_threshold=1.0,
-                            jitter_cap=cap)
+                            jitter_cap=cap, velocity_update="weights")
         spread0 = np.sqrt(pf.posterior().cov[0, 0])
         for k in range(1, 51):
             pf.update_velocity(0.1 * k, PRIOR_MEAN[3:], np.eye(3) * 0.09, np.zeros(3))
@@ -561,3 +582,24 @@ def test_bad_readings_raise():
     with pytest.raises(ParticleFilterError, match="u_ned"):
         pf.predict(1.0, np.zeros(2))
     assert pf.time_s == 0.0 and pf.n_updates == 0  # nothing happened
+
+
+@pytest.mark.parametrize("prior_std_m,max_s,shrinks", [(5.0, 1e9, True), (300.0, 1e9, False), (300.0, 0.0, True)])
+def test_acquisition_cloud_is_cut_down_once_compact_or_late(prior_std_m, max_s, shrinks):
+    std = np.array([prior_std_m, prior_std_m, 5.0, 0.3, 0.3, 0.3])
+    pf = ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, std, np.random.default_rng(2), sigma_alt_m=0.5,
+                        n_acquisition=4000, acquisition_radius_m=30.0, acquisition_max_s=max_s)
+    assert pf.n_particles == 4000 and pf.particles.shape == (4000, 6)
+    truth_reading = float(-PRIOR_MEAN[2] - (GRADIENT_N * PRIOR_MEAN[0] + GRADIENT_E * PRIOR_MEAN[1] + TERRAIN_H0))
+    for k in range(1, 40):
+        posterior = pf.update_altitude(0.1 * k, truth_reading, np.zeros(3))
+        pf.update_velocity(0.1 * k, PRIOR_MEAN[3:], VELOCITY_COV, np.zeros(3))
+    assert pf.n_resamples >= 1
+    expected = 500 if shrinks else 4000
+    assert pf.n_particles == expected and pf.particles.shape == (expected, 6) and pf.weights.shape == (expected,)
+    assert posterior.n_particles in (500, 4000) and np.all(np.isfinite(pf.posterior().mean))
+
+
+def test_acquisition_count_below_the_target_is_refused():
+    with pytest.raises(ParticleFilterError, match="n_acquisition"):
+        ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(0), n_acquisition=100)

@@ -95,6 +95,7 @@ def test_map_file_relative_to_mission(tmp_path):
 def test_overrides_are_validated():
     mission = load_mission("detour")
     assert mission.with_overrides(seed=5, policy__name="alpha").seed == 5
+    assert mission.with_overrides(seed=None, sim__mode=None) == mission  # None keeps the value
     with pytest.raises(MissionError, match="sim.mode"):
         mission.with_overrides(sim__mode="warp")
 
