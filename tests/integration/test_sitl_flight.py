@@ -183,3 +183,37 @@ def test_bad_mission_is_one_line_and_exit_2(tmp_path):
     assert proc.returncode == 2
     lines = [line for line in proc.stderr.strip().splitlines() if line]
     assert len(lines) == 1 and "plant.u_max_m_s2" in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_gcs_output_lets_a_ground_station_connect(tmp_path):
+    """A pymavlink ground station on udpin sees the vehicle and the companion, and gets answers to
+    PARAM_REQUEST_LIST and MISSION_REQUEST_LIST (what MAVProxy and QGroundControl ask on connect)."""
+    port = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
+                                     dialect="common")
+    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(tmp_path / "g"),
+                            "--gcs", f"udpout:127.0.0.1:{port}", "--time-limit", "120", "--no-plots"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen: dict = {}
+    try:
+        deadline = time.monotonic() + 120
+        asked = False
+        while time.monotonic() < deadline and not {"PARAM_VALUE", "MISSION_COUNT"} <= set(seen):
+            msg = gcs.recv_match(blocking=True, timeout=1.0)
+            if msg is None:
+                continue
+            seen.setdefault(msg.get_type(), []).append((msg.get_srcSystem(), msg.get_srcComponent(), msg))
+            if msg.get_type() == "HEARTBEAT" and not asked:
+                gcs.mav.param_request_list_send(1, 1)
+                gcs.mav.mission_request_list_send(1, 1)
+                asked = True
+    finally:
+        _, stderr = sim.communicate(timeout=300)
+        gcs.close()
+    assert sim.returncode == 0, stderr[-3000:]
+    sources = {(s, c) for s, c, _ in seen["HEARTBEAT"]}
+    assert (1, 1) in sources and (1, 191) in sources  # the companion's heartbeat is forwarded too
+    params = {m.param_id for _, _, m in seen["PARAM_VALUE"]}
+    assert {"FS_SP_TIMEOUT", "U_MAX", "DAMPING_C"} <= params
+    assert seen["MISSION_COUNT"][0][2].count == 0
+    assert "ALTITUDE" in seen
