@@ -26,7 +26,7 @@ import numpy as np
 
 from companion.lyapunov import StabilisingFeedback
 from companion.mavlink_io import CompanionLink
-from companion.particle_filter import ParticleFilter, Posterior
+from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
 from companion.plant_model import PlantModel
 from companion.policy import MODE_CODES, PolicyResult, make_policy
 from missions import Mission, seed_streams
@@ -92,6 +92,7 @@ class ServiceStats:
     velocity_updates: int = 0
     no_measurement: int = 0
     stale_measurements: int = 0
+    rejected_readings: int = 0
     control_steps: int = 0
     fallbacks: int = 0
     policy_failures: int = 0
@@ -183,7 +184,12 @@ class CompanionService:
                 self.stats.no_measurement += 1
                 self._predict(t_s)
             else:
-                self.posterior = self.filter.update_altitude(t_s, float(msg.bottom_clearance), self.u_in_force)
+                try:
+                    self.posterior = self.filter.update_altitude(t_s, float(msg.bottom_clearance), self.u_in_force)
+                except ParticleFilterError as exc:
+                    self.stats.rejected_readings += 1
+                    log.warning("altimeter reading at t=%.3f s refused: %s", t_s, exc)
+                    return False
                 self.stats.altimeter_updates += 1
             return self._note_time(msg.time_usec // 1000)
         if kind == "VISION_SPEED_ESTIMATE":
@@ -198,10 +204,16 @@ class CompanionService:
             if msg.usec / 1e6 < self.filter.time_s:
                 self.stats.stale_measurements += 1
                 return False
+            cov = 0.5 * (cov + cov.T)
             if not _is_covariance(cov):
                 cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
             self.last_vel_us = msg.usec
-            self.posterior = self.filter.update_velocity(msg.usec / 1e6, v, cov, self.u_in_force)
+            try:
+                self.posterior = self.filter.update_velocity(msg.usec / 1e6, v, cov, self.u_in_force)
+            except ParticleFilterError as exc:  # a reading the filter refuses must not stop the service
+                self.stats.rejected_readings += 1
+                log.warning("velocity reading at t=%.3f s refused: %s", msg.usec / 1e6, exc)
+                return False
             self.stats.velocity_updates += 1
             return self._note_time(msg.usec // 1000)
         if kind == "POSITION_TARGET_LOCAL_NED":

@@ -344,6 +344,14 @@ def _check(cond: bool, source: str, key: str, problem: str) -> None:
 
 def _validate(m: Mission, source: str) -> None:
     """Value checks that need more than a type; each names the offending key."""
+    for name in _SECTIONS:  # overrides bypass the TOML coercion: check finiteness again
+        spec = getattr(m, name)
+        for fld in dataclasses.fields(spec):
+            value = getattr(spec, fld.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+                raise _err(source, f"{name}.{fld.name}", f"must be finite (got {value!r})")
+    _check(math.isfinite(m.time_limit_s), source, "time_limit_s", f"must be finite (got {m.time_limit_s})")
     _check((m.map.name is None) != (m.map.file is None), source, "map", "give exactly one of name or file")
     if m.start.sample_from_prior:
         _check(m.start.position_ned_m is None, source, "start.position_ned_m",
@@ -375,6 +383,11 @@ def _validate(m: Mission, source: str) -> None:
     ctrl_ms = p.control_period_s * 1000
     _check(abs(ctrl_ms - round(ctrl_ms)) < 1e-6 and round(ctrl_ms) % dt_ms == 0, source, "plant.control_period_s",
            f"must be a whole multiple of sim.jsbsim_dt_s ({dt_ms} ms)")
+    for key, rate in (("sensors.altimeter_rate_hz", s.altimeter_rate_hz), ("sensors.velocity_rate_hz", s.velocity_rate_hz)):
+        # Every control tick needs a reading of each sensor: the companion decides on them, and in
+        # lockstep the vehicle waits for that decision.
+        _check(round(ctrl_ms) % round(1000.0 / rate) == 0, source, key,
+               f"its period ({1000.0 / rate:g} ms) must divide plant.control_period_s ({ctrl_ms:g} ms)")
     f = m.filter
     _check(f.n_particles >= 10, source, "filter.n_particles", f"must be >= 10 (got {f.n_particles})")
     _check(0 < f.resample_threshold <= 1, source, "filter.resample_threshold",
@@ -415,6 +428,9 @@ def _validate(m: Mission, source: str) -> None:
     for key in ("setpoint_timeout_s", "lockstep_timeout_s", "connect_timeout_s"):
         v = getattr(lk, key)
         _check(v > 0, source, f"link.{key}", f"must be > 0 (got {v})")
+    _check(lk.setpoint_timeout_s >= p.control_period_s, source, "link.setpoint_timeout_s",
+           f"must be >= plant.control_period_s ({p.control_period_s:g} s): setpoints are new once per period "
+           f"(got {lk.setpoint_timeout_s:g})")
     _check(m.sim.mode in ("lockstep", "realtime"), source, "sim.mode",
            f"must be 'lockstep' or 'realtime' (got {m.sim.mode!r})")
     _check(m.sim.realtime_factor > 0, source, "sim.realtime_factor", f"must be > 0 (got {m.sim.realtime_factor})")
@@ -490,13 +506,22 @@ def seed_streams(seed: int) -> dict[str, np.random.Generator]:
 # ----------------------------------------------------------------------------------------------
 
 
+def _toml_char(c: str) -> str:
+    """One character of a TOML basic string: quote, backslash and control characters escaped."""
+    if c in ('"', "\\"):
+        return "\\" + c
+    if ord(c) < 0x20 or ord(c) == 0x7F:
+        return f"\\u{ord(c):04X}"
+    return c
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):
         return repr(value)
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + "".join(_toml_char(c) for c in value) + '"'
     if isinstance(value, (tuple, list)):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {value!r} as TOML")

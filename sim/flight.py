@@ -85,7 +85,8 @@ class Flight:
         self.tlog = TlogWriter(self.out_dir / "flight.tlog")
         lk = mission.link
         self.link = UdpEndpoint(f"udpin:127.0.0.1:{port}", lk.vehicle_system_id, lk.vehicle_component_id,
-                                clock=lambda: self.t_s, tlog=self.tlog, name="companion link")
+                                clock=lambda: self.t_s, tlog=self.tlog, name="companion link",
+                                peer_ids={(lk.companion_system_id, lk.companion_component_id)})
         self.gcs = (UdpEndpoint(gcs_url, lk.vehicle_system_id, lk.vehicle_component_id,
                                 clock=lambda: self.t_s, name="GCS output") if gcs_url else None)
         self.autopilot = Autopilot(mission.plant.u_max_m_s2, lk.setpoint_timeout_s)
@@ -163,6 +164,7 @@ class Flight:
         u_prev_frame_start = None
         wall_start = time.monotonic()
         t_ms = 0
+        last_heartbeat_s = -1
         while True:
             self.t_s = t = t_ms / 1000.0
             state = self.plant.state
@@ -176,7 +178,8 @@ class Flight:
             if t_ms % vel_ms == 0:
                 self.vehicle.send_velocity(t, velocity_reading(state, m.sensors.velocity_sigma_m_s, rng_vel),
                                            m.sensors.velocity_sigma_m_s)
-            if t_ms % 1000 == 0:
+            if t_ms // 1000 != last_heartbeat_s:
+                last_heartbeat_s = t_ms // 1000
                 self.vehicle.send_heartbeat()
             hat = height_above_terrain(state, self.terrain)
             if math.isfinite(hat) and hat < 0.0:

@@ -55,14 +55,18 @@ class UdpEndpoint:
     """One MAVLink 2 UDP endpoint.
 
     ``clock()`` gives the sim time used to stamp ``tlog`` records; ``tlog`` may be None (no log).
+    A bound endpoint adopts as its peer only the sender of a datagram that decodes to a valid
+    message from one of ``peer_ids`` (None: any valid message), so stray traffic cannot take the
+    link over.
     Counters: ``sent`` and ``received`` (by message type), ``bad_packets``, ``send_errors``.
     """
 
     def __init__(self, url: str, system_id: int, component_id: int, clock: Callable[[], float],
-                 tlog=None, name: str = "link"):
+                 tlog=None, name: str = "link", peer_ids: set[tuple[int, int]] | None = None):
         kind, host, port = parse_udp_url(url)
         self.name = name
         self.kind = kind
+        self.peer_ids = peer_ids
         self.clock = clock
         self.tlog = tlog
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -126,12 +130,25 @@ class UdpEndpoint:
                 break
             except ConnectionRefusedError:
                 continue
-            if self.kind == "udpin" and self.peer != addr:
+            decoded = self._decode(data)
+            if self.kind == "udpin" and self.peer != addr and any(self._is_peer(m) for m in decoded):
                 if self.peer is not None:
                     log.info("%s: peer changed from %s:%d to %s:%d", self.name, *self.peer, *addr)
                 self.peer = addr
-            messages.extend(self._decode(data))
+            messages.extend(decoded)
         return messages
+
+    def _is_peer(self, msg) -> bool:
+        """May a datagram carrying ``msg`` make its sender our peer? (Only valid messages from ``peer_ids``.)"""
+        return self.peer_ids is None or (msg.get_srcSystem(), msg.get_srcComponent()) in self.peer_ids
+
+    def _reset_parser(self) -> None:
+        """Forget partial input: a datagram holds whole packets, so leftovers are garbage that would
+        otherwise swallow the start of the next datagram."""
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2  # as MAVLink.__init__ sets it
+        self.mav.have_prefix_error = False
 
     def _decode(self, data: bytes) -> list:
         out = []
@@ -140,10 +157,14 @@ class UdpEndpoint:
         except Exception as exc:  # pymavlink raises a few error types on garbage; none may stop us
             self.bad_packets += 1
             log.debug("%s: undecodable datagram (%s)", self.name, exc)
+            self._reset_parser()
             return out
+        if self.mav.buf_index < len(self.mav.buf):  # a truncated packet at the end
+            self.bad_packets += 1
+            self._reset_parser()
         for msg in decoded:
             kind = msg.get_type()
-            if kind == "BAD_DATA":
+            if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # unknown ids cannot be CRC-checked
                 self.bad_packets += 1
                 continue
             if self.tlog is not None:

@@ -119,3 +119,11 @@ def test_control_goes_ahead_when_a_reading_is_lost(service):
     service.handle(altitude(0.0, 400.0))
     service._after_measurements()
     assert service.stats.control_steps == 1
+
+
+def test_a_reading_the_filter_refuses_does_not_stop_the_service(service):
+    # Nearly symmetric covariance (1e-13 off): symmetrised and accepted.
+    assert service.handle(velocity(0.0, (0.0, 0.0, 0.0), cov=(0.01, 1e-13, 0, 0, 0.01, 0, 0, 0, 0.01))) is True
+    # Non-finite velocity: counted as no measurement, not raised.
+    assert service.handle(velocity(0.1, (float("nan"), 0.0, 0.0))) is False
+    assert service.stats.velocity_updates == 1

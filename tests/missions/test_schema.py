@@ -44,6 +44,8 @@ def test_dump_round_trip():
     ("policy", "name", "magic", "policy.name: unknown policy 'magic'"),
     ("policy", "r_m", 50.0, "policy.r_m: must be <= b_z U_max = 20"),
     ("sensors", "altimeter_rate_hz", 3.0, "sensors.altimeter_rate_hz"),
+    ("sensors", "velocity_rate_hz", 0.8, "must divide plant.control_period_s"),
+    ("link", "setpoint_timeout_s", 0.3, "link.setpoint_timeout_s: must be >= plant.control_period_s"),
     ("sim", "mode", "fast", "sim.mode"),
     ("link", "port", 70000, "link.port"),
     (None, "time_limit_s", "long", "time_limit_s: must be a number"),
@@ -92,8 +94,18 @@ def test_map_file_relative_to_mission(tmp_path):
     assert mission.resolve_map_path() == str(tmp_path / "maps" / "m.npz")
 
 
+def test_dump_round_trip_with_control_characters():
+    mission = load_mission("detour").with_overrides(description='two\nlines, a "quote", a tab\t, a \\ and \x7f')
+    again = parse_mission(tomllib.loads(dump_mission(mission)), source=mission.source)
+    assert again.description == mission.description
+
+
 def test_overrides_are_validated():
     mission = load_mission("detour")
+    with pytest.raises(MissionError, match="time_limit_s: must be finite"):
+        mission.with_overrides(time_limit_s=float("inf"))
+    with pytest.raises(MissionError, match="sim.realtime_factor: must be finite"):
+        mission.with_overrides(sim__realtime_factor=float("inf"))
     assert mission.with_overrides(seed=5, policy__name="alpha").seed == 5
     assert mission.with_overrides(seed=None, sim__mode=None) == mission  # None keeps the value
     with pytest.raises(MissionError, match="sim.mode"):
