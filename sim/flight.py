@@ -69,6 +69,7 @@ class FlightOutcome:
     wall_time_s: float = 0.0
     truth: list = field(default_factory=list)  # rows of TRUTH_COLUMNS
     lockstep_timeouts: int = 0
+    companion_lost_s: float | None = None  # sim time the spawned companion was found dead
 
 
 class Flight:
@@ -165,6 +166,7 @@ class Flight:
         wall_start = time.monotonic()
         t_ms = 0
         last_heartbeat_s = -1
+        companion_running = True
         while True:
             self.t_s = t = t_ms / 1000.0
             state = self.plant.state
@@ -193,6 +195,10 @@ class Flight:
                 break
             control_tick = t_ms % ctrl_ms == 0
             # 2. control tick: lockstep wait, truth
+            if control_tick and companion_running and not alive():
+                companion_running = False
+                self.outcome.companion_lost_s = t
+                self.vehicle.send_statustext(t, "companion process has exited", severity=2)
             if control_tick:
                 if lockstep_engaged:
                     deadline = time.monotonic() + m.link.lockstep_timeout_s

@@ -162,6 +162,7 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "min_ess": round(min(ess), 1) if ess else None,
         "failsafes": flight.autopilot.failsafe_count,
         "lockstep_timeouts": outcome.lockstep_timeouts,
+        "companion_lost_s": outcome.companion_lost_s,
         "rejected_setpoints": dict(flight.vehicle.rejections),
         "bad_packets": flight.link.bad_packets,
         "companion_exit_code": companion_exit,

@@ -174,7 +174,8 @@ class VehicleProtocol:
             log.info("companion: %s", text.rstrip("\x00"))
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
-                self._reply(from_gcs, mav.timesync_encode(int(round(t_s * 1e9)), msg.ts1))
+                # tc1 = 0 marks a request, so a reply at sim time 0 says 1 ns
+                self._reply(from_gcs, mav.timesync_encode(max(1, int(round(t_s * 1e9))), msg.ts1))
         elif kind == "PARAM_REQUEST_LIST":
             for index, name in enumerate(VEHICLE_PARAMS):
                 self._reply(from_gcs, mav.param_value_encode(name.encode(), self._param(name),
@@ -212,6 +213,9 @@ class VehicleProtocol:
         u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
         if not np.all(np.isfinite(u)):
             self._reject(t_s, "non-finite acceleration")
+            return
+        if msg.time_boot_ms < self.companion.last_setpoint_stamp_ms:
+            self._reject(t_s, "older than the setpoint in force")
             return
         self.autopilot.accept_setpoint(t_s, u)
         self.companion.last_setpoint_stamp_ms = max(self.companion.last_setpoint_stamp_ms, msg.time_boot_ms)

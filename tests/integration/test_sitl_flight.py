@@ -198,7 +198,8 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
     try:
         deadline = time.monotonic() + 120
         asked = False
-        while time.monotonic() < deadline and not {"PARAM_VALUE", "MISSION_COUNT"} <= set(seen):
+        wanted = {"PARAM_VALUE", "MISSION_COUNT", "TIMESYNC", "STATUSTEXT"}
+        while time.monotonic() < deadline and not wanted <= set(seen):
             msg = gcs.recv_match(blocking=True, timeout=1.0)
             if msg is None:
                 continue
@@ -206,6 +207,10 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
             if msg.get_type() == "HEARTBEAT" and not asked:
                 gcs.mav.param_request_list_send(1, 1)
                 gcs.mav.mission_request_list_send(1, 1)
+                gcs.mav.timesync_send(0, 123456789)
+                # A setpoint from the ground station, not the companion: refused, reported, ignored.
+                gcs.mav.set_position_target_local_ned_send(0, 1, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED, 3135,
+                                                           0, 0, 0, 0, 0, 0, 2.0, 0.0, 0.0, 0, 0)
                 asked = True
     finally:
         _, stderr = sim.communicate(timeout=300)
@@ -217,3 +222,7 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
     assert {"FS_SP_TIMEOUT", "U_MAX", "DAMPING_C"} <= params
     assert seen["MISSION_COUNT"][0][2].count == 0
     assert "ALTITUDE" in seen
+    assert any(m.ts1 == 123456789 and m.tc1 > 0 for s, c, m in seen["TIMESYNC"] if (s, c) == (1, 1))
+    assert any("rejected setpoint" in m.text for _, _, m in seen["STATUSTEXT"])
+    summary = json.loads((tmp_path / "g" / "summary.json").read_text())
+    assert sum(summary["rejected_setpoints"].values()) == 1 and summary["failsafes"] == 0
