@@ -199,7 +199,10 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
         deadline = time.monotonic() + 120
         asked = False
         wanted = {"PARAM_VALUE", "MISSION_COUNT", "TIMESYNC", "STATUSTEXT"}
-        while time.monotonic() < deadline and not wanted <= set(seen):
+        def vehicle_heard():
+            return any((src, comp) == (1, 1) for src, comp, _ in seen.get("HEARTBEAT", []))
+
+        while time.monotonic() < deadline and not (wanted <= set(seen) and vehicle_heard()):
             msg = gcs.recv_match(blocking=True, timeout=1.0)
             if msg is None:
                 continue
