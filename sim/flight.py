@@ -21,6 +21,7 @@ companion answers again, and the setpoint-loss failsafe does its work in sim tim
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import math
@@ -83,25 +84,32 @@ class Flight:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.streams = seed_streams(mission.seed)
         self.t_s = 0.0
-        self.tlog = TlogWriter(self.out_dir / "flight.tlog")
         lk = mission.link
-        self.link = UdpEndpoint(f"udpin:127.0.0.1:{port}", lk.vehicle_system_id, lk.vehicle_component_id,
-                                clock=lambda: self.t_s, tlog=self.tlog, name="companion link",
-                                peer_ids={(lk.companion_system_id, lk.companion_component_id)})
-        self.gcs = (UdpEndpoint(gcs_url, lk.vehicle_system_id, lk.vehicle_component_id,
-                                clock=lambda: self.t_s, name="GCS output") if gcs_url else None)
         self.autopilot = Autopilot(mission.plant.u_max_m_s2, lk.setpoint_timeout_s)
+        self.start_state = true_start_state(mission, self.streams["truth_start"])
+        self.plant = JSBSimPlant(*self._origin(), self.start_state, mission.plant.damping_c,
+                                 dt_s=mission.sim.jsbsim_dt_s)
+        self.outcome = FlightOutcome()
+        # Files and sockets last, and all closed again if any of them cannot be opened.
+        with contextlib.ExitStack() as opened:
+            self.tlog = opened.enter_context(TlogWriter(self.out_dir / "flight.tlog"))
+            self.link = UdpEndpoint(f"udpin:127.0.0.1:{port}", lk.vehicle_system_id, lk.vehicle_component_id,
+                                    clock=lambda: self.t_s, tlog=self.tlog, name="companion link",
+                                    peer_ids={(lk.companion_system_id, lk.companion_component_id)})
+            opened.callback(self.link.close)
+            self.gcs = None
+            if gcs_url:
+                self.gcs = UdpEndpoint(gcs_url, lk.vehicle_system_id, lk.vehicle_component_id,
+                                       clock=lambda: self.t_s, name="GCS output")
+                opened.callback(self.gcs.close)
+            self._truth_file = opened.enter_context(open(self.out_dir / "truth.csv", "w", newline=""))
+            opened.pop_all()
+        self._truth_csv = csv.writer(self._truth_file)
+        self._truth_csv.writerow(TRUTH_COLUMNS)
         self.vehicle = VehicleProtocol(self.link, self.autopilot,
                                        (lk.companion_system_id, lk.companion_component_id),
                                        (lk.vehicle_system_id, lk.vehicle_component_id),
                                        mission.plant.damping_c, gcs=self.gcs)
-        self.start_state = true_start_state(mission, self.streams["truth_start"])
-        origin = self._origin()
-        self.plant = JSBSimPlant(*origin, self.start_state, mission.plant.damping_c, dt_s=mission.sim.jsbsim_dt_s)
-        self.outcome = FlightOutcome()
-        self._truth_file = open(self.out_dir / "truth.csv", "w", newline="")
-        self._truth_csv = csv.writer(self._truth_file)
-        self._truth_csv.writerow(TRUTH_COLUMNS)
 
     @property
     def port(self) -> int:

@@ -229,3 +229,13 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
     assert any("rejected setpoint" in m.text for _, _, m in seen["STATUSTEXT"])
     summary = json.loads((tmp_path / "g" / "summary.json").read_text())
     assert sum(summary["rejected_setpoints"].values()) == 1 and summary["failsafes"] == 0
+
+
+def test_busy_port_is_one_line_and_exit_2(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        proc = run_sim("fly", "jacksboro", "--out", tmp_path / "o", "--port", port, timeout=120)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.strip().splitlines() if line]
+    assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "Traceback" not in proc.stderr
