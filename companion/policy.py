@@ -68,8 +68,15 @@ class AlphaPolicy:
 
 
 #: Policy factories by name: ``factory(mission, feedback, terrain) -> Policy``.
+def _lq(mission, feedback, terrain) -> Policy:
+    from companion.mpc_lq import LqMpc  # CasADi is imported only when an MPC flies
+
+    return LqMpc(feedback, horizon=mission.policy.horizon)
+
+
 POLICIES: dict[str, Callable[..., Policy]] = {
     "alpha": lambda mission, feedback, terrain: AlphaPolicy(feedback),
+    "lq": _lq,
 }
 
 

@@ -55,7 +55,7 @@ __all__ = [
 
 
 #: Policies a mission may name; the companion's registry (``companion.policy``) implements each.
-POLICY_NAMES = ("alpha",)
+POLICY_NAMES = ("alpha", "lq")
 
 
 class MissionError(ValueError):
@@ -157,12 +157,14 @@ class PolicySpec:
     """``[policy]``: which policy flies and the stabilising feedback's parameters.
 
     ``r_m`` is the saturation radius of ``alpha(x) = -(1/b_z) sat_r(z)`` (needs ``r <= b_z U_max``);
-    ``kappa_s`` weighs the velocity in ``s(x) = ||z|| + kappa ||v||`` (default ``0.5/c``).
+    ``kappa_s`` weighs the velocity in ``s(x) = ||z|| + kappa ||v||`` (default ``0.5/c``);
+    ``horizon`` is the MPC horizon ``T`` in control periods (``lq``).
     """
 
     name: str = "alpha"
     r_m: float = 20.0
     kappa_s: float | None = None
+    horizon: int = 10
 
 
 @dataclass(frozen=True)
@@ -407,6 +409,7 @@ def _validate(m: Mission, source: str) -> None:
            f"unknown policy {pol.name!r} (known: {', '.join(POLICY_NAMES)})")
     b_z = p.control_period_s / p.damping_c
     _check(pol.r_m > 0, source, "policy.r_m", f"must be > 0 (got {pol.r_m})")
+    _check(1 <= pol.horizon <= 100, source, "policy.horizon", f"must be in 1..100 (got {pol.horizon})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",
            f"must be <= b_z U_max = {b_z * p.u_max_m_s2:g} m so that alpha is admissible "
            f"(lower policy.r_m or raise plant.u_max_m_s2) (got {pol.r_m:g})")
