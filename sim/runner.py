@@ -141,6 +141,8 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
     final_err = float(np.linalg.norm(est[-1][1][:2] - final_state[:2])) if est else None
     diag_log = flight.vehicle.companion.diagnostics_log
     ess = [v for _, name, v in diag_log if name == "ess"]
+    solve_ms = np.array([v for _, name, v in diag_log if name == "solve_ms"])
+    modes = [v for _, name, v in diag_log if name == "mode"]
     return {
         "mission": mission.name,
         "policy": mission.policy.name,
@@ -161,6 +163,11 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "min_height_above_terrain_m": round(float(np.nanmin(truth[:, 11])), 3) if len(truth) else None,
         "min_ess": round(min(ess), 1) if ess else None,
         "failsafes": flight.autopilot.failsafe_count,
+        "control_steps": len(modes),
+        "fallbacks": int(sum(1 for v in modes if v == 3.0)),  # NAMED_VALUE_FLOAT mode 3: α(x̂) after a failed solve
+        "solve_time_ms": ({"median": round(float(np.median(solve_ms)), 3),
+                           "p95": round(float(np.percentile(solve_ms, 95)), 3),
+                           "max": round(float(np.max(solve_ms)), 3)} if solve_ms.size else None),
         "lockstep_timeouts": outcome.lockstep_timeouts,
         "companion_lost_s": outcome.companion_lost_s,
         "rejected_setpoints": dict(flight.vehicle.rejections),

@@ -239,3 +239,16 @@ def test_busy_port_is_one_line_and_exit_2(tmp_path):
     assert proc.returncode == 2
     lines = [line for line in proc.stderr.strip().splitlines() if line]
     assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_lq_policy_flies_in_the_loop(tmp_path):
+    out = tmp_path / "lq"
+    proc = run_sim("fly", "jacksboro", "--policy", "lq", "--out", out, "--time-limit", 40, "--no-plots")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["policy"] == "lq" and summary["crashed"] is False
+    assert summary["control_steps"] == 41 and summary["fallbacks"] == 0
+    assert summary["solve_time_ms"]["median"] > 0
+    messages = read_tlog(out / "flight.tlog")
+    modes = [m.value for m in messages if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "mode"]
+    assert modes and all(v == 2.0 for v in modes)  # every step solved by the MPC
