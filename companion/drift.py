@@ -155,7 +155,7 @@ class DriftConstraint:
                 f"or lower policy.theta")
         if not (lam_min <= lam < 1.0):
             raise DriftConstraintError(
-                f"policy.lambda = {lam!r} must be in [λ_min, 1) = [{lam_min:.4g}, 1)")
+                f"policy.drift_lambda = {lam!r} must be in [λ_min, 1) = [{lam_min:.4g}, 1)")
         transition, control = discretise(damping_c, period_s)
         sigmas = np.array([sigma_p] * 3 + [sigma_v] * 3)
         noise = rng.standard_normal((int(n_drift_samples), 6)) * sigmas

@@ -55,7 +55,7 @@ __all__ = [
 
 
 #: Policies a mission may name; the companion's registry (``companion.policy``) implements each.
-POLICY_NAMES = ("alpha", "lq")
+POLICY_NAMES = ("alpha", "lq", "fisher-drift")
 
 
 class MissionError(ValueError):
@@ -158,13 +158,21 @@ class PolicySpec:
 
     ``r_m`` is the saturation radius of ``alpha(x) = -(1/b_z) sat_r(z)`` (needs ``r <= b_z U_max``);
     ``kappa_s`` weighs the velocity in ``s(x) = ||z|| + kappa ||v||`` (default ``0.5/c``);
-    ``horizon`` is the MPC horizon ``T`` in control periods (``lq``).
+    ``horizon`` is the MPC horizon ``T`` in control periods (``lq``, ``fisher-drift``); ``theta``
+    (1/m), ``drift_lambda`` (``λ``), ``n_scenarios`` (``N_s``), ``n_drift_samples`` (``N_dr``),
+    ``g_fish`` (``A``, ``D`` or ``T``) and ``w_eco`` (control-energy weight) set ``fisher-drift``.
     """
 
     name: str = "alpha"
     r_m: float = 20.0
     kappa_s: float | None = None
     horizon: int = 10
+    theta: float = 0.2
+    drift_lambda: float = 0.3
+    n_scenarios: int = 20
+    n_drift_samples: int = 50
+    g_fish: str = "A"
+    w_eco: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -410,6 +418,13 @@ def _validate(m: Mission, source: str) -> None:
     b_z = p.control_period_s / p.damping_c
     _check(pol.r_m > 0, source, "policy.r_m", f"must be > 0 (got {pol.r_m})")
     _check(1 <= pol.horizon <= 100, source, "policy.horizon", f"must be in 1..100 (got {pol.horizon})")
+    _check(pol.theta > 0, source, "policy.theta", f"must be > 0 (got {pol.theta})")
+    _check(0 < pol.drift_lambda < 1, source, "policy.drift_lambda", f"must be in (0, 1) (got {pol.drift_lambda})")
+    _check(1 <= pol.n_scenarios <= 500, source, "policy.n_scenarios", f"must be in 1..500 (got {pol.n_scenarios})")
+    _check(1 <= pol.n_drift_samples <= 5000, source, "policy.n_drift_samples",
+           f"must be in 1..5000 (got {pol.n_drift_samples})")
+    _check(pol.g_fish in ("A", "D", "T"), source, "policy.g_fish", f"must be 'A', 'D' or 'T' (got {pol.g_fish!r})")
+    _check(pol.w_eco >= 0, source, "policy.w_eco", f"must be >= 0 (got {pol.w_eco})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",
            f"must be <= b_z U_max = {b_z * p.u_max_m_s2:g} m so that alpha is admissible "
            f"(lower policy.r_m or raise plant.u_max_m_s2) (got {pol.r_m:g})")
@@ -489,7 +504,7 @@ def load_mission(spec: str | Path | None = None) -> Mission:
 # Random streams
 # ----------------------------------------------------------------------------------------------
 
-STREAMS = ("truth_start", "process_noise", "altimeter", "velocity_sensor", "companion", "link")
+STREAMS = ("truth_start", "process_noise", "altimeter", "velocity_sensor", "companion", "link", "policy")
 
 
 def seed_streams(seed: int) -> dict[str, np.random.Generator]:

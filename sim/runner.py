@@ -43,6 +43,16 @@ def _companion_command(mission_path: Path, port: int, out_dir: Path) -> list[str
             "--connect", f"udpout:127.0.0.1:{port}", "--log-dir", str(out_dir)]
 
 
+def _last_error_line(path: Path) -> str:
+    """The companion's one-line reason (its last ERROR log line), or ''."""
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    errors = [line.split(" ERROR ", 1)[1] for line in lines if " ERROR " in line]
+    return errors[-1] if errors else ""
+
+
 def _stop(proc: subprocess.Popen | None) -> int | None:
     if proc is None:
         return None
@@ -104,8 +114,10 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
             log.info("companion started (pid %d) on udp 127.0.0.1:%d", proc.pid, flight.port)
         if not flight.wait_for_companion(mission.link.connect_timeout_s, alive):
             if proc is not None and proc.poll() is not None:
-                raise FlightError(f"the companion exited with status {proc.returncode} before connecting "
-                                  f"(see {out_dir / 'companion.stderr'})")
+                stderr_file.flush()
+                reason = _last_error_line(out_dir / "companion.stderr")
+                raise FlightError(f"the companion exited with status {proc.returncode} before connecting"
+                                  + (f": {reason}" if reason else f" (see {out_dir / 'companion.stderr'})"))
             raise FlightError(f"no companion heartbeat on udp 127.0.0.1:{flight.port} within "
                               f"{mission.link.connect_timeout_s:.0f} s (link.connect_timeout_s)")
         log.info("companion connected; flying %s (%s, policy %s, seed %d)", mission.name, mission.sim.mode,

@@ -147,9 +147,9 @@ def test_alpha_satisfies_constraint_and_outward_push_violates(drift):
 @pytest.mark.parametrize(
     ("changes", "named"),
     [
-        ({"lam": 1.0}, "policy.lambda"),
-        ({"lam": 1.5}, "policy.lambda"),
-        ({"lam": 0.1}, "policy.lambda"),  # below λ_min ≈ 0.233
+        ({"lam": 1.0}, "policy.drift_lambda"),
+        ({"lam": 1.5}, "policy.drift_lambda"),
+        ({"lam": 0.1}, "policy.drift_lambda"),  # below λ_min ≈ 0.233
         ({"radius_m": 3.0}, "policy.r_m"),  # r < E[||w_z|| + κ||w_v||]/ρ ≈ 6 m: λ_min >= 1 for any θ
         ({"radius_m": 8.0, "theta": 5.0}, "policy.theta"),  # at r = 8 m, θ = 0.2 works but θ = 5 does not
         ({"theta": 0.0}, "policy.theta"),

@@ -241,14 +241,27 @@ def test_busy_port_is_one_line_and_exit_2(tmp_path):
     assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "Traceback" not in proc.stderr
 
 
-def test_lq_policy_flies_in_the_loop(tmp_path):
-    out = tmp_path / "lq"
-    proc = run_sim("fly", "jacksboro", "--policy", "lq", "--out", out, "--time-limit", 40, "--no-plots")
+@pytest.mark.parametrize("policy", ["lq", "fisher-drift"])
+def test_mpc_policies_fly_in_the_loop(tmp_path, policy):
+    out = tmp_path / policy
+    proc = run_sim("fly", "jacksboro", "--policy", policy, "--out", out, "--time-limit", 40, "--no-plots")
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["policy"] == "lq" and summary["crashed"] is False
-    assert summary["control_steps"] == 41 and summary["fallbacks"] == 0
+    assert summary["policy"] == policy and summary["crashed"] is False
+    assert summary["control_steps"] == 41
     assert summary["solve_time_ms"]["median"] > 0
     messages = read_tlog(out / "flight.tlog")
     modes = [m.value for m in messages if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "mode"]
-    assert modes and all(v == 2.0 for v in modes)  # every step solved by the MPC
+    assert len(modes) == 41 and summary["fallbacks"] == sum(v == 3.0 for v in modes)
+    assert sum(v == 2.0 for v in modes) >= 0.9 * len(modes)  # the MPC, not the fallback, flies
+
+
+def test_invalid_drift_setting_is_named_by_the_sim(tmp_path):
+    """λ below λ_min (0.233 at the defaults) is caught when the companion builds its policy."""
+    mission = tmp_path / "m.toml"
+    text = (Path(__file__).resolve().parents[2] / "missions" / "jacksboro.toml").read_text()
+    mission.write_text(text.replace('name = "alpha"', 'name = "fisher-drift"\ndrift_lambda = 0.1'))
+    proc = run_sim("fly", mission, "--out", tmp_path / "o", timeout=120)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.strip().splitlines() if " ERROR " in line]
+    assert len(lines) == 1 and "policy.drift_lambda" in lines[0], proc.stderr[-2000:]

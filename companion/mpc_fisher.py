@@ -1,0 +1,160 @@
+r"""``fisher-drift``: the dual scenario MPC of the paper, problem ``P_ex^{k,N}`` (the red curve).
+
+At each control period, with the filter's posterior:
+
+- draw ``N_s`` scenario initial states ``X_0^l`` from the particles (systematic resampling, so the
+  scenarios have equal weights) and stage noises ``ξ_i^l ~ N(0, Q)``;
+- propagate ``X_{i+1}^l = A X_i^l + B u_i + ξ_i^l`` (affine in the controls);
+- run the posterior information recursion (DESIGN section 7, :mod:`companion.fisher`) along the
+  horizon, ``J_{i+1} = (Q + A J_i^{-1} A^T)^{-1} + (1/N_s) Σ_l H(X_{i+1}^l)^T R^{-1} H(X_{i+1}^l)``,
+  from ``J_0`` = the inverse of the particle covariance;
+- minimise
+
+  .. math::
+
+      \sum_{i=1}^{T} \frac{g_{fish}(J_i)}{g_{fish}(J_0)} + w_{eco} \sum_{i=0}^{T-1} \frac{\|u_i\|^2}{U_{max}^2}
+      \quad \text{s.t.} \quad \|u_i\| \le U_{max}, \quad
+      \text{drift}(\hat x, u_0) \le \log λ \ \ (\hat x \notin C),
+
+  the drift constraint of :class:`companion.drift.DriftConstraint` (``N_dr`` fixed samples): the
+  mean of ``V = exp(θ s)`` must shrink by ``λ`` per step, which guarantees progress to the target
+  while leaving a cone of directions in which the information term can steer.
+
+Inside ``C`` the policy applies ``α(x̂)``. The NLP is built once per flight (CasADi MX, Ipopt with a
+limited-memory Hessian) with the scenarios, ``x̂``, ``J_0`` and the normaliser as parameters, and
+warm-started from the previous plan shifted by one step. A solve that fails, runs out of its CPU
+budget or returns a ``u0`` that violates the drift constraint (checked again in numpy) is reported
+as a failure, and the service applies ``α(x̂)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import casadi
+import numpy as np
+
+from companion.drift import DriftConstraint
+from companion.fisher import (
+    casadi_expected_measurement_information,
+    casadi_g_fish,
+    casadi_information_step,
+    g_fish,
+    initial_information,
+)
+from companion.lyapunov import StabilisingFeedback
+from companion.particle_filter import Posterior
+from companion.plant_model import PlantModel, discretise
+from companion.policy import PolicyResult
+from companion.resampling import systematic_resample
+
+__all__ = ["FisherDriftMpc", "terrain_gradient_function"]
+
+log = logging.getLogger(__name__)
+
+
+def terrain_gradient_function(terrain) -> casadi.Function:
+    """``(north, east) -> (dh/dn, dh/de)`` of the map's CasADi spline (clamped outside the map)."""
+    h = terrain.casadi_function()
+    n = casadi.MX.sym("n")
+    e = casadi.MX.sym("e")
+    height = h(n, e)
+    return casadi.Function("terrain_gradient", [n, e], [casadi.jacobian(height, n), casadi.jacobian(height, e)])
+
+
+class FisherDriftMpc:
+    """The ``fisher-drift`` policy: ``result = policy.step(posterior)``."""
+
+    name = "fisher-drift"
+
+    def __init__(self, feedback: StabilisingFeedback, drift: DriftConstraint, terrain, model: PlantModel,
+                 sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
+                 n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, max_cpu_time_s: float = 0.8):
+        self.feedback = feedback
+        self.drift = drift
+        self.rng = rng
+        self.horizon = int(horizon)
+        self.n_scenarios = int(n_scenarios)
+        self.fisher_kind = fisher_kind
+        self.A, self.B = discretise(feedback.damping_c, feedback.period_s)
+        self.Q = model.process_noise_cov(feedback.period_s)
+        self._noise_factor = np.linalg.cholesky(self.Q)
+        # One reading of each sensor per control period enters the information (a conservative choice;
+        # the filter gets ten per period at 10 Hz).
+        self.R = np.diag([sigma_alt_m**2, sigma_vel_m_s**2, sigma_vel_m_s**2, sigma_vel_m_s**2])
+        self._gradient = terrain_gradient_function(terrain)
+        self._solver = self._build(w_eco, max_cpu_time_s)
+        self._warm: np.ndarray | None = None
+
+    def _build(self, w_eco: float, max_cpu_time_s: float):
+        T, S = self.horizon, self.n_scenarios
+        u = casadi.MX.sym("u", 3, T)
+        x_hat = casadi.MX.sym("x_hat", 6)
+        x0 = casadi.MX.sym("x0", 6, S)
+        noise = casadi.MX.sym("noise", 6, S * T)
+        j0 = casadi.MX.sym("j0", 6, 6)
+        scale = casadi.MX.sym("scale")
+        A, B = casadi.DM(self.A), casadi.DM(self.B)
+        Q = casadi.DM(self.Q)
+        gradient = self._gradient.map(S)
+        x = x0
+        J = j0
+        cost = 0
+        for i in range(T):
+            x = casadi.mtimes(A, x) + casadi.repmat(casadi.mtimes(B, u[:, i]), 1, S) + noise[:, i * S:(i + 1) * S]
+            grad_n, grad_e = gradient(x[0, :], x[1, :])
+            pairs = [(grad_n[k], grad_e[k]) for k in range(S)]
+            info = casadi_expected_measurement_information(pairs, self.R)
+            J = casadi_information_step(J, A, Q, info)
+            cost += casadi_g_fish(J, self.fisher_kind) / scale
+            cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2
+        constraints = [casadi.sumsqr(u[:, i]) for i in range(T)]
+        constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
+        params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale)
+        nlp = {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
+        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                   "ipopt.max_cpu_time": max_cpu_time_s, "ipopt.hessian_approximation": "limited-memory",
+                   "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100}
+        started = time.perf_counter()
+        solver = casadi.nlpsol("fisher_drift_mpc", "ipopt", nlp, options)
+        log.info("fisher-drift MPC built in %.2f s (T=%d, N_s=%d, N_dr=%d)", time.perf_counter() - started, T, S,
+                 len(self.drift.noise_samples))
+        # Margin on the drift bound: the smoothed CasADi form differs from the exact one by at most
+        # 2 θ ε (1 + κ) (ε = 1e-3 m), and the solution is checked again against the exact numpy form.
+        margin = 2.0 * self.drift.theta * 1e-3 * (1.0 + self.feedback.kappa_s) + 1e-6
+        self._ubg = np.concatenate([np.full(T, self.feedback.u_max**2 * (1 - 1e-6)), [self.drift.log_lambda - margin]])
+        return solver
+
+    def step(self, posterior: Posterior) -> PolicyResult:
+        start = time.perf_counter()
+        x_hat = np.asarray(posterior.mean, dtype=float)
+        alpha = self.feedback.control(x_hat)
+        if self.feedback.in_target_set(x_hat):
+            return PolicyResult(alpha, "inside_target", solve_time_s=time.perf_counter() - start)
+        T, S = self.horizon, self.n_scenarios
+        weights = np.asarray(posterior.weights, dtype=float)
+        chosen = systematic_resample(weights / weights.sum(), self.rng, S)
+        x0 = np.asarray(posterior.particles)[chosen].T  # (6, S)
+        noise = self._noise_factor @ self.rng.standard_normal((6, S * T))
+        j0 = initial_information(posterior.cov)
+        scale = max(g_fish(j0, self.fisher_kind), 1e-9) if self.fisher_kind == "A" else 1.0
+        params = np.concatenate([x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"), [scale]])
+        guess = self._warm if self._warm is not None else np.tile(alpha, T)
+        try:
+            solution = self._solver(x0=guess, p=params, lbg=-np.inf, ubg=self._ubg)
+        except RuntimeError as exc:
+            return PolicyResult(alpha, "fallback", success=False, status=str(exc),
+                                solve_time_s=time.perf_counter() - start)
+        stats = self._solver.stats()
+        plan = np.asarray(solution["x"]).reshape(-1)
+        u0 = plan[:3].copy()
+        status = str(stats.get("return_status", ""))
+        success = (bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level") and bool(
+            np.all(np.isfinite(u0))) and self.drift.satisfied(x_hat, u0) and np.linalg.norm(u0) <= self.feedback.u_max + 1e-6
+        if success:
+            self._warm = np.concatenate([plan[3:], plan[-3:]])
+        else:
+            self._warm = None
+        return PolicyResult(u0 if success else alpha, "mpc" if success else "fallback", success=success, status=status,
+                            iterations=int(stats.get("iter_count", 0)), solve_time_s=time.perf_counter() - start)

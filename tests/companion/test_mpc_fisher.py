@@ -1,0 +1,59 @@
+"""``fisher-drift`` MPC: solves, keeps ``u0`` admissible and inside the drift constraint, prefers information."""
+
+import numpy as np
+import pytest
+
+from companion.drift import DriftConstraint
+from companion.lyapunov import StabilisingFeedback
+from companion.mpc_fisher import FisherDriftMpc
+from companion.particle_filter import Posterior
+from companion.plant_model import PlantModel
+from terrain import load_map
+
+TARGET = np.array([11000.0, 9000.0, -1150.0])
+
+
+@pytest.fixture(scope="module")
+def policy():
+    terrain = load_map("jacksboro")
+    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
+    drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
+                                            np.random.default_rng(1))
+    return FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
+                          horizon=8, n_scenarios=10)
+
+
+def cloud_posterior(mean, std, n=2000, seed=3):
+    rng = np.random.default_rng(seed)
+    return Posterior.from_particles(0.0, mean + std * rng.standard_normal((n, 6)))
+
+
+def test_solution_is_admissible_and_meets_the_drift_constraint(policy):
+    mean = np.array([6000.0, 5000.0, -1150.0, 3.0, 2.0, 0.0])
+    posterior = cloud_posterior(mean, np.array([300.0, 300.0, 20.0, 1.0, 1.0, 1.0]))
+    result = policy.step(posterior)
+    assert result.success and result.mode == "mpc", result.status
+    assert np.linalg.norm(result.u_ned) <= 2.0 + 1e-6
+    assert policy.drift.satisfied(posterior.mean, result.u_ned)
+    assert result.iterations > 0
+
+
+def test_inside_the_target_set_it_applies_alpha(policy):
+    mean = np.concatenate([TARGET + [5.0, 5.0, 0.0], np.zeros(3)])
+    posterior = cloud_posterior(mean, np.array([5.0, 5.0, 1.0, 0.1, 0.1, 0.1]))
+    result = policy.step(posterior)
+    assert result.mode == "inside_target"
+    np.testing.assert_allclose(result.u_ned, policy.feedback.control(posterior.mean))
+
+
+def test_a_failed_solve_falls_back_to_alpha(policy, monkeypatch):
+    mean = np.array([6000.0, 5000.0, -1150.0, 0.0, 0.0, 0.0])
+    posterior = cloud_posterior(mean, np.array([300.0, 300.0, 20.0, 1.0, 1.0, 1.0]))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("simulated solver crash")
+
+    monkeypatch.setattr(policy, "_solver", broken)
+    result = policy.step(posterior)
+    assert not result.success and result.mode == "fallback"
+    np.testing.assert_allclose(result.u_ned, policy.feedback.control(posterior.mean))
