@@ -70,15 +70,21 @@ class FisherDriftMpc:
 
     def __init__(self, feedback: StabilisingFeedback, drift: DriftConstraint, terrain, model: PlantModel,
                  sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
-                 n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, max_cpu_time_s: float = 0.8):
+                 n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, max_cpu_time_s: float = 0.8,
+                 stage_periods: int = 5):
         self.feedback = feedback
         self.drift = drift
         self.rng = rng
         self.horizon = int(horizon)
         self.n_scenarios = int(n_scenarios)
         self.fisher_kind = fisher_kind
-        self.A, self.B = discretise(feedback.damping_c, feedback.period_s)
-        self.Q = model.process_noise_cov(feedback.period_s)
+        # Each of the T stages holds its control for ``stage_periods`` control periods (u0 is still
+        # applied for one period only and re-planned), so the horizon looks T·stage_periods periods
+        # ahead; the stage's information counts one reading per period (``stage_periods`` of them).
+        self.stage_periods = int(stage_periods)
+        stage_s = feedback.period_s * self.stage_periods
+        self.A, self.B = discretise(feedback.damping_c, stage_s)
+        self.Q = model.process_noise_cov(stage_s)
         self._noise_factor = np.linalg.cholesky(self.Q)
         # One reading of each sensor per control period enters the information (a conservative choice;
         # the filter gets ten per period at 10 Hz).
@@ -105,7 +111,7 @@ class FisherDriftMpc:
             x = casadi.mtimes(A, x) + casadi.repmat(casadi.mtimes(B, u[:, i]), 1, S) + noise[:, i * S:(i + 1) * S]
             grad_n, grad_e = gradient(x[0, :], x[1, :])
             pairs = [(grad_n[k], grad_e[k]) for k in range(S)]
-            info = casadi_expected_measurement_information(pairs, self.R)
+            info = self.stage_periods * casadi_expected_measurement_information(pairs, self.R)
             J = casadi_information_step(J, A, Q, info)
             cost += casadi_g_fish(J, self.fisher_kind) / scale
             cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2

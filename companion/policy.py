@@ -89,7 +89,7 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
                        sigma_p=p.sigma_p_m, sigma_v=p.sigma_v_m_s)
     return FisherDriftMpc(feedback, drift, terrain, model, mission.sensors.altimeter_sigma_m,
                           mission.sensors.velocity_sigma_m_s, rng, horizon=pol.horizon, n_scenarios=pol.n_scenarios,
-                          fisher_kind=pol.g_fish, w_eco=pol.w_eco)
+                          fisher_kind=pol.g_fish, w_eco=pol.w_eco, stage_periods=pol.stage_periods)
 
 
 POLICIES: dict[str, Callable[..., Policy]] = {

@@ -173,6 +173,7 @@ class PolicySpec:
     n_drift_samples: int = 50
     g_fish: str = "A"
     w_eco: float = 0.01
+    stage_periods: int = 5
 
 
 @dataclass(frozen=True)
@@ -425,6 +426,7 @@ def _validate(m: Mission, source: str) -> None:
            f"must be in 1..5000 (got {pol.n_drift_samples})")
     _check(pol.g_fish in ("A", "D", "T"), source, "policy.g_fish", f"must be 'A', 'D' or 'T' (got {pol.g_fish!r})")
     _check(pol.w_eco >= 0, source, "policy.w_eco", f"must be >= 0 (got {pol.w_eco})")
+    _check(1 <= pol.stage_periods <= 60, source, "policy.stage_periods", f"must be in 1..60 (got {pol.stage_periods})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",
            f"must be <= b_z U_max = {b_z * p.u_max_m_s2:g} m so that alpha is admissible "
            f"(lower policy.r_m or raise plant.u_max_m_s2) (got {pol.r_m:g})")
