@@ -51,6 +51,10 @@ from companion.resampling import systematic_resample
 
 __all__ = ["FisherDriftMpc", "terrain_gradient_function"]
 
+# ``fisher-distance`` (CDC 2017) is the same scenario MPC with ``drift=None``: no drift constraint,
+# and the cost ``Σ_i mean_l ||p_i^l - p*||² / D² + w(t) g_fish(J_i)/g_fish(J_0) + w_eco ...`` with
+# ``D`` the current distance to the target and ``w(t) = w_0 exp(-t/τ)`` (:meth:`FisherDriftMpc.fisher_weight_at`).
+
 log = logging.getLogger(__name__)
 
 
@@ -68,12 +72,15 @@ class FisherDriftMpc:
 
     name = "fisher-drift"
 
-    def __init__(self, feedback: StabilisingFeedback, drift: DriftConstraint, terrain, model: PlantModel,
+    def __init__(self, feedback: StabilisingFeedback, drift: DriftConstraint | None, terrain, model: PlantModel,
                  sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
                  n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, max_cpu_time_s: float = 0.8,
-                 stage_periods: int = 5):
+                 stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0):
         self.feedback = feedback
         self.drift = drift
+        self.name = "fisher-drift" if drift is not None else "fisher-distance"
+        self.fisher_weight = float(fisher_weight)
+        self.fisher_decay_s = float(fisher_decay_s)
         self.rng = rng
         self.horizon = int(horizon)
         self.n_scenarios = int(n_scenarios)
@@ -101,6 +108,9 @@ class FisherDriftMpc:
         noise = casadi.MX.sym("noise", 6, S * T)
         j0 = casadi.MX.sym("j0", 6, 6)
         scale = casadi.MX.sym("scale")
+        fish_weight = casadi.MX.sym("fish_weight")  # fisher-distance: the time-decreasing weight
+        distance_scale = casadi.MX.sym("distance_scale")
+        target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
         gradient = self._gradient.map(S)
@@ -113,24 +123,38 @@ class FisherDriftMpc:
             pairs = [(grad_n[k], grad_e[k]) for k in range(S)]
             info = self.stage_periods * casadi_expected_measurement_information(pairs, self.R)
             J = casadi_information_step(J, A, Q, info)
-            cost += casadi_g_fish(J, self.fisher_kind) / scale
             cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2
+            if self.drift is not None:
+                cost += casadi_g_fish(J, self.fisher_kind) / scale
+            else:  # CDC 2017: mean squared distance of the scenarios to the target + weighted information
+                offsets = x[0:3, :] - casadi.repmat(target, 1, S)
+                cost += casadi.sumsqr(offsets) / (S * distance_scale**2)
+                cost += fish_weight * casadi_g_fish(J, self.fisher_kind) / scale
         constraints = [casadi.sumsqr(u[:, i]) for i in range(T)]
-        constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
-        params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale)
+        if self.drift is not None:
+            constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
+        params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, fish_weight,
+                                distance_scale)
         nlp = {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                    "ipopt.max_cpu_time": max_cpu_time_s, "ipopt.hessian_approximation": "limited-memory",
                    "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100}
         started = time.perf_counter()
-        solver = casadi.nlpsol("fisher_drift_mpc", "ipopt", nlp, options)
-        log.info("fisher-drift MPC built in %.2f s (T=%d, N_s=%d, N_dr=%d)", time.perf_counter() - started, T, S,
-                 len(self.drift.noise_samples))
-        # Margin on the drift bound: the smoothed CasADi form differs from the exact one by at most
-        # 2 θ ε (1 + κ) (ε = 1e-3 m), and the solution is checked again against the exact numpy form.
-        margin = 2.0 * self.drift.theta * 1e-3 * (1.0 + self.feedback.kappa_s) + 1e-6
-        self._ubg = np.concatenate([np.full(T, self.feedback.u_max**2 * (1 - 1e-6)), [self.drift.log_lambda - margin]])
+        solver = casadi.nlpsol(self.name.replace("-", "_") + "_mpc", "ipopt", nlp, options)
+        log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d)", self.name, time.perf_counter() - started, T,
+                 self.stage_periods, S)
+        self._ubg = np.full(T, self.feedback.u_max**2 * (1 - 1e-6))
+        if self.drift is not None:
+            # Margin on the drift bound: the smoothed CasADi form differs from the exact one by at most
+            # 2 θ ε (1 + κ) (ε = 1e-3 m), and the solution is checked again against the exact numpy form.
+            margin = 2.0 * self.drift.theta * 1e-3 * (1.0 + self.feedback.kappa_s) + 1e-6
+            self._ubg = np.concatenate([self._ubg, [self.drift.log_lambda - margin]])
         return solver
+
+    def fisher_weight_at(self, t_s: float) -> float:
+        """``fisher-distance``'s information weight ``w(t) = w_0 exp(-t/τ)`` (the 2017 paper needed a
+        decreasing weight, or the vehicle settled far from the target)."""
+        return self.fisher_weight * float(np.exp(-t_s / self.fisher_decay_s))
 
     def step(self, posterior: Posterior) -> PolicyResult:
         start = time.perf_counter()
@@ -145,7 +169,9 @@ class FisherDriftMpc:
         noise = self._noise_factor @ self.rng.standard_normal((6, S * T))
         j0 = initial_information(posterior.cov)
         scale = max(g_fish(j0, self.fisher_kind), 1e-9) if self.fisher_kind == "A" else 1.0
-        params = np.concatenate([x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"), [scale]])
+        distance = max(float(np.linalg.norm(x_hat[:3] - self.feedback.target)), 100.0)
+        params = np.concatenate([x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
+                                 [scale, self.fisher_weight_at(posterior.time_s), distance]])
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         try:
             solution = self._solver(x0=guess, p=params, lbg=-np.inf, ubg=self._ubg)
@@ -157,7 +183,8 @@ class FisherDriftMpc:
         u0 = plan[:3].copy()
         status = str(stats.get("return_status", ""))
         success = (bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level") and bool(
-            np.all(np.isfinite(u0))) and self.drift.satisfied(x_hat, u0) and np.linalg.norm(u0) <= self.feedback.u_max + 1e-6
+            np.all(np.isfinite(u0))) and np.linalg.norm(u0) <= self.feedback.u_max + 1e-6 and (
+            self.drift is None or self.drift.satisfied(x_hat, u0))
         if success:
             self._warm = np.concatenate([plan[3:], plan[-3:]])
         else:

@@ -92,10 +92,26 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
                           fisher_kind=pol.g_fish, w_eco=pol.w_eco, stage_periods=pol.stage_periods)
 
 
+def _fisher_distance(mission, feedback, terrain) -> Policy:
+    from companion.mpc_fisher import FisherDriftMpc
+    from companion.plant_model import PlantModel
+    from missions import seed_streams
+
+    p, pol = mission.plant, mission.policy
+    model = PlantModel(damping_c=p.damping_c, control_period_s=p.control_period_s, u_max=p.u_max_m_s2,
+                       sigma_p=p.sigma_p_m, sigma_v=p.sigma_v_m_s)
+    return FisherDriftMpc(feedback, None, terrain, model, mission.sensors.altimeter_sigma_m,
+                          mission.sensors.velocity_sigma_m_s, seed_streams(mission.seed)["policy"],
+                          horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,
+                          stage_periods=pol.stage_periods, fisher_weight=pol.fisher_weight,
+                          fisher_decay_s=pol.fisher_decay_s)
+
+
 POLICIES: dict[str, Callable[..., Policy]] = {
     "alpha": lambda mission, feedback, terrain: AlphaPolicy(feedback),
     "lq": _lq,
     "fisher-drift": _fisher_drift,
+    "fisher-distance": _fisher_distance,
 }
 
 

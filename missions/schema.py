@@ -55,7 +55,7 @@ __all__ = [
 
 
 #: Policies a mission may name; the companion's registry (``companion.policy``) implements each.
-POLICY_NAMES = ("alpha", "lq", "fisher-drift")
+POLICY_NAMES = ("alpha", "lq", "fisher-drift", "fisher-distance")
 
 
 class MissionError(ValueError):
@@ -174,6 +174,8 @@ class PolicySpec:
     g_fish: str = "A"
     w_eco: float = 0.01
     stage_periods: int = 5
+    fisher_weight: float = 1.0
+    fisher_decay_s: float = 300.0
 
 
 @dataclass(frozen=True)
@@ -427,6 +429,8 @@ def _validate(m: Mission, source: str) -> None:
     _check(pol.g_fish in ("A", "D", "T"), source, "policy.g_fish", f"must be 'A', 'D' or 'T' (got {pol.g_fish!r})")
     _check(pol.w_eco >= 0, source, "policy.w_eco", f"must be >= 0 (got {pol.w_eco})")
     _check(1 <= pol.stage_periods <= 60, source, "policy.stage_periods", f"must be in 1..60 (got {pol.stage_periods})")
+    _check(pol.fisher_weight >= 0, source, "policy.fisher_weight", f"must be >= 0 (got {pol.fisher_weight})")
+    _check(pol.fisher_decay_s > 0, source, "policy.fisher_decay_s", f"must be > 0 (got {pol.fisher_decay_s})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",
            f"must be <= b_z U_max = {b_z * p.u_max_m_s2:g} m so that alpha is admissible "
            f"(lower policy.r_m or raise plant.u_max_m_s2) (got {pol.r_m:g})")

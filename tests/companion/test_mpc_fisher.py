@@ -57,3 +57,20 @@ def test_a_failed_solve_falls_back_to_alpha(policy, monkeypatch):
     result = policy.step(posterior)
     assert not result.success and result.mode == "fallback"
     np.testing.assert_allclose(result.u_ned, policy.feedback.control(posterior.mean))
+
+
+def test_fisher_distance_solves_without_a_drift_constraint():
+    terrain = load_map("jacksboro")
+    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
+    policy = FisherDriftMpc(feedback, None, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(4),
+                            horizon=6, n_scenarios=8, fisher_weight=2.0, fisher_decay_s=100.0)
+    assert policy.name == "fisher-distance"
+    assert policy.fisher_weight_at(0.0) == pytest.approx(2.0)
+    assert policy.fisher_weight_at(100.0) == pytest.approx(2.0 / np.e)
+    mean = np.array([6000.0, 5000.0, -1150.0, 0.0, 0.0, 0.0])
+    result = policy.step(cloud_posterior(mean, np.array([300.0, 300.0, 20.0, 1.0, 1.0, 1.0])))
+    assert result.success and result.mode == "mpc", result.status
+    assert np.linalg.norm(result.u_ned) <= 2.0 + 1e-6
+    # Far from the target the distance term dominates: it accelerates towards it.
+    direction = (TARGET - mean[:3]) / np.linalg.norm(TARGET - mean[:3])
+    assert result.u_ned @ direction > 0.5

@@ -241,7 +241,7 @@ def test_busy_port_is_one_line_and_exit_2(tmp_path):
     assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "Traceback" not in proc.stderr
 
 
-@pytest.mark.parametrize("policy", ["lq", "fisher-drift"])
+@pytest.mark.parametrize("policy", ["lq", "fisher-drift", "fisher-distance"])
 def test_mpc_policies_fly_in_the_loop(tmp_path, policy):
     out = tmp_path / policy
     proc = run_sim("fly", "jacksboro", "--policy", policy, "--out", out, "--time-limit", 40, "--no-plots")
