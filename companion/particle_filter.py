@@ -660,10 +660,12 @@ class ParticleFilter:
 
     def _resample(self, weights: np.ndarray) -> None:
         """Draw N ancestors from ``weights``, reset to uniform weights, jitter positions if regularising."""
-        workspace = (self._workspace[0][:_JITTERED_DIM], self._workspace[1][:_JITTERED_DIM])
-        _, position_cov = weighted_mean_and_covariance(self.particles[:, :_JITTERED_DIM], weights, workspace)
         n_out = self.n_particles
-        if self.n_particles > self.target_n_particles:
+        acquiring = self.n_particles > self.target_n_particles
+        if self.regularise or acquiring:
+            workspace = (self._workspace[0][:_JITTERED_DIM], self._workspace[1][:_JITTERED_DIM])
+            _, position_cov = weighted_mean_and_covariance(self.particles[:, :_JITTERED_DIM], weights, workspace)
+        if acquiring:
             spread = math.sqrt(max(float(np.max(np.linalg.eigvalsh(position_cov[:2, :2]))), 0.0))
             if spread < self.acquisition_radius_m or self.time_s - self._start_time_s >= self.acquisition_max_s:
                 n_out = self.target_n_particles

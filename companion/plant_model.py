@@ -170,6 +170,12 @@ class PlantModel:
             if not isinstance(value, numbers.Real) or not math.isfinite(value) or not ok(value):
                 raise PlantModelError(f"PlantModel.{name}: must be a finite number {rule} (got {value!r})")
 
+    @classmethod
+    def from_spec(cls, spec) -> "PlantModel":
+        """From a mission's ``[plant]`` section (``missions.schema.PlantSpec`` or anything with its fields)."""
+        return cls(damping_c=spec.damping_c, control_period_s=spec.control_period_s, u_max=spec.u_max_m_s2,
+                   sigma_p=spec.sigma_p_m, sigma_v=spec.sigma_v_m_s)
+
     def transition(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """``A(dt)`` (6, 6) and ``B(dt)`` (6, 3), see :func:`discretise`."""
         return discretise(self.damping_c, dt_s)

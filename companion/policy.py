@@ -85,8 +85,7 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
     drift = DriftConstraint.from_parameters(mission.target.position_ned_m, p.damping_c, p.control_period_s,
                                             p.u_max_m_s2, pol.r_m, pol.kappa_s, pol.theta, pol.drift_lambda,
                                             p.sigma_p_m, p.sigma_v_m_s, pol.n_drift_samples, rng)
-    model = PlantModel(damping_c=p.damping_c, control_period_s=p.control_period_s, u_max=p.u_max_m_s2,
-                       sigma_p=p.sigma_p_m, sigma_v=p.sigma_v_m_s)
+    model = PlantModel.from_spec(p)
     return FisherDriftMpc(feedback, drift, terrain, model, mission.sensors.altimeter_sigma_m,
                           mission.sensors.velocity_sigma_m_s, rng, horizon=pol.horizon, n_scenarios=pol.n_scenarios,
                           fisher_kind=pol.g_fish, w_eco=pol.w_eco, stage_periods=pol.stage_periods)
@@ -98,8 +97,7 @@ def _fisher_distance(mission, feedback, terrain) -> Policy:
     from missions import seed_streams
 
     p, pol = mission.plant, mission.policy
-    model = PlantModel(damping_c=p.damping_c, control_period_s=p.control_period_s, u_max=p.u_max_m_s2,
-                       sigma_p=p.sigma_p_m, sigma_v=p.sigma_v_m_s)
+    model = PlantModel.from_spec(p)
     return FisherDriftMpc(feedback, None, terrain, model, mission.sensors.altimeter_sigma_m,
                           mission.sensors.velocity_sigma_m_s, seed_streams(mission.seed)["policy"],
                           horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,

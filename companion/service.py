@@ -46,8 +46,7 @@ def build_feedback(mission: Mission) -> StabilisingFeedback:
 def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> ParticleFilter:
     """The particle filter of DESIGN section 5 from the mission's prior, plant and filter settings."""
     p, f = mission.plant, mission.filter
-    model = PlantModel(damping_c=p.damping_c, control_period_s=p.control_period_s, u_max=p.u_max_m_s2,
-                       sigma_p=p.sigma_p_m, sigma_v=p.sigma_v_m_s)
+    model = PlantModel.from_spec(p)
     return ParticleFilter(model, terrain, f.n_particles, mission.prior.mean, mission.prior.std, rng,
                           sigma_alt_m=mission.sensors.altimeter_sigma_m, resample_threshold=f.resample_threshold,
                           regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap,
