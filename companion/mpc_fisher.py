@@ -37,34 +37,25 @@ import numpy as np
 
 from companion.drift import DriftConstraint
 from companion.fisher import (
-    casadi_expected_measurement_information,
     casadi_g_fish,
     casadi_information_step,
     g_fish,
     initial_information,
 )
+from companion.information_field import InformationField, casadi_moment_measurement_information
 from companion.lyapunov import StabilisingFeedback
 from companion.particle_filter import Posterior
 from companion.plant_model import PlantModel, discretise
 from companion.policy import PolicyResult
 from companion.resampling import systematic_resample
 
-__all__ = ["FisherDriftMpc", "terrain_gradient_function"]
+__all__ = ["FisherDriftMpc"]
 
 # ``fisher-distance`` (CDC 2017) is the same scenario MPC with ``drift=None``: no drift constraint,
 # and the cost ``Σ_i mean_l ||p_i^l - p*||² / D² + w(t) g_fish(J_i)/g_fish(J_0) + w_eco ...`` with
 # ``D`` the current distance to the target and ``w(t) = w_0 exp(-t/τ)`` (:meth:`FisherDriftMpc.fisher_weight_at`).
 
 log = logging.getLogger(__name__)
-
-
-def terrain_gradient_function(terrain) -> casadi.Function:
-    """``(north, east) -> (dh/dn, dh/de)`` of the map's CasADi spline (clamped outside the map)."""
-    h = terrain.casadi_function()
-    n = casadi.MX.sym("n")
-    e = casadi.MX.sym("e")
-    height = h(n, e)
-    return casadi.Function("terrain_gradient", [n, e], [casadi.jacobian(height, n), casadi.jacobian(height, e)])
 
 
 class FisherDriftMpc:
@@ -75,7 +66,8 @@ class FisherDriftMpc:
     def __init__(self, feedback: StabilisingFeedback, drift: DriftConstraint | None, terrain, model: PlantModel,
                  sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
                  n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, max_cpu_time_s: float = 0.8,
-                 stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0):
+                 stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0,
+                 information_blur: float = 1.0, information_field: InformationField | None = None):
         self.feedback = feedback
         self.drift = drift
         self.name = "fisher-drift" if drift is not None else "fisher-distance"
@@ -96,7 +88,10 @@ class FisherDriftMpc:
         # One reading of each sensor per control period enters the information (a conservative choice;
         # the filter gets ten per period at 10 Hz).
         self.R = np.diag([sigma_alt_m**2, sigma_vel_m_s**2, sigma_vel_m_s**2, sigma_vel_m_s**2])
-        self._gradient = terrain_gradient_function(terrain)
+        # The scenarios' measurement information is the smoothed-moment form of companion.information_field,
+        # with the smoothing b = information_blur x the cloud's horizontal std per axis (0: exact moments).
+        self.information_blur = float(information_blur)
+        self._field = information_field if information_field is not None else InformationField(terrain)
         self._solver = self._build(w_eco, max_cpu_time_s)
         self._warm: np.ndarray | None = None
 
@@ -110,18 +105,18 @@ class FisherDriftMpc:
         scale = casadi.MX.sym("scale")
         fish_weight = casadi.MX.sym("fish_weight")  # fisher-distance: the time-decreasing weight
         distance_scale = casadi.MX.sym("distance_scale")
+        blur = casadi.MX.sym("blur")
         target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
-        gradient = self._gradient.map(S)
+        moments_of = self._field.casadi_function().map(S)
         x = x0
         J = j0
         cost = 0
         for i in range(T):
             x = casadi.mtimes(A, x) + casadi.repmat(casadi.mtimes(B, u[:, i]), 1, S) + noise[:, i * S:(i + 1) * S]
-            grad_n, grad_e = gradient(x[0, :], x[1, :])
-            pairs = [(grad_n[k], grad_e[k]) for k in range(S)]
-            info = self.stage_periods * casadi_expected_measurement_information(pairs, self.R)
+            moments = casadi.sum2(moments_of(x[0, :], x[1, :], casadi.repmat(blur, 1, S))) / S
+            info = self.stage_periods * casadi_moment_measurement_information(moments, self.R)
             J = casadi_information_step(J, A, Q, info)
             cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2
             if self.drift is not None:
@@ -134,7 +129,7 @@ class FisherDriftMpc:
         if self.drift is not None:
             constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
         params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, fish_weight,
-                                distance_scale)
+                                distance_scale, blur)
         nlp = {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                    "ipopt.max_cpu_time": max_cpu_time_s, "ipopt.hessian_approximation": "limited-memory",
@@ -170,8 +165,10 @@ class FisherDriftMpc:
         j0 = initial_information(posterior.cov)
         scale = max(g_fish(j0, self.fisher_kind), 1e-9) if self.fisher_kind == "A" else 1.0
         distance = max(float(np.linalg.norm(x_hat[:3] - self.feedback.target)), 100.0)
+        cov = np.asarray(posterior.cov, dtype=float)
+        blur = self.information_blur * float(np.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0)))
         params = np.concatenate([x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
-                                 [scale, self.fisher_weight_at(posterior.time_s), distance]])
+                                 [scale, self.fisher_weight_at(posterior.time_s), distance, blur]])
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         try:
             solution = self._solver(x0=guess, p=params, lbg=-np.inf, ubg=self._ubg)

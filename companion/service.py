@@ -290,6 +290,7 @@ class CompanionService:
         sigma_h = float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
         for name, value in (("ess", posterior.ess), ("mode", MODE_CODES[mode]), ("s_m", float(self.feedback.s(posterior.mean))),
                             ("sigma_h_m", sigma_h), ("solve_ms", result.solve_time_s * 1000.0),
+                            ("iters", float(result.iterations)), ("solver_ok", 1.0 if result.success else 0.0),
                             ("in_target", 1.0 if in_target else 0.0)):
             self.link.send_named_float(t_ms, name, value)
         if t_ms >= self._next_snapshot_ms:

@@ -176,6 +176,7 @@ class PolicySpec:
     stage_periods: int = 5
     fisher_weight: float = 1.0
     fisher_decay_s: float = 300.0
+    information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
 
 
 @dataclass(frozen=True)
@@ -242,6 +243,17 @@ class Mission:
         for sec, fields in sections.items():
             top[sec] = dataclasses.replace(getattr(self, sec), **fields)
         new = dataclasses.replace(self, **top)
+        _validate(new, self.source)
+        return new
+
+    def for_campaign_run(self, seed: int, policy: str) -> "Mission":
+        """The mission of one campaign flight: this seed and policy, the true start drawn from the prior
+        (the sim's ``truth_start`` stream of ``seed``, so every policy of run ``seed`` starts at the same
+        true state), and a map file path made absolute so the mission can be written anywhere."""
+        start = StartSpec(position_ned_m=None, velocity_ned_m_s=self.start.velocity_ned_m_s, sample_from_prior=True)
+        map_spec = self.map if self.map.file is None else MapSpec(file=str(Path(self.resolve_map_path()).resolve()))
+        new = dataclasses.replace(self, start=start, map=map_spec, seed=int(seed),
+                                  policy=dataclasses.replace(self.policy, name=policy))
         _validate(new, self.source)
         return new
 
@@ -431,6 +443,8 @@ def _validate(m: Mission, source: str) -> None:
     _check(1 <= pol.stage_periods <= 60, source, "policy.stage_periods", f"must be in 1..60 (got {pol.stage_periods})")
     _check(pol.fisher_weight >= 0, source, "policy.fisher_weight", f"must be >= 0 (got {pol.fisher_weight})")
     _check(pol.fisher_decay_s > 0, source, "policy.fisher_decay_s", f"must be > 0 (got {pol.fisher_decay_s})")
+    _check(0 <= pol.information_blur <= 10, source, "policy.information_blur",
+           f"must be in [0, 10] (got {pol.information_blur})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",
            f"must be <= b_z U_max = {b_z * p.u_max_m_s2:g} m so that alpha is admissible "
            f"(lower policy.r_m or raise plant.u_max_m_s2) (got {pol.r_m:g})")

@@ -4,6 +4,7 @@
     dualnav-sim fly jacksboro --out runs/j1 --seed 3
     dualnav-sim fly missions/my.toml --realtime 1 --gcs udpout:127.0.0.1:14550
     dualnav-sim missions                     # list the built-in missions
+    dualnav-sim campaign --runs 30 --jobs 2  # Monte Carlo campaign of lq, fisher-distance, fisher-drift
 
 User errors (a bad mission, a missing map, a busy port, a companion that never connects) print one
 line and exit with status 2; the logs written so far stay in the output folder.
@@ -42,6 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--port", type=int, help="UDP port on 127.0.0.1 for the companion (default: any free)")
     fly.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sub.add_parser("missions", help="list the built-in missions")
+    from campaign.cli import add_arguments as add_campaign_arguments  # argparse only; flights are processes
+
+    add_campaign_arguments(sub.add_parser(
+        "campaign", help="fly a Monte Carlo campaign (every run x policy a SITL flight) and write its report",
+        description="Every (run, policy) pair is its own SITL flight with common random numbers across "
+                    "policies; resumable; writes campaign.json, rmse.png, trajectory.png, errors.png."))
     return parser
 
 
@@ -79,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
             m = load_mission(name)
             log.info("%-12s %s", name, m.description)
         return 0
+    if args.command == "campaign":
+        from campaign.cli import run as run_campaign
+
+        return run_campaign(args)
     return _fly(args)
 
 

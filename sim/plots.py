@@ -60,11 +60,12 @@ def _window(terrain, points: list[np.ndarray], margin_m: float = 500.0):
 
 
 def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray, snapshots: list,
-                    target_ne, prior_ne=None, title: str = "", ax=None) -> None:
+                    target_ne, prior_ne=None, title: str = "", ax=None, legend_inside: bool = False) -> None:
     """Truth and estimated paths, particle clouds at a few times, start and target over the terrain.
 
     truth_ne (K, 2), estimate_ne (M, 2); snapshots: ``[(t_s, particles (n, 6)), ...]``.
-    ``path=None`` with an ``ax`` draws into that axis (for side-by-side figures).
+    ``path=None`` with an ``ax`` draws into that axis (for side-by-side figures; ``legend_inside``
+    puts the legend in the axis's lower-left corner instead of beside it).
     """
     own = ax is None
     if own:
@@ -93,7 +94,10 @@ def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title(title)
-    legend = ax.legend(loc="upper left", bbox_to_anchor=(1.25, 1.0), fontsize=8, framealpha=0.9)
+    if legend_inside:
+        legend = ax.legend(loc="lower left", fontsize=7, framealpha=0.85)
+    else:
+        legend = ax.legend(loc="upper left", bbox_to_anchor=(1.25, 1.0), fontsize=8, framealpha=0.9)
     for handle in legend.legend_handles:
         if hasattr(handle, "set_sizes"):  # particle clouds: visible dots in the legend
             handle.set_sizes([25])

@@ -6,6 +6,8 @@ companion, and writes into the output folder:
 
 - ``flight.tlog``: every packet of the vehicle-companion link, both directions, sim-time stamps;
 - ``truth.csv``: the true state at every control tick;
+- ``estimates.csv``: the companion's published estimate (ODOMETRY) and its covariance, every period;
+- ``diagnostics.csv``: the companion's NAMED_VALUE_FLOAT diagnostics (``t_s, name, value``);
 - ``mission.toml``: the mission actually flown (after command-line overrides);
 - ``summary.json``; ``trajectory.png``; ``errors.png``;
 - ``companion.log``, ``companion.stderr`` and ``particles/`` from the companion.
@@ -128,11 +130,31 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
         companion_exit = _stop(proc)
         if stderr_file is not None:
             stderr_file.close()
+    write_companion_series(out_dir, flight)
     summary = build_summary(mission, flight, outcome, companion_exit)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if plots:
         write_plots(out_dir, mission, terrain, flight)
     return summary
+
+
+ESTIMATE_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
+                    "var_nn_m2", "cov_ne_m2", "var_ee_m2", "var_dd_m2")
+
+
+def write_companion_series(out_dir: Path, flight: Flight) -> None:
+    """``estimates.csv`` (:data:`ESTIMATE_COLUMNS`) and ``diagnostics.csv`` (``t_s,name,value``): what the
+    vehicle received from the companion, in a form a campaign or a notebook reads without a tlog parser."""
+    with open(out_dir / "estimates.csv", "w", newline="") as f:
+        f.write(",".join(ESTIMATE_COLUMNS) + "\n")
+        for t, mean, cov in flight.vehicle.companion.estimates:
+            cov = np.asarray(cov, dtype=float).reshape(6, 6)
+            row = [t, *np.asarray(mean, dtype=float)[:6], cov[0, 0], cov[0, 1], cov[1, 1], cov[2, 2]]
+            f.write(",".join(f"{v:.6g}" if i else f"{v:.3f}" for i, v in enumerate(row)) + "\n")
+    with open(out_dir / "diagnostics.csv", "w", newline="") as f:
+        f.write("t_s,name,value\n")
+        for t, name, value in flight.vehicle.companion.diagnostics_log:
+            f.write(f"{t:.3f},{name},{value:.6g}\n")
 
 
 def _errors_of(flight: Flight):
@@ -155,6 +177,7 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
     ess = [v for _, name, v in diag_log if name == "ess"]
     solve_ms = np.array([v for _, name, v in diag_log if name == "solve_ms"])
     modes = [v for _, name, v in diag_log if name == "mode"]
+    iters = [v for _, name, v in diag_log if name == "iters" and v > 0]
     return {
         "mission": mission.name,
         "policy": mission.policy.name,
@@ -177,6 +200,8 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "failsafes": flight.autopilot.failsafe_count,
         "control_steps": len(modes),
         "fallbacks": int(sum(1 for v in modes if v == 3.0)),  # NAMED_VALUE_FLOAT mode 3: α(x̂) after a failed solve
+        "solver_failures": int(sum(1 for _, name, v in diag_log if name == "solver_ok" and v == 0.0)),
+        "solver_iterations_median": (float(np.median(iters)) if iters else None),
         "solve_time_ms": ({"median": round(float(np.median(solve_ms)), 3),
                            "p95": round(float(np.percentile(solve_ms, 95)), 3),
                            "max": round(float(np.max(solve_ms)), 3)} if solve_ms.size else None),

@@ -1,0 +1,116 @@
+"""``dualnav-sim campaign``: fly a Monte Carlo campaign and write its report.
+
+    dualnav-sim campaign                                   # detour, 30 runs, lq,fisher-distance,fisher-drift
+    dualnav-sim campaign detour --runs 2 --out campaigns/smoke --jobs 2
+    dualnav-sim campaign --report-only --out campaigns/detour   # rebuild campaign.json and the PNGs
+
+Running it again with the same ``--out`` resumes: complete flights are kept, failed or missing ones
+are flown. Ctrl-C stops every flight in the air; what is complete stays complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+__all__ = ["add_arguments", "run", "DEFAULT_POLICIES"]
+
+log = logging.getLogger("campaign")
+
+DEFAULT_POLICIES = "lq,fisher-distance,fisher-drift"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", nargs="?", default="detour",
+                        help="built-in mission name or TOML file (default: detour)")
+    parser.add_argument("--runs", type=int, default=30, help="Monte Carlo runs per policy (default: 30)")
+    parser.add_argument("--policies", default=DEFAULT_POLICIES,
+                        help=f"comma-separated policies (default: {DEFAULT_POLICIES})")
+    parser.add_argument("--out", type=Path, help="campaign folder (default: campaigns/MISSION)")
+    parser.add_argument("--jobs", type=int, help="flights at once (default: the number of cores)")
+    parser.add_argument("--seed", type=int, help="seed of run 0 (run j uses seed + j; default: the mission's)")
+    parser.add_argument("--time-limit", type=float, metavar="S", help="override the mission time limit")
+    parser.add_argument("--flight-plots", action="store_true", help="also write every flight's own PNGs")
+    parser.add_argument("--report-only", action="store_true", help="fly nothing; rebuild the report from --out")
+
+
+def _command_line(args) -> str:
+    parts = ["dualnav-sim", "campaign", str(args.mission), "--runs", str(args.runs), "--policies", args.policies]
+    for flag, value in (("--seed", args.seed), ("--time-limit", args.time_limit)):
+        if value is not None:
+            parts += [flag, str(value)]
+    return shlex.join(parts)
+
+
+def run(args) -> int:
+    """Fly (or resume) the campaign, then write ``campaign.json`` and the PNGs; 0 on success, 2 on a
+    user error, 1 when some flights failed (the report is written all the same)."""
+    from campaign.flights import CampaignError, parse_policies, plan_tasks, run_campaign
+    from campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
+    from campaign.report import build_report
+    from missions import MissionError, load_mission
+    from terrain import TerrainError, load_map
+
+    try:
+        policies = parse_policies(args.policies)
+        mission = load_mission(args.mission).with_overrides(seed=args.seed, time_limit_s=args.time_limit)
+        out = args.out or Path("campaigns") / mission.name
+        terrain = load_map(mission.resolve_map_path())
+        if args.jobs is not None and args.jobs < 1:
+            raise CampaignError(f"--jobs: must be at least 1 (got {args.jobs})")
+        if args.report_only:
+            if not (out / "campaign.toml").exists():
+                raise CampaignError(f"--report-only: no campaign in {out} (campaign.toml missing)")
+            mission = load_mission(str(out / "campaign.toml"))
+            results = None
+        else:
+            results = run_campaign(mission, out, args.runs, policies, jobs=args.jobs, plots=args.flight_plots)
+        tasks = plan_tasks(out, args.runs, policies, mission.seed)
+        report, series = build_report(mission, terrain, tasks, args.runs, policies, command=_command_line(args))
+    except (MissionError, TerrainError, CampaignError, OSError) as exc:
+        log.error("%s", exc)
+        return 2
+    except KeyboardInterrupt:
+        log.error("interrupted; complete flights are kept in the campaign folder, run the same command to resume")
+        return 130
+    (out / "campaign.json").write_text(json.dumps(report, indent=2) + "\n")
+    title = f"{mission.name}: {args.runs} runs, common random numbers"
+    plot_rmse(out / "rmse.png", series, policies, title=f"{title}: horizontal RMSE")
+    plot_final_errors(out / "errors.png", series, policies, title=f"{title}: final estimation error")
+    showcase = "fisher-drift" if "fisher-drift" in policies else policies[0]
+    pair = [showcase] + (["lq"] if "lq" in policies and showcase != "lq" else [])
+    run_index = pick_showcase_run(series, showcase, pair[-1])
+    if run_index is not None:
+        plot_run_trajectories(out / "trajectory.png", terrain, mission, series, run_index, pair)
+    _log_table(report, out)
+    failed = sum(entry["failed"] for entry in report["per_policy"].values())
+    if results is not None and failed:
+        log.warning("%d flights failed (see failed.json in their folders); run the same command to retry them", failed)
+        return 1
+    return 0
+
+
+def _log_table(report: dict, out: Path) -> None:
+    header = f"{'policy':<16}{'done':>6}{'reached':>9}{'crash':>7}{'final err med':>15}{'p90':>9}{'t->C med':>10}" \
+             f"{'fallback %':>12}{'solve med':>11}{'p95 ms':>8}"
+    lines = [header]
+    for policy, e in report["per_policy"].items():
+        solve = e["solve_time_ms"] or {}
+        fmt = lambda v, spec: format(v, spec) if v is not None else "-"  # noqa: E731
+        lines.append(f"{policy:<16}{e['completed']:>6}{e['reached_target']:>9}{e['crashes']:>7}"
+                     f"{fmt(e['final_error_m']['median'], '15.1f')}{fmt(e['final_error_m']['p90'], '9.1f')}"
+                     f"{fmt(e['time_to_target_s']['median'], '10.0f')}"
+                     f"{fmt(None if e['fallback_fraction'] is None else 100 * e['fallback_fraction'], '12.2f')}"
+                     f"{fmt(solve.get('median'), '11.1f')}{fmt(solve.get('p95'), '8.1f')}")
+    log.info("campaign report -> %s\n%s", out / "campaign.json", "\n".join(lines))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    parser = argparse.ArgumentParser(prog="dualnav-campaign")
+    add_arguments(parser)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(message)s")
+    sys.exit(run(parser.parse_args()))
