@@ -603,3 +603,47 @@ def test_acquisition_cloud_is_cut_down_once_compact_or_late(prior_std_m, max_s, 
 def test_acquisition_count_below_the_target_is_refused():
     with pytest.raises(ParticleFilterError, match="n_acquisition"):
         ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(0), n_acquisition=100)
+
+
+class GradedPlane(PlaneTerrain):
+    """The plane with its gradient, for the kernel likelihood."""
+
+    def elevation_and_gradient(self, north, east):
+        height = self.elevation(north, east)
+        return height, np.full(np.shape(height), GRADIENT_N), np.full(np.shape(height), GRADIENT_E)
+
+
+def _after_one_reading(kernel: bool, prior_std, reading_offset=0.0):
+    pf = ParticleFilter(MODEL, GradedPlane(), 4000, PRIOR_MEAN, prior_std, np.random.default_rng(5),
+                        sigma_alt_m=SIGMA_ALT, resample_threshold=0.0, kernel_likelihood=kernel)
+    pf.predict(0.5, np.zeros(3))  # no exact first reading: the altimeter reweights the prior cloud
+    truth_height = float((H_ALTITUDE @ PRIOR_MEAN)[0]) - TERRAIN_H0
+    return pf, pf.update_altitude(1.0, truth_height + reading_offset, np.zeros(3))
+
+
+def test_kernel_likelihood_inflates_the_variance_by_the_slope_over_the_kernel():
+    pf, _ = _after_one_reading(True, PRIOR_STD)
+    # the formula, recomputed here: s² = σ² + h² σ_h² |∇h|²
+    reading = 123.0
+    log_rho = pf._kernel_log_likelihood(reading, SIGMA_ALT)
+    variance = SIGMA_ALT**2 + pf.bandwidth**2 * pf._horizontal_var * (GRADIENT_N**2 + GRADIENT_E**2)
+    residual = reading + pf._state[2] + pf.terrain.elevation(pf._state[0], pf._state[1])
+    expected = -0.5 * (residual**2 / variance + np.log(variance / SIGMA_ALT**2))
+    assert np.allclose(log_rho, expected)
+    assert variance > 1.3 * SIGMA_ALT**2  # a 20 m cloud on a 0.36 slope: a softer reading
+
+
+def test_kernel_likelihood_keeps_more_of_a_wide_cloud_and_equals_the_plain_one_when_tight():
+    wide = np.array([300.0, 300.0, 5.0, 0.3, 0.3, 0.3])
+    _, plain = _after_one_reading(False, wide)
+    _, kernel = _after_one_reading(True, wide)
+    assert kernel.ess > 1.5 * plain.ess
+    tight = np.array([0.01, 0.01, 5.0, 0.3, 0.3, 0.3])
+    _, plain = _after_one_reading(False, tight, reading_offset=1.0)
+    _, kernel = _after_one_reading(True, tight, reading_offset=1.0)
+    assert np.allclose(kernel.weights, plain.weights, rtol=1e-4)
+
+
+def test_kernel_likelihood_needs_a_terrain_gradient():
+    with pytest.raises(ParticleFilterError, match="elevation_and_gradient"):
+        ParticleFilter(MODEL, PlaneTerrain(), 10, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(0), kernel_likelihood=True)
