@@ -38,18 +38,6 @@ One cycle, for a measurement ``y`` at time ``t``:
    Measured on the jacksboro mission, 8 seeds, N = 5000 (final error under 35 m): cap 4, 5 of 8;
    cap 16, 7 of 8; cap 64, 4 of 7; the failures lock on a wrong mode 300-700 m away early on.
 
-**Kernel likelihood** (``kernel_likelihood``, ours, measured): a regularised particle stands for a
-Gaussian kernel of horizontal standard deviation ``δ = h σ_h`` around it (``h`` the bandwidth above,
-``σ_h² = (P_nn + P_ee)/2`` the cloud's horizontal variance). Linearising the terrain over the kernel,
-the reading's likelihood for the kernel is Gaussian with the variance inflated by the terrain slope:
-
-    ``log ρ_l = -1/2 r_l² / s_l² - 1/2 log s_l²``,  ``s_l² = σ_alt² + δ² ‖∇h_m(n_l, e_l)‖²``.
-
-While the cloud is hundreds of metres wide, particles are tens of metres apart and the plain
-likelihood is far sharper than the sampling: the first rough terrain then kills all but a few
-particles, often in a wrong mode. The kernel likelihood lets the cloud contract over several
-readings instead; once localised (``δ`` of a metre) it equals the plain one.
-
 **First readings** (exact): until the first prediction, the prior's velocity and its down
 position are independent Gaussian draws, so the first velocity reading and the first altimeter
 reading are assimilated in closed form on those components (optimal importance distribution)
@@ -340,8 +328,6 @@ class ParticleFilter:
             ``acquisition_radius_m``, or at the first resampling after ``acquisition_max_s``.
         velocity_update: ``"ensemble"`` moves the particles by an ensemble Kalman update for the
             (linear-Gaussian) velocity reading, ``"weights"`` reweights them like the altimeter.
-        kernel_likelihood: use the kernel likelihood for altimeter readings (see the module
-            docstring; needs ``terrain.elevation_and_gradient``).
 
     Attributes:
         time_s: time of the current cloud, s.
@@ -368,7 +354,6 @@ class ParticleFilter:
         n_acquisition: int | None = None,
         acquisition_radius_m: float = 30.0,
         acquisition_max_s: float = 60.0,
-        kernel_likelihood: bool = False,
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
@@ -406,10 +391,6 @@ class ParticleFilter:
         if velocity_update not in ("ensemble", "weights"):
             raise ParticleFilterError(f"velocity_update: must be 'ensemble' or 'weights' (got {velocity_update!r})")
         self.velocity_update = velocity_update
-        self.kernel_likelihood = bool(kernel_likelihood)
-        if self.kernel_likelihood and not callable(getattr(terrain, "elevation_and_gradient", None)):
-            raise ParticleFilterError("kernel_likelihood: the terrain needs an elevation_and_gradient(north, east) method")
-        self._horizontal_var = float(np.mean(np.square(std[:2])))  # σ_h² of the cloud at the last summary
         self.jitter_cap = _as_finite(jitter_cap, "jitter_cap")
         if self.jitter_cap < 0.0:
             raise ParticleFilterError(f"jitter_cap: must be >= 0 (got {jitter_cap!r})")
@@ -477,7 +458,6 @@ class ParticleFilter:
 
     def _summarise(self, resampled: bool, ess: float) -> Posterior:
         mean, cov = weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
-        self._horizontal_var = 0.5 * float(cov[0, 0] + cov[1, 1])
         return Posterior(
             time_s=self.time_s,
             mean=_read_only(mean),
@@ -540,23 +520,12 @@ class ParticleFilter:
         self.predict(time_s, u_ned)
         if self._down_from_prior:
             log_likelihood = self._first_altitude_update(reading, sigma)
-        elif self.kernel_likelihood:
-            log_likelihood = self._kernel_log_likelihood(reading, sigma)
         else:
             residual = reading - height_above_terrain(self.particles, self.terrain)
             residual /= sigma
             log_likelihood = -0.5 * residual * residual
         log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
         return self._correct(log_likelihood, "altitude")
-
-    def _kernel_log_likelihood(self, reading: float, sigma: float) -> np.ndarray:
-        """``-1/2 r²/s² - 1/2 log(s²/σ²)``, ``s² = σ² + δ² ‖∇h_m‖²``, ``δ² = h² σ_h²`` (module docstring)."""
-        north, east, down = self._state[0], self._state[1], self._state[2]
-        elevation, grad_n, grad_e = self.terrain.elevation_and_gradient(north, east)
-        residual = reading + down + np.asarray(elevation, dtype=float)
-        kernel_var = self.bandwidth**2 * max(self._horizontal_var, 0.0)
-        variance = sigma * sigma + kernel_var * (np.square(grad_n) + np.square(grad_e))
-        return -0.5 * (residual * residual / variance + np.log(variance / (sigma * sigma)))
 
     def update_velocity(self, time_s: float, v_ned, cov, u_ned) -> Posterior:
         """Predict to ``time_s``, then correct with a velocity reading ``v_ned`` (3,) of covariance ``cov`` (3, 3).
