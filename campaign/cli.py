@@ -51,7 +51,7 @@ def run(args) -> int:
     user error, 1 when some flights failed (the report is written all the same)."""
     from campaign.flights import CampaignError, parse_policies, plan_tasks, run_campaign
     from campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
-    from campaign.report import build_report
+    from campaign.report import build_report, markdown_table
     from missions import MissionError, load_mission
     from terrain import TerrainError, load_map
 
@@ -78,6 +78,7 @@ def run(args) -> int:
         log.error("interrupted; complete flights are kept in the campaign folder, run the same command to resume")
         return 130
     (out / "campaign.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "campaign.md").write_text(f"Command: `{report['command']}`\n\n" + markdown_table(report))
     title = f"{mission.name}: {args.runs} runs, common random numbers"
     plot_rmse(out / "rmse.png", series, policies, title=f"{title}: horizontal RMSE")
     plot_final_errors(out / "errors.png", series, policies, title=f"{title}: final estimation error")

@@ -36,6 +36,7 @@ from typing import Callable
 
 from missions import Mission, dump_mission
 from missions.schema import POLICY_NAMES
+from sim.runner import last_error_line
 
 __all__ = ["CampaignError", "FlightTask", "FlightResult", "plan_tasks", "run_campaign", "flight_command",
            "is_complete", "check_campaign_folder", "parse_policies"]
@@ -122,15 +123,6 @@ def flight_command(task: FlightTask, mission_path: Path, plots: bool) -> list[st
     return command
 
 
-def _last_error(log_path: Path) -> str:
-    try:
-        lines = log_path.read_text(errors="replace").splitlines()
-    except OSError:
-        return ""
-    errors = [line.split(" ERROR ", 1)[1] for line in lines if " ERROR " in line]
-    return errors[-1] if errors else (lines[-1] if lines else "")
-
-
 class _RunningFlights:
     """The flight processes in the air, so an interrupted campaign can stop them all."""
 
@@ -190,7 +182,7 @@ def _fly_task(task: FlightTask, mission: Mission, plots: bool, wall_limit_s: flo
     if code == 0 and is_complete(task):
         return FlightResult(task, "done", wall_s=wall)
     if not reason:
-        detail = _last_error(log_path)
+        detail = last_error_line(log_path, fallback_to_last_line=True)
         reason = f"exit status {code}" + (f": {detail}" if detail else "")
     (task.out_dir / "failed.json").write_text(json.dumps(
         {"run": task.run, "seed": task.seed, "policy": task.policy, "reason": reason, "wall_s": round(wall, 1)},

@@ -20,11 +20,12 @@ POLICY_COLOURS = {"lq": "tab:blue", "fisher-drift": "tab:red", "fisher-distance"
 
 
 def plot_rmse(path, series: dict, policies: list[str], title: str = "") -> None:
-    """Horizontal RMSE over the runs against time (solid) and the PCRB of each policy's mean true
-    trajectory (dashed); below, the number of flights still flying."""
+    """Horizontal RMSE over the runs against time (solid), the posterior Cramér-Rao bound as the RMS over
+    the runs of each run's bound (dashed) and along the policy's mean true trajectory (dotted); below,
+    the number of flights still flying."""
     grid = series["grid_s"]
-    fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(9.5, 6.5), dpi=110, sharex=True,
-                                   gridspec_kw={"height_ratios": [3.2, 1]})
+    fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(10, 7.5), dpi=110, sharex=True,
+                                   gridspec_kw={"height_ratios": [3.2, 1], "hspace": 0.45})
     for policy in policies:
         entry = series[policy]
         colour = POLICY_COLOURS.get(policy, None)
@@ -32,13 +33,15 @@ def plot_rmse(path, series: dict, policies: list[str], title: str = "") -> None:
         if not runs:
             continue
         ax.plot(grid, entry["rmse"], color=colour, lw=1.8, label=f"{policy} RMSE ({runs} runs)")
+        if entry.get("pcrb_runs") is not None:
+            ax.plot(grid, entry["pcrb_runs"], color=colour, lw=1.1, ls="--", label=f"{policy} PCRB, RMS over the runs")
         if entry["pcrb"] is not None:
-            ax.plot(grid, entry["pcrb"], color=colour, lw=1.0, ls="--", label=f"{policy} PCRB of the mean trajectory")
+            ax.plot(grid, entry["pcrb"], color=colour, lw=0.9, ls=":", label=f"{policy} PCRB of the mean trajectory")
         ax_n.step(grid, entry["in_flight"], where="post", color=colour, lw=1.4, label=policy)
     ax.set_yscale("log")
     ax.set_ylabel("horizontal RMSE (m)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right", ncol=1)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=3, framealpha=0.9)
     ax.set_title(title or "horizontal RMSE over the Monte Carlo runs")
     ax.text(0.01, 0.02, "an ended flight's error is carried forward from its last estimate",
             transform=ax.transAxes, fontsize=7, color="0.3")

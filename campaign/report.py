@@ -6,8 +6,11 @@ Every figure comes from what the flights wrote (``summary.json``, ``truth.csv``,
 Runs of different lengths: a flight ends when its estimate enters the target set ``C`` (or at the time
 limit). On the common time grid the estimation error of an ended flight is *carried forward* from its
 last estimate (the vehicle would hold there under ``α``), so every RMSE point averages over all
-completed runs of the policy; ``in_flight`` counts the flights still flying at each time. The mean
-true trajectory (for the Cramér-Rao bound) holds an ended flight at its last position, at rest.
+completed runs of the policy; ``in_flight`` counts the flights still flying at each time. For the
+posterior Cramér-Rao bound an ended flight holds its last position, at rest. Two bounds are given:
+along the policy's *mean* true trajectory (what the issue asked for; misleading when runs detour to
+either side, since their mean then crosses the plateau) and the RMS over the runs of the bound along
+each run's own true trajectory (the one the RMSE should be compared with).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from missions import Mission
 from sim.flight_report import read_truth_csv
 
 __all__ = ["FlightRecord", "read_flight", "carry_forward", "rmse_over_runs", "quantiles", "mean_trajectory",
-           "pcrb_of_trajectory", "policy_figures", "build_report", "RMSE_TIMES_S"]
+           "pcrb_of_trajectory", "held_trajectory", "policy_figures", "build_report", "markdown_table", "RMSE_TIMES_S"]
 
 #: Times (s) at which ``campaign.json`` reports the horizontal RMSE.
 RMSE_TIMES_S = (30, 60, 120, 300, 600, 900)
@@ -100,15 +103,33 @@ def quantiles(values, qs=(50, 90)) -> dict[str, float | None]:
     return {names.get(q, f"p{q}"): (round(float(np.percentile(values, q)), 3) if values.size else None) for q in qs}
 
 
+def held_trajectory(record: FlightRecord, grid: np.ndarray) -> np.ndarray:
+    """A flight's true state (G, 6) on the grid; after its end it holds its last position at rest."""
+    states = carry_forward(record.truth_t, record.truth_state, grid)
+    states[grid > record.truth_t[-1] + 1e-3, 3:] = 0.0
+    return states
+
+
 def mean_trajectory(records: list[FlightRecord], grid: np.ndarray) -> np.ndarray:
-    """Mean true state (G, 6) over the flights; an ended flight holds its last position at zero velocity."""
-    stack = []
-    for rec in records:
-        states = carry_forward(rec.truth_t, rec.truth_state, grid)
-        ended = grid > rec.truth_t[-1] + 1e-3
-        states[ended, 3:] = 0.0
-        stack.append(states)
-    return np.nanmean(np.array(stack), axis=0)
+    """Mean true state (G, 6) over the flights (each held after its end, :func:`held_trajectory`)."""
+    return np.nanmean(np.array([held_trajectory(rec, grid) for rec in records]), axis=0)
+
+
+def _bound_or_none(states: np.ndarray, mission: Mission, terrain) -> np.ndarray | None:
+    try:
+        return pcrb_of_trajectory(states, mission, terrain)
+    except ValueError:  # the trajectory left the map: no bound
+        return None
+
+
+def _at_times(series: np.ndarray | None, grid: np.ndarray) -> dict[str, float | None]:
+    """``{"30": value, ...}`` of a series on ``grid`` at :data:`RMSE_TIMES_S` (None where missing)."""
+    out: dict[str, float | None] = {}
+    for t in RMSE_TIMES_S:
+        idx = np.flatnonzero(np.isclose(grid, t))
+        ok = series is not None and idx.size and np.isfinite(series[idx[0]])
+        out[str(t)] = round(float(series[idx[0]]), 3) if ok else None
+    return out
 
 
 def pcrb_of_trajectory(states: np.ndarray, mission: Mission, terrain) -> np.ndarray:
@@ -138,10 +159,7 @@ def policy_figures(records: list[FlightRecord], failed: list[dict], runs: int, g
     solve = np.concatenate([rec.solve_ms for rec in records]) if records else np.zeros(0)
     errors = np.array([carry_forward(rec.est_t, _errors(rec), grid) for rec in records]).reshape(len(records), -1)
     rmse = rmse_over_runs(errors) if records else np.full(len(grid), np.nan)
-    at = {}
-    for t in RMSE_TIMES_S:
-        idx = np.flatnonzero(np.isclose(grid, t))
-        at[str(t)] = None if not idx.size or not np.isfinite(rmse[idx[0]]) else round(float(rmse[idx[0]]), 3)
+    at = _at_times(rmse, grid)
     return {
         "runs": runs,
         "completed": len(records),
@@ -213,12 +231,14 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
         in_flight = np.array([(grid <= rec.truth_t[-1] + 1e-3) for rec in recs]).reshape(len(recs), -1).sum(axis=0)
         entry = {"rmse": rmse_over_runs(errors) if recs else np.full(len(grid), np.nan), "in_flight": in_flight,
                  "final_errors": [rec.summary["final_horizontal_error_m"] for rec in recs], "records": recs,
-                 "pcrb": None}
+                 "pcrb": None, "pcrb_runs": None}
         if recs:
-            try:
-                entry["pcrb"] = pcrb_of_trajectory(mean_trajectory(recs, grid), mission, terrain)
-            except ValueError:  # the mean trajectory left the map: no bound to draw
-                entry["pcrb"] = None
+            entry["pcrb"] = _bound_or_none(mean_trajectory(recs, grid), mission, terrain)
+            bounds = [_bound_or_none(held_trajectory(rec, grid), mission, terrain) for rec in recs]
+            bounds = [b for b in bounds if b is not None]
+            entry["pcrb_runs"] = rmse_over_runs(np.array(bounds)) if bounds else None
+        report["per_policy"][policy]["pcrb_m_at_s"] = {
+            name: _at_times(entry[key], grid) for name, key in (("mean_trajectory", "pcrb"), ("rms_over_runs", "pcrb_runs"))}
         series[policy] = entry
         for rec in recs:
             s = rec.summary
@@ -226,3 +246,27 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
                 "policy", "seed", "end_reason", "reached_target", "crashed", "sim_time_s", "wall_time_s",
                 "final_horizontal_error_m", "final_miss_distance_m", "fallbacks", "control_steps")} | {"run": rec.task.run})
     return report, series
+
+
+def markdown_table(report: dict) -> str:
+    """The per-policy table of ``campaign.json`` as GitHub Markdown (for the README and ``campaign.md``)."""
+    def cell(value, spec: str) -> str:
+        return "–" if value is None else format(value, spec)
+
+    times = [t for t in ("60", "300", "600") if any(e["horizontal_rmse_m_at_s"].get(t) is not None
+                                                    for e in report["per_policy"].values())]
+    header = ["policy", "flights", "reached C", "crashes", "final error median (m)", "p90 (m)",
+              "miss distance median (m)", "time to C median (s)"] + [f"RMSE at {t} s (m)" for t in times] + [
+              "fallbacks to α", "solve median (ms)", "solve p95 (ms)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for policy, e in report["per_policy"].items():
+        solve = e["solve_time_ms"] or {}
+        fraction = e["fallback_fraction"]
+        row = [f"`{policy}`", f"{e['completed']}/{e['runs']}", str(e["reached_target"]), str(e["crashes"]),
+               cell(e["final_error_m"]["median"], ".1f"), cell(e["final_error_m"]["p90"], ".1f"),
+               cell(e["miss_distance_m"]["median"], ".0f"), cell(e["time_to_target_s"]["median"], ".0f")]
+        row += [cell(e["horizontal_rmse_m_at_s"].get(t), ".1f") for t in times]
+        row += [f"{e['fallbacks']} ({cell(None if fraction is None else 100 * fraction, '.2f')} %)",
+                cell(solve.get("median"), ".1f"), cell(solve.get("p95"), ".1f")]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"

@@ -303,6 +303,10 @@ class Posterior:
 # ----------------------------------------------------------------------------------------------
 
 
+#: The ways velocity readings enter the filter (``velocity_update``).
+VELOCITY_UPDATES = ("local", "ensemble", "weights")
+
+
 class ParticleFilter:
     """Regularised bootstrap particle filter with adaptive resampling (see the module docstring).
 
@@ -326,8 +330,10 @@ class ParticleFilter:
             cut down to ``n_particles`` at the first resampling where its horizontal spread (square
             root of the largest eigenvalue of the weighted north-east covariance) is below
             ``acquisition_radius_m``, or at the first resampling after ``acquisition_max_s``.
-        velocity_update: ``"ensemble"`` moves the particles by an ensemble Kalman update for the
-            (linear-Gaussian) velocity reading, ``"weights"`` reweights them like the altimeter.
+        velocity_update: ``"local"`` moves the particles' velocities by an ensemble Kalman update
+            for the (linear-Gaussian) velocity reading and leaves their positions alone;
+            ``"ensemble"`` moves positions too, through their sample cross-covariance with
+            velocity; ``"weights"`` reweights them like the altimeter.
 
     Attributes:
         time_s: time of the current cloud, s.
@@ -350,7 +356,7 @@ class ParticleFilter:
         resampling: str = "systematic",
         time_s: float = 0.0,
         jitter_cap: float = 16.0,
-        velocity_update: str = "ensemble",
+        velocity_update: str = "local",
         n_acquisition: int | None = None,
         acquisition_radius_m: float = 30.0,
         acquisition_max_s: float = 60.0,
@@ -388,8 +394,9 @@ class ParticleFilter:
         self.acquisition_radius_m = _as_finite(acquisition_radius_m, "acquisition_radius_m")
         self.acquisition_max_s = _as_finite(acquisition_max_s, "acquisition_max_s")
         self.regularise = bool(regularise)
-        if velocity_update not in ("ensemble", "weights"):
-            raise ParticleFilterError(f"velocity_update: must be 'ensemble' or 'weights' (got {velocity_update!r})")
+        if velocity_update not in VELOCITY_UPDATES:
+            raise ParticleFilterError(f"velocity_update: must be one of {', '.join(VELOCITY_UPDATES)} "
+                                      f"(got {velocity_update!r})")
         self.velocity_update = velocity_update
         self.jitter_cap = _as_finite(jitter_cap, "jitter_cap")
         if self.jitter_cap < 0.0:
@@ -547,13 +554,14 @@ class ParticleFilter:
         self.predict(time_s, u_ned)
         if self._velocity_from_prior:
             return self._first_velocity_update(reading, covariance)
-        if self.velocity_update == "ensemble":
-            return self._ensemble_velocity_update(reading, covariance, cholesky)
+        if self.velocity_update in ("ensemble", "local"):
+            return self._ensemble_velocity_update(reading, covariance, cholesky, self.velocity_update == "local")
         whitened = whitening @ (reading[:, None] - self._state[3:])  # (3, N)
         log_likelihood = -0.5 * np.einsum("ij,ij->j", whitened, whitened)
         return self._correct(log_likelihood, "velocity")
 
-    def _ensemble_velocity_update(self, reading: np.ndarray, covariance: np.ndarray, noise_factor: np.ndarray) -> Posterior:
+    def _ensemble_velocity_update(self, reading: np.ndarray, covariance: np.ndarray, noise_factor: np.ndarray,
+                                  local: bool = True) -> Posterior:
         """Velocity reading assimilated by moving the particles (ensemble Kalman update), not by weights.
 
         The velocity sensor is linear and Gaussian, ``y = H x + eps``, ``H = [0 I₃]``,
@@ -569,13 +577,26 @@ class ParticleFilter:
         position (measured: a 300 m cloud fell to a 25 m one over the flat detour plateau in 60 s,
         600 m from the truth). The hybrid of Frei and Künsch (2013, "Bridging the ensemble Kalman
         and particle filters") uses the same idea for the linear part of the observation.
+
+        ``local`` (the default) keeps only the velocity rows of ``K`` (covariance localisation): the
+        position rows ``P_pv (P_vv + R)^-1`` come from a *sample* cross-covariance whose noise,
+        ``~ σ_p σ_v / sqrt(N)``, is as large as its true value here (velocities measured to 0.1 m/s,
+        positions spread over hundreds of metres), and moved the whole cloud by a few metres per
+        reading at random: measured on the detour plateau over 30 runs, the horizontal RMSE of
+        ``lq`` grew from the prior's 424 m to 521 m in 300 s over flat ground, where no reading
+        says anything about horizontal position.
         """
         weights = self._weights
         mean, cov = weighted_mean_and_covariance(self.particles, weights, self._workspace)
         gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3)
         perturbation = noise_factor @ self.rng.standard_normal((3, self.n_particles))
         innovation = reading[:, None] + perturbation - self._state[3:]
-        self._state = _read_only(self._state + gain @ innovation)
+        state = np.array(self._state)
+        if local:
+            state[3:] += gain[3:] @ innovation
+        else:
+            state += gain @ innovation
+        self._state = _read_only(state)
         self.n_updates += 1
         self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
         return self._posterior

@@ -146,7 +146,7 @@ class FilterSpec:
     regularise: bool = True
     resampling: str = "systematic"
     jitter_cap: float = 16.0
-    velocity_update: str = "ensemble"
+    velocity_update: str = "local"
     n_particles_acquisition: int = 50000
     acquisition_radius_m: float = 30.0
     acquisition_max_s: float = 60.0
@@ -425,8 +425,8 @@ def _validate(m: Mission, source: str) -> None:
     _check(f.acquisition_radius_m > 0, source, "filter.acquisition_radius_m",
            f"must be > 0 (got {f.acquisition_radius_m})")
     _check(f.acquisition_max_s >= 0, source, "filter.acquisition_max_s", f"must be >= 0 (got {f.acquisition_max_s})")
-    _check(f.velocity_update in ("ensemble", "weights"), source, "filter.velocity_update",
-           f"must be 'ensemble' or 'weights' (got {f.velocity_update!r})")
+    _check(f.velocity_update in ("local", "ensemble", "weights"), source, "filter.velocity_update",
+           f"must be 'local', 'ensemble' or 'weights' (got {f.velocity_update!r})")
     pol = m.policy
     _check(pol.name in POLICY_NAMES, source, "policy.name",
            f"unknown policy {pol.name!r} (known: {', '.join(POLICY_NAMES)})")

@@ -31,7 +31,7 @@ from sim.flight import Flight
 from sim.flight_report import estimation_errors, read_particle_snapshots
 from sim.plots import plot_errors, plot_trajectory
 
-__all__ = ["fly", "FlightError", "write_plots"]
+__all__ = ["fly", "FlightError", "write_plots", "last_error_line"]
 
 log = logging.getLogger(__name__)
 
@@ -45,14 +45,17 @@ def _companion_command(mission_path: Path, port: int, out_dir: Path) -> list[str
             "--connect", f"udpout:127.0.0.1:{port}", "--log-dir", str(out_dir)]
 
 
-def _last_error_line(path: Path) -> str:
-    """The companion's one-line reason (its last ERROR log line), or ''."""
+def last_error_line(path: Path, fallback_to_last_line: bool = False) -> str:
+    """A process's one-line reason from its log: the last ERROR line's message (else, optionally, the
+    last line), or ''."""
     try:
         lines = path.read_text(errors="replace").splitlines()
     except OSError:
         return ""
     errors = [line.split(" ERROR ", 1)[1] for line in lines if " ERROR " in line]
-    return errors[-1] if errors else ""
+    if errors:
+        return errors[-1]
+    return lines[-1] if fallback_to_last_line and lines else ""
 
 
 def _stop(proc: subprocess.Popen | None) -> int | None:
@@ -117,7 +120,7 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
         if not flight.wait_for_companion(mission.link.connect_timeout_s, alive):
             if proc is not None and proc.poll() is not None:
                 stderr_file.flush()
-                reason = _last_error_line(out_dir / "companion.stderr")
+                reason = last_error_line(out_dir / "companion.stderr")
                 raise FlightError(f"the companion exited with status {proc.returncode} before connecting"
                                   + (f": {reason}" if reason else f" (see {out_dir / 'companion.stderr'})"))
             raise FlightError(f"no companion heartbeat on udp 127.0.0.1:{flight.port} within "

@@ -187,10 +187,13 @@ def test_resampling_filter_matches_kalman(measurements, kalman):
     assert np.max(np.abs(scale * w)) < 25.0, scale * w
 
 
-def test_ensemble_velocity_update_matches_kalman(measurements, kalman):
-    """The default: velocity readings move the particles (EnKF), altimeter readings reweight them."""
-    posterior, pf = run_filter(measurements, seed=5, n_particles=20_000, regularise=True)
-    assert pf.velocity_update == "ensemble"
+@pytest.mark.parametrize("velocity_update", ["local", "ensemble"])
+def test_ensemble_velocity_update_matches_kalman(measurements, kalman, velocity_update):
+    """Velocity readings move the particles (EnKF; "local", the default, moves velocities only),
+    altimeter readings reweight them; both stay within the Kalman tolerances here."""
+    posterior, pf = run_filter(measurements, seed=5, n_particles=20_000, regularise=True,
+                               velocity_update=velocity_update)
+    assert pf.velocity_update == velocity_update
     z, w = whitened_errors(posterior, *kalman)
     scale = math.sqrt(pf.n_particles)
     assert np.max(np.abs(scale * z)) < 16.0, scale * z
@@ -603,3 +606,33 @@ def test_acquisition_cloud_is_cut_down_once_compact_or_late(prior_std_m, max_s, 
 def test_acquisition_count_below_the_target_is_refused():
     with pytest.raises(ParticleFilterError, match="n_acquisition"):
         ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(0), n_acquisition=100)
+
+
+class FlatTerrain:
+    def elevation(self, north, east):
+        return np.zeros(np.shape(north))
+
+
+def _drift_over_flat_ground(velocity_update: str) -> float:
+    """Horizontal distance (m) between the cloud's mean and the mean dead-reckoned from the prior after
+    60 s of 10 Hz velocity readings over flat ground (nothing observes horizontal position)."""
+    rng = np.random.default_rng(11)
+    prior_mean = np.array([0.0, 0.0, -500.0, 5.0, 0.0, 0.0])
+    prior_std = np.array([300.0, 300.0, 5.0, 1.0, 1.0, 1.0])
+    pf = ParticleFilter(MODEL, FlatTerrain(), 2000, prior_mean, prior_std, np.random.default_rng(3),
+                        velocity_update=velocity_update, resample_threshold=0.0)
+    cov = np.eye(3) * 0.01
+    start = None
+    for k in range(1, 601):
+        posterior = pf.update_velocity(0.1 * k, prior_mean[3:] + 0.1 * rng.standard_normal(3), cov, np.zeros(3))
+        if start is None:
+            start = posterior.mean[:2] - posterior.mean[3:5] * 0.1
+    expected = start + prior_mean[3:5] * 60.0
+    return float(np.linalg.norm(posterior.mean[:2] - expected))
+
+
+def test_local_velocity_update_does_not_move_the_cloud_over_flat_ground():
+    local = _drift_over_flat_ground("local")
+    full = _drift_over_flat_ground("ensemble")
+    assert local < 20.0  # dead reckoning with the estimated velocity (measured 9.4 m)
+    assert full > 10.0 * local  # the sample cross-covariance moves the whole cloud at random (measured 771 m)
