@@ -46,9 +46,17 @@ def _command_line(args) -> str:
     return shlex.join(parts)
 
 
+def _terminate_like_interrupt(signum, frame):  # noqa: ARG001
+    raise KeyboardInterrupt
+
+
 def run(args) -> int:
     """Fly (or resume) the campaign, then write ``campaign.json`` and the PNGs; 0 on success, 2 on a
-    user error, 1 when some flights failed (the report is written all the same)."""
+    user error, 1 when some flights failed (the report is written all the same). SIGTERM stops it like
+    Ctrl-C: the flights in the air are stopped, complete ones are kept."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate_like_interrupt)
     from campaign.flights import CampaignError, parse_policies, plan_tasks, run_campaign
     from campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
     from campaign.report import build_report, markdown_table

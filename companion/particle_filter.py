@@ -38,6 +38,24 @@ One cycle, for a measurement ``y`` at time ``t``:
    Measured on the jacksboro mission, 8 seeds, N = 5000 (final error under 35 m): cap 4, 5 of 8;
    cap 16, 7 of 8; cap 64, 4 of 7; the failures lock on a wrong mode 300-700 m away early on.
 
+**Marginalised down position** (``marginalise_down``, Rao-Blackwellisation; ours, measured): the
+altimeter is linear in ``d`` and so are the dynamics, so given a particle's sampled horizontal
+position and velocity history ``d`` is Gaussian, ``N(m_l, P)``, with the *same* variance ``P`` for every
+particle. The cloud then samples ``(n, e, v)`` and carries ``m_l`` in its down column:
+
+- prediction: ``m_l <- m_l + A_dv vd_l + B_d u_d + (Q_dv/Q_vv) w_vd,l`` (the mean of the down noise
+  given the particle's sampled down-velocity noise ``w_vd,l``), ``P <- P + Q_dd - Q_dv²/Q_vv``;
+- altimeter: weight ``N(y; -m_l - h_l, P + σ²)``, then ``m_l <- m_l - P/(P+σ²) (y + m_l + h_l)``,
+  ``P <- P σ²/(P+σ²)``;
+- the estimate's down variance is ``P + Σ w_l (m_l - m̄)²``; the regularisation jitters ``(n, e)``
+  only.
+
+Over flat ground every particle then gets the same weight (``h_l`` is the same), so the cloud is not
+resampled and its horizontal positions do not collapse into clumps; with sampled ``d``, each
+reading reweighted the particles by their down values, the cloud was resampled every few seconds,
+and after a few hundred seconds over the detour plateau its horizontal positions had collapsed into
+a few clusters hundreds of metres apart.
+
 **First readings** (exact): until the first prediction, the prior's velocity and its down
 position are independent Gaussian draws, so the first velocity reading and the first altimeter
 reading are assimilated in closed form on those components (optimal importance distribution)
@@ -334,6 +352,8 @@ class ParticleFilter:
             for the (linear-Gaussian) velocity reading and leaves their positions alone;
             ``"ensemble"`` moves positions too, through their sample cross-covariance with
             velocity; ``"weights"`` reweights them like the altimeter.
+        marginalise_down: carry the down position as a per-particle Gaussian (see the module
+            docstring) instead of sampling it.
 
     Attributes:
         time_s: time of the current cloud, s.
@@ -360,6 +380,7 @@ class ParticleFilter:
         n_acquisition: int | None = None,
         acquisition_radius_m: float = 30.0,
         acquisition_max_s: float = 60.0,
+        marginalise_down: bool = False,
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
@@ -398,12 +419,14 @@ class ParticleFilter:
             raise ParticleFilterError(f"velocity_update: must be one of {', '.join(VELOCITY_UPDATES)} "
                                       f"(got {velocity_update!r})")
         self.velocity_update = velocity_update
+        self.marginalise_down = bool(marginalise_down)
+        self._jitter_dim = 2 if self.marginalise_down else _JITTERED_DIM
         self.jitter_cap = _as_finite(jitter_cap, "jitter_cap")
         if self.jitter_cap < 0.0:
             raise ParticleFilterError(f"jitter_cap: must be >= 0 (got {jitter_cap!r})")
         self.resampling = resampling
         self._resample_scheme = RESAMPLING_SCHEMES[resampling]
-        self.bandwidth = regularisation_bandwidth(self.n_particles, _JITTERED_DIM)
+        self.bandwidth = regularisation_bandwidth(self.n_particles, self._jitter_dim)
         self.time_s = _as_finite(time_s, "time_s")
         self._start_time_s = self.time_s
         self.n_resamples = 0
@@ -416,7 +439,12 @@ class ParticleFilter:
         n = self.n_particles
         self._noise = np.empty((STATE_DIM, n))  # scratch: prediction noise
         self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))  # scratch: moments
-        self._state = _read_only(mean[:, None] + std[:, None] * rng.standard_normal((STATE_DIM, n)))
+        state = mean[:, None] + std[:, None] * rng.standard_normal((STATE_DIM, n))
+        self._down_var = 0.0  # P of the marginalised down position (0 when d is sampled)
+        if self.marginalise_down:
+            state[2] = mean[2]
+            self._down_var = float(std[2]) ** 2
+        self._state = _read_only(state)
         self._set_uniform_weights()
         # While no prediction has mixed the components, the cloud's velocity and its down
         # position are i.i.d. Gaussian draws independent of everything else (the prior):
@@ -425,7 +453,7 @@ class ParticleFilter:
         self._prior_mean = mean
         self._prior_std = std
         self._velocity_from_prior = bool(np.all(std[3:] > 0.0))
-        self._down_from_prior = bool(std[2] > 0.0)
+        self._down_from_prior = bool(std[2] > 0.0) and not self.marginalise_down
         self._posterior: Posterior | None = None
 
     # -- state -----------------------------------------------------------------------------------
@@ -450,7 +478,7 @@ class ParticleFilter:
         self.n_particles = n
         self._noise = np.empty((STATE_DIM, n))
         self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))
-        self.bandwidth = regularisation_bandwidth(n, _JITTERED_DIM)
+        self.bandwidth = regularisation_bandwidth(n, self._jitter_dim)
 
     def _set_uniform_weights(self) -> None:
         n = self.n_particles
@@ -465,6 +493,9 @@ class ParticleFilter:
 
     def _summarise(self, resampled: bool, ess: float) -> Posterior:
         mean, cov = weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+        if self._down_var:
+            cov = np.array(cov)
+            cov[2, 2] += self._down_var
         return Posterior(
             time_s=self.time_s,
             mean=_read_only(mean),
@@ -494,10 +525,16 @@ class ParticleFilter:
         self._velocity_from_prior = False
         self._down_from_prior = False
         transition, control = self.model.transition(dt)
-        noise_factor = psd_factor(self.model.process_noise_cov(dt))
+        process_cov = self.model.process_noise_cov(dt)
+        noise_factor = psd_factor(process_cov)
         self.rng.standard_normal(out=self._noise)
         predicted = transition @ self._state  # (6, N), a new array: published snapshots stay valid
         scaled_noise = np.matmul(noise_factor, self._noise, out=self._workspace[0])
+        if self.marginalise_down:  # the down mean moves by E[w_d | w_vd]; P grows by Var[w_d | w_vd]
+            q_dd, q_dv, q_vv = process_cov[2, 2], process_cov[2, 5], process_cov[5, 5]
+            ratio = q_dv / q_vv if q_vv > 0.0 else 0.0
+            np.multiply(scaled_noise[5], ratio, out=scaled_noise[2])
+            self._down_var += max(q_dd - ratio * q_dv, 0.0)
         predicted += scaled_noise
         predicted += (control @ u)[:, None]
         self._state = _read_only(predicted)
@@ -525,7 +562,9 @@ class ParticleFilter:
         if sigma <= 0.0:
             raise ParticleFilterError(f"sigma_m: must be > 0 (got {sigma_m!r})")
         self.predict(time_s, u_ned)
-        if self._down_from_prior:
+        if self.marginalise_down:
+            log_likelihood = self._marginal_altitude_update(reading, sigma)
+        elif self._down_from_prior:
             log_likelihood = self._first_altitude_update(reading, sigma)
         else:
             residual = reading - height_above_terrain(self.particles, self.terrain)
@@ -533,6 +572,20 @@ class ParticleFilter:
             log_likelihood = -0.5 * residual * residual
         log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
         return self._correct(log_likelihood, "altitude")
+
+    def _marginal_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
+        """Kalman update of every particle's down mean ``m_l`` and of the shared ``P``; returns the log
+        predictive likelihood ``-1/2 r_l²/(P + σ²)``, ``r_l = y + m_l + h_l`` (NaN off the map)."""
+        north, east = self._state[0], self._state[1]
+        terrain_height = np.asarray(self.terrain.elevation(north, east), dtype=float)
+        residual = reading + self._state[2] + terrain_height
+        innovation_var = self._down_var + sigma * sigma
+        state = np.array(self._state)
+        gain = self._down_var / innovation_var
+        state[2] = np.where(np.isfinite(residual), state[2] - gain * residual, state[2])
+        self._state = _read_only(state)
+        self._down_var = self._down_var * sigma * sigma / innovation_var
+        return -0.5 * residual * residual / innovation_var
 
     def update_velocity(self, time_s: float, v_ned, cov, u_ned) -> Posterior:
         """Predict to ``time_s``, then correct with a velocity reading ``v_ned`` (3,) of covariance ``cov`` (3, 3).
@@ -684,8 +737,9 @@ class ParticleFilter:
         n_out = self.n_particles
         acquiring = self.n_particles > self.target_n_particles
         if self.regularise or acquiring:
-            workspace = (self._workspace[0][:_JITTERED_DIM], self._workspace[1][:_JITTERED_DIM])
-            _, position_cov = weighted_mean_and_covariance(self.particles[:, :_JITTERED_DIM], weights, workspace)
+            jd = self._jitter_dim
+            workspace = (self._workspace[0][:jd], self._workspace[1][:jd])
+            _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)
         if acquiring:
             spread = math.sqrt(max(float(np.max(np.linalg.eigvalsh(position_cov[:2, :2]))), 0.0))
             if spread < self.acquisition_radius_m or self.time_s - self._start_time_s >= self.acquisition_max_s:
@@ -701,8 +755,8 @@ class ParticleFilter:
         if n_out != self.n_particles:
             self._resize(n_out)
         if self.regularise:
-            jitter = self.rng.standard_normal((_JITTERED_DIM, self.n_particles))
-            resampled[:_JITTERED_DIM] += kernel_factor @ jitter
+            jitter = self.rng.standard_normal((self._jitter_dim, self.n_particles))
+            resampled[:self._jitter_dim] += kernel_factor @ jitter
         self._state = _read_only(resampled)
         self._set_uniform_weights()
         self._last_resample_time = self.time_s

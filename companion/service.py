@@ -52,7 +52,8 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                           regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap,
                           velocity_update=f.velocity_update,
                           n_acquisition=max(f.n_particles_acquisition, f.n_particles),
-                          acquisition_radius_m=f.acquisition_radius_m, acquisition_max_s=f.acquisition_max_s)
+                          acquisition_radius_m=f.acquisition_radius_m, acquisition_max_s=f.acquisition_max_s,
+                          marginalise_down=f.marginalise_down)
 
 
 def wire_setpoint(u: np.ndarray, u_max: float) -> np.ndarray:

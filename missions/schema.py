@@ -150,6 +150,7 @@ class FilterSpec:
     n_particles_acquisition: int = 50000
     acquisition_radius_m: float = 30.0
     acquisition_max_s: float = 60.0
+    marginalise_down: bool = True
 
 
 @dataclass(frozen=True)

@@ -97,3 +97,37 @@ def test_a_folder_of_another_mission_is_refused(tmp_path, mission):
 def test_run_count_is_checked(tmp_path):
     with pytest.raises(CampaignError, match="--runs"):
         plan_tasks(Path(tmp_path), 0, ["lq"], 0)
+
+
+def test_sigterm_stops_the_campaign_and_its_flights(tmp_path):
+    """A terminated campaign stops the flights it started (they run in their own sessions) and exits 130."""
+    import signal
+    import subprocess
+    import time
+
+    script = (
+        "import sys\n"
+        "from campaign import flights\n"
+        "from campaign.cli import _terminate_like_interrupt\n"
+        "import signal\n"
+        "signal.signal(signal.SIGTERM, _terminate_like_interrupt)\n"
+        "from missions import load_mission\n"
+        "def command(task, mission_path, plots):\n"
+        "    return [sys.executable, '-c', 'import time, pathlib; pathlib.Path(%r).write_text(\"x\"); time.sleep(120)'"
+        " % str(task.out_dir / 'started')]\n"
+        "try:\n"
+        f"    flights.run_campaign(load_mission('detour'), {str(tmp_path)!r}, 2, ['alpha'], jobs=2, command_for=command)\n"
+        "except KeyboardInterrupt:\n"
+        "    sys.exit(130)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    started = [tmp_path / "flights" / "alpha" / f"run-00{j}" / "started" for j in (0, 1)]
+    deadline = time.monotonic() + 60
+    while not all(p.exists() for p in started) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert all(p.exists() for p in started)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 130
+    result = subprocess.run(["pgrep", "-f", str(tmp_path / "flights")], capture_output=True, text=True)
+    assert result.stdout.strip() == ""  # no flight left behind
+    assert not any((tmp_path / "flights" / "alpha" / f"run-00{j}" / "summary.json").exists() for j in (0, 1))

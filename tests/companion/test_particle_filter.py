@@ -636,3 +636,35 @@ def test_local_velocity_update_does_not_move_the_cloud_over_flat_ground():
     full = _drift_over_flat_ground("ensemble")
     assert local < 20.0  # dead reckoning with the estimated velocity (measured 9.4 m)
     assert full > 10.0 * local  # the sample cross-covariance moves the whole cloud at random (measured 771 m)
+
+
+@pytest.mark.parametrize("regularise", [False, True])
+def test_marginalised_down_matches_kalman(measurements, kalman, regularise):
+    """Rao-Blackwellised down position: the same Kalman tolerances as the sampled filter."""
+    posterior, pf = run_filter(measurements, seed=7, n_particles=20_000, regularise=regularise, marginalise_down=True)
+    z, w = whitened_errors(posterior, *kalman)
+    scale = math.sqrt(pf.n_particles)
+    assert np.max(np.abs(scale * z)) < 16.0, scale * z
+    assert np.max(np.abs(scale * w)) < 25.0, scale * w
+
+
+def test_marginalised_down_keeps_a_cloud_over_flat_ground_unresampled():
+    """Over flat ground every particle explains the altimeter equally: no resampling, no clumping;
+    with sampled down positions the same readings resample the cloud again and again."""
+    rng = np.random.default_rng(2)
+    prior_mean = np.array([0.0, 0.0, -500.0, 5.0, 0.0, 0.0])
+    prior_std = np.array([300.0, 300.0, 20.0, 1.0, 1.0, 1.0])
+    counts = {}
+    for marginalise in (True, False):
+        pf = ParticleFilter(MODEL, FlatTerrain(), 2000, prior_mean, prior_std, np.random.default_rng(3),
+                            marginalise_down=marginalise)
+        for k in range(1, 301):
+            t = 0.1 * k
+            pf.update_altitude(t, 500.0 + 2.0 * rng.standard_normal(), np.zeros(3))
+            pf.update_velocity(t, prior_mean[3:] + 0.1 * rng.standard_normal(3), np.eye(3) * 0.01, np.zeros(3))
+        counts[marginalise] = pf.n_resamples
+        if marginalise:
+            posterior = pf.posterior()
+            assert posterior.ess > 0.95 * 2000  # only the particles' down-velocity spread tells them apart
+            assert 0.5 < math.sqrt(posterior.cov[2, 2]) < 2.0  # the down position is known to about a metre
+    assert counts[True] == 0 and counts[False] > 3, counts
