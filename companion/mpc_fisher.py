@@ -49,7 +49,28 @@ from companion.plant_model import PlantModel, discretise
 from companion.policy import PolicyResult
 from companion.resampling import systematic_resample
 
-__all__ = ["FisherDriftMpc"]
+__all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "scenario_horizontal_criterion"]
+
+#: How the scenarios enter the information term: ``"information"`` (the paper, DESIGN section 7: one
+#: recursion on the scenario-averaged information, cost ``g_fish(J_i)``) or ``"criterion"`` (each
+#: scenario its own horizontal recursion, cost the scenarios' mean ``tr(J_l⁻¹)``).
+INFORMATION_AVERAGES = ("information", "criterion")
+
+
+def scenario_horizontal_criterion(j_nn, j_ne, j_ee, q, k, m_nn, m_ne, m_ee):
+    """One stage of the per-scenario horizontal information recursion (arrays, numpy or CasADi rows):
+
+    ``P = J⁻¹``, ``J⁺ = (P + q I)⁻¹ + k M`` with ``M = [[m_nn, m_ne], [m_ne, m_ee]]`` the scenario's
+    expected slope moments and ``k = n/σ_alt²`` (``n`` readings); returns ``(J⁺ entries, tr(J⁺⁻¹))``.
+    Closed-form 2×2 inverses: ``[[a, b], [b, c]]⁻¹ = [[c, -b], [-b, a]] / (ac - b²)``.
+    """
+    det = j_nn * j_ee - j_ne * j_ne
+    p_nn, p_ne, p_ee = j_ee / det + q, -j_ne / det, j_nn / det + q
+    det_p = p_nn * p_ee - p_ne * p_ne
+    a = p_ee / det_p + k * m_nn
+    b = -p_ne / det_p + k * m_ne
+    c = p_nn / det_p + k * m_ee
+    return a, b, c, (a + c) / (a * c - b * b)
 
 # ``fisher-distance`` (CDC 2017) is the same scenario MPC with ``drift=None``: no drift constraint,
 # and the cost ``Σ_i mean_l ||p_i^l - p*||² / D² + w(t) g_fish(J_i)/g_fish(J_0) + w_eco ...`` with
@@ -67,7 +88,8 @@ class FisherDriftMpc:
                  sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
                  n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, max_cpu_time_s: float = 0.8,
                  stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0,
-                 information_blur: float = 1.0, information_field: InformationField | None = None):
+                 information_blur: float = 1.0, information_field: InformationField | None = None,
+                 information_average: str = "criterion"):
         self.feedback = feedback
         self.drift = drift
         self.name = "fisher-drift" if drift is not None else "fisher-distance"
@@ -91,6 +113,9 @@ class FisherDriftMpc:
         # The scenarios' measurement information is the smoothed-moment form of companion.information_field,
         # with the smoothing b = information_blur x the cloud's horizontal std per axis (0: exact moments).
         self.information_blur = float(information_blur)
+        if information_average not in INFORMATION_AVERAGES:
+            raise ValueError(f"information_average: must be one of {INFORMATION_AVERAGES} (got {information_average!r})")
+        self.information_average = information_average
         self._field = information_field if information_field is not None else InformationField(terrain)
         self._solver = self._build(w_eco, max_cpu_time_s)
         self._warm: np.ndarray | None = None
@@ -106,30 +131,41 @@ class FisherDriftMpc:
         fish_weight = casadi.MX.sym("fish_weight")  # fisher-distance: the time-decreasing weight
         distance_scale = casadi.MX.sym("distance_scale")
         blur = casadi.MX.sym("blur")
+        jh0 = casadi.MX.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
+        scale_h = casadi.MX.sym("scale_h")  # tr of the posterior's horizontal covariance
         target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
         moments_of = self._field.casadi_function().map(S)
         x = x0
         J = j0
+        jl = [casadi.repmat(jh0[k], 1, S) for k in range(3)]
+        k_alt = self.stage_periods / self.R[0, 0]
         cost = 0
         for i in range(T):
             x = casadi.mtimes(A, x) + casadi.repmat(casadi.mtimes(B, u[:, i]), 1, S) + noise[:, i * S:(i + 1) * S]
-            moments = casadi.sum2(moments_of(x[0, :], x[1, :], casadi.repmat(blur, 1, S))) / S
-            info = self.stage_periods * casadi_moment_measurement_information(moments, self.R)
-            J = casadi_information_step(J, A, Q, info)
+            per_scenario = moments_of(x[0, :], x[1, :], casadi.repmat(blur, 1, S))  # (5, S)
+            if self.information_average == "information":
+                moments = casadi.sum2(per_scenario) / S
+                info = self.stage_periods * casadi_moment_measurement_information(moments, self.R)
+                J = casadi_information_step(J, A, Q, info)
+                information_term = casadi_g_fish(J, self.fisher_kind) / scale
+            else:
+                *jl, trace = scenario_horizontal_criterion(*jl, self.Q[0, 0], k_alt, per_scenario[2, :],
+                                                           per_scenario[3, :], per_scenario[4, :])
+                information_term = casadi.sum2(trace) / (S * scale_h)
             cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2
             if self.drift is not None:
-                cost += casadi_g_fish(J, self.fisher_kind) / scale
+                cost += information_term
             else:  # CDC 2017: mean squared distance of the scenarios to the target + weighted information
                 offsets = x[0:3, :] - casadi.repmat(target, 1, S)
                 cost += casadi.sumsqr(offsets) / (S * distance_scale**2)
-                cost += fish_weight * casadi_g_fish(J, self.fisher_kind) / scale
+                cost += fish_weight * information_term
         constraints = [casadi.sumsqr(u[:, i]) for i in range(T)]
         if self.drift is not None:
             constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
         params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, fish_weight,
-                                distance_scale, blur)
+                                distance_scale, blur, jh0, scale_h)
         nlp = {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                    "ipopt.max_cpu_time": max_cpu_time_s, "ipopt.hessian_approximation": "limited-memory",
@@ -167,8 +203,11 @@ class FisherDriftMpc:
         distance = max(float(np.linalg.norm(x_hat[:3] - self.feedback.target)), 100.0)
         cov = np.asarray(posterior.cov, dtype=float)
         blur = self.information_blur * float(np.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0)))
+        horizontal = cov[:2, :2] + 1e-6 * np.eye(2)
+        jh = np.linalg.inv(horizontal)
         params = np.concatenate([x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
-                                 [scale, self.fisher_weight_at(posterior.time_s), distance, blur]])
+                                 [scale, self.fisher_weight_at(posterior.time_s), distance, blur,
+                                  jh[0, 0], jh[0, 1], jh[1, 1], float(np.trace(horizontal))]])
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         try:
             solution = self._solver(x0=guess, p=params, lbg=-np.inf, ubg=self._ubg)

@@ -89,7 +89,7 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
     return FisherDriftMpc(feedback, drift, terrain, model, mission.sensors.altimeter_sigma_m,
                           mission.sensors.velocity_sigma_m_s, rng, horizon=pol.horizon, n_scenarios=pol.n_scenarios,
                           fisher_kind=pol.g_fish, w_eco=pol.w_eco, stage_periods=pol.stage_periods,
-                          information_blur=pol.information_blur)
+                          information_blur=pol.information_blur, information_average=pol.information_average)
 
 
 def _fisher_distance(mission, feedback, terrain) -> Policy:
@@ -103,7 +103,8 @@ def _fisher_distance(mission, feedback, terrain) -> Policy:
                           mission.sensors.velocity_sigma_m_s, seed_streams(mission.seed)["policy"],
                           horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,
                           stage_periods=pol.stage_periods, fisher_weight=pol.fisher_weight,
-                          fisher_decay_s=pol.fisher_decay_s, information_blur=pol.information_blur)
+                          fisher_decay_s=pol.fisher_decay_s, information_blur=pol.information_blur,
+                          information_average=pol.information_average)
 
 
 POLICIES: dict[str, Callable[..., Policy]] = {

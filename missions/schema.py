@@ -178,6 +178,7 @@ class PolicySpec:
     fisher_weight: float = 1.0
     fisher_decay_s: float = 300.0
     information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
+    information_average: str = "criterion"  # or "information" (the paper): see companion/mpc_fisher.py
 
 
 @dataclass(frozen=True)
@@ -444,6 +445,8 @@ def _validate(m: Mission, source: str) -> None:
     _check(1 <= pol.stage_periods <= 60, source, "policy.stage_periods", f"must be in 1..60 (got {pol.stage_periods})")
     _check(pol.fisher_weight >= 0, source, "policy.fisher_weight", f"must be >= 0 (got {pol.fisher_weight})")
     _check(pol.fisher_decay_s > 0, source, "policy.fisher_decay_s", f"must be > 0 (got {pol.fisher_decay_s})")
+    _check(pol.information_average in ("information", "criterion"), source, "policy.information_average",
+           f"must be 'information' or 'criterion' (got {pol.information_average!r})")
     _check(0 <= pol.information_blur <= 10, source, "policy.information_blur",
            f"must be in [0, 10] (got {pol.information_blur})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",

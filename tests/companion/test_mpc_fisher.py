@@ -74,3 +74,33 @@ def test_fisher_distance_solves_without_a_drift_constraint():
     # Far from the target the distance term dominates: it accelerates towards it.
     direction = (TARGET - mean[:3]) / np.linalg.norm(TARGET - mean[:3])
     assert result.u_ned @ direction > 0.5
+
+
+def test_scenario_horizontal_criterion_matches_the_matrix_recursion():
+    from companion.mpc_fisher import scenario_horizontal_criterion
+
+    j = np.array([[2e-4, 3e-5], [3e-5, 1e-4]])
+    m = np.array([[0.02, -0.004], [-0.004, 0.01]])
+    q, k = 5.0, 1.25
+    a, b, c, trace = scenario_horizontal_criterion(j[0, 0], j[0, 1], j[1, 1], q, k, m[0, 0], m[0, 1], m[1, 1])
+    expected = np.linalg.inv(np.linalg.inv(j) + q * np.eye(2)) + k * m
+    assert np.allclose([a, b, c], [expected[0, 0], expected[0, 1], expected[1, 1]], rtol=1e-12)
+    assert trace == pytest.approx(np.trace(np.linalg.inv(expected)), rel=1e-12)
+
+
+def test_criterion_average_solves_and_respects_the_drift_constraint():
+    terrain = load_map("jacksboro")
+    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
+    drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
+                                            np.random.default_rng(1))
+    policy = FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
+                            horizon=6, n_scenarios=8, information_average="criterion")
+    mean = np.array([6000.0, 5000.0, -1150.0, 0.0, 0.0, 0.0])
+    posterior = cloud_posterior(mean, np.array([200.0, 200.0, 5.0, 0.5, 0.5, 0.5]))
+    result = policy.step(posterior)
+    assert result.success, result.status
+    assert np.linalg.norm(result.u_ned) <= 2.0 + 1e-6
+    assert drift.satisfied(posterior.mean, result.u_ned)
+    with pytest.raises(ValueError, match="information_average"):
+        FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
+                       horizon=3, n_scenarios=2, information_average="median")
