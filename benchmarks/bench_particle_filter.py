@@ -72,7 +72,8 @@ def benchmark_one(terrain, n_particles: int, steps: int, warmup: int, seed: int)
     truth = np.array([north0, east0, down, *velocity])
     model = PlantModel()
     rng = np.random.default_rng(seed)
-    pf = ParticleFilter(model, terrain, n_particles, truth, PRIOR_STD, rng, sigma_alt_m=SIGMA_ALT_M)
+    pf = ParticleFilter(model, terrain, n_particles, truth, PRIOR_STD, rng, sigma_alt_m=SIGMA_ALT_M,
+                        marginalise_down=True)  # as flown (filter.marginalise_down)
     hover = np.zeros(3)
     step_ms, resampled = [], []
     time_s = 0.0

@@ -20,12 +20,12 @@ POLICY_COLOURS = {"lq": "tab:blue", "fisher-drift": "tab:red", "fisher-distance"
 
 
 def plot_rmse(path, series: dict, policies: list[str], title: str = "") -> None:
-    """Horizontal RMSE over the runs against time (solid), the posterior Cramér-Rao bound as the RMS over
-    the runs of each run's bound (dashed) and along the policy's mean true trajectory (dotted); below,
-    the number of flights still flying."""
+    """Horizontal RMSE over the runs against time (solid), the posterior Cramér-Rao bound with the
+    information averaged over the runs' true trajectories (dashed) and along the policy's mean true
+    trajectory (dotted); below, the number of flights still flying."""
     grid = series["grid_s"]
-    fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(10, 7.5), dpi=110, sharex=True,
-                                   gridspec_kw={"height_ratios": [3.2, 1], "hspace": 0.45})
+    fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(10, 7.5), dpi=110, sharex=True, layout="constrained",
+                                   gridspec_kw={"height_ratios": [3.2, 1]})
     for policy in policies:
         entry = series[policy]
         colour = POLICY_COLOURS.get(policy, None)
@@ -34,7 +34,7 @@ def plot_rmse(path, series: dict, policies: list[str], title: str = "") -> None:
             continue
         ax.plot(grid, entry["rmse"], color=colour, lw=1.8, label=f"{policy} RMSE ({runs} runs)")
         if entry.get("pcrb_runs") is not None:
-            ax.plot(grid, entry["pcrb_runs"], color=colour, lw=1.1, ls="--", label=f"{policy} PCRB, RMS over the runs")
+            ax.plot(grid, entry["pcrb_runs"], color=colour, lw=1.1, ls="--", label=f"{policy} PCRB over the runs' trajectories")
         if entry["pcrb"] is not None:
             ax.plot(grid, entry["pcrb"], color=colour, lw=0.9, ls=":", label=f"{policy} PCRB of the mean trajectory")
         ax_n.step(grid, entry["in_flight"], where="post", color=colour, lw=1.4, label=policy)
@@ -48,7 +48,6 @@ def plot_rmse(path, series: dict, policies: list[str], title: str = "") -> None:
     ax_n.set_ylabel("flights flying")
     ax_n.set_xlabel("sim time (s)")
     ax_n.grid(True, alpha=0.3)
-    fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
 

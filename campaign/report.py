@@ -9,8 +9,9 @@ last estimate (the vehicle would hold there under ``α``), so every RMSE point a
 completed runs of the policy; ``in_flight`` counts the flights still flying at each time. For the
 posterior Cramér-Rao bound an ended flight holds its last position, at rest. Two bounds are given:
 along the policy's *mean* true trajectory (what the issue asked for; misleading when runs detour to
-either side, since their mean then crosses the plateau) and the RMS over the runs of the bound along
-each run's own true trajectory (the one the RMSE should be compared with).
+either side, since their mean then crosses the plateau) and Tichavský's recursion with the measurement
+information averaged over the runs' own true trajectories (a lower bound on the RMSE over the runs:
+the one to compare the RMSE with).
 """
 
 from __future__ import annotations
@@ -133,7 +134,8 @@ def _at_times(series: np.ndarray | None, grid: np.ndarray) -> dict[str, float | 
 
 
 def pcrb_of_trajectory(states: np.ndarray, mission: Mission, terrain) -> np.ndarray:
-    """Horizontal posterior Cramér-Rao bound (m) along ``states`` (G, 6) on a 1-control-period grid.
+    """Horizontal posterior Cramér-Rao bound (m) along ``states`` (G, 6), or over the runs' trajectories
+    (R, G, 6) with the information averaged over them, on a 1-control-period grid.
 
     ``J_0 = diag(prior std)⁻²`` and, per period, ``J⁺ = (Q + A J⁻¹ Aᵀ)⁻¹ + n_alt Hᵀ R⁻¹ H`` with the
     plant's ``A``, ``Q`` over one control period and the information of the ``n_alt`` altimeter and
@@ -234,11 +236,9 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
                  "pcrb": None, "pcrb_runs": None}
         if recs:
             entry["pcrb"] = _bound_or_none(mean_trajectory(recs, grid), mission, terrain)
-            bounds = [_bound_or_none(held_trajectory(rec, grid), mission, terrain) for rec in recs]
-            bounds = [b for b in bounds if b is not None]
-            entry["pcrb_runs"] = rmse_over_runs(np.array(bounds)) if bounds else None
+            entry["pcrb_runs"] = _bound_or_none(np.array([held_trajectory(rec, grid) for rec in recs]), mission, terrain)
         report["per_policy"][policy]["pcrb_m_at_s"] = {
-            name: _at_times(entry[key], grid) for name, key in (("mean_trajectory", "pcrb"), ("rms_over_runs", "pcrb_runs"))}
+            name: _at_times(entry[key], grid) for name, key in (("mean_trajectory", "pcrb"), ("over_the_runs", "pcrb_runs"))}
         series[policy] = entry
         for rec in recs:
             s = rec.summary

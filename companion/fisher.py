@@ -250,14 +250,17 @@ def initial_information(covariance, floor: float = 1e-9) -> np.ndarray:
 
 
 def pcrb_along_trajectory(states, terrain, transition, process_cov, measurement_cov, initial) -> np.ndarray:
-    """Horizontal posterior Cramér–Rao bound ``sqrt(tr([J_k⁻¹]_ne))`` (m) along a true trajectory.
+    """Horizontal posterior Cramér–Rao bound ``sqrt(tr([J_k⁻¹]_ne))`` (m) along true trajectories.
 
-    ``J_0 = initial`` holds at ``states[0]``; for ``k >= 1``,
-    ``J_k = (Q + A J_{k-1}⁻¹ Aᵀ)⁻¹ + H_kᵀ R⁻¹ H_k`` with ``H_k`` at ``states[k]`` (one state: the
-    expectation is the value on the given trajectory).
+    ``J_0 = initial`` holds at step 0; for ``k >= 1``,
+    ``J_k = (Q + A J_{k-1}⁻¹ Aᵀ)⁻¹ + E[H_kᵀ R⁻¹ H_k]``, the expectation being the value at ``states[k]``
+    for one trajectory, and the mean over the trajectories for several (Tichavský's recursion with the
+    expected measurement information estimated from an ensemble of true trajectories, e.g. the runs of
+    a campaign: a bound on the RMSE over those runs, not on each run).
 
     Args:
-        states: true states, shape (K, 6), one per measurement interval ``A``, ``Q`` describe.
+        states: true states, shape (K, 6) for one trajectory or (R, K, 6) for R of them, one row per
+            measurement interval that ``A``, ``Q`` describe.
         terrain: object with ``elevation_and_gradient(north, east) -> (h, dh_dn, dh_de)``
             (e.g. :class:`terrain.TerrainMap`; NaN off the map).
         transition, process_cov: ``A``, ``Q`` (6, 6).
@@ -268,18 +271,21 @@ def pcrb_along_trajectory(states, terrain, transition, process_cov, measurement_
         shape (K,), metres; entry 0 is the bound of ``J_0``.
     """
     states = np.asarray(states, dtype=float)
-    if states.ndim != 2 or states.shape[1] != STATE_DIM or states.shape[0] == 0:
-        raise FisherError(f"states: expected shape (K, 6) with K >= 1 (got {states.shape})")
-    _, grad_n, grad_e = terrain.elevation_and_gradient(states[:, 0], states[:, 1])
-    grad_n = np.asarray(grad_n, dtype=float)
-    grad_e = np.asarray(grad_e, dtype=float)
+    if states.ndim == 2:
+        states = states[None]
+    if states.ndim != 3 or states.shape[2] != STATE_DIM or states.shape[1] == 0 or states.shape[0] == 0:
+        raise FisherError(f"states: expected shape (K, 6) or (R, K, 6) with K, R >= 1 (got {states.shape})")
+    _, grad_n, grad_e = terrain.elevation_and_gradient(states[:, :, 0].ravel(), states[:, :, 1].ravel())
+    grad_n = np.asarray(grad_n, dtype=float).reshape(states.shape[:2])
+    grad_e = np.asarray(grad_e, dtype=float).reshape(states.shape[:2])
     off_map = ~(np.isfinite(grad_n) & np.isfinite(grad_e))
-    if np.any(off_map[1:]):
-        raise FisherError(f"states: row {int(np.flatnonzero(off_map[1:])[0]) + 1} is off the terrain map")
+    if np.any(off_map[:, 1:]):
+        run, row = (int(v) for v in np.argwhere(off_map[:, 1:])[0])
+        raise FisherError(f"states: row {row + 1} (trajectory {run}) is off the terrain map")
     measurement_cov = _check_square("measurement_cov", measurement_cov, MEASUREMENT_DIM)
     r_inv = _inverse_spd(measurement_cov, "measurement_cov")
-    jacobians = measurement_jacobian(grad_n[1:], grad_e[1:])  # (K-1, 4, 6)
-    measurement_informations = np.einsum("kji,jl,klm->kim", jacobians, r_inv, jacobians)
+    jacobians = measurement_jacobian(grad_n[:, 1:], grad_e[:, 1:])  # (R, K-1, 4, 6)
+    measurement_informations = np.einsum("rkji,jl,rklm->kim", jacobians, r_inv, jacobians) / states.shape[0]
     informations = [np.asarray(initial, dtype=float)]
     informations += information_recursion(initial, transition, process_cov, measurement_informations)
     return np.sqrt(np.array([g_fish(information, "A") for information in informations]))

@@ -5,14 +5,22 @@ At each control period, with the filter's posterior:
 - draw ``N_s`` scenario initial states ``X_0^l`` from the particles (systematic resampling, so the
   scenarios have equal weights) and stage noises ``ξ_i^l ~ N(0, Q)``;
 - propagate ``X_{i+1}^l = A X_i^l + B u_i + ξ_i^l`` (affine in the controls);
-- run the posterior information recursion (DESIGN section 7, :mod:`companion.fisher`) along the
-  horizon, ``J_{i+1} = (Q + A J_i^{-1} A^T)^{-1} + (1/N_s) Σ_l H(X_{i+1}^l)^T R^{-1} H(X_{i+1}^l)``,
-  from ``J_0`` = the inverse of the particle covariance;
+- information term, ``information_average``:
+
+  - ``"information"`` (the paper, DESIGN section 7): one posterior information recursion along the
+    horizon, ``J_{i+1} = (Q + A J_i^{-1} A^T)^{-1} + (1/N_s) Σ_l E[H^T R^{-1} H](X_{i+1}^l)``, from
+    ``J_0`` = the inverse of the particle covariance; stage term ``g_fish(J_i)/g_fish(J_0)``;
+  - ``"criterion"`` (default, measured): each scenario its own horizontal recursion
+    (:func:`scenario_horizontal_criterion`), stage term ``mean_l tr(J_l⁻¹) / tr(P_0)``. The averaged
+    information is satisfied once *some* scenarios are informed; the averaged criterion wants all of
+    them informed, which is what moves the whole cloud (and so the truth) onto the relief;
+
+  the scenario information uses the smoothed slope moments of :mod:`companion.information_field`;
 - minimise
 
   .. math::
 
-      \sum_{i=1}^{T} \frac{g_{fish}(J_i)}{g_{fish}(J_0)} + w_{eco} \sum_{i=0}^{T-1} \frac{\|u_i\|^2}{U_{max}^2}
+      \sum_{i=1}^{T} \text{information term}_i + w_{eco} \sum_{i=0}^{T-1} \frac{\|u_i\|^2}{U_{max}^2}
       \quad \text{s.t.} \quad \|u_i\| \le U_{max}, \quad
       \text{drift}(\hat x, u_0) \le \log λ \ \ (\hat x \notin C),
 
