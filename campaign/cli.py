@@ -27,9 +27,10 @@ DEFAULT_POLICIES = "lq,fisher-distance,fisher-drift"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("mission", nargs="?", default="detour",
                         help="built-in mission name or TOML file (default: detour)")
-    parser.add_argument("--runs", type=int, default=30, help="Monte Carlo runs per policy (default: 30)")
-    parser.add_argument("--policies", default=DEFAULT_POLICIES,
-                        help=f"comma-separated policies (default: {DEFAULT_POLICIES})")
+    parser.add_argument("--runs", type=int, help="Monte Carlo runs per policy (default: 30; with --report-only, "
+                                                 "what the folder holds)")
+    parser.add_argument("--policies", help=f"comma-separated policies (default: {DEFAULT_POLICIES}; with "
+                                           "--report-only, what the folder holds)")
     parser.add_argument("--out", type=Path, help="campaign folder (default: campaigns/MISSION)")
     parser.add_argument("--jobs", type=int, help="flights at once (default: the number of cores)")
     parser.add_argument("--seed", type=int, help="seed of run 0 (run j uses seed + j; default: the mission's)")
@@ -57,16 +58,22 @@ def run(args) -> int:
     import signal
 
     signal.signal(signal.SIGTERM, _terminate_like_interrupt)
-    from campaign.flights import CampaignError, parse_policies, plan_tasks, run_campaign
+    from campaign.flights import CampaignError, campaign_shape, parse_policies, plan_tasks, run_campaign
     from campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
     from campaign.report import build_report, markdown_table
     from missions import MissionError, load_mission
     from terrain import TerrainError, load_map
 
     try:
-        policies = parse_policies(args.policies)
         mission = load_mission(args.mission).with_overrides(seed=args.seed, time_limit_s=args.time_limit)
         out = args.out or Path("campaigns") / mission.name
+        if args.report_only and (args.runs is None or args.policies is None):
+            found_runs, found_policies = campaign_shape(out)
+            args.runs = args.runs if args.runs is not None else found_runs
+            args.policies = args.policies if args.policies is not None else ",".join(found_policies)
+        args.runs = 30 if args.runs is None else args.runs
+        args.policies = DEFAULT_POLICIES if args.policies is None else args.policies
+        policies = parse_policies(args.policies)
         terrain = load_map(mission.resolve_map_path())
         if args.jobs is not None and args.jobs < 1:
             raise CampaignError(f"--jobs: must be at least 1 (got {args.jobs})")

@@ -39,7 +39,7 @@ from missions.schema import POLICY_NAMES
 from sim.runner import last_error_line
 
 __all__ = ["CampaignError", "FlightTask", "FlightResult", "plan_tasks", "run_campaign", "flight_command",
-           "is_complete", "check_campaign_folder", "parse_policies"]
+           "is_complete", "check_campaign_folder", "parse_policies", "campaign_shape"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,22 @@ def plan_tasks(out_dir: Path, runs: int, policies: list[str], base_seed: int) ->
         raise CampaignError(f"--runs: must be at least 1 (got {runs})")
     return [FlightTask(j, base_seed + j, policy, Path(out_dir) / "flights" / policy / f"run-{j:03d}")
             for j in range(runs) for policy in policies]
+
+
+def campaign_shape(out_dir: Path) -> tuple[int, list[str]]:
+    """``(runs, policies)`` of the campaign folder: the highest ``run-JJJ`` + 1 and the policy folders
+    (in the default order where they are default policies)."""
+    flights = Path(out_dir) / "flights"
+    policies = sorted((p.name for p in flights.iterdir() if p.is_dir() and p.name in POLICY_NAMES),
+                      key=lambda name: (_ORDER.index(name) if name in _ORDER else len(_ORDER), name)) \
+        if flights.is_dir() else []
+    runs = [int(d.name.split("-", 1)[1]) for p in policies for d in (flights / p).glob("run-[0-9][0-9][0-9]")]
+    if not policies or not runs:
+        raise CampaignError(f"{out_dir}: no campaign flights there (flights/POLICY/run-JJJ)")
+    return max(runs) + 1, policies
+
+
+_ORDER = ("lq", "fisher-distance", "fisher-drift", "alpha")
 
 
 def is_complete(task: FlightTask) -> bool:

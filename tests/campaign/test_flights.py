@@ -131,3 +131,12 @@ def test_sigterm_stops_the_campaign_and_its_flights(tmp_path):
     result = subprocess.run(["pgrep", "-f", str(tmp_path / "flights")], capture_output=True, text=True)
     assert result.stdout.strip() == ""  # no flight left behind
     assert not any((tmp_path / "flights" / "alpha" / f"run-00{j}" / "summary.json").exists() for j in (0, 1))
+
+
+def test_campaign_shape_is_read_from_the_folder(tmp_path, mission):
+    from campaign.flights import campaign_shape
+
+    run_campaign(mission, tmp_path, 3, ["fisher-drift", "lq"], jobs=2, command_for=fake_flight(fail_seeds=(12,)))
+    assert campaign_shape(tmp_path) == (3, ["lq", "fisher-drift"])
+    with pytest.raises(CampaignError, match="no campaign flights"):
+        campaign_shape(tmp_path / "elsewhere")
