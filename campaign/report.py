@@ -31,7 +31,7 @@ from missions import Mission
 from sim.flight_report import read_truth_csv
 
 __all__ = ["FlightRecord", "read_flight", "carry_forward", "rmse_over_runs", "quantiles", "mean_trajectory",
-           "pcrb_of_trajectory", "held_trajectory", "policy_figures", "build_report", "markdown_table", "RMSE_TIMES_S"]
+           "pcrb_of_trajectory", "held_trajectory", "errors_on_grid", "policy_figures", "build_report", "markdown_table", "RMSE_TIMES_S"]
 
 #: Times (s) at which ``campaign.json`` reports the horizontal RMSE.
 RMSE_TIMES_S = (30, 60, 120, 300, 600, 900)
@@ -153,14 +153,18 @@ def pcrb_of_trajectory(states: np.ndarray, mission: Mission, terrain) -> np.ndar
     return pcrb_along_trajectory(states, terrain, transition, process_cov, r, initial_information(prior_cov))
 
 
-def policy_figures(records: list[FlightRecord], failed: list[dict], runs: int, grid: np.ndarray) -> dict:
-    """The ``campaign.json`` entry of one policy."""
+def errors_on_grid(records: list[FlightRecord], grid: np.ndarray) -> np.ndarray:
+    """Each flight's horizontal estimation error on the grid, carried forward after its end: (R, G)."""
+    return np.array([carry_forward(rec.est_t, _errors(rec), grid) for rec in records]).reshape(len(records), len(grid))
+
+
+def policy_figures(records: list[FlightRecord], failed: list[dict], runs: int, grid: np.ndarray,
+                   rmse: np.ndarray) -> dict:
+    """The ``campaign.json`` entry of one policy (``rmse`` (G,): its RMSE over the runs on ``grid``)."""
     summaries = [rec.summary for rec in records]
     steps = sum(s.get("control_steps", 0) for s in summaries)
     fallbacks = sum(s.get("fallbacks", 0) for s in summaries)
     solve = np.concatenate([rec.solve_ms for rec in records]) if records else np.zeros(0)
-    errors = np.array([carry_forward(rec.est_t, _errors(rec), grid) for rec in records]).reshape(len(records), -1)
-    rmse = rmse_over_runs(errors) if records else np.full(len(grid), np.nan)
     at = _at_times(rmse, grid)
     return {
         "runs": runs,
@@ -228,10 +232,10 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
     series: dict = {"grid_s": grid}
     for policy in policies:
         recs = records[policy]
-        report["per_policy"][policy] = policy_figures(recs, failed[policy], runs, grid)
-        errors = np.array([carry_forward(rec.est_t, _errors(rec), grid) for rec in recs]).reshape(len(recs), -1)
+        rmse = rmse_over_runs(errors_on_grid(recs, grid)) if recs else np.full(len(grid), np.nan)
+        report["per_policy"][policy] = policy_figures(recs, failed[policy], runs, grid, rmse)
         in_flight = np.array([(grid <= rec.truth_t[-1] + 1e-3) for rec in recs]).reshape(len(recs), -1).sum(axis=0)
-        entry = {"rmse": rmse_over_runs(errors) if recs else np.full(len(grid), np.nan), "in_flight": in_flight,
+        entry = {"rmse": rmse, "in_flight": in_flight,
                  "final_errors": [rec.summary["final_horizontal_error_m"] for rec in recs], "records": recs,
                  "pcrb": None, "pcrb_runs": None}
         if recs:
