@@ -29,6 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, help="override the mission seed")
     parser.add_argument("--policy", choices=POLICY_NAMES, help="override the mission policy")
     parser.add_argument("--log-dir", type=Path, help="write the log and particle snapshots here")
+    parser.add_argument("--signing-key-file", type=Path,
+                        help="sign the link (MAVLink 2) with this key: 32 bytes, 64 hex digits or a passphrase "
+                             "(default: the mission's link.signing_key_file)")
+    parser.add_argument("--resume", action="store_true",
+                        help="restart after a crash: re-initialise the filter from LOG_DIR/checkpoint.npz "
+                             "(else from the prior widened by the elapsed time)")
     parser.add_argument("--idle-timeout", type=float, default=None,
                         help="stop after this many wall seconds without vehicle traffic (default: never)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -40,23 +46,35 @@ def main(argv: list[str] | None = None) -> int:
     handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
     if args.log_dir is not None:
         args.log_dir.mkdir(parents=True, exist_ok=True)
-        handlers.append(logging.FileHandler(args.log_dir / "companion.log", mode="w"))
+        handlers.append(logging.FileHandler(args.log_dir / "companion.log", mode="a" if args.resume else "w"))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=handlers,
                         format="%(asctime)s companion %(levelname)s %(message)s")
     # Heavy imports after argument parsing so that --help is fast.
     from companion.mavlink_io import CompanionLink
     from companion.service import CompanionService
+    from link.signing import key_fingerprint, load_signing_key
+    from link.tlog import TlogWriter
     from terrain import TerrainError, load_map
 
+    tlog = None
     try:
         mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy)
+        key_path = args.signing_key_file or mission.resolve_signing_key_path()
+        key = None if key_path is None else load_signing_key(key_path)
         terrain = load_map(mission.resolve_map_path())
         lk = mission.link
+        if args.log_dir is not None:
+            tlog = TlogWriter(args.log_dir / "companion.tlog", append=args.resume)
         link = CompanionLink(args.connect, lk.companion_system_id, lk.companion_component_id,
-                             vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id))
-        service = CompanionService(mission, terrain, link, log_dir=args.log_dir)
-    except (MissionError, TerrainError, ConnectionError, ValueError) as exc:
+                             vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id), tlog=tlog)
+        if key is not None:
+            link.enable_signing(key)
+            log.info("MAVLink 2 signing on (key id %s)", key_fingerprint(key))
+        service = CompanionService(mission, terrain, link, log_dir=args.log_dir, resume=args.resume)
+    except (MissionError, TerrainError, ConnectionError, ValueError, OSError) as exc:
         log.error("%s", exc)
+        if tlog is not None:
+            tlog.close()
         return 2
     signal.signal(signal.SIGTERM, lambda *_: service.stop())
     signal.signal(signal.SIGINT, lambda *_: service.stop())
@@ -66,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         service.run(idle_timeout_s=args.idle_timeout)
     finally:
         link.close()
+        if tlog is not None:
+            tlog.close()
     return 0
 
 

@@ -7,6 +7,14 @@ before pymavlink is imported.
 
 Wire formats are converted here and nowhere else: the rest of the companion sees numpy arrays in
 SI units and NED.
+
+Signing (:meth:`CompanionLink.enable_signing`): everything sent is signed, nothing unsigned or
+wrongly signed is accepted (no unsigned-message callback is installed), and each refusal is counted
+by reason (``unsigned``, ``bad signature``, ``replayed``) in ``signature_rejections``.
+
+``tlog``: if given, every packet sent and every message received is written to it (what this side
+actually saw, which with a faulty link differs from the vehicle's ``flight.tlog``), stamped with the
+wall-clock time, as MAVProxy stamps its logs: the companion does not know the sim time.
 """
 
 from __future__ import annotations
@@ -17,9 +25,14 @@ os.environ["MAVLINK20"] = "1"
 
 import logging
 import math
+import time
+from collections import Counter
 
 import numpy as np
 from pymavlink import mavutil
+
+from link.datagram import parse_datagram
+from link.signing import is_signed_packet, setup_signing, signature_failure
 
 __all__ = ["CompanionLink", "ACCEL_ONLY_TYPE_MASK", "covariance_upper_triangle"]
 
@@ -30,17 +43,46 @@ mavlink = mavutil.mavlink
 ACCEL_ONLY_TYPE_MASK = 3135
 
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def float32_field(value: float) -> float:
+    """A value as a MAVLink ``float`` field can carry it: beyond the float32 range it becomes ±inf
+    (``struct`` would raise), NaN stays NaN."""
+    value = float(value)
+    if math.isfinite(value) and abs(value) > _FLOAT32_MAX:
+        return math.copysign(math.inf, value)
+    return value
+
+
+def uint_field(value: int, bits: int) -> int:
+    """A stamp as an unsigned MAVLink field of ``bits`` bits can carry it (clipped to its range)."""
+    return min(max(int(value), 0), (1 << bits) - 1)
+
+
 def covariance_upper_triangle(cov: np.ndarray) -> list[float]:
     """The 21 floats of a 6x6 covariance's upper triangle, row-major, as ODOMETRY carries them."""
     cov = np.asarray(cov, dtype=float)
-    return [float(v) for v in cov[np.triu_indices(6)]]
+    return [float32_field(v) for v in cov[np.triu_indices(6)]]
+
+
+class _LoggedWriter:
+    """Stands in for the connection as ``MAVLink.file``: writes each packet to the tlog, then sends it."""
+
+    def __init__(self, conn, tlog):
+        self._conn = conn
+        self._tlog = tlog
+
+    def write(self, packet) -> None:
+        self._tlog.write(time.time(), bytes(packet))
+        self._conn.write(packet)
 
 
 class CompanionLink:
     """A MAVLink 2 connection with typed senders and a non-blocking drain."""
 
     def __init__(self, url: str, system_id: int = 1, component_id: int = 191,
-                 vehicle_ids: tuple[int, int] = (1, 1)):
+                 vehicle_ids: tuple[int, int] = (1, 1), tlog=None):
         try:
             self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
                                                    dialect="common", autoreconnect=True)
@@ -49,6 +91,14 @@ class CompanionLink:
         self.mav = self.conn.mav
         self.vehicle_ids = vehicle_ids
         self.bad_packets = 0
+        self.signature_rejections: Counter[str] = Counter()
+        self.tlog = tlog
+        if tlog is not None:
+            self.mav.file = _LoggedWriter(self.conn, tlog)
+
+    def enable_signing(self, key: bytes, link_id: int = 0) -> None:
+        """Sign what is sent; accept only messages correctly signed with ``key`` (replays refused)."""
+        setup_signing(self.mav, key, link_id=link_id, sign_outgoing=True, allow_unsigned_callback=None)
 
     def wait(self, timeout_s: float) -> None:
         """Block until traffic arrives or ``timeout_s`` passes."""
@@ -59,6 +109,8 @@ class CompanionLink:
 
     def drain(self) -> list:
         """Every message that is waiting, in arrival order (bad packets are counted and dropped)."""
+        if isinstance(self.conn, mavutil.mavudp):
+            return self._drain_datagrams()
         messages = []
         while True:
             try:
@@ -71,11 +123,48 @@ class CompanionLink:
                 continue
             if msg is None:
                 break
+            key = self.mav.signing.secret_key
             if msg.get_type() == "BAD_DATA":
-                self.bad_packets += 1
+                if key is not None and getattr(msg, "reason", "") == "Invalid signature":
+                    self._refused(signature_failure(bytes(msg.data), key))
+                else:
+                    self.bad_packets += 1
                 continue
+            if key is not None and not msg.get_signed() and is_signed_packet(bytes(msg.get_msgbuf())):
+                self._refused("bad signature")
+                continue
+            if self.tlog is not None:
+                self.tlog.write(time.time(), msg.get_msgbuf())
             messages.append(msg)
         return messages
+
+    def _drain_datagrams(self) -> list:
+        """UDP: one datagram at a time through :func:`link.datagram.parse_datagram`, so that a truncated
+        packet cannot swallow the start of the next datagram (pymavlink's UDP reader keeps leftovers)."""
+        messages = []
+        while True:
+            try:
+                data = self.conn.recv()
+            except OSError:
+                break
+            if not data:
+                break
+            result = parse_datagram(self.mav, data)
+            self.bad_packets += result.bad
+            for reason, _ in result.signature_rejections:
+                self._refused(reason)
+            for msg in result.messages:
+                self.conn.post_message(msg)
+                if self.tlog is not None:
+                    self.tlog.write(time.time(), msg.get_msgbuf())
+                messages.append(msg)
+        return messages
+
+    def _refused(self, reason: str) -> None:
+        self.signature_rejections[reason] += 1
+        count = self.signature_rejections[reason]
+        if count in (1, 10, 100) or count % 1000 == 0:
+            log.warning("signing: refused %s message (x%d)", reason, count)
 
     def from_vehicle(self, msg) -> bool:
         return (msg.get_srcSystem(), msg.get_srcComponent()) == self.vehicle_ids
@@ -93,7 +182,7 @@ class CompanionLink:
             raise ValueError(f"refusing to send a non-finite setpoint {u!r}")
         nan = float("nan")
         self.mav.set_position_target_local_ned_send(
-            int(stamp_ms), self.vehicle_ids[0], self.vehicle_ids[1], mavlink.MAV_FRAME_LOCAL_NED,
+            uint_field(stamp_ms, 32), self.vehicle_ids[0], self.vehicle_ids[1], mavlink.MAV_FRAME_LOCAL_NED,
             ACCEL_ONLY_TYPE_MASK, nan, nan, nan, nan, nan, nan, float(u[0]), float(u[1]), float(u[2]), nan, nan)
 
     def send_odometry(self, t_s: float, mean: np.ndarray, cov: np.ndarray) -> None:
@@ -109,16 +198,16 @@ class CompanionLink:
         vel[:3, :3] = cov[3:, 3:]
         vel[3:, 3:] = np.eye(3) * float("nan")
         self.mav.odometry_send(
-            int(round(t_s * 1e6)), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-            *map(float, mean[:3]), [1.0, 0.0, 0.0, 0.0], *map(float, mean[3:6]),
+            uint_field(round(t_s * 1e6), 64), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+            *map(float32_field, mean[:3]), [1.0, 0.0, 0.0, 0.0], *map(float32_field, mean[3:6]),
             float("nan"), float("nan"), float("nan"),
             covariance_upper_triangle(pose), covariance_upper_triangle(vel), 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 0)
 
     def send_named_float(self, stamp_ms: int, name: str, value: float) -> None:
         if len(name) > 10:
             raise ValueError(f"NAMED_VALUE_FLOAT name {name!r} is longer than 10 characters")
-        self.mav.named_value_float_send(int(stamp_ms), name.encode("ascii"),
-                                        float(value) if math.isfinite(value) else float("nan"))
+        self.mav.named_value_float_send(uint_field(stamp_ms, 32), name.encode("ascii"),
+                                        float32_field(value) if math.isfinite(value) else float("nan"))
 
     def send_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         log.info("%s", text)

@@ -94,7 +94,7 @@ class FisherDriftMpc:
 
     def __init__(self, feedback: StabilisingFeedback, drift: DriftConstraint | None, terrain, model: PlantModel,
                  sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
-                 n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, max_cpu_time_s: float = 0.8,
+                 n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, solve_deadline_s: float = 0.5,
                  stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0,
                  information_blur: float = 1.0, information_field: InformationField | None = None,
                  information_average: str = "criterion"):
@@ -125,10 +125,10 @@ class FisherDriftMpc:
             raise ValueError(f"information_average: must be one of {INFORMATION_AVERAGES} (got {information_average!r})")
         self.information_average = information_average
         self._field = information_field if information_field is not None else InformationField(terrain)
-        self._solver = self._build(w_eco, max_cpu_time_s)
+        self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
 
-    def _build(self, w_eco: float, max_cpu_time_s: float):
+    def _build(self, w_eco: float, solve_deadline_s: float):
         T, S = self.horizon, self.n_scenarios
         u = casadi.MX.sym("u", 3, T)
         x_hat = casadi.MX.sym("x_hat", 6)
@@ -176,7 +176,7 @@ class FisherDriftMpc:
                                 distance_scale, blur, jh0, scale_h)
         nlp = {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                   "ipopt.max_cpu_time": max_cpu_time_s, "ipopt.hessian_approximation": "limited-memory",
+                   "ipopt.max_wall_time": solve_deadline_s, "ipopt.hessian_approximation": "limited-memory",
                    "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100}
         started = time.perf_counter()
         solver = casadi.nlpsol(self.name.replace("-", "_") + "_mpc", "ipopt", nlp, options)

@@ -18,9 +18,9 @@ position error of ``L_p`` costs as much as a full-thrust input; the defaults are
 ``L_v = 10 m/s``.
 
 The solver (Ipopt through CasADi) is built once per flight with ``x̂`` as a parameter and is
-warm-started from the previous solution shifted by one step. Each solve has a CPU-time budget
-(``max_cpu_time``); a failed or late solve returns ``success = False`` and the service applies
-``α(x̂)``.
+warm-started from the previous solution shifted by one step. Each solve has a wall-clock budget
+(Ipopt's ``max_wall_time`` = the mission's ``policy.solve_deadline_s``); a failed or late solve
+returns ``success = False`` and the service applies ``α(x̂)``.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class LqMpc:
     name = "lq"
 
     def __init__(self, feedback: StabilisingFeedback, horizon: int = 10, position_scale_m: float = 100.0,
-                 velocity_scale_m_s: float = 10.0, max_cpu_time_s: float = 0.5):
+                 velocity_scale_m_s: float = 10.0, solve_deadline_s: float = 0.5):
         self.feedback = feedback
         self.horizon = int(horizon)
         A, B = discretise(feedback.damping_c, feedback.period_s)
@@ -64,10 +64,10 @@ class LqMpc:
         self.R = np.eye(3) / feedback.u_max**2
         self.K, self.P = lqr_gain(A, B, self.Q, self.R)
         self.target_state = np.concatenate([feedback.target, np.zeros(3)])
-        self._solver = self._build(max_cpu_time_s)
+        self._solver = self._build(solve_deadline_s)
         self._warm = np.zeros(3 * self.horizon)
 
-    def _build(self, max_cpu_time_s: float):
+    def _build(self, solve_deadline_s: float):
         T = self.horizon
         u = casadi.SX.sym("u", 3, T)
         x0 = casadi.SX.sym("x0", 6)  # error state x̂ - x*
@@ -82,7 +82,7 @@ class LqMpc:
         cost += casadi.bilin(P, e, e)
         nlp = {"x": casadi.vec(u), "p": x0, "f": cost, "g": casadi.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                   "ipopt.max_cpu_time": max_cpu_time_s, "ipopt.tol": 1e-8}
+                   "ipopt.max_wall_time": solve_deadline_s, "ipopt.tol": 1e-8}
         return casadi.nlpsol("lq_mpc", "ipopt", nlp, options)
 
     def step(self, posterior: Posterior) -> PolicyResult:

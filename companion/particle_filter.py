@@ -480,6 +480,47 @@ class ParticleFilter:
         self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))
         self.bandwidth = regularisation_bandwidth(n, self._jitter_dim)
 
+    def state_dict(self) -> dict:
+        """Everything that evolves during a flight, as arrays (for a checkpoint, :mod:`companion.restart`):
+        the cloud (6, N), its log weights, the shared down variance, the time and the phase flags.
+        The settings are not included: they come from the mission."""
+        return {"state": np.asarray(self._state), "log_weights": np.asarray(self._log_weights),
+                "down_var": np.asarray(self._down_var), "time_s": np.asarray(self.time_s),
+                "start_time_s": np.asarray(self._start_time_s),
+                "last_resample_time": np.asarray(self._last_resample_time),
+                "velocity_from_prior": np.asarray(self._velocity_from_prior),
+                "down_from_prior": np.asarray(self._down_from_prior),
+                "prior_mean": np.asarray(self._prior_mean), "prior_std": np.asarray(self._prior_std)}
+
+    def load_state_dict(self, state: dict) -> Posterior:
+        """Restore what :meth:`state_dict` saved (the particle count may differ from the current one).
+        Raises :class:`ParticleFilterError` if the arrays do not fit together or are not finite."""
+        cloud = np.array(state["state"], dtype=float)
+        log_w = np.array(state["log_weights"], dtype=float)
+        if cloud.ndim != 2 or cloud.shape[0] != STATE_DIM or log_w.shape != (cloud.shape[1],):
+            raise ParticleFilterError(f"state: expected (6, N) particles and N log weights "
+                                      f"(got {cloud.shape}, {log_w.shape})")
+        if not np.all(np.isfinite(cloud)) or not np.any(np.isfinite(log_w)):
+            raise ParticleFilterError("state: particles must be finite and some weight positive")
+        weights = np.exp(log_w - np.max(log_w))
+        weights /= weights.sum()
+        if cloud.shape[1] != self.n_particles:
+            self._resize(cloud.shape[1])
+        self._state = _read_only(np.ascontiguousarray(cloud))
+        self._weights = _read_only(weights)
+        with np.errstate(divide="ignore"):
+            self._log_weights = _read_only(np.log(weights))
+        self._down_var = float(state["down_var"])
+        self.time_s = float(state["time_s"])
+        self._start_time_s = float(state["start_time_s"])
+        self._last_resample_time = float(state["last_resample_time"])
+        self._velocity_from_prior = bool(state["velocity_from_prior"])
+        self._down_from_prior = bool(state["down_from_prior"])
+        self._prior_mean = np.array(state["prior_mean"], dtype=float)
+        self._prior_std = np.array(state["prior_std"], dtype=float)
+        self._posterior = None
+        return self.posterior()
+
     def _set_uniform_weights(self) -> None:
         n = self.n_particles
         self._weights = _read_only(np.full(n, 1.0 / n))
@@ -489,6 +530,60 @@ class ParticleFilter:
         """The current belief; the same object the last correction returned if nothing moved since."""
         if self._posterior is None:
             self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
+        return self._posterior
+
+    def reinitialise(self, time_s: float, mean, std) -> Posterior:
+        """Replace the cloud by N fresh draws from ``N(mean, diag(std²))`` at ``time_s`` (recovery of a lost filter).
+
+        ``x_l = mean + std ⊙ eps_l``, ``eps_l ~ N(0, I_6)``, one (6, N) standard normal draw from the
+        filter's own generator, exactly as ``__init__`` draws the prior (so a given generator state
+        gives the same cloud as a new filter with this prior); weights ``1/N``. With
+        ``marginalise_down`` the down column holds the mean ``m_l = mean_d`` of every particle and the
+        shared variance is ``P = std_d²``, as for the prior. The velocity and down components are
+        then independent Gaussian draws again, so, as after ``__init__``, readings at ``time_s``
+        itself (before any prediction) are assimilated in closed form against ``(mean, std)``
+        (``_first_velocity_update``, ``_first_altitude_update``).
+
+        Kept: the particle count N (the current one: the acquisition phase is not restarted, and one
+        still in progress goes on with its original clock), the settings and the counters
+        (``n_updates``, ``n_resamples``, ``n_degenerate_updates`` count over the whole flight). The
+        jitter cap's clock restarts at ``time_s``, as at the prior's time.
+
+        Args:
+            time_s: time of the new cloud, s (>= the filter's time).
+            mean: shape (6,), e.g. from :func:`companion.filter_health.recovery_distribution`.
+            std: shape (6,), standard deviations (>= 0).
+
+        Returns:
+            the new :class:`Posterior` (uniform weights, ESS = N, ``resampled`` False).
+
+        Raises:
+            ParticleFilterError: ``time_s`` before the filter's time, or a bad ``mean`` or ``std``.
+        """
+        to_time = _as_finite(time_s, "time_s")
+        if to_time < self.time_s:
+            raise ParticleFilterError(f"time_s: {to_time} s is before the filter's time {self.time_s} s")
+        mean = _as_vector(mean, STATE_DIM, "mean")
+        std = _as_vector(std, STATE_DIM, "std")
+        if np.any(std < 0.0):
+            raise ParticleFilterError(f"std: must be >= 0 (got {std!r})")
+        n = self.n_particles
+        state = mean[:, None] + std[:, None] * self.rng.standard_normal((STATE_DIM, n))
+        self._down_var = 0.0
+        if self.marginalise_down:
+            state[2] = mean[2]
+            self._down_var = float(std[2]) ** 2
+        self._state = _read_only(state)
+        self._set_uniform_weights()
+        self._prior_mean = mean
+        self._prior_std = std
+        self._velocity_from_prior = bool(np.all(std[3:] > 0.0))
+        self._down_from_prior = bool(std[2] > 0.0) and not self.marginalise_down
+        self.time_s = to_time
+        self._last_resample_time = to_time
+        self._posterior = self._summarise(resampled=False, ess=float(n))
+        logger.info("t=%.3f s: cloud reinitialised (%d particles, std %s)", to_time, n,
+                    np.array2string(std, precision=3))
         return self._posterior
 
     def _summarise(self, resampled: bool, ess: float) -> Posterior:
@@ -562,6 +657,7 @@ class ParticleFilter:
         if sigma <= 0.0:
             raise ParticleFilterError(f"sigma_m: must be > 0 (got {sigma_m!r})")
         self.predict(time_s, u_ned)
+        before = (self._state, self._down_var, self.n_degenerate_updates)
         if self.marginalise_down:
             log_likelihood = self._marginal_altitude_update(reading, sigma)
         elif self._down_from_prior:
@@ -571,7 +667,12 @@ class ParticleFilter:
             residual /= sigma
             log_likelihood = -0.5 * residual * residual
         log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
-        return self._correct(log_likelihood, "altitude")
+        posterior = self._correct(log_likelihood, "altitude")
+        if self.marginalise_down and self.n_degenerate_updates > before[2]:
+            # A skipped update must leave the prediction as it stands: undo the down Kalman step too.
+            self._state, self._down_var = before[0], before[1]
+            self._posterior = posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
+        return posterior
 
     def _marginal_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
         """Kalman update of every particle's down mean ``m_l`` and of the shared ``P``; returns the log

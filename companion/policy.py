@@ -71,7 +71,7 @@ class AlphaPolicy:
 def _lq(mission, feedback, terrain) -> Policy:
     from companion.mpc_lq import LqMpc  # CasADi is imported only when an MPC flies
 
-    return LqMpc(feedback, horizon=mission.policy.horizon)
+    return LqMpc(feedback, horizon=mission.policy.horizon, solve_deadline_s=mission.policy.solve_deadline_s)
 
 
 def _fisher_drift(mission, feedback, terrain) -> Policy:
@@ -89,7 +89,8 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
     return FisherDriftMpc(feedback, drift, terrain, model, mission.sensors.altimeter_sigma_m,
                           mission.sensors.velocity_sigma_m_s, rng, horizon=pol.horizon, n_scenarios=pol.n_scenarios,
                           fisher_kind=pol.g_fish, w_eco=pol.w_eco, stage_periods=pol.stage_periods,
-                          information_blur=pol.information_blur, information_average=pol.information_average)
+                          information_blur=pol.information_blur, information_average=pol.information_average,
+                          solve_deadline_s=pol.solve_deadline_s)
 
 
 def _fisher_distance(mission, feedback, terrain) -> Policy:
@@ -104,7 +105,7 @@ def _fisher_distance(mission, feedback, terrain) -> Policy:
                           horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,
                           stage_periods=pol.stage_periods, fisher_weight=pol.fisher_weight,
                           fisher_decay_s=pol.fisher_decay_s, information_blur=pol.information_blur,
-                          information_average=pol.information_average)
+                          information_average=pol.information_average, solve_deadline_s=pol.solve_deadline_s)
 
 
 POLICIES: dict[str, Callable[..., Policy]] = {

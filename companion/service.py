@@ -18,17 +18,21 @@ settings, never ``[start]``.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from companion.filter_health import (FilterHealthMonitor, HealthSettings, altimeter_nis, posterior_height_moments,
+                                     recovery_distribution)
 from companion.lyapunov import StabilisingFeedback
 from companion.mavlink_io import CompanionLink
 from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
 from companion.plant_model import PlantModel
 from companion.policy import MODE_CODES, PolicyResult, make_policy
+from companion.restart import CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, widened_prior
 from missions import Mission, seed_streams
 
 __all__ = ["CompanionService", "ServiceStats", "build_filter", "build_feedback"]
@@ -54,6 +58,15 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                           n_acquisition=max(f.n_particles_acquisition, f.n_particles),
                           acquisition_radius_m=f.acquisition_radius_m, acquisition_max_s=f.acquisition_max_s,
                           marginalise_down=f.marginalise_down)
+
+
+def build_health_monitor(mission: Mission) -> FilterHealthMonitor | None:
+    """The filter-health monitor from the mission's ``filter.health_*`` keys (None if ``health_check`` is off)."""
+    f = mission.filter
+    if not f.health_check:
+        return None
+    return FilterHealthMonitor(HealthSettings(**{name[len("health_"):]: getattr(f, name)
+                                                 for name in HealthSettings.mission_keys()}))
 
 
 def wire_setpoint(u: np.ndarray, u_max: float) -> np.ndarray:
@@ -84,6 +97,12 @@ def _is_covariance(cov: np.ndarray) -> bool:
     return True
 
 
+#: Largest altimeter reading taken as a measurement, m (radar altimeters reach a few km).
+MAX_CLEARANCE_M = 100_000.0
+#: Largest speed taken as a velocity measurement, m/s.
+MAX_SPEED_M_S = 1000.0
+
+
 @dataclass
 class ServiceStats:
     """Counters the service keeps (logged at the end, published where useful)."""
@@ -97,6 +116,11 @@ class ServiceStats:
     fallbacks: int = 0
     policy_failures: int = 0
     setpoints_sent: int = 0
+    telemetry_losses: int = 0
+    skipped_while_resuming: int = 0
+    implausible_echoes: int = 0
+    filter_resets: int = 0
+    deadline_misses: int = 0
     solve_times_s: list = field(default_factory=list)
 
 
@@ -104,12 +128,16 @@ class CompanionService:
     """Runs the filter and the policy against one MAVLink vehicle."""
 
     def __init__(self, mission: Mission, terrain, link: CompanionLink, policy_name: str | None = None,
-                 log_dir: str | Path | None = None, snapshot_every_s: float = 30.0, snapshot_size: int = 1000):
+                 log_dir: str | Path | None = None, snapshot_every_s: float = 30.0, snapshot_size: int = 1000,
+                 resume: bool = False):
         self.mission = mission
         self.link = link
         rng = seed_streams(mission.seed)["companion"]
+        self._rng = rng
         self.filter = build_filter(mission, terrain, rng)
         self.feedback = build_feedback(mission)
+        self.terrain = terrain
+        self.health = build_health_monitor(mission)
         self.policy = make_policy(policy_name or mission.policy.name, mission, self.feedback, terrain)
         self.control_period_ms = round(mission.plant.control_period_s * 1000)
         self.u_cmd = np.zeros(3)
@@ -128,6 +156,9 @@ class CompanionService:
         self._snap_rng = np.random.default_rng(0)  # subsampling for plots only; never touches the filter
         self._next_snapshot_ms = 0
         self._last_heartbeat = -1e9
+        self._last_heartbeat_meas_ms = -1_000_000
+        self._last_measurement_wall: float | None = None
+        self._telemetry_lost = False
         self._stop = False
         self._control_due_since: float | None = None  # wall time a tick's first reading arrived
         self.readings_wait_s = 0.25
@@ -135,6 +166,21 @@ class CompanionService:
         self._vel_period_ms = round(1000 / mission.sensors.velocity_rate_hz)
         if self.log_dir is not None:
             (self.log_dir / "particles").mkdir(parents=True, exist_ok=True)
+        self._identity = {"mission": mission.name, "seed": int(mission.seed), "policy": self.policy.name,
+                          "n_particles": int(mission.filter.n_particles)}
+        self._resuming = bool(resume)
+        self.resumed_from: str | None = None
+        self._checkpoint: dict | None = None
+        if resume:
+            try:
+                if self.log_dir is None:
+                    raise CheckpointError("no --log-dir to read a checkpoint from")
+                self._checkpoint = load_checkpoint(self.log_dir, self._identity)
+                log.info("resuming: checkpoint of t=%.1f s found; waiting for the first velocity reading",
+                         float(self._checkpoint["time_s"]))
+            except CheckpointError as exc:
+                log.warning("resuming without a checkpoint (%s): the filter restarts from the prior widened by "
+                            "the elapsed time", exc)
 
     def stop(self) -> None:
         """Ask the loop to finish after the current iteration (signal handlers call this)."""
@@ -153,24 +199,64 @@ class CompanionService:
             now = time.monotonic()
             if messages:
                 last_traffic = now
-            new_time = False
             for msg in messages:
-                new_time |= self.handle(msg)
-            if new_time or self._control_due_since is not None:
+                # One message at a time: what the companion sends is then a function of the sequence
+                # of messages, not of how the datagrams happened to be batched into one drain.
+                if self.handle(msg):
+                    self._after_measurements()
+            if self._control_due_since is not None:
                 self._after_measurements()
-            if now - self._last_heartbeat >= 1.0:
-                self.link.send_heartbeat()
-                self._last_heartbeat = now
+            self._heartbeat(now)
+            self._watch_telemetry(now)
             if idle_timeout_s is not None and now - last_traffic > idle_timeout_s:
                 log.info("no traffic from the vehicle for %.0f s: stopping", idle_timeout_s)
                 break
         self.finish()
+
+    def _heartbeat(self, now: float) -> None:
+        """One HEARTBEAT per second of measurement time, and one per wall second while no measurement
+        arrives: in lockstep the vehicle times the heartbeat-loss failsafe in sim time, which runs at
+        any speed, so the heartbeats must follow the sim clock while the sim clock reaches us."""
+        meas_due = self.last_meas_ms >= 0 and self.last_meas_ms - self._last_heartbeat_meas_ms >= 1000
+        idle = self._last_measurement_wall is None or now - self._last_measurement_wall >= 1.0
+        if meas_due or (idle and now - self._last_heartbeat >= 1.0):
+            self.link.send_heartbeat()
+            self._last_heartbeat = now
+            if meas_due:
+                self._last_heartbeat_meas_ms = self.last_meas_ms
+
+    def _watch_telemetry(self, now: float) -> None:
+        """Warn (STATUSTEXT and log) when the vehicle's readings stop for ``link.telemetry_timeout_s`` of
+        wall time, and say when they return; the filter predicts through the gap from the timestamps."""
+        last = self._last_measurement_wall
+        if last is None:
+            return
+        silent = now - last
+        if not self._telemetry_lost and silent > self.mission.link.telemetry_timeout_s:
+            self._telemetry_lost = True
+            self.stats.telemetry_losses += 1
+            self.link.send_statustext(f"no telemetry for {silent:.1f} s: predicting", 4)
+            log.warning("no telemetry from the vehicle for %.1f s (last reading t=%.1f s): predicting, "
+                        "waiting for it to return", silent, self.last_meas_ms / 1000)
+
+    def _telemetry_arrived(self, now: float) -> None:
+        if self._telemetry_lost and self._last_measurement_wall is not None:
+            self._telemetry_lost = False
+            self.link.send_statustext(f"telemetry back after {now - self._last_measurement_wall:.1f} s", 5)
+        self._last_measurement_wall = now
 
     def handle(self, msg) -> bool:
         """Act on one message; True when it brought a measurement newer than any processed."""
         if not self.link.from_vehicle(msg):
             return False
         kind = msg.get_type()
+        if self._resuming and kind in ("ALTITUDE", "VISION_SPEED_ESTIMATE") and self._plausible(msg):
+            if kind == "ALTITUDE" or not self._resume(msg):
+                self.stats.skipped_while_resuming += 1
+                return False
+        if kind in ("ALTITUDE", "VISION_SPEED_ESTIMATE") and not self._plausible(msg):
+            self.stats.rejected_readings += 1
+            return False
         if kind == "ALTITUDE":
             if msg.time_usec <= self.last_alt_us:
                 self.stats.stale_measurements += 1
@@ -185,8 +271,8 @@ class CompanionService:
                 self._predict(t_s)
             else:
                 try:
-                    self.posterior = self.filter.update_altitude(t_s, float(msg.bottom_clearance), self.u_in_force)
-                except ParticleFilterError as exc:
+                    self._update_altitude(t_s, float(msg.bottom_clearance))
+                except (ParticleFilterError, np.linalg.LinAlgError) as exc:
                     self.stats.rejected_readings += 1
                     log.warning("altimeter reading at t=%.3f s refused: %s", t_s, exc)
                     return False
@@ -210,7 +296,7 @@ class CompanionService:
             self.last_vel_us = msg.usec
             try:
                 self.posterior = self.filter.update_velocity(msg.usec / 1e6, v, cov, self.u_in_force)
-            except ParticleFilterError as exc:  # a reading the filter refuses must not stop the service
+            except (ParticleFilterError, np.linalg.LinAlgError) as exc:  # a refused reading must not stop us
                 self.stats.rejected_readings += 1
                 log.warning("velocity reading at t=%.3f s refused: %s", msg.usec / 1e6, exc)
                 return False
@@ -219,6 +305,10 @@ class CompanionService:
         if kind == "POSITION_TARGET_LOCAL_NED":
             u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
             if np.all(np.isfinite(u)):
+                u_max = self.mission.plant.u_max_m_s2
+                if np.linalg.norm(u) > u_max * (1 + 1e-3):  # the vehicle never applies more than U_max
+                    self.stats.implausible_echoes += 1
+                    u = u * (u_max / np.linalg.norm(u))
                 self.u_in_force = u  # float32 on the wire, as wire_setpoint() rounds the command
             return False
         if kind == "STATUSTEXT":
@@ -226,12 +316,98 @@ class CompanionService:
             log.info("vehicle: %s", text.rstrip("\x00"))
         return False
 
+    def _update_altitude(self, t_s: float, reading: float) -> None:
+        """Altimeter update with the health check of :mod:`companion.filter_health`: the reading's NIS
+        against the predicted cloud, the ESS and skipped updates feed the monitor; on a verdict the
+        cloud is redrawn from the widened distribution (the reason goes to the log and a STATUSTEXT)."""
+        pf = self.filter
+        if self.health is None:
+            self.posterior = pf.update_altitude(t_s, reading, self.u_in_force)
+            return
+        pf.predict(t_s, self.u_in_force)
+        y_hat, var_y = posterior_height_moments(pf.posterior(), self.terrain)
+        skipped = pf.n_degenerate_updates
+        self.posterior = pf.update_altitude(t_s, reading, self.u_in_force)
+        verdict = self.health.observe(t_s, altimeter_nis(reading, y_hat, var_y, pf.sigma_alt_m), self.posterior.ess,
+                                      self.posterior.n_particles, pf.n_degenerate_updates > skipped)
+        if verdict is None:
+            return
+        f = self.mission.filter
+        mean, std = recovery_distribution(self.posterior.mean, self.posterior.cov, self.mission.prior.std,
+                                          self.terrain, factor=f.health_widen_factor)
+        self.posterior = pf.reinitialise(t_s, mean, std)
+        self.stats.filter_resets += 1
+        log.warning("t=%.1f s: filter lost (%s): re-initialised from the widened distribution (horizontal std "
+                    "%.0f m, down %.0f m)", t_s, verdict.reason, max(std[0], std[1]), std[2])
+        self.link.send_statustext(f"filter lost ({verdict.criterion}): re-initialised", 4)
+
+    def _plausible(self, msg) -> bool:
+        """Readings a real vehicle can send: a timestamp that a setpoint's ``uint32`` milliseconds can
+        echo (under 49.7 days), a clearance under :data:`MAX_CLEARANCE_M`, a speed under
+        :data:`MAX_SPEED_M_S`. Anything else is refused (counted in ``rejected_readings``); NaN and
+        negative clearances are "no measurement" and handled by the caller."""
+        if msg.get_type() == "ALTITUDE":
+            stamp_us, ok = msg.time_usec, not (math.isfinite(msg.bottom_clearance)
+                                              and msg.bottom_clearance > MAX_CLEARANCE_M)
+        else:
+            speed = math.sqrt(msg.x * msg.x + msg.y * msg.y + msg.z * msg.z) if all(
+                math.isfinite(v) for v in (msg.x, msg.y, msg.z)) else 0.0
+            stamp_us, ok = msg.usec, speed <= MAX_SPEED_M_S
+        if stamp_us // 1000 >= 2**32 - 1:
+            ok = False
+        if not ok:
+            count = self.stats.rejected_readings + 1
+            if count in (1, 10, 100) or count % 1000 == 0:
+                log.warning("implausible %s refused (x%d)", msg.get_type(), count)
+        return ok
+
+    def _resume(self, msg) -> bool:
+        """Re-initialise the filter after a restart from the first usable velocity reading (see
+        :mod:`companion.restart`); True when done (the reading is then assimilated as usual)."""
+        v = np.array([msg.x, msg.y, msg.z], dtype=float)
+        t_s = msg.usec / 1e6
+        if not np.all(np.isfinite(v)) or t_s <= 0:
+            return False
+        m, p = self.mission, self.mission.plant
+        if self._checkpoint is not None:
+            state = dict(self._checkpoint)
+            t0 = float(state["time_s"])
+            if t_s >= t0:
+                particles = np.asarray(state["state"], dtype=float).T  # (N, 6)
+                weights = np.exp(np.asarray(state["log_weights"], dtype=float) - np.max(state["log_weights"]))
+                moved = bridge_gap(particles, weights, v, t_s - t0, p.sigma_p_m, p.control_period_s, self._rng)
+                state["state"] = moved.T
+                state["time_s"] = np.asarray(t_s)
+                self.filter.load_state_dict(state)
+                self.resumed_from = "checkpoint"
+                text = f"resumed from checkpoint: gap {t_s - t0:.1f} s"
+            else:
+                self._checkpoint = None
+        if self._checkpoint is None:
+            v_max = p.u_max_m_s2 / p.damping_c
+            mean, std = widened_prior(m.prior.mean, m.prior.std, t_s, v_max, v, m.sensors.velocity_sigma_m_s)
+            self.filter.reinitialise(t_s, mean, std)
+            self.resumed_from = "widened prior"
+            text = f"resumed from prior widened by {t_s:.0f} s"
+        self._resuming = False
+        self.next_control_ms = (msg.usec // 1000 // self.control_period_ms) * self.control_period_ms
+        self.posterior = self.filter.posterior()
+        self.link.send_statustext(text, 5)
+        return True
+
+    def write_checkpoint(self) -> None:
+        """The filter state to ``log_dir/checkpoint.npz`` (atomic), for a restart after a crash."""
+        if self.log_dir is None:
+            return
+        save_checkpoint(self.log_dir, self.filter.state_dict(), self._identity)
+
     def _predict(self, t_s: float) -> None:
         if t_s > self.filter.time_s:
             self.filter.predict(t_s, self.u_in_force)
         self.posterior = self.filter.posterior()
 
     def _note_time(self, t_ms: int) -> bool:
+        self._telemetry_arrived(time.monotonic())
         if t_ms > self.last_meas_ms:
             self.last_meas_ms = t_ms
             return True
@@ -262,7 +438,7 @@ class CompanionService:
             self._control_due_since = None
             self._control_step(t_ms)
             self.next_control_ms = (t_ms // self.control_period_ms + 1) * self.control_period_ms
-        if t_ms > self.last_sent_ms:
+        if t_ms > self.last_sent_ms and self.posterior is not None:
             self.link.send_setpoint(t_ms, self.u_cmd)
             self.stats.setpoints_sent += 1
             self.last_sent_ms = t_ms
@@ -273,7 +449,12 @@ class CompanionService:
         result = self.policy.step(posterior)
         u = np.asarray(result.u_ned, dtype=float)
         mode = result.mode
-        if not result.success or u.shape != (3,) or not np.all(np.isfinite(u)):
+        late = result.solve_time_s > self.mission.policy.solve_deadline_s
+        if late:
+            self.stats.deadline_misses += 1
+            log.warning("t=%.1f s: policy took %.0f ms, over its %.0f ms deadline: applying alpha", t_ms / 1000,
+                        result.solve_time_s * 1000, self.mission.policy.solve_deadline_s * 1000)
+        if late or not result.success or u.shape != (3,) or not np.all(np.isfinite(u)):
             self.stats.fallbacks += 1
             if not result.success:
                 self.stats.policy_failures += 1
@@ -292,8 +473,10 @@ class CompanionService:
         for name, value in (("ess", posterior.ess), ("mode", MODE_CODES[mode]), ("s_m", float(self.feedback.s(posterior.mean))),
                             ("sigma_h_m", sigma_h), ("solve_ms", result.solve_time_s * 1000.0),
                             ("iters", float(result.iterations)), ("solver_ok", 1.0 if result.success else 0.0),
-                            ("in_target", 1.0 if in_target else 0.0)):
+                            ("in_target", 1.0 if in_target else 0.0), ("pf_resets", float(self.stats.filter_resets)),
+                            ("late", float(self.stats.deadline_misses))):
             self.link.send_named_float(t_ms, name, value)
+        self.write_checkpoint()
         if t_ms >= self._next_snapshot_ms:
             self.write_snapshot(posterior)
             self._next_snapshot_ms = t_ms + self.snapshot_every_ms
@@ -316,6 +499,9 @@ class CompanionService:
         """Final snapshot and counters to the log."""
         self.write_snapshot()
         s = self.stats
-        log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks, "
-                 "%d stale, %d no-measurement, %d setpoints", s.altimeter_updates, s.velocity_updates,
-                 s.control_steps, s.fallbacks, s.stale_measurements, s.no_measurement, s.setpoints_sent)
+        log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks "
+                 "(%d late), %d stale, %d no-measurement, %d refused, %d setpoints, %d filter resets, "
+                 "%d telemetry losses, signing refused %s", s.altimeter_updates, s.velocity_updates, s.control_steps,
+                 s.fallbacks, s.deadline_misses, s.stale_measurements, s.no_measurement, s.rejected_readings,
+                 s.setpoints_sent, s.filter_resets, s.telemetry_losses,
+                 dict(getattr(self.link, "signature_rejections", {})) or "nothing")

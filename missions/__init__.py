@@ -3,6 +3,8 @@
 from missions.schema import (
     POLICY_NAMES,
     STREAMS,
+    ChannelFaultSpec,
+    LinkFaultSpec,
     Mission,
     MissionError,
     builtin_missions,
@@ -10,11 +12,14 @@ from missions.schema import (
     load_mission,
     parse_mission,
     seed_streams,
+    with_fault_settings,
 )
 
 __all__ = [
     "POLICY_NAMES",
     "STREAMS",
+    "ChannelFaultSpec",
+    "LinkFaultSpec",
     "Mission",
     "MissionError",
     "builtin_missions",
@@ -22,4 +27,5 @@ __all__ = [
     "load_mission",
     "parse_mission",
     "seed_streams",
+    "with_fault_settings",
 ]

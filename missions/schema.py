@@ -43,12 +43,15 @@ __all__ = [
     "FilterSpec",
     "PolicySpec",
     "LinkSpec",
+    "ChannelFaultSpec",
+    "LinkFaultSpec",
     "SimSpec",
     "load_mission",
     "parse_mission",
     "dump_mission",
     "builtin_missions",
     "seed_streams",
+    "with_fault_settings",
     "STREAMS",
     "POLICY_NAMES",
 ]
@@ -151,6 +154,15 @@ class FilterSpec:
     acquisition_radius_m: float = 30.0
     acquisition_max_s: float = 60.0
     marginalise_down: bool = True
+    health_check: bool = True  # declare the filter lost and re-initialise it (companion/filter_health.py)
+    health_degenerate_s: float = 3.0
+    health_ess_floor: float = 0.002
+    health_ess_collapse_s: float = 5.0
+    health_nis_window_s: float = 10.0
+    health_nis_threshold: float = 4.0
+    health_nis_clip: float = 25.0
+    health_cooldown_s: float = 10.0
+    health_widen_factor: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -179,11 +191,49 @@ class PolicySpec:
     fisher_decay_s: float = 300.0
     information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
     information_average: str = "criterion"  # or "information" (the paper): see companion/mpc_fisher.py
+    solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
+
+
+@dataclass(frozen=True)
+class ChannelFaultSpec:
+    """Faults of one direction of the link (``[link.faults]`` for both, ``[link.faults.to_vehicle]`` or
+    ``[link.faults.to_companion]`` for one); all zero: a perfect link. See :mod:`sim.link_faults`."""
+
+    loss_pct: float = 0.0  # independent loss, % of packets
+    burst_loss_pct: float = 0.0  # Gilbert-Elliott: long-run % of packets lost in bursts
+    burst_length: float = 4.0  # mean burst length, packets
+    latency_ms: float = 0.0  # one-way delay
+    jitter_ms: float = 0.0  # delay uniform in latency ± jitter (order kept)
+    duplicate_pct: float = 0.0  # % of packets delivered twice
+    reorder_pct: float = 0.0  # % of packets held back reorder_ms so that later ones overtake them
+    reorder_ms: float = 150.0
+    corrupt_pct: float = 0.0  # % of packets with one bit flipped
+    outages: tuple = ()  # ((start_s, duration_s), ...): nothing gets through
+
+    @property
+    def active(self) -> bool:
+        return any((self.loss_pct, self.burst_loss_pct, self.latency_ms, self.jitter_ms, self.duplicate_pct,
+                    self.reorder_pct, self.corrupt_pct, self.outages))
+
+
+@dataclass(frozen=True)
+class LinkFaultSpec:
+    """``[link.faults]``: what the fault layer does to each direction, and scheduled companion crashes."""
+
+    to_vehicle: ChannelFaultSpec = field(default_factory=ChannelFaultSpec)  # companion -> vehicle
+    to_companion: ChannelFaultSpec = field(default_factory=ChannelFaultSpec)  # vehicle -> companion
+    companion_kill_at_s: tuple = ()  # sim times at which the runner kills the companion (SIGKILL)
+    companion_restart: bool = True  # restart a killed companion ...
+    companion_restart_after_s: float = 3.0  # ... this much sim time later
+
+    @property
+    def active(self) -> bool:
+        return self.to_vehicle.active or self.to_companion.active
 
 
 @dataclass(frozen=True)
 class LinkSpec:
-    """``[link]``: the vehicle-companion MAVLink link and the vehicle's failsafe timing."""
+    """``[link]``: the vehicle-companion MAVLink link, the vehicle's failsafes, faults and signing."""
 
     port: int = 0  # 0: the runner picks a free port on 127.0.0.1
     vehicle_system_id: int = 1
@@ -191,8 +241,16 @@ class LinkSpec:
     companion_system_id: int = 1
     companion_component_id: int = 191
     setpoint_timeout_s: float = 1.0
+    heartbeat_timeout_s: float = 5.0  # companion-heartbeat loss: hold
+    land_on_companion_loss: bool = True  # ... then land
+    land_after_s: float = 60.0  # ... this long after the heartbeat loss
+    land_speed_m_s: float = 1.0
+    failsafe_recovery: bool = True  # leave a failsafe when setpoints and heartbeats return
+    telemetry_timeout_s: float = 2.0  # companion: warn after this much wall time without telemetry
     lockstep_timeout_s: float = 5.0
     connect_timeout_s: float = 60.0
+    signing_key_file: str | None = None  # MAVLink 2 signing: 32-byte key, 64 hex digits or a passphrase
+    faults: LinkFaultSpec = field(default_factory=LinkFaultSpec)
 
 
 @dataclass(frozen=True)
@@ -258,6 +316,15 @@ class Mission:
                                   policy=dataclasses.replace(self.policy, name=policy))
         _validate(new, self.source)
         return new
+
+    def resolve_signing_key_path(self) -> str | None:
+        """``link.signing_key_file`` with a relative path made relative to the mission file (None: no signing)."""
+        if self.link.signing_key_file is None:
+            return None
+        path = Path(self.link.signing_key_file).expanduser()
+        if not path.is_absolute() and self.source not in ("<memory>",) and not self.source.startswith("builtin:"):
+            path = Path(self.source).parent / path
+        return str(path.resolve())
 
     def resolve_map_path(self) -> str:
         """The map spec with a relative file path made relative to the mission file."""
@@ -331,6 +398,66 @@ def _coerce(source: str, key: str, value: Any, annotation: str) -> Any:
     raise AssertionError(f"unhandled annotation {annotation}")  # programming error, not user input
 
 
+def _number_list(source: str, key: str, value: Any) -> tuple:
+    """A TOML list of finite numbers -> tuple of floats."""
+    if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                                          or not math.isfinite(float(v)) for v in value):
+        raise _err(source, key, f"must be a list of finite numbers (got {value!r})")
+    return tuple(float(v) for v in value)
+
+
+def _outages(source: str, key: str, value: Any) -> tuple:
+    """``[[start_s, duration_s], ...]`` -> tuple of (start, duration) float pairs."""
+    if not isinstance(value, list):
+        raise _err(source, key, f"must be a list of [start_s, duration_s] pairs (got {value!r})")
+    pairs = []
+    for item in value:
+        if not isinstance(item, list) or len(item) != 2:
+            raise _err(source, key, f"must be a list of [start_s, duration_s] pairs (got {value!r})")
+        pairs.append(_number_list(source, key, item))
+    return tuple(pairs)
+
+
+def _channel_fields(source: str, prefix: str, table: dict) -> dict:
+    fields = {f.name: f for f in dataclasses.fields(ChannelFaultSpec)}
+    kwargs = {}
+    for key, value in table.items():
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise _err(source, f"{prefix}.{key}", f"unknown key (known: {known})")
+        if key == "outages":
+            kwargs[key] = _outages(source, f"{prefix}.{key}", value)
+        else:
+            kwargs[key] = _coerce(source, f"{prefix}.{key}", value, str(fields[key].type))
+    return kwargs
+
+
+_DIRECTIONS = ("to_vehicle", "to_companion")
+
+
+def _link_faults(source: str, table: Any) -> LinkFaultSpec:
+    """``[link.faults]``: keys of :class:`ChannelFaultSpec` apply to both directions, and the
+    ``to_vehicle`` / ``to_companion`` sub-tables override them for one direction."""
+    if not isinstance(table, dict):
+        raise _err(source, "link.faults", "must be a table")
+    both = {k: v for k, v in table.items()
+            if k not in _DIRECTIONS + ("companion_kill_at_s", "companion_restart", "companion_restart_after_s")}
+    common = _channel_fields(source, "link.faults", both)
+    kwargs: dict[str, Any] = {}
+    for direction in _DIRECTIONS:
+        sub = table.get(direction, {})
+        if not isinstance(sub, dict):
+            raise _err(source, f"link.faults.{direction}", "must be a table")
+        kwargs[direction] = ChannelFaultSpec(**{**common, **_channel_fields(source, f"link.faults.{direction}", sub)})
+    if "companion_kill_at_s" in table:
+        kwargs["companion_kill_at_s"] = _number_list(source, "link.faults.companion_kill_at_s",
+                                                     table["companion_kill_at_s"])
+    for key, kind in (("companion_restart", "bool"), ("companion_restart_after_s", "float")):
+        if key in table:
+            kwargs[key] = _coerce(source, f"link.faults.{key}", table[key], kind)
+    return LinkFaultSpec(**kwargs)
+
+
 def _section(source: str, name: str, cls: type, table: Any) -> Any:
     if not isinstance(table, dict):
         raise _err(source, name, "must be a table")
@@ -340,7 +467,10 @@ def _section(source: str, name: str, cls: type, table: Any) -> Any:
         if key not in fields:
             known = ", ".join(sorted(fields))
             raise _err(source, f"{name}.{key}", f"unknown key (known: {known})")
-        kwargs[key] = _coerce(source, f"{name}.{key}", value, str(fields[key].type))
+        if cls is LinkSpec and key == "faults":
+            kwargs[key] = _link_faults(source, value)
+        else:
+            kwargs[key] = _coerce(source, f"{name}.{key}", value, str(fields[key].type))
     return cls(**kwargs)
 
 
@@ -429,6 +559,15 @@ def _validate(m: Mission, source: str) -> None:
     _check(f.acquisition_max_s >= 0, source, "filter.acquisition_max_s", f"must be >= 0 (got {f.acquisition_max_s})")
     _check(f.velocity_update in ("local", "ensemble", "weights"), source, "filter.velocity_update",
            f"must be 'local', 'ensemble' or 'weights' (got {f.velocity_update!r})")
+    for key, ok, rule in (("health_degenerate_s", f.health_degenerate_s > 0, "> 0"),
+                          ("health_ess_floor", 0 < f.health_ess_floor < 1, "in (0, 1)"),
+                          ("health_ess_collapse_s", f.health_ess_collapse_s > 0, "> 0"),
+                          ("health_nis_window_s", f.health_nis_window_s > 0, "> 0"),
+                          ("health_nis_threshold", f.health_nis_threshold > 1, "> 1"),
+                          ("health_nis_clip", f.health_nis_clip >= f.health_nis_threshold, ">= health_nis_threshold"),
+                          ("health_cooldown_s", f.health_cooldown_s >= 0, ">= 0"),
+                          ("health_widen_factor", f.health_widen_factor >= 0, ">= 0")):
+        _check(ok, source, f"filter.{key}", f"must be {rule} (got {getattr(f, key)})")
     pol = m.policy
     _check(pol.name in POLICY_NAMES, source, "policy.name",
            f"unknown policy {pol.name!r} (known: {', '.join(POLICY_NAMES)})")
@@ -447,6 +586,8 @@ def _validate(m: Mission, source: str) -> None:
     _check(pol.fisher_decay_s > 0, source, "policy.fisher_decay_s", f"must be > 0 (got {pol.fisher_decay_s})")
     _check(pol.information_average in ("information", "criterion"), source, "policy.information_average",
            f"must be 'information' or 'criterion' (got {pol.information_average!r})")
+    _check(0 < pol.solve_deadline_s < p.control_period_s, source, "policy.solve_deadline_s",
+           f"must be in (0, plant.control_period_s = {p.control_period_s:g}) (got {pol.solve_deadline_s})")
     _check(0 <= pol.information_blur <= 10, source, "policy.information_blur",
            f"must be in [0, 10] (got {pol.information_blur})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",
@@ -473,6 +614,14 @@ def _validate(m: Mission, source: str) -> None:
     _check(lk.setpoint_timeout_s >= p.control_period_s, source, "link.setpoint_timeout_s",
            f"must be >= plant.control_period_s ({p.control_period_s:g} s): setpoints are new once per period "
            f"(got {lk.setpoint_timeout_s:g})")
+    for key in ("heartbeat_timeout_s", "land_speed_m_s", "telemetry_timeout_s"):
+        v = getattr(lk, key)
+        _check(v > 0, source, f"link.{key}", f"must be > 0 (got {v})")
+    _check(lk.land_after_s >= 0, source, "link.land_after_s",
+           f"must be >= 0 (got {lk.land_after_s})")
+    _check(lk.signing_key_file is None or lk.signing_key_file.strip() != "", source, "link.signing_key_file",
+           "must name a file")
+    _validate_faults(lk.faults, source)
     _check(m.sim.mode in ("lockstep", "realtime"), source, "sim.mode",
            f"must be 'lockstep' or 'realtime' (got {m.sim.mode!r})")
     _check(m.sim.realtime_factor > 0, source, "sim.realtime_factor", f"must be > 0 (got {m.sim.realtime_factor})")
@@ -480,6 +629,75 @@ def _validate(m: Mission, source: str) -> None:
            "give both origin_lat_deg and origin_lon_deg or neither")
     if m.sim.origin_lat_deg is not None:
         _check(-89 <= m.sim.origin_lat_deg <= 89, source, "sim.origin_lat_deg", "must be in [-89, 89]")
+
+
+def _validate_faults(faults: LinkFaultSpec, source: str) -> None:
+    for direction in _DIRECTIONS:
+        ch: ChannelFaultSpec = getattr(faults, direction)
+        key = f"link.faults.{direction}"
+        for pct in ("loss_pct", "burst_loss_pct", "duplicate_pct", "reorder_pct", "corrupt_pct"):
+            v = getattr(ch, pct)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 100, source, f"{key}.{pct}",
+                   f"must be in [0, 100] (got {v})")
+        for ms in ("latency_ms", "jitter_ms", "reorder_ms"):
+            v = getattr(ch, ms)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 60_000, source, f"{key}.{ms}",
+                   f"must be in [0, 60000] (got {v})")
+        _check(ch.burst_length >= 1, source, f"{key}.burst_length", f"must be >= 1 packet (got {ch.burst_length})")
+        # Gilbert-Elliott: p_GB = pi_B / (L (1 - pi_B)) must be a probability
+        pi_b = ch.burst_loss_pct / 100
+        _check(pi_b <= ch.burst_length / (1 + ch.burst_length), source, f"{key}.burst_loss_pct",
+               f"at most {100 * ch.burst_length / (1 + ch.burst_length):.0f} % with burst_length "
+               f"{ch.burst_length:g} (got {ch.burst_loss_pct:g})")
+        for start, duration in ch.outages:
+            _check(start >= 0 and duration > 0, source, f"{key}.outages",
+                   f"need start_s >= 0 and duration_s > 0 (got [{start:g}, {duration:g}])")
+    _check(all(t > 0 for t in faults.companion_kill_at_s), source, "link.faults.companion_kill_at_s",
+           f"must be sim times > 0 (got {list(faults.companion_kill_at_s)})")
+    r = faults.companion_restart_after_s
+    _check(math.isfinite(r) and r >= 0, source, "link.faults.companion_restart_after_s",
+           f"must be >= 0 (got {r})")
+
+
+def _plain(value: Any) -> Any:
+    """Tuples (as the dataclasses hold them) back to TOML-like lists."""
+    return [_plain(v) for v in value] if isinstance(value, (tuple, list)) else value
+
+
+def with_fault_settings(mission: "Mission", settings: list[str], source: str = "command line") -> "Mission":
+    """The mission with ``[link.faults]`` settings applied, each ``"KEY=VALUE"`` with a TOML value:
+    ``loss_pct=20`` (both directions), ``to_vehicle.latency_ms=100`` (one direction),
+    ``outages=[[60, 5]]``, ``companion_kill_at_s=[120]``. A bad setting raises :class:`MissionError`
+    naming it."""
+    faults = mission.link.faults
+    table: dict[str, Any] = {d: {f.name: _plain(getattr(getattr(faults, d), f.name))
+                                 for f in dataclasses.fields(ChannelFaultSpec)} for d in _DIRECTIONS}
+    for key in ("companion_kill_at_s", "companion_restart", "companion_restart_after_s"):
+        table[key] = _plain(getattr(faults, key))
+    channel_keys = {f.name for f in dataclasses.fields(ChannelFaultSpec)}
+    for item in settings:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"] if sep else None
+        except tomllib.TOMLDecodeError:
+            value = None
+        if value is None:
+            raise MissionError(f"{source}: {item!r}: expected KEY=VALUE with a TOML value, e.g. loss_pct=20")
+        parts = key.split(".")
+        if len(parts) == 1 and key in channel_keys:
+            for direction in _DIRECTIONS:
+                table[direction][key] = value
+        elif len(parts) == 2 and parts[0] in _DIRECTIONS and parts[1] in channel_keys:
+            table[parts[0]][parts[1]] = value
+        elif len(parts) == 1 and key in table and key not in _DIRECTIONS:
+            table[key] = value
+        else:
+            known = ", ".join(sorted(channel_keys | {"companion_kill_at_s", "companion_restart",
+                                                     "companion_restart_after_s"}))
+            raise MissionError(f"{source}: {key!r}: unknown fault setting (known: {known}; prefix to_vehicle. or "
+                               f"to_companion. for one direction)")
+    return mission.with_overrides(link__faults=_link_faults(source, table))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -586,6 +804,20 @@ def dump_mission(mission: Mission) -> str:
             value = getattr(spec, fld.name)
             if section == "map" and fld.name == "file" and value is not None:
                 value = str(Path(mission.resolve_map_path()).resolve())
+            if isinstance(value, LinkFaultSpec):
+                continue
+            if section == "link" and fld.name == "signing_key_file" and value is not None:
+                value = mission.resolve_signing_key_path()
             if value is not None:
                 lines.append(f"{fld.name} = {_toml_value(value)}")
+    faults = mission.link.faults
+    if faults != LinkFaultSpec():
+        lines += ["", "[link.faults]"]
+        for key in ("companion_kill_at_s", "companion_restart", "companion_restart_after_s"):
+            lines.append(f"{key} = {_toml_value(getattr(faults, key))}")
+        for direction in _DIRECTIONS:
+            lines += ["", f"[link.faults.{direction}]"]
+            channel = getattr(faults, direction)
+            for fld in dataclasses.fields(channel):
+                lines.append(f"{fld.name} = {_toml_value(getattr(channel, fld.name))}")
     return "\n".join(lines) + "\n"

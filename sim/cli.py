@@ -18,7 +18,7 @@ import logging
 import sys
 from pathlib import Path
 
-from missions import MissionError, builtin_missions, load_mission
+from missions import MissionError, builtin_missions, load_mission, with_fault_settings
 from missions.schema import POLICY_NAMES
 
 log = logging.getLogger("sim")
@@ -42,6 +42,19 @@ def build_parser() -> argparse.ArgumentParser:
                      help="do not spawn the companion; wait for one to connect (use --port)")
     fly.add_argument("--port", type=int, help="UDP port on 127.0.0.1 for the companion (default: any free)")
     fly.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    faults = fly.add_argument_group("link faults and security (see [link.faults] in the README)")
+    faults.add_argument("--loss", type=float, metavar="PCT", help="independent packet loss, both directions")
+    faults.add_argument("--latency", type=float, metavar="MS", help="one-way latency, both directions")
+    faults.add_argument("--jitter", type=float, metavar="MS", help="latency jitter (uniform ±), both directions")
+    faults.add_argument("--outage", action="append", default=[], metavar="START:DURATION",
+                        help="cut the link both ways for DURATION s at sim time START (repeatable)")
+    faults.add_argument("--kill-companion-at", action="append", type=float, default=[], metavar="S",
+                        help="kill the companion process at this sim time; it is restarted (repeatable)")
+    faults.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE",
+                        help="any [link.faults] setting, e.g. burst_loss_pct=5, to_vehicle.duplicate_pct=10")
+    faults.add_argument("--signing-key-file", metavar="FILE",
+                        help="sign the vehicle-companion link (MAVLink 2): a 32-byte key, 64 hex digits, "
+                             "or a passphrase (SHA-256, as MAVProxy)")
     sub.add_parser("missions", help="list the built-in missions")
     from campaign.cli import add_arguments as add_campaign_arguments  # argparse only; flights are processes
 
@@ -50,6 +63,26 @@ def build_parser() -> argparse.ArgumentParser:
         description="Every (run, policy) pair is its own SITL flight with common random numbers across "
                     "policies; resumable; writes campaign.json, rmse.png, trajectory.png, errors.png."))
     return parser
+
+
+def fault_settings(args) -> list[str]:
+    """The fault options of ``fly`` as ``[link.faults]`` settings (``KEY=VALUE``), in order."""
+    settings = []
+    for key, value in (("loss_pct", args.loss), ("latency_ms", args.latency), ("jitter_ms", args.jitter)):
+        if value is not None:
+            settings.append(f"{key}={value!r}")
+    outages = []
+    for item in args.outage:
+        start, sep, duration = item.partition(":")
+        try:
+            outages.append([float(start), float(duration)])
+        except ValueError:
+            raise MissionError(f"--outage {item!r}: expected START:DURATION in seconds, e.g. 60:5") from None
+    if outages:
+        settings.append(f"outages={outages!r}")
+    if args.kill_companion_at:
+        settings.append(f"companion_kill_at_s={[float(t) for t in args.kill_companion_at]!r}")
+    return settings + list(args.fault)
 
 
 def _fly(args) -> int:
@@ -61,6 +94,9 @@ def _fly(args) -> int:
         mission = load_mission(args.mission).with_overrides(
             seed=args.seed, policy__name=args.policy, time_limit_s=args.time_limit,
             sim__mode="realtime" if realtime else None, sim__realtime_factor=args.realtime)
+        mission = with_fault_settings(mission, fault_settings(args))
+        if args.signing_key_file:
+            mission = mission.with_overrides(link__signing_key_file=str(Path(args.signing_key_file).resolve()))
         out = args.out or Path("flights") / f"{mission.name}-{mission.policy.name}-s{mission.seed}"
         terrain = load_map(mission.resolve_map_path())
         summary = fly(mission, out, terrain, gcs_url=args.gcs, external_companion=args.external_companion,

@@ -6,9 +6,11 @@ by default). At the start of each frame, at sim time ``t``:
 1. echo the acceleration that was in force over the previous frame (POSITION_TARGET_LOCAL_NED),
    then send the sensor readings due at ``t`` (ALTITUDE, VISION_SPEED_ESTIMATE), and the 1 Hz
    HEARTBEAT;
-2. at a control tick (every ``Δ``): in lockstep, wait (up to ``link.lockstep_timeout_s`` of wall
-   time) until the companion has answered with a setpoint stamped ``>= t``, so results do not
-   depend on machine speed; log the truth;
+2. in lockstep, wait (up to ``link.lockstep_timeout_s`` of wall time) until the companion has
+   answered the newest reading that reached it with a setpoint stamped at least as new, so results
+   do not depend on machine speed (with the link-fault layer, "reached" and "answered" are what
+   went on the wire before the faults: the sim waits for the companion's computation, never for a
+   packet the layer dropped or holds); at a control tick, log the truth;
 3. drain the socket and act on what arrived; stop if the companion reports the estimate inside
    the target set ``C``, if the vehicle hit the ground, or at the time limit;
 4. let the autopilot choose the acceleration (setpoint, or the failsafe's brake and hold), let
@@ -16,7 +18,12 @@ by default). At the start of each frame, at sim time ``t``:
    to the state (see :mod:`sim.disturbance`).
 
 A companion that misses a lockstep deadline is flown around: the sim stops waiting until the
-companion answers again, and the setpoint-loss failsafe does its work in sim time.
+companion answers again, and the failsafes do their work in sim time. In the ``LAND`` failsafe the
+flight ends when the vehicle is within ``TOUCHDOWN_M`` of the ground (``end_reason = "landed"``).
+
+With ``[link.faults]`` the vehicle's endpoint runs both directions through :mod:`sim.link_faults`
+on the fault clock: sim time in lockstep; in real time, the wall time since the start times the
+real-time factor, so that delays are timed between frames too.
 """
 
 from __future__ import annotations
@@ -33,15 +40,20 @@ from pathlib import Path
 import numpy as np
 
 from missions import Mission, seed_streams
-from sim.autopilot import Autopilot
+from sim.autopilot import LAND, Autopilot
 from sim.disturbance import draw_process_noise
 from sim.jsbsim_plant import JSBSimPlant
+from sim.link_faults import FaultyChannel
 from sim.mavlink_endpoint import UdpEndpoint
 from sim.sensors import altimeter_reading, height_above_terrain, velocity_reading
-from sim.tlog import TlogWriter
-from sim.vehicle import VehicleProtocol
+from link.tlog import TlogWriter
+from link.signing import load_signing_key, setup_signing
+from sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
 
-__all__ = ["Flight", "FlightOutcome", "true_start_state", "DEFAULT_ORIGIN", "TRUTH_COLUMNS"]
+__all__ = ["Flight", "FlightOutcome", "true_start_state", "DEFAULT_ORIGIN", "TRUTH_COLUMNS", "TOUCHDOWN_M"]
+
+#: Height above the terrain at which a landing vehicle is on the ground, m.
+TOUCHDOWN_M = 1.0
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +61,7 @@ log = logging.getLogger(__name__)
 DEFAULT_ORIGIN = (45.0, 6.0, 0.0)
 
 TRUTH_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
-                 "un_m_s2", "ue_m_s2", "ud_m_s2", "failsafe", "height_above_terrain_m")
+                 "un_m_s2", "ue_m_s2", "ud_m_s2", "autopilot_mode", "height_above_terrain_m")
 
 
 def true_start_state(mission: Mission, rng: np.random.Generator) -> np.ndarray:
@@ -69,6 +81,7 @@ class FlightOutcome:
     sim_time_s: float = 0.0
     wall_time_s: float = 0.0
     truth: list = field(default_factory=list)  # rows of TRUTH_COLUMNS
+    landed: bool = False
     lockstep_timeouts: int = 0
     companion_lost_s: float | None = None  # sim time the spawned companion was found dead
 
@@ -85,7 +98,22 @@ class Flight:
         self.streams = seed_streams(mission.seed)
         self.t_s = 0.0
         lk = mission.link
-        self.autopilot = Autopilot(mission.plant.u_max_m_s2, lk.setpoint_timeout_s)
+        self.autopilot = Autopilot(mission.plant.u_max_m_s2, lk.setpoint_timeout_s,
+                                   heartbeat_timeout_s=lk.heartbeat_timeout_s,
+                                   land_on_companion_loss=lk.land_on_companion_loss, land_after_s=lk.land_after_s,
+                                   land_speed_m_s=lk.land_speed_m_s, recovery=lk.failsafe_recovery,
+                                   damping_c=mission.plant.damping_c)
+        self._wall_start: float | None = None
+        key_path = mission.resolve_signing_key_path()
+        self.signing_key = None if key_path is None else load_signing_key(key_path)
+        self.faults_to_companion = self.faults_to_vehicle = self.tap = None
+        if lk.faults.active:
+            rng_to_companion, rng_to_vehicle = self.streams["link"].spawn(2)
+            self.faults_to_companion = FaultyChannel(lk.faults.to_companion, rng_to_companion, "to companion")
+            self.faults_to_vehicle = FaultyChannel(lk.faults.to_vehicle, rng_to_vehicle, "to vehicle")
+            self.tap = SetpointTap((lk.companion_system_id, lk.companion_component_id),
+                                   None if self.signing_key is None else
+                                   lambda mav: setup_signing(mav, self.signing_key, sign_outgoing=False))
         self.start_state = true_start_state(mission, self.streams["truth_start"])
         self.plant = JSBSimPlant(*self._origin(), self.start_state, mission.plant.damping_c,
                                  dt_s=mission.sim.jsbsim_dt_s)
@@ -95,13 +123,23 @@ class Flight:
             self.tlog = opened.enter_context(TlogWriter(self.out_dir / "flight.tlog"))
             self.link = UdpEndpoint(f"udpin:127.0.0.1:{port}", lk.vehicle_system_id, lk.vehicle_component_id,
                                     clock=lambda: self.t_s, tlog=self.tlog, name="companion link",
-                                    peer_ids={(lk.companion_system_id, lk.companion_component_id)})
+                                    peer_ids={(lk.companion_system_id, lk.companion_component_id)},
+                                    fault_clock=self.fault_clock)
             opened.callback(self.link.close)
             self.gcs = None
             if gcs_url:
                 self.gcs = UdpEndpoint(gcs_url, lk.vehicle_system_id, lk.vehicle_component_id,
                                        clock=lambda: self.t_s, name="GCS output")
                 opened.callback(self.gcs.close)
+            if self.signing_key is not None:
+                # The companion link: everything signed, nothing unsigned accepted. The GCS output goes
+                # out unsigned (an observer without the key can watch); of what comes back, only
+                # unsigned requests that change nothing are answered (OBSERVER_MSGIDS), and a wrongly
+                # signed packet is refused even of those types (sim.mavlink_endpoint.parse_datagram).
+                setup_signing(self.link.mav, self.signing_key, link_id=0)
+                if self.gcs is not None:
+                    setup_signing(self.gcs.mav, self.signing_key, link_id=1, sign_outgoing=False,
+                                  allow_unsigned_callback=lambda mav, msgid: msgid in OBSERVER_MSGIDS)
             self._truth_file = opened.enter_context(open(self.out_dir / "truth.csv", "w", newline=""))
             opened.pop_all()
         self._truth_csv = csv.writer(self._truth_file)
@@ -127,15 +165,33 @@ class Flight:
 
     # ------------------------------------------------------------------ helpers
 
-    def _poll(self, timeout_s: float = 0.0) -> None:
-        """Wait up to ``timeout_s`` for traffic, then drain both sockets and act on it."""
+    def fault_clock(self) -> float:
+        """The link-fault layer's clock, s: sim time in lockstep; in real time, the wall time since the
+        start times the real-time factor (never behind the frame's sim time)."""
+        if self.mission.sim.mode == "lockstep" or self._wall_start is None:
+            return self.t_s
+        return max(self.t_s, (time.monotonic() - self._wall_start) * self.mission.sim.realtime_factor)
+
+    def answered_stamp_ms(self) -> int:
+        """The newest setpoint stamp the companion has sent (before the fault layer, if any)."""
+        stamp = self.vehicle.companion.last_setpoint_stamp_ms
+        return stamp if self.tap is None else max(stamp, self.tap.stamp_ms)
+
+    def poll(self, timeout_s: float = 0.0) -> None:
+        """Wait up to ``timeout_s`` for traffic (or the fault layer's next release), then drain both
+        sockets and act on it."""
         fds = [self.link.fileno()] + ([self.gcs.fileno()] if self.gcs else [])
+        release = self.link.next_release_s()
+        if release is not None and self.mission.sim.mode == "realtime":
+            timeout_s = min(timeout_s, max(0.0, (release - self.fault_clock()) / self.mission.sim.realtime_factor))
         if timeout_s > 0:
             select.select(fds, [], [], timeout_s)
         wall = time.monotonic()
         self.vehicle.handle_link(self.t_s, wall, self.link.poll())
         if self.gcs is not None:
             self.vehicle.handle_gcs(self.t_s, wall, self.gcs.poll())
+        if self.signing_key is not None:
+            self.vehicle.report_signature_rejections(self.t_s)
 
     def wait_for_companion(self, timeout_s: float, alive=lambda: True) -> bool:
         """Block until the companion's first HEARTBEAT (wall time); False on timeout or if ``alive()`` fails."""
@@ -143,7 +199,7 @@ class Flight:
         while self.vehicle.companion.heartbeat_wall_s is None:
             if time.monotonic() > deadline or not alive():
                 return False
-            self._poll(0.05)
+            self.poll(0.05)
         return True
 
     def _write_truth(self, row) -> None:
@@ -152,10 +208,11 @@ class Flight:
 
     # ------------------------------------------------------------------ the loop
 
-    def run(self, alive=lambda: True, progress=None) -> FlightOutcome:
-        """Fly until the target set, a crash or the time limit; returns the outcome (logs stay open)."""
+    def run(self, alive=lambda: True, progress=None, on_frame=None) -> FlightOutcome:
+        """Fly until the target set, a crash, a landing or the time limit; returns the outcome (logs stay
+        open). ``on_frame(flight, t_s)`` is called at the start of every frame (the runner schedules
+        companion crashes there)."""
         m = self.mission
-        dt_ms = round(m.sim.jsbsim_dt_s * 1000)
         alt_ms = round(1000 / m.sensors.altimeter_rate_hz)
         vel_ms = round(1000 / m.sensors.velocity_rate_hz)
         ctrl_ms = round(m.plant.control_period_s * 1000)
@@ -171,13 +228,18 @@ class Flight:
         sigma_p_frame, sigma_v_frame = m.plant.sigma_p_m * noise_scale, m.plant.sigma_v_m_s * noise_scale
         u = np.zeros(3)
         u_prev_frame_start = None
-        wall_start = time.monotonic()
+        wall_start = self._wall_start = time.monotonic()
+        # The fault layer acts from the first frame on (the connection handshake before it is clean).
+        self.link.faults_out, self.link.faults_in = self.faults_to_companion, self.faults_to_vehicle
+        self.link.tap = self.tap
         t_ms = 0
         last_heartbeat_s = -1
         companion_running = True
         while True:
             self.t_s = t = t_ms / 1000.0
             state = self.plant.state
+            if on_frame is not None:
+                on_frame(self, t)
             # 1. telemetry due now
             if u_prev_frame_start is not None:
                 self.vehicle.send_setpoint_echo(u_prev_frame_start, u)
@@ -192,39 +254,51 @@ class Flight:
                 last_heartbeat_s = t_ms // 1000
                 self.vehicle.send_heartbeat()
             hat = height_above_terrain(state, self.terrain)
+            if self.autopilot.mode == LAND and math.isfinite(hat) and hat <= TOUCHDOWN_M:
+                self.vehicle.landed = True
+                self.outcome.landed = True
+                self.outcome.end_reason = "landed"
+                self.vehicle.send_statustext(t, f"LANDED at t={t:.1f} s", severity=2)
+                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.mode), hat])
+                self.vehicle.send_heartbeat()
+                break
             if math.isfinite(hat) and hat < 0.0:
                 self.vehicle.crashed = True
                 self.outcome.crashed = True
                 self.outcome.end_reason = "crash"
                 self.vehicle.send_statustext(t, f"CRASH: hit the ground at t={t:.1f} s",
                                              severity=0)
-                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.failsafe), hat])
+                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.mode), hat])
                 self.vehicle.send_heartbeat()
                 break
             control_tick = t_ms % ctrl_ms == 0
-            # 2. control tick: lockstep wait, truth
-            if control_tick and companion_running and not alive():
+            # 2. lockstep wait (every frame), truth (control ticks)
+            running = alive()
+            if companion_running and not running:
                 companion_running = False
                 self.outcome.companion_lost_s = t
                 self.vehicle.send_statustext(t, "companion process has exited", severity=2)
-            if control_tick:
-                if lockstep_engaged:
-                    deadline = time.monotonic() + m.link.lockstep_timeout_s
-                    while self.vehicle.companion.last_setpoint_stamp_ms < t_ms:
-                        remaining = deadline - time.monotonic()
-                        if remaining <= 0 or not alive():
-                            self.outcome.lockstep_timeouts += 1
-                            lockstep_engaged = False
-                            log.warning("t=%.1f s: no answer from the companion within %.1f s (wall); "
-                                        "flying on without lockstep until it answers", t,
-                                        m.link.lockstep_timeout_s)
-                            break
-                        self._poll(min(remaining, 0.05))
-                elif lockstep and self.vehicle.companion.last_setpoint_stamp_ms >= t_ms - ctrl_ms:
-                    lockstep_engaged = True
-                    log.info("t=%.1f s: companion answering again, lockstep re-engaged", t)
+            elif running and not companion_running:
+                companion_running = True
+                self.vehicle.send_statustext(t, "companion process is running again", severity=5)
+            needed_ms = self.link.delivered_stamp_ms
+            if lockstep_engaged and running:
+                deadline = time.monotonic() + m.link.lockstep_timeout_s
+                while self.answered_stamp_ms() < needed_ms:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0 or not alive():
+                        self.outcome.lockstep_timeouts += 1
+                        lockstep_engaged = False
+                        log.warning("t=%.1f s: no answer from the companion within %.1f s (wall); "
+                                    "flying on without lockstep until it answers", t,
+                                    m.link.lockstep_timeout_s)
+                        break
+                    self.poll(min(remaining, 0.05))
+            elif lockstep and running and not lockstep_engaged and self.answered_stamp_ms() >= needed_ms - ctrl_ms:
+                lockstep_engaged = True
+                log.info("t=%.1f s: companion answering again, lockstep re-engaged", t)
             # 3. traffic and end conditions
-            self._poll(0.0)
+            self.poll(0.0)
             if self.vehicle.companion.in_target:
                 self.outcome.reached_target = True
                 self.outcome.end_reason = "target_set"
@@ -234,7 +308,7 @@ class Flight:
                 self.vehicle.send_statustext(t, event.text, severity=2 if event.kind == "failsafe" else 6)
                 self.vehicle.send_heartbeat()
             if control_tick:
-                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.failsafe), hat])
+                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.mode), hat])
                 if progress is not None:
                     progress(self, t, state)
             if self.outcome.reached_target:
@@ -251,10 +325,10 @@ class Flight:
             if not lockstep:
                 target_wall = wall_start + (t_ms / 1000.0) / m.sim.realtime_factor
                 while (remaining := target_wall - time.monotonic()) > 0:
-                    self._poll(remaining)
+                    self.poll(remaining)
         self.outcome.sim_time_s = self.t_s
         self.outcome.wall_time_s = time.monotonic() - wall_start
-        self._poll(0.0)
+        self.poll(0.0)
         return self.outcome
 
     def close(self) -> None:

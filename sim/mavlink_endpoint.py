@@ -9,6 +9,13 @@ Two roles, as in pymavlink's ``udpin:`` / ``udpout:``:
 Encoding and decoding use pymavlink's ``common`` dialect in MAVLink 2 (``MAVLink.send`` keeps the
 sequence numbers and, where set up, the signing). Reception drains the socket without blocking;
 bad packets (CRC or framing errors) are counted, never raised.
+
+Optionally a link-fault layer (:mod:`sim.link_faults`) sits between the endpoint and the wire, one
+channel per direction: what is logged is what this side sent (before the outgoing channel) and
+what it received (after the incoming one). ``tap`` sees every datagram as it arrived, before the
+faults (the lockstep bookkeeping uses it). Channels run on ``fault_clock``; :meth:`UdpEndpoint.pump`
+sends the outgoing packets whose delay is over, and :meth:`UdpEndpoint.next_release_s` says when the
+next one of either direction is due.
 """
 
 from __future__ import annotations
@@ -24,7 +31,9 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-__all__ = ["mavlink", "UdpEndpoint", "parse_udp_url"]
+from link.datagram import Datagram, parse_datagram, reset_parser
+
+__all__ = ["mavlink", "UdpEndpoint", "parse_udp_url", "parse_datagram", "reset_parser", "Datagram"]
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +71,9 @@ class UdpEndpoint:
     """
 
     def __init__(self, url: str, system_id: int, component_id: int, clock: Callable[[], float],
-                 tlog=None, name: str = "link", peer_ids: set[tuple[int, int]] | None = None):
+                 tlog=None, name: str = "link", peer_ids: set[tuple[int, int]] | None = None,
+                 faults_out=None, faults_in=None, fault_clock: Callable[[], float] | None = None,
+                 tap: Callable[[bytes], None] | None = None):
         kind, host, port = parse_udp_url(url)
         self.name = name
         self.kind = kind
@@ -88,6 +99,15 @@ class UdpEndpoint:
         self.received: Counter[str] = Counter()
         self.bad_packets = 0
         self.send_errors = 0
+        #: packets refused by the signature check, by (reason, message type)
+        self.signature_rejections: Counter[tuple[str, str]] = Counter()
+        self.faults_out = faults_out
+        self.faults_in = faults_in
+        self.fault_clock = fault_clock or clock
+        self.tap = tap
+        #: newest ``stamp_ms`` given to :meth:`send` whose packet actually went on the wire intact
+        self.delivered_stamp_ms = -1
+        self._pending_stamp: int | None = None
 
     @property
     def port(self) -> int:
@@ -97,20 +117,48 @@ class UdpEndpoint:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def send(self, msg) -> None:
-        """Encode and send one message (dropped, but still logged, while no peer is known)."""
+    def send(self, msg, stamp_ms: int | None = None) -> None:
+        """Encode and send one message (dropped, but still logged, while no peer is known).
+
+        ``stamp_ms``: the sim-time stamp of the reading it carries, tracked in :attr:`delivered_stamp_ms`.
+        """
         self._pending_type = msg.get_type()
+        self._pending_stamp = stamp_ms
         self.mav.send(msg)
 
     def forward(self, msg) -> None:
         """Send a received message on unchanged (its own ids, sequence and signature), as a router does."""
         self._pending_type = msg.get_type()
+        self._pending_stamp = None
         self._transmit(bytes(msg.get_msgbuf()))
 
     def _transmit(self, packet: bytes) -> None:
         if self.tlog is not None:
             self.tlog.write(self.clock(), packet)
         self.sent[self._pending_type] += 1
+        stamp, self._pending_stamp = self._pending_stamp, None
+        if self.peer is None:
+            return
+        if self.faults_out is None:
+            self._sendto(packet, stamp, corrupted=False)
+            return
+        self.faults_out.submit(self.fault_clock(), packet, stamp)
+        self.pump()
+
+    def pump(self) -> None:
+        """Send the outgoing packets whose delay in the fault layer is over."""
+        if self.faults_out is None:
+            return
+        for packet, stamp, corrupted in self.faults_out.due(self.fault_clock()):
+            self._sendto(packet, stamp, corrupted)
+
+    def next_release_s(self) -> float | None:
+        """Fault-clock time of the next delayed packet of either direction (None: none queued)."""
+        times = [c.next_release_s for c in (self.faults_out, self.faults_in) if c is not None]
+        times = [t for t in times if t is not None]
+        return min(times) if times else None
+
+    def _sendto(self, packet: bytes, stamp: int | None, corrupted: bool) -> None:
         if self.peer is None:
             return
         try:
@@ -119,9 +167,13 @@ class UdpEndpoint:
             self.send_errors += 1
             if self.send_errors in (1, 10, 100, 1000):
                 log.debug("%s: send failed (%s), %d so far", self.name, exc, self.send_errors)
+            return
+        if stamp is not None and not corrupted:
+            self.delivered_stamp_ms = max(self.delivered_stamp_ms, stamp)
 
     def poll(self) -> list:
-        """Drain the socket; return the decoded messages in arrival order."""
+        """Drain the socket (through the incoming fault channel, if any); return the decoded messages
+        in delivery order. Also sends the outgoing packets that are due."""
         messages = []
         while True:
             try:
@@ -130,47 +182,44 @@ class UdpEndpoint:
                 break
             except ConnectionRefusedError:
                 continue
-            decoded = self._decode(data)
-            if self.kind == "udpin" and self.peer != addr and any(self._is_peer(m) for m in decoded):
-                if self.peer is not None:
-                    log.info("%s: peer changed from %s:%d to %s:%d", self.name, *self.peer, *addr)
-                self.peer = addr
-            messages.extend(decoded)
+            if self.tap is not None:
+                self.tap(data)
+            if self.faults_in is not None:
+                self.faults_in.submit(self.fault_clock(), data, addr)
+                continue
+            messages.extend(self._accept(data, addr))
+        if self.faults_in is not None:
+            for data, addr, _ in self.faults_in.due(self.fault_clock()):
+                messages.extend(self._accept(data, addr))
+        self.pump()
         return messages
+
+    def _accept(self, data: bytes, addr) -> list:
+        decoded = self._decode(data)
+        if self.kind == "udpin" and self.peer != addr and any(self._is_peer(m) for m in decoded):
+            if self.peer is not None:
+                log.info("%s: peer changed from %s:%d to %s:%d", self.name, *self.peer, *addr)
+            self.peer = addr
+        return decoded
 
     def _is_peer(self, msg) -> bool:
         """May a datagram carrying ``msg`` make its sender our peer? (Only valid messages from ``peer_ids``.)"""
         return self.peer_ids is None or (msg.get_srcSystem(), msg.get_srcComponent()) in self.peer_ids
 
     def _reset_parser(self) -> None:
-        """Forget partial input: a datagram holds whole packets, so leftovers are garbage that would
-        otherwise swallow the start of the next datagram."""
-        self.mav.buf = bytearray()
-        self.mav.buf_index = 0
-        self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2  # as MAVLink.__init__ sets it
-        self.mav.have_prefix_error = False
+        reset_parser(self.mav)
 
     def _decode(self, data: bytes) -> list:
-        out = []
-        try:
-            decoded = self.mav.parse_buffer(data) or []
-        except Exception as exc:  # pymavlink raises a few error types on garbage; none may stop us
-            self.bad_packets += 1
-            log.debug("%s: undecodable datagram (%s)", self.name, exc)
-            self._reset_parser()
-            return out
-        if self.mav.buf_index < len(self.mav.buf):  # a truncated packet at the end
-            self.bad_packets += 1
-            self._reset_parser()
-        for msg in decoded:
-            kind = msg.get_type()
-            if kind == "BAD_DATA" or kind.startswith("UNKNOWN_"):  # unknown ids cannot be CRC-checked
-                self.bad_packets += 1
-                continue
+        result = parse_datagram(self.mav, data)
+        self.bad_packets += result.bad
+        for reason, msgid in result.signature_rejections:
+            name = mavlink.mavlink_map[msgid].msgname if msgid in mavlink.mavlink_map else f"id {msgid}"
+            self.signature_rejections[(reason, name)] += 1
+        out = result.messages
+        for msg in out:
             if self.tlog is not None:
                 self.tlog.write(self.clock(), msg.get_msgbuf())
-            self.received[kind] += 1
-            out.append(msg)
+            self.received[msg.get_type()] += 1
         return out
 
     def close(self) -> None:

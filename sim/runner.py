@@ -40,9 +40,83 @@ class FlightError(RuntimeError):
     """A flight that could not be flown (one line for the user; logs so far are kept)."""
 
 
-def _companion_command(mission_path: Path, port: int, out_dir: Path) -> list[str]:
-    return [sys.executable, "-m", "companion.cli", "--mission", str(mission_path),
-            "--connect", f"udpout:127.0.0.1:{port}", "--log-dir", str(out_dir)]
+def _companion_command(mission_path: Path, port: int, out_dir: Path, resume: bool = False,
+                       signing_key_file: str | None = None) -> list[str]:
+    cmd = [sys.executable, "-m", "companion.cli", "--mission", str(mission_path),
+           "--connect", f"udpout:127.0.0.1:{port}", "--log-dir", str(out_dir)]
+    if resume:
+        cmd.append("--resume")
+    if signing_key_file:
+        cmd += ["--signing-key-file", signing_key_file]
+    return cmd
+
+
+class CompanionProcess:
+    """The spawned ``dualnav-companion`` and the crashes the mission schedules for it.
+
+    ``link.faults.companion_kill_at_s`` lists sim times at which it is killed (SIGKILL: no clean-up,
+    as a real crash); with ``companion_restart`` a new process is started
+    ``companion_restart_after_s`` of sim time later with ``--resume`` (it re-initialises its filter
+    from the checkpoint the previous one wrote). In lockstep the sim waits (wall time, up to
+    ``link.connect_timeout_s``) for the new process's first heartbeat, so that the flight does not
+    depend on how long the process takes to start.
+    """
+
+    def __init__(self, mission: Mission, mission_path: Path, out_dir: Path, signing_key_file: str | None = None):
+        self.mission = mission
+        self.mission_path = mission_path
+        self.out_dir = out_dir
+        self.signing_key_file = signing_key_file
+        self.proc: subprocess.Popen | None = None
+        self.stderr_file = None
+        self.kills = sorted(mission.link.faults.companion_kill_at_s)
+        self.restart_at_s: float | None = None
+        self.killed_at_s: list[float] = []
+        self.restarted_at_s: list[float] = []
+        self.port: int | None = None
+
+    def start(self, port: int, resume: bool = False) -> None:
+        self.port = port
+        if self.stderr_file is None:
+            self.stderr_file = open(self.out_dir / "companion.stderr", "w")
+        self.proc = subprocess.Popen(_companion_command(self.mission_path, port, self.out_dir, resume,
+                                                        self.signing_key_file),
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self.stderr_file)
+        log.info("companion started (pid %d) on udp 127.0.0.1:%d%s", self.proc.pid, port,
+                 " (resuming from its checkpoint)" if resume else "")
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def on_frame(self, flight: Flight, t_s: float) -> None:
+        """Kill and restart on schedule (called by the flight loop at every frame)."""
+        if self.kills and t_s >= self.kills[0] - 1e-9:
+            self.kills.pop(0)
+            if self.alive():
+                self.proc.kill()
+                self.proc.wait(10)
+                self.killed_at_s.append(t_s)
+                flight.vehicle.send_statustext(t_s, f"fault injection: companion killed at t={t_s:.1f} s", severity=4)
+                faults = self.mission.link.faults
+                if faults.companion_restart:
+                    self.restart_at_s = t_s + faults.companion_restart_after_s
+        if self.restart_at_s is not None and t_s >= self.restart_at_s - 1e-9:
+            self.restart_at_s = None
+            heard = flight.vehicle.companion.heartbeat_count
+            self.start(self.port, resume=True)
+            self.restarted_at_s.append(t_s)
+            flight.vehicle.send_statustext(t_s, f"fault injection: companion restarted at t={t_s:.1f} s", severity=5)
+            if self.mission.sim.mode == "lockstep":
+                deadline = time.monotonic() + self.mission.link.connect_timeout_s
+                while flight.vehicle.companion.heartbeat_count == heard and time.monotonic() < deadline and self.alive():
+                    flight.poll(0.05)
+
+    def stop(self) -> int | None:
+        code = _stop(self.proc)
+        if self.stderr_file is not None:
+            self.stderr_file.close()
+            self.stderr_file = None
+        return code
 
 
 def last_error_line(path: Path, fallback_to_last_line: bool = False) -> str:
@@ -102,8 +176,7 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
     mission_path.write_text(dump_mission(mission))
     port = mission.link.port if port is None else port
     flight = Flight(mission, terrain, out_dir, port=port, gcs_url=gcs_url)
-    proc = None
-    stderr_file = None
+    companion = None
     outcome = None
     companion_exit = None
     try:
@@ -111,30 +184,28 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
             log.info("waiting for a companion on udp 127.0.0.1:%d (mission file for it: %s)", flight.port,
                      mission_path)
             alive = lambda: True  # noqa: E731
+            on_frame = None
         else:
-            stderr_file = open(out_dir / "companion.stderr", "w")
-            proc = subprocess.Popen(_companion_command(mission_path, flight.port, out_dir),
-                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=stderr_file)
-            alive = lambda: proc.poll() is None  # noqa: E731
-            log.info("companion started (pid %d) on udp 127.0.0.1:%d", proc.pid, flight.port)
+            companion = CompanionProcess(mission, mission_path, out_dir)
+            companion.start(flight.port)
+            alive, on_frame = companion.alive, companion.on_frame
         if not flight.wait_for_companion(mission.link.connect_timeout_s, alive):
-            if proc is not None and proc.poll() is not None:
-                stderr_file.flush()
+            if companion is not None and not companion.alive():
+                companion.stderr_file.flush()
                 reason = last_error_line(out_dir / "companion.stderr")
-                raise FlightError(f"the companion exited with status {proc.returncode} before connecting"
+                raise FlightError(f"the companion exited with status {companion.proc.returncode} before connecting"
                                   + (f": {reason}" if reason else f" (see {out_dir / 'companion.stderr'})"))
             raise FlightError(f"no companion heartbeat on udp 127.0.0.1:{flight.port} within "
                               f"{mission.link.connect_timeout_s:.0f} s (link.connect_timeout_s)")
         log.info("companion connected; flying %s (%s, policy %s, seed %d)", mission.name, mission.sim.mode,
                  mission.policy.name, mission.seed)
-        outcome = flight.run(alive=alive, progress=_Progress(mission))
+        outcome = flight.run(alive=alive, progress=_Progress(mission), on_frame=on_frame)
     finally:
         flight.close()
-        companion_exit = _stop(proc)
-        if stderr_file is not None:
-            stderr_file.close()
+        if companion is not None:
+            companion_exit = companion.stop()
     write_companion_series(out_dir, flight)
-    summary = build_summary(mission, flight, outcome, companion_exit)
+    summary = build_summary(mission, flight, outcome, companion_exit, companion)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if plots:
         write_plots(out_dir, mission, terrain, flight)
@@ -169,7 +240,18 @@ def _errors_of(flight: Flight):
     return truth, est_mean, estimation_errors(truth[:, 0], truth[:, 1:3], est_t, est_mean, est_cov)
 
 
-def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int | None) -> dict:
+def counter_total(values) -> int:
+    """Total of a counter published over time that restarts from 0 when its process restarts:
+    the sum of its increases, a drop counting as a fresh start."""
+    total, previous = 0.0, 0.0
+    for v in values:
+        total += v - previous if v >= previous else v
+        previous = v
+    return int(round(total))
+
+
+def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int | None,
+                  companion: CompanionProcess | None = None) -> dict:
     """The ``summary.json`` fields (figures of merit named as in DESIGN section 10)."""
     truth, est_mean, series = _errors_of(flight)
     target = np.array(mission.target.position_ned_m)
@@ -200,10 +282,14 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "final_filter_2sigma_m": None if not len(series.t_s) else round(float(series.sigma2_m[-1]), 3),
         "min_height_above_terrain_m": round(float(np.nanmin(truth[:, 11])), 3) if len(truth) else None,
         "min_ess": round(min(ess), 1) if ess else None,
+        "landed": bool(outcome.landed),
         "failsafes": flight.autopilot.failsafe_count,
+        "failsafe_modes": dict(sorted(flight.autopilot.mode_counts.items())),
         "control_steps": len(modes),
         "fallbacks": int(sum(1 for v in modes if v == 3.0)),  # NAMED_VALUE_FLOAT mode 3: α(x̂) after a failed solve
         "solver_failures": int(sum(1 for _, name, v in diag_log if name == "solver_ok" and v == 0.0)),
+        "solver_deadline_misses": counter_total(v for _, name, v in diag_log if name == "late"),
+        "filter_resets": counter_total(v for _, name, v in diag_log if name == "pf_resets"),
         "solver_iterations_median": (float(np.median(iters)) if iters else None),
         "solve_time_ms": ({"median": round(float(np.median(solve_ms)), 3),
                            "p95": round(float(np.percentile(solve_ms, 95)), 3),
@@ -211,7 +297,18 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "lockstep_timeouts": outcome.lockstep_timeouts,
         "companion_lost_s": outcome.companion_lost_s,
         "rejected_setpoints": dict(flight.vehicle.rejections),
+        "signing": {"enabled": flight.signing_key is not None,
+                    "rejected": {f"{reason} {kind}": n for (reason, kind), n
+                                 in sorted(flight.link.signature_rejections.items())},
+                    "rejected_on_gcs": ({} if flight.gcs is None else
+                                        {f"{reason} {kind}": n for (reason, kind), n
+                                         in sorted(flight.gcs.signature_rejections.items())})},
         "bad_packets": flight.link.bad_packets,
+        "link_faults": (None if flight.faults_to_vehicle is None else
+                        {"to_companion": flight.faults_to_companion.summary(),
+                         "to_vehicle": flight.faults_to_vehicle.summary()}),
+        "companion_killed_at_s": [] if companion is None else companion.killed_at_s,
+        "companion_restarted_at_s": [] if companion is None else companion.restarted_at_s,
         "companion_exit_code": companion_exit,
         "messages": {"sent": dict(sorted(flight.link.sent.items())),
                      "received": dict(sorted(flight.link.received.items()))},

@@ -24,17 +24,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.autopilot import Autopilot
-from sim.mavlink_endpoint import UdpEndpoint, mavlink
+from sim.mavlink_endpoint import UdpEndpoint, mavlink, parse_datagram
 
-__all__ = ["VehicleProtocol", "CompanionView", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
+__all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
 
 log = logging.getLogger(__name__)
 
 #: ``type_mask`` that ignores position, velocity, yaw and yaw rate: acceleration only (bits 0-5, 10, 11).
 ACCEL_ONLY_TYPE_MASK = 3135
 
-MODE_OFFBOARD = 0
-MODE_FAILSAFE = 1
 
 
 @dataclass
@@ -42,6 +40,7 @@ class CompanionView:
     """What the vehicle side has heard from the companion (for lockstep, progress and the summary)."""
 
     heartbeat_wall_s: float | None = None
+    heartbeat_count: int = 0
     last_setpoint_stamp_ms: int = -1
     in_target: bool = False
     in_target_stamp_ms: int = -1
@@ -64,8 +63,36 @@ def odometry_to_arrays(msg) -> tuple[float, np.ndarray, np.ndarray]:
     return msg.time_usec / 1e6, mean, cov
 
 
+class SetpointTap:
+    """Watches the datagrams from the companion as they arrive, before the fault layer: the newest
+    setpoint stamp the companion has *sent* (``stamp_ms``), whatever the link then does to it.
+
+    Lockstep waits on this, so that the sim waits for the companion's computation but never for a
+    packet the fault layer has dropped or is still delaying. It has its own parser (and, with
+    signing, its own signature check), so it accepts exactly what the vehicle would.
+    """
+
+    def __init__(self, companion_ids: tuple[int, int], setup_signing=None):
+        self.companion_ids = companion_ids
+        self.mav = mavlink.MAVLink(None)
+        self.mav.robust_parsing = True
+        if setup_signing is not None:
+            setup_signing(self.mav)
+        self.stamp_ms = -1
+
+    def __call__(self, data: bytes) -> None:
+        for msg in parse_datagram(self.mav, data).messages:
+            if (msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+                    and (msg.get_srcSystem(), msg.get_srcComponent()) == self.companion_ids):
+                self.stamp_ms = max(self.stamp_ms, int(msg.time_boot_ms))
+
+
+#: Unsigned requests the vehicle answers on the GCS output when signing is on (they change nothing):
+#: HEARTBEAT, TIMESYNC, PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST.
+OBSERVER_MSGIDS = frozenset({0, 111, 20, 21, 43})
+
 #: Parameters the vehicle reports to a ground station (name -> getter on the protocol).
-VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "U_MAX", "DAMPING_C")
+VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "FS_HB_TIMEOUT", "FS_LAND_AFTER", "U_MAX", "DAMPING_C")
 
 
 class VehicleProtocol:
@@ -83,23 +110,28 @@ class VehicleProtocol:
         self.rejections: Counter[str] = Counter()
         self.statustexts: list[tuple[float, str]] = []
         self.crashed = False
+        self.landed = False
+        self._signature_reported: dict[tuple[str, str, str], int] = {}
 
     # ------------------------------------------------------------------ sending
 
-    def _both(self, msg) -> None:
-        self.link.send(msg)
+    def _both(self, msg, stamp_ms: int | None = None) -> None:
+        self.link.send(msg, stamp_ms)
         if self.gcs is not None:
             self.gcs.send(msg)
 
     def send_heartbeat(self) -> None:
+        """HEARTBEAT: ``custom_mode`` is the autopilot mode (:mod:`sim.autopilot`: 0 offboard, 1 setpoint-loss
+        hold, 2 companion-lost hold, 3 land); ``system_status`` ACTIVE, CRITICAL in a failsafe, EMERGENCY
+        after a crash, STANDBY once landed."""
         failsafe = self.autopilot.failsafe
-        status = (mavlink.MAV_STATE_EMERGENCY if self.crashed
+        status = (mavlink.MAV_STATE_EMERGENCY if self.crashed else mavlink.MAV_STATE_STANDBY if self.landed
                   else mavlink.MAV_STATE_CRITICAL if failsafe else mavlink.MAV_STATE_ACTIVE)
+        armed = not (self.crashed or self.landed)
         base_mode = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-                     | (0 if self.crashed else mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
+                     | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0))
         self._both(self.link.mav.heartbeat_encode(
-            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base_mode,
-            MODE_FAILSAFE if failsafe else MODE_OFFBOARD, status))
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base_mode, self.autopilot.mode, status))
 
     def send_statustext(self, t_s: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         self.statustexts.append((t_s, text))
@@ -111,13 +143,14 @@ class VehicleProtocol:
         clearance = -1.0 if clearance_m is None or not math.isfinite(clearance_m) else float(clearance_m)
         amsl = float(altitude_amsl_m)
         self._both(self.link.mav.altitude_encode(int(round(t_s * 1e6)), amsl, amsl, amsl, amsl,
-                                                 float("nan"), clearance))
+                                                 float("nan"), clearance), stamp_ms=int(round(t_s * 1000)))
 
     def send_velocity(self, t_s: float, velocity_ned: np.ndarray, sigma_m_s: float) -> None:
         """VISION_SPEED_ESTIMATE at sim time ``t_s``: NED velocity and its covariance (row-major 3x3)."""
         var = float(sigma_m_s) ** 2
         cov = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
-        self._both(self.link.mav.vision_speed_estimate_encode(int(round(t_s * 1e6)), *map(float, velocity_ned), cov))
+        self._both(self.link.mav.vision_speed_estimate_encode(int(round(t_s * 1e6)), *map(float, velocity_ned), cov),
+                   stamp_ms=int(round(t_s * 1000)))
 
     def send_setpoint_echo(self, t_s: float, u_ned: np.ndarray) -> None:
         """POSITION_TARGET_LOCAL_NED: the acceleration in force from ``t_s`` (the start of the last frame)."""
@@ -143,6 +176,20 @@ class VehicleProtocol:
     def _reply(self, from_gcs: bool, msg) -> None:
         (self.gcs if from_gcs and self.gcs is not None else self.link).send(msg)
 
+    def report_signature_rejections(self, t_s: float) -> None:
+        """Announce (STATUSTEXT, rate-limited) packets the signature check refused since the last call."""
+        for endpoint in (self.link, self.gcs):
+            if endpoint is None:
+                continue
+            for (reason, kind), count in endpoint.signature_rejections.items():
+                reported = self._signature_reported.get((endpoint.name, reason, kind), 0)
+                if count == reported:
+                    continue
+                self._signature_reported[(endpoint.name, reason, kind)] = count
+                if any(reported < mark <= count for mark in (1, 10, 100)) or count // 1000 > reported // 1000:
+                    self.send_statustext(t_s, f"signing: refused {reason} {kind} (x{count})",
+                                         mavlink.MAV_SEVERITY_WARNING)
+
     def _reject(self, t_s: float, reason: str) -> None:
         self.rejections[reason] += 1
         count = self.rejections[reason]
@@ -157,6 +204,8 @@ class VehicleProtocol:
         if kind == "HEARTBEAT":
             if from_companion:
                 self.companion.heartbeat_wall_s = wall_s
+                self.companion.heartbeat_count += 1
+                self.autopilot.note_heartbeat(t_s)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_setpoint(t_s, msg, from_companion)
         elif kind == "ODOMETRY" and from_companion:
@@ -194,8 +243,10 @@ class VehicleProtocol:
             self._reply(from_gcs, mav.command_ack_encode(msg.command, mavlink.MAV_RESULT_UNSUPPORTED))
 
     def _param(self, name: str) -> float:
-        return {"FS_SP_TIMEOUT": self.autopilot.setpoint_timeout_s, "U_MAX": self.autopilot.u_max,
-                "DAMPING_C": self.damping_c}[name]
+        ap = self.autopilot
+        return {"FS_SP_TIMEOUT": ap.setpoint_timeout_s, "FS_HB_TIMEOUT": ap.heartbeat_timeout_s,
+                "FS_LAND_AFTER": ap.land_after_s if ap.land_on_companion_loss else -1.0,
+                "U_MAX": ap.u_max, "DAMPING_C": self.damping_c}[name]
 
     def _handle_setpoint(self, t_s: float, msg, from_companion: bool) -> None:
         if not from_companion:

@@ -22,7 +22,8 @@ def imported_packages(package: str) -> set[tuple[str, str]]:
 
 @pytest.mark.parametrize("package, forbidden", [("sim", "companion"), ("companion", "sim"),
                                                 ("terrain", "sim"), ("terrain", "companion"),
-                                                ("missions", "sim"), ("missions", "companion")])
+                                                ("missions", "sim"), ("missions", "companion"),
+                                                ("link", "sim"), ("link", "companion")])
 def test_package_does_not_import(package, forbidden):
     offenders = sorted(name for name, module in imported_packages(package) if module == forbidden)
     assert not offenders, f"{package} imports {forbidden} in {offenders}"

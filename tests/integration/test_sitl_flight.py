@@ -120,10 +120,12 @@ def test_same_seed_same_truth(tmp_path):
 
 
 def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
+    """Setpoint loss (brake within 1.1 s), then companion-heartbeat loss (hold, 5 s after its last
+    heartbeat), then landing 60 s later: the flight ends on the ground."""
     port = free_udp_port()
     out = tmp_path / "killed"
     sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out),
-                            "--external-companion", "--port", str(port), "--time-limit", "400", "--no-plots"],
+                            "--external-companion", "--port", str(port), "--time-limit", "1200", "--no-plots"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
@@ -147,21 +149,30 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
             sim.kill()
     assert sim.returncode == 0, stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["failsafes"] == 1
-    assert summary["reached_target"] is False
-    assert any("FAILSAFE" in e["text"] for e in summary["events"])
+    assert summary["failsafes"] == 1  # one failsafe episode, escalating
+    assert summary["failsafe_modes"] == {"companion-lost hold": 1, "land": 1, "setpoint-loss hold": 1}
+    assert summary["reached_target"] is False and summary["landed"] is True and summary["end_reason"] == "landed"
     messages = read_tlog(out / "flight.tlog")
     setpoint_times = [m._timestamp for m in messages if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-    failsafe_times = [m._timestamp for m in messages if m.get_type() == "STATUSTEXT" and "FAILSAFE" in m.text]
-    assert failsafe_times, "no FAILSAFE STATUSTEXT in the tlog"
-    # tlog stamps are sim time: the brake starts within 1.1 s of the last setpoint received.
-    assert 1.0 <= failsafe_times[0] - max(setpoint_times) <= 1.1 + 1e-6
+    companion_beats = [m._timestamp for m in messages if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191]
+    texts = [(m._timestamp, m.text) for m in messages if m.get_type() == "STATUSTEXT" and "FAILSAFE" in m.text]
+    assert [t for _, t in texts][0].startswith("FAILSAFE: no setpoint")
+    assert "no companion heartbeat" in texts[1][1] and "landing" in texts[2][1]
+    # tlog stamps are sim time: the brake starts within 1.1 s of the last setpoint received ...
+    assert 1.0 <= texts[0][0] - max(setpoint_times) <= 1.1 + 1e-6
+    # ... the hold for the lost companion 5 s after its last heartbeat (checked every 0.1 s frame) ...
+    assert 5.0 < texts[1][0] - max(companion_beats) <= 5.1 + 1e-6
+    # ... and the landing 60 s after that.
+    assert texts[2][0] - texts[1][0] == pytest.approx(60.0, abs=1e-6)
     heartbeats = [m for m in messages if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
-    assert heartbeats[-1].system_status == mavutil.mavlink.MAV_STATE_CRITICAL
+    in_failsafe = [m for m in heartbeats if texts[0][0] < m._timestamp < texts[2][0]]
+    assert in_failsafe and all(m.system_status == mavutil.mavlink.MAV_STATE_CRITICAL for m in in_failsafe)
+    assert {m.custom_mode for m in in_failsafe} == {1, 2}
+    assert heartbeats[-1].system_status == mavutil.mavlink.MAV_STATE_STANDBY
     rows = (out / "truth.csv").read_text().strip().splitlines()
-    assert float(rows[-1].split(",")[0]) == pytest.approx(400.0)
-    final_speed = np.linalg.norm([float(v) for v in rows[-1].split(",")[4:7]])
-    assert final_speed < 1.0
+    last = [float(v) for v in rows[-1].split(",")]
+    assert last[-1] <= 1.0 and last[-2] == 3  # on the ground, in LAND
+    assert np.linalg.norm(last[4:6]) < 0.5  # horizontally held
 
 
 def test_default_mission_flies(tmp_path):

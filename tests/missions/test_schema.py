@@ -119,3 +119,65 @@ def test_seed_streams_are_independent_and_reproducible():
     a["altimeter"].normal(size=1000)
     assert a["velocity_sensor"].normal() == b["velocity_sensor"].normal()
     assert seed_streams(8)["process_noise"].normal() != seed_streams(7)["process_noise"].normal()
+
+
+FAULTS_TOML = """
+[link.faults]
+loss_pct = 20
+latency_ms = 100
+jitter_ms = 50
+companion_kill_at_s = [120]
+[link.faults.to_vehicle]
+outages = [[60, 5]]
+"""
+
+
+def test_link_faults_parse_per_direction_and_round_trip():
+    data = tomllib.loads(dump_mission(load_mission("detour")) + FAULTS_TOML)
+    mission = parse_mission(data, source="m.toml")
+    f = mission.link.faults
+    assert f.to_vehicle.loss_pct == 20.0 and f.to_companion.loss_pct == 20.0
+    assert f.to_vehicle.outages == ((60.0, 5.0),) and f.to_companion.outages == ()
+    assert f.companion_kill_at_s == (120.0,) and f.active
+    assert parse_mission(tomllib.loads(dump_mission(mission)), source="m.toml") == mission
+    assert not load_mission("detour").link.faults.active
+
+
+@pytest.mark.parametrize("extra,expected", [
+    ("[link.faults]\nloss_pct = 120", "link.faults.to_vehicle.loss_pct: must be in [0, 100]"),
+    ("[link.faults]\nlos_pct = 1", "link.faults.los_pct: unknown key"),
+    ("[link.faults.to_vehicle]\noutages = [[60]]", "link.faults.to_vehicle.outages: must be a list of"),
+    ("[link.faults]\noutages = [[-1, 5]]", "need start_s >= 0"),
+    ("[link.faults]\nburst_loss_pct = 90\nburst_length = 2", "burst_loss_pct: at most 67 %"),
+    ("[link.faults]\ncompanion_kill_at_s = [0]", "companion_kill_at_s: must be sim times > 0"),
+])
+def test_bad_fault_settings_name_the_key(extra, expected):
+    data = tomllib.loads(dump_mission(load_mission("detour")) + extra)
+    with pytest.raises(MissionError, match=expected.replace("[", r"\[").replace("]", r"\]")):
+        parse_mission(data, source="m.toml")
+
+
+def test_fault_settings_from_the_command_line():
+    from missions import with_fault_settings
+
+    m = with_fault_settings(load_mission("detour"), ["loss_pct=20", "to_vehicle.latency_ms=100",
+                                                     "outages=[[60, 5]]", "companion_kill_at_s=[30.5]"])
+    f = m.link.faults
+    assert f.to_vehicle.loss_pct == f.to_companion.loss_pct == 20.0
+    assert f.to_vehicle.latency_ms == 100.0 and f.to_companion.latency_ms == 0.0
+    assert f.to_companion.outages == ((60.0, 5.0),) and f.companion_kill_at_s == (30.5,)
+    with pytest.raises(MissionError, match="'bogus': unknown fault setting"):
+        with_fault_settings(m, ["bogus=1"])
+    with pytest.raises(MissionError, match="expected KEY=VALUE"):
+        with_fault_settings(m, ["loss_pct"])
+    with pytest.raises(MissionError, match="loss_pct: must be in"):
+        with_fault_settings(m, ["loss_pct=-3"])
+
+
+def test_signing_key_path_is_relative_to_the_mission_file(tmp_path):
+    text = dump_mission(load_mission("detour")).replace("[link]\n", '[link]\nsigning_key_file = "keys/k.key"\n')
+    path = tmp_path / "m.toml"
+    path.write_text(text)
+    mission = load_mission(path)
+    assert mission.resolve_signing_key_path() == str((tmp_path / "keys" / "k.key").resolve())
+    assert str(tmp_path / "keys" / "k.key") in dump_mission(mission)
