@@ -48,3 +48,11 @@ def test_inside_the_target_set_it_applies_alpha(policy):
     result = policy.step(posterior_at(x))
     assert result.mode == "inside_target"
     np.testing.assert_allclose(result.u_ned, policy.feedback.control(x))
+
+
+def test_a_solve_past_its_wall_clock_deadline_reports_failure():
+    """Ipopt's max_wall_time is the mission's solve deadline: a solve that cannot finish in it fails."""
+    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 5.0)
+    hurried = LqMpc(feedback, horizon=30, solve_deadline_s=1e-6)
+    result = hurried.step(posterior_at(np.concatenate([TARGET + [3000.0, -2000.0, 0.0], [5.0, 0.0, 0.0]])))
+    assert not result.success and result.status == "Maximum_WallTime_Exceeded"

@@ -127,3 +127,81 @@ def test_a_reading_the_filter_refuses_does_not_stop_the_service(service):
     # Non-finite velocity: counted as no measurement, not raised.
     assert service.handle(velocity(0.1, (float("nan"), 0.0, 0.0))) is False
     assert service.stats.velocity_updates == 1
+
+
+def _tick(service, t_s, clearance, v=(0.0, 0.0, 0.0)):
+    service.handle(altitude(t_s, clearance))
+    service.handle(velocity(t_s, v))
+    service._after_measurements()
+
+
+def test_telemetry_loss_is_warned_once_and_its_return_announced(service, monkeypatch):
+    clock = [1000.0]
+    monkeypatch.setattr("companion.service.time.monotonic", lambda: clock[0])
+    _tick(service, 0.0, 400.0)
+    service._watch_telemetry(clock[0] + 1.0)
+    assert not [a for n, a in service.link.sent if n == "send_statustext"]
+    service._watch_telemetry(clock[0] + 2.5)  # over link.telemetry_timeout_s = 2 s
+    service._watch_telemetry(clock[0] + 3.0)  # once, not at every turn
+    texts = [a[0] for n, a in service.link.sent if n == "send_statustext"]
+    assert len(texts) == 1 and texts[0].startswith("no telemetry for 2.5 s") and service.stats.telemetry_losses == 1
+    clock[0] += 6.0
+    _tick(service, 0.1, 400.0)  # the filter predicts through the gap from the timestamps
+    texts = [a[0] for n, a in service.link.sent if n == "send_statustext"]
+    assert texts[-1] == "telemetry back after 6.0 s"
+
+
+def test_a_solve_over_its_deadline_applies_alpha(service):
+    from companion.policy import PolicyResult
+
+    class Slow:
+        name = "slow"
+
+        def step(self, posterior):
+            return PolicyResult(u_ned=np.array([1.0, 1.0, 0.0]), mode="mpc", solve_time_s=0.7)
+
+    service.policy = Slow()
+    _tick(service, 0.0, 400.0)
+    assert service.stats.deadline_misses == 1 and service.stats.fallbacks == 1
+    np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean), rtol=2e-6)
+
+
+def test_a_lost_filter_is_reinitialised_and_reported(service):
+    """Readings 300 m off every particle: the updates are skipped (degenerate) until the monitor redraws the cloud."""
+    for k in range(0, 11):
+        _tick(service, k * 0.1, 400.0)
+    assert service.stats.filter_resets == 0
+    for k in range(11, 60):  # 4.9 s of impossible readings
+        _tick(service, k * 0.1, 5000.0)
+    assert service.stats.filter_resets >= 1
+    texts = [a[0] for n, a in service.link.sent if n == "send_statustext"]
+    assert any(t.startswith("filter lost (") for t in texts)
+    assert service.filter.n_degenerate_updates >= 30
+
+
+def test_checkpoint_then_resume_bridges_the_gap(tmp_path):
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
+    terrain = load_map("jacksboro")
+    first = CompanionService(mission, terrain, FakeLink(), log_dir=tmp_path)
+    for k in range(0, 21):
+        _tick(first, k * 0.1, 400.0, v=(2.0, 0.0, 0.0))
+    assert (tmp_path / "checkpoint.npz").exists()
+    mean_before = first.posterior.mean.copy()
+    again = CompanionService(mission, terrain, FakeLink(), log_dir=tmp_path, resume=True)
+    assert again.handle(altitude(5.0, 400.0)) is False  # waits for a velocity reading
+    assert again.stats.skipped_while_resuming == 1
+    assert again.handle(velocity(5.0, (2.0, 0.0, 0.0))) is True
+    assert again.resumed_from == "checkpoint"
+    # 3 s after the checkpoint (t = 2.0 s) at 2 m/s north: about 6 m further north.
+    assert again.filter.time_s == pytest.approx(5.0)
+    assert again.posterior.mean[0] - mean_before[0] == pytest.approx(6.0, abs=2.0)
+    assert abs(again.posterior.mean[1] - mean_before[1]) < 2.0
+
+
+def test_resume_without_a_checkpoint_widens_the_prior(tmp_path):
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
+    service = CompanionService(mission, load_map("jacksboro"), FakeLink(), log_dir=tmp_path, resume=True)
+    assert service.handle(velocity(100.0, (1.0, 0.0, 0.0))) is True
+    assert service.resumed_from == "widened prior"
+    std = np.sqrt(np.diag(service.posterior.cov))
+    assert std[0] > 0.5 * 0.5 * 20.0 * 100.0  # the prior widened by v_max t / 2 = 1000 m

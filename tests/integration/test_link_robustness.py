@@ -199,3 +199,36 @@ def test_bad_signing_key_file_is_one_line_and_exit_2(tmp_path):
 def test_bad_fault_options_are_one_line_and_exit_2(tmp_path, option, expected):
     proc = run_sim("fly", "jacksboro", "--out", tmp_path / "x", "--no-plots", *option)
     assert proc.returncode == 2 and expected in proc.stderr and "Traceback" not in proc.stderr
+
+
+def _mission_file(tmp_path: Path, **replacements) -> Path:
+    from missions import dump_mission, load_mission
+
+    text = dump_mission(load_mission("jacksboro"))
+    for old, new in replacements.items():
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path / "m.toml"
+    path.write_text(text)
+    return path
+
+
+def test_a_companion_that_never_connects_is_one_line_and_the_logs_are_readable(tmp_path):
+    mission = _mission_file(tmp_path, **{"connect_timeout_s = 60.0": "connect_timeout_s = 2.0"})
+    out = tmp_path / "lonely"
+    proc = run_sim("fly", mission, "--out", out, "--external-companion", "--no-plots")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "ERROR" in line]
+    assert len(errors) == 1 and "no companion heartbeat" in errors[0] and "within 2 s" in errors[0]
+    assert (out / "truth.csv").read_text().startswith("t_s,")  # flushed, with its header
+    assert read_tlog(out / "flight.tlog") == []  # a valid (empty) log
+
+
+def test_a_corrupt_map_file_is_one_line(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"this is not a map")
+    mission = _mission_file(tmp_path, **{'name = "jacksboro"\n\n[start]': f'file = "{bad}"\n\n[start]'})
+    proc = run_sim("fly", mission, "--out", tmp_path / "x", "--no-plots")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "ERROR" in line]
+    assert len(errors) == 1 and "bad.npz" in errors[0]
