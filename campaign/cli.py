@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit", type=float, metavar="S", help="override the mission time limit")
     parser.add_argument("--flight-plots", action="store_true", help="also write every flight's own PNGs")
     parser.add_argument("--report-only", action="store_true", help="fly nothing; rebuild the report from --out")
+    parser.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                        help="run the flights as tasks on this Dask distributed scheduler (default: a local pool "
+                             "of --jobs processes); needs the 'cluster' extra (pip install '.[cluster]')")
 
 
 def _command_line(args) -> str:
@@ -75,6 +78,12 @@ def run(args) -> int:
         args.policies = DEFAULT_POLICIES if args.policies is None else args.policies
         policies = parse_policies(args.policies)
         terrain = load_map(mission.resolve_map_path())
+        if args.scheduler is not None:
+            try:
+                import distributed  # noqa: F401
+            except ImportError:
+                raise CampaignError("--scheduler needs Dask: pip install 'dualnav[cluster]' (or dask[distributed])") \
+                    from None
         if args.jobs is not None and args.jobs < 1:
             raise CampaignError(f"--jobs: must be at least 1 (got {args.jobs})")
         if args.report_only:
@@ -83,7 +92,8 @@ def run(args) -> int:
             mission = load_mission(str(out / "campaign.toml"))
             results = None
         else:
-            results = run_campaign(mission, out, args.runs, policies, jobs=args.jobs, plots=args.flight_plots)
+            results = run_campaign(mission, out, args.runs, policies, jobs=args.jobs, plots=args.flight_plots,
+                                   scheduler=args.scheduler)
         tasks = plan_tasks(out, args.runs, policies, mission.seed)
         report, series = build_report(mission, terrain, tasks, args.runs, policies, command=_command_line(args))
     except (MissionError, TerrainError, CampaignError, OSError) as exc:

@@ -36,9 +36,9 @@ from typing import Callable
 
 from missions import Mission, dump_mission
 from missions.schema import POLICY_NAMES
-from sim.runner import last_error_line
+from sim.runner import die_with_parent, last_error_line
 
-__all__ = ["CampaignError", "FlightTask", "FlightResult", "plan_tasks", "run_campaign", "flight_command",
+__all__ = ["CampaignError", "FlightTask", "FlightResult", "plan_tasks", "run_campaign", "flight_command", "fly_task",
            "is_complete", "check_campaign_folder", "parse_policies", "campaign_shape"]
 
 log = logging.getLogger(__name__)
@@ -163,10 +163,15 @@ class _RunningFlights:
             _kill_group(proc)
 
 
-def _fly_task(task: FlightTask, mission: Mission, plots: bool, wall_limit_s: float,
-              command_for: Callable[[FlightTask, Path, bool], list[str]],
-              running: _RunningFlights | None = None) -> FlightResult:
-    """Fly one task in its own process; never raises (a failure is a result)."""
+def fly_task(task: FlightTask, mission: Mission, plots: bool, wall_limit_s: float,
+             command_for: Callable[[FlightTask, Path, bool], list[str]] = None,
+             running: _RunningFlights | None = None, should_stop: Callable[[], bool] | None = None) -> FlightResult:
+    """Fly one task in its own process group; never raises (a failure is a result).
+
+    ``should_stop()`` is polled every second while the flight runs (a Dask worker uses it to stop the
+    flight when the campaign is interrupted); ``running`` collects the processes of a local pool.
+    """
+    command_for = command_for or flight_command
     started = time.monotonic()
     task.out_dir.mkdir(parents=True, exist_ok=True)
     (task.out_dir / "failed.json").unlink(missing_ok=True)
@@ -178,15 +183,27 @@ def _fly_task(task: FlightTask, mission: Mission, plots: bool, wall_limit_s: flo
     try:
         with open(log_path, "w") as log_file:
             proc = subprocess.Popen(command_for(task, mission_path, plots), stdin=subprocess.DEVNULL,
-                                    stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+                                    stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
+                                    preexec_fn=die_with_parent)
             if running is not None:
                 running.add(proc)
+            deadline = started + wall_limit_s
+            code = None
             try:
-                code = proc.wait(timeout=wall_limit_s)
-            except subprocess.TimeoutExpired:
-                _kill_group(proc)
-                code = None
-                reason = f"no result within {wall_limit_s:.0f} s of wall time (killed)"
+                while True:
+                    try:
+                        code = proc.wait(timeout=max(0.01, min(1.0, deadline - time.monotonic())))
+                        break
+                    except subprocess.TimeoutExpired:
+                        pass
+                    if time.monotonic() >= deadline:
+                        _kill_group(proc)
+                        reason = f"no result within {wall_limit_s:.0f} s of wall time (killed)"
+                        break
+                    if should_stop is not None and should_stop():
+                        _kill_group(proc)
+                        reason = "campaign interrupted"
+                        break
             finally:
                 if running is not None:
                     running.discard(proc)
@@ -271,8 +288,10 @@ class _ProgressBar:
 def run_campaign(mission: Mission, out_dir: Path, runs: int, policies: list[str], jobs: int | None = None,
                  plots: bool = False, wall_limit_s: float | None = None,
                  command_for: Callable[[FlightTask, Path, bool], list[str]] = flight_command,
-                 progress_stream=None) -> list[FlightResult]:
-    """Fly every (run, policy) flight not yet complete in ``out_dir``, ``jobs`` at a time.
+                 progress_stream=None, scheduler: str | None = None) -> list[FlightResult]:
+    """Fly every (run, policy) flight not yet complete in ``out_dir``, ``jobs`` at a time, on this
+    machine, or with ``scheduler`` (``tcp://HOST:PORT``) as tasks of a Dask distributed cluster
+    (:mod:`campaign.cluster`; ``jobs`` is then ignored: the cluster's worker threads set the pace).
 
     Args:
         mission: the base mission (its seed is run 0's seed).
@@ -302,11 +321,23 @@ def run_campaign(mission: Mission, out_dir: Path, runs: int, policies: list[str]
     bar = _ProgressBar(len(tasks), stream=progress_stream)
     for result in results.values():
         bar.update(result, len(todo), jobs)
+    if scheduler is not None:
+        from campaign.cluster import fly_on_cluster
+
+        remaining = [len(todo)]
+
+        def on_result(result: FlightResult) -> None:
+            results[result.task] = result
+            remaining[0] -= 1
+            bar.update(result, remaining[0], jobs)
+
+        fly_on_cluster(scheduler, todo, mission, plots, wall_limit_s, on_result)
+        return [results[task] for task in tasks]
     remaining = len(todo)
     running = _RunningFlights()
     pool = ThreadPoolExecutor(max_workers=jobs)
     futures: dict[Future, FlightTask] = {
-        pool.submit(_fly_task, task, mission, plots, wall_limit_s, command_for, running): task for task in todo}
+        pool.submit(fly_task, task, mission, plots, wall_limit_s, command_for, running): task for task in todo}
     pending = set(futures)
     try:
         while pending:

@@ -85,7 +85,14 @@ def fault_settings(args) -> list[str]:
     return settings + list(args.fault)
 
 
+def _terminate_like_interrupt(signum, frame):  # noqa: ARG001
+    raise KeyboardInterrupt
+
+
 def _fly(args) -> int:
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate_like_interrupt)  # stop the companion, flush the logs
     from sim.runner import FlightError, fly
     from terrain import TerrainError, load_map
 

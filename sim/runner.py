@@ -31,9 +31,32 @@ from sim.flight import Flight
 from sim.flight_report import estimation_errors, read_particle_snapshots
 from sim.plots import plot_errors, plot_trajectory
 
-__all__ = ["fly", "FlightError", "write_plots", "last_error_line"]
+__all__ = ["fly", "FlightError", "write_plots", "last_error_line", "die_with_parent", "CompanionProcess"]
 
 log = logging.getLogger(__name__)
+
+
+def die_with_parent() -> None:
+    """``preexec_fn`` for a child process: on Linux, ask the kernel to send it SIGTERM when the thread
+    that started it dies (``prctl(PR_SET_PDEATHSIG)``), so that a killed runner or campaign worker
+    leaves no orphaned sim or companion behind. Elsewhere: nothing."""
+    if _PRCTL is not None:
+        _PRCTL(1, 15, 0, 0, 0)  # PR_SET_PDEATHSIG = 1, SIGTERM = 15
+
+
+def _load_prctl():
+    """libc's ``prctl``, loaded once in the parent: the child between fork and exec only calls it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _load_prctl()
 
 
 class FlightError(RuntimeError):
@@ -81,7 +104,8 @@ class CompanionProcess:
             self.stderr_file = open(self.out_dir / "companion.stderr", "w")
         self.proc = subprocess.Popen(_companion_command(self.mission_path, port, self.out_dir, resume,
                                                         self.signing_key_file),
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self.stderr_file)
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self.stderr_file,
+                                     preexec_fn=die_with_parent)
         log.info("companion started (pid %d) on udp 127.0.0.1:%d%s", self.proc.pid, port,
                  " (resuming from its checkpoint)" if resume else "")
 

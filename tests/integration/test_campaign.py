@@ -80,3 +80,70 @@ def test_a_resume_with_other_options_is_refused(smoke):
     assert result.returncode == 2
     assert "different mission" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def _flight_files(out, name):
+    return {(p, r): (out / "flights" / p / r / name).read_bytes() for p in POLICIES for r in ("run-000", "run-001")}
+
+
+def test_a_campaign_on_a_dask_cluster_gives_the_local_results(smoke, tmp_path):
+    """The smoke campaign again, every flight a task on a two-worker LocalCluster: the same truths."""
+    from distributed import LocalCluster
+
+    local, _ = smoke
+    out = tmp_path / "cluster"
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        result = campaign("detour", "--runs", 2, "--policies", ",".join(POLICIES), "--out", out, "--time-limit", 60,
+                          "--seed", 5, "--scheduler", cluster.scheduler_address)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "Dask cluster tcp://127.0.0.1" in result.stderr and "2 workers" in result.stderr
+    assert _flight_files(out, "truth.csv") == _flight_files(local, "truth.csv")
+    ours = json.loads((out / "campaign.json").read_text())["per_policy"]
+    theirs = json.loads((local / "campaign.json").read_text())["per_policy"]
+    for policy in POLICIES:
+        assert ours[policy]["final_error_m"] == theirs[policy]["final_error_m"]
+        assert ours[policy]["completed"] == 2
+    assert not list(out.rglob("checkpoint.npz"))  # not brought back from the workers
+    # and resuming through the cluster flies nothing
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        again = campaign("detour", "--runs", 2, "--policies", ",".join(POLICIES), "--out", out, "--time-limit", 60,
+                         "--seed", 5, "--scheduler", cluster.scheduler_address, timeout=120)
+    assert again.returncode == 0 and "0 flights to fly (6 complete already)" in again.stderr
+
+
+def test_flights_of_a_lost_worker_are_flown_again(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    from distributed import Client, LocalCluster
+
+    from campaign.flights import run_campaign
+    from missions import load_mission
+
+    mission = load_mission("detour").with_overrides(time_limit_s=120.0, seed=11)
+    results = []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        pids = client.run(os.getpid)
+        runner = threading.Thread(target=lambda: results.extend(run_campaign(
+            mission, tmp_path / "c", 2, ["lq"], scheduler=cluster.scheduler_address)))
+        runner.start()
+        victim, deadline = None, time.monotonic() + 60
+        while victim is None and time.monotonic() < deadline:
+            busy = [w for w, keys in client.processing().items() if keys]
+            if busy:
+                time.sleep(3.0)  # let its flight get going (a 120 s lq flight takes longer than this)
+                if client.processing().get(busy[0]):
+                    victim = busy[0]
+            time.sleep(0.1)
+        assert victim is not None, "no flight started on the cluster"
+        os.kill(pids[victim], signal.SIGKILL)
+        runner.join(300)
+    assert not runner.is_alive()
+    assert [r.status for r in results] == ["done", "done"]
+    for r in results:
+        assert (r.task.out_dir / "summary.json").exists()
