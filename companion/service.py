@@ -160,6 +160,10 @@ class CompanionService:
         self._last_measurement_wall: float | None = None
         self._telemetry_lost = False
         self._stop = False
+        #: wall time by part of the loop, s; "handling" includes "policy" and "checkpoint" (the rest of
+        #: it is the filter and the messages). Written to ``log_dir/companion_profile.json`` at the end.
+        self.profile_s: dict[str, float] = dict.fromkeys(("wait", "mavlink_in", "handling", "policy", "checkpoint"),
+                                                         0.0)
         self._control_due_since: float | None = None  # wall time a tick's first reading arrived
         self.readings_wait_s = 0.25
         self._alt_period_ms = round(1000 / mission.sensors.altimeter_rate_hz)
@@ -194,8 +198,13 @@ class CompanionService:
         self._last_heartbeat = time.monotonic()
         last_traffic = time.monotonic()
         while not self._stop:
+            mark = time.perf_counter()
             self.link.wait(0.002 if self._control_due_since is not None else 0.2)
+            waited = time.perf_counter()
             messages = self.link.drain()
+            drained = time.perf_counter()
+            self.profile_s["wait"] += waited - mark
+            self.profile_s["mavlink_in"] += drained - waited
             now = time.monotonic()
             if messages:
                 last_traffic = now
@@ -206,6 +215,7 @@ class CompanionService:
                     self._after_measurements()
             if self._control_due_since is not None:
                 self._after_measurements()
+            self.profile_s["handling"] += time.perf_counter() - drained
             self._heartbeat(now)
             self._watch_telemetry(now)
             if idle_timeout_s is not None and now - last_traffic > idle_timeout_s:
@@ -446,7 +456,9 @@ class CompanionService:
 
     def _control_step(self, t_ms: int) -> None:
         posterior = self.posterior
+        started = time.perf_counter()
         result = self.policy.step(posterior)
+        self.profile_s["policy"] += time.perf_counter() - started
         u = np.asarray(result.u_ned, dtype=float)
         mode = result.mode
         late = result.solve_time_s > self.mission.policy.solve_deadline_s
@@ -476,7 +488,9 @@ class CompanionService:
                             ("in_target", 1.0 if in_target else 0.0), ("pf_resets", float(self.stats.filter_resets)),
                             ("late", float(self.stats.deadline_misses))):
             self.link.send_named_float(t_ms, name, value)
+        started = time.perf_counter()
         self.write_checkpoint()
+        self.profile_s["checkpoint"] += time.perf_counter() - started
         if t_ms >= self._next_snapshot_ms:
             self.write_snapshot(posterior)
             self._next_snapshot_ms = t_ms + self.snapshot_every_ms
@@ -496,8 +510,17 @@ class CompanionService:
                             cov=posterior.cov)
 
     def finish(self) -> None:
-        """Final snapshot and counters to the log."""
+        """Final snapshot, counters to the log, the profile to ``companion_profile.json``."""
         self.write_snapshot()
+        if self.log_dir is not None:
+            import json
+            import resource
+
+            profile = {k: round(v, 3) for k, v in self.profile_s.items()}
+            profile["filter_and_messages"] = round(self.profile_s["handling"] - self.profile_s["policy"]
+                                                   - self.profile_s["checkpoint"], 3)
+            profile["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+            (self.log_dir / "companion_profile.json").write_text(json.dumps(profile, indent=2) + "\n")
         s = self.stats
         log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks "
                  "(%d late), %d stale, %d no-measurement, %d refused, %d setpoints, %d filter resets, "

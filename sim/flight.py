@@ -104,6 +104,9 @@ class Flight:
                                    land_speed_m_s=lk.land_speed_m_s, recovery=lk.failsafe_recovery,
                                    damping_c=mission.plant.damping_c)
         self._wall_start: float | None = None
+        #: wall time spent in each part of the loop, s (summary.json ``profile_s``)
+        self.profile_s: dict[str, float] = dict.fromkeys(
+            ("telemetry", "lockstep_wait", "mavlink_in", "autopilot_and_logs", "jsbsim", "realtime_wait"), 0.0)
         key_path = mission.resolve_signing_key_path()
         self.signing_key = None if key_path is None else load_signing_key(key_path)
         self.faults_to_companion = self.faults_to_vehicle = self.tap = None
@@ -235,7 +238,10 @@ class Flight:
         t_ms = 0
         last_heartbeat_s = -1
         companion_running = True
+        clock = time.perf_counter
+        prof = self.profile_s
         while True:
+            mark = clock()
             self.t_s = t = t_ms / 1000.0
             state = self.plant.state
             if on_frame is not None:
@@ -254,6 +260,8 @@ class Flight:
                 last_heartbeat_s = t_ms // 1000
                 self.vehicle.send_heartbeat()
             hat = height_above_terrain(state, self.terrain)
+            prof["telemetry"] += clock() - mark
+            mark = clock()
             if self.autopilot.mode == LAND and math.isfinite(hat) and hat <= TOUCHDOWN_M:
                 self.vehicle.landed = True
                 self.outcome.landed = True
@@ -297,8 +305,12 @@ class Flight:
             elif lockstep and running and not lockstep_engaged and self.answered_stamp_ms() >= needed_ms - ctrl_ms:
                 lockstep_engaged = True
                 log.info("t=%.1f s: companion answering again, lockstep re-engaged", t)
+            prof["lockstep_wait"] += clock() - mark
+            mark = clock()
             # 3. traffic and end conditions
             self.poll(0.0)
+            prof["mavlink_in"] += clock() - mark
+            mark = clock()
             if self.vehicle.companion.in_target:
                 self.outcome.reached_target = True
                 self.outcome.end_reason = "target_set"
@@ -317,15 +329,20 @@ class Flight:
             if t_ms >= limit_ms:
                 self.vehicle.send_statustext(t, f"time limit {m.time_limit_s:.0f} s reached")
                 break
+            prof["autopilot_and_logs"] += clock() - mark
+            mark = clock()
             self.plant.step(u, frame_s)
             xi_p, xi_v = draw_process_noise(rng_process, sigma_p_frame, sigma_v_frame)
             self.plant.perturb(np.concatenate([xi_p, xi_v]))
+            prof["jsbsim"] += clock() - mark
+            mark = clock()
             u_prev_frame_start = t
             t_ms += frame_ms
             if not lockstep:
                 target_wall = wall_start + (t_ms / 1000.0) / m.sim.realtime_factor
                 while (remaining := target_wall - time.monotonic()) > 0:
                     self.poll(remaining)
+                prof["realtime_wait"] += clock() - mark
         self.outcome.sim_time_s = self.t_s
         self.outcome.wall_time_s = time.monotonic() - wall_start
         self.poll(0.0)

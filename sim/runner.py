@@ -337,7 +337,26 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "messages": {"sent": dict(sorted(flight.link.sent.items())),
                      "received": dict(sorted(flight.link.received.items()))},
         "events": [{"t_s": round(t, 3), "text": text} for t, text in flight.vehicle.statustexts],
+        "profile_s": {"sim": {k: round(v, 3) for k, v in flight.profile_s.items()},
+                      "companion": _read_json(flight.out_dir / "companion_profile.json")},
+        "peak_rss_mb": peak_rss_mb(),
     }
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def peak_rss_mb() -> dict:
+    """Peak resident memory of this process (the sim) and of its largest finished child (the
+    companion), MB: ``getrusage(...).ru_maxrss`` (KiB on Linux)."""
+    import resource
+
+    return {"sim": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "companion": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)}
 
 
 def write_plots(out_dir: Path, mission: Mission, terrain, flight: Flight) -> None:
