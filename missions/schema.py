@@ -200,8 +200,8 @@ class ChannelFaultSpec:
     ``[link.faults.to_companion]`` for one); all zero: a perfect link. See :mod:`sim.link_faults`."""
 
     loss_pct: float = 0.0  # independent loss, % of packets
-    burst_loss_pct: float = 0.0  # Gilbert-Elliott: long-run % of packets lost in bursts
-    burst_length: float = 4.0  # mean burst length, packets
+    burst_loss_pct: float = 0.0  # Gilbert-Elliott in time: % of the time the link is in a burst (all lost)
+    burst_ms: float = 200.0  # mean burst duration
     latency_ms: float = 0.0  # one-way delay
     jitter_ms: float = 0.0  # delay uniform in latency ± jitter (order kept)
     duplicate_pct: float = 0.0  # % of packets delivered twice
@@ -639,16 +639,13 @@ def _validate_faults(faults: LinkFaultSpec, source: str) -> None:
             v = getattr(ch, pct)
             _check(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 100, source, f"{key}.{pct}",
                    f"must be in [0, 100] (got {v})")
-        for ms in ("latency_ms", "jitter_ms", "reorder_ms"):
+        for ms in ("latency_ms", "jitter_ms", "reorder_ms", "burst_ms"):
             v = getattr(ch, ms)
             _check(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 60_000, source, f"{key}.{ms}",
                    f"must be in [0, 60000] (got {v})")
-        _check(ch.burst_length >= 1, source, f"{key}.burst_length", f"must be >= 1 packet (got {ch.burst_length})")
-        # Gilbert-Elliott: p_GB = pi_B / (L (1 - pi_B)) must be a probability
-        pi_b = ch.burst_loss_pct / 100
-        _check(pi_b <= ch.burst_length / (1 + ch.burst_length), source, f"{key}.burst_loss_pct",
-               f"at most {100 * ch.burst_length / (1 + ch.burst_length):.0f} % with burst_length "
-               f"{ch.burst_length:g} (got {ch.burst_loss_pct:g})")
+        _check(ch.burst_ms > 0, source, f"{key}.burst_ms", f"must be > 0 (got {ch.burst_ms})")
+        _check(ch.burst_loss_pct < 100, source, f"{key}.burst_loss_pct",
+               f"must be below 100 (a link always in a burst is an outage) (got {ch.burst_loss_pct:g})")
         for start, duration in ch.outages:
             _check(start >= 0 and duration > 0, source, f"{key}.outages",
                    f"need start_s >= 0 and duration_s > 0 (got [{start:g}, {duration:g}])")

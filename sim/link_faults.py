@@ -9,10 +9,13 @@ channel) and what it received (after it), and the channel counts what it did.
 Each packet submitted at time ``t`` meets, in this order:
 
 1. a scheduled outage ``start <= t < start + duration``: dropped;
-2. Gilbert's burst-loss chain (the simple Gilbert-Elliott model: every packet lost in the bad state,
-   none in the good one), stepped once per packet with ``P(good -> bad) = p_GB`` and
-   ``P(bad -> good) = p_BG = 1/L``, ``L`` the mean burst length in packets; the long-run loss is
-   ``pi_B = p_GB / (p_GB + p_BG)``, so ``p_GB = pi_B / (L (1 - pi_B))``: dropped while bad;
+2. a burst (the simple Gilbert-Elliott model in time: every packet lost in the bad state, none in
+   the good one): the channel alternates good and bad periods with exponential durations, mean
+   ``T_B = burst_ms`` for bad ones and ``T_G = T_B (1 - pi_B) / pi_B`` for good ones, so that the
+   link is bad a fraction ``pi_B = burst_loss_pct / 100`` of the time (:func:`burst_schedule`):
+   dropped while bad. The bursts are a function of time alone, drawn from their own stream: they
+   hit every packet in their window, whatever its kind (a radio fade does not pick its victims),
+   and a 200 ms burst costs a 10 Hz stream two readings and a 1 Hz heartbeat stream at most one;
 3. independent loss with probability ``loss``: dropped;
 4. corruption with probability ``corrupt``: one uniformly chosen bit is flipped (the receiver's CRC
    check then rejects it);
@@ -25,7 +28,7 @@ Each packet submitted at time ``t`` meets, in this order:
 
 Determinism: every packet consumes exactly seven uniforms, and packets are drawn from separate
 streams by class (see :func:`packet_class`): messages stamped with sim time (sensor readings,
-setpoints, estimates, diagnostics), heartbeats, and the rest. The companion sends heartbeats and
+setpoints, estimates, diagnostics), heartbeats, and the rest; the bursts from a stream of their own. The companion sends heartbeats and
 status texts on its own wall clock as well, so their number differs from run to run; separate
 streams, and first-in first-out order kept per class, keep that from shifting the fate or the
 timing of the stamped messages, and a lockstep flight with faults is reproducible. (So jitter can
@@ -44,8 +47,8 @@ import numpy as np
 from link.datagram import mavlink_msgid
 from missions import ChannelFaultSpec
 
-__all__ = ["FaultyChannel", "packet_class", "gilbert_transition_probabilities", "mavlink_msgid",
-           "SIM_TIMED_MSGIDS", "ChannelDecision", "decide"]
+__all__ = ["FaultyChannel", "packet_class", "burst_schedule", "mavlink_msgid", "SIM_TIMED_MSGIDS",
+           "ChannelDecision", "decide"]
 
 #: Message ids stamped with sim time: ALTITUDE, VISION_SPEED_ESTIMATE, SET_POSITION_TARGET_LOCAL_NED,
 #: POSITION_TARGET_LOCAL_NED, ODOMETRY, NAMED_VALUE_FLOAT.
@@ -62,18 +65,24 @@ def packet_class(packet: bytes) -> str:
     return "heartbeat" if msgid == _HEARTBEAT else "other"
 
 
-def gilbert_transition_probabilities(burst_loss: float, burst_length: float) -> tuple[float, float]:
-    """``(p_GB, p_BG)`` of Gilbert's chain with long-run loss ``pi_B`` and mean burst length ``L`` packets:
-    ``p_BG = 1/L``, ``p_GB = pi_B p_BG / (1 - pi_B)``. Raises ValueError if ``p_GB > 1``."""
-    if burst_loss <= 0.0:
-        return 0.0, 1.0
-    if not 0.0 < burst_loss < 1.0 or burst_length < 1.0:
-        raise ValueError(f"burst loss {burst_loss} and length {burst_length}: need 0 < loss < 1, length >= 1")
-    p_bg = 1.0 / burst_length
-    p_gb = burst_loss * p_bg / (1.0 - burst_loss)
-    if p_gb > 1.0 + 1e-12:
-        raise ValueError(f"burst loss {burst_loss:.0%} cannot have bursts as short as {burst_length:g} packets")
-    return min(p_gb, 1.0), p_bg
+def burst_schedule(rng: np.random.Generator, burst_fraction: float, mean_burst_s: float, until_s: float,
+                   start_s: float = 0.0, bursts: list | None = None) -> list[tuple[float, float]]:
+    """Bad periods ``[(start, end), ...]`` of the alternating good/bad process up to ``until_s``:
+    good periods ``~ Exp(T_G)``, ``T_G = T_B (1 - pi_B) / pi_B``, bad ones ``~ Exp(T_B)``; starts good
+    at ``start_s``. Extends ``bursts`` (its last end is where the process stands) if given."""
+    bursts = [] if bursts is None else bursts
+    if burst_fraction <= 0.0:
+        return bursts
+    if not 0.0 < burst_fraction < 1.0 or mean_burst_s <= 0.0:
+        raise ValueError(f"burst fraction {burst_fraction} and duration {mean_burst_s}: need 0 < fraction < 1, "
+                         "duration > 0")
+    mean_good_s = mean_burst_s * (1.0 - burst_fraction) / burst_fraction
+    t = bursts[-1][1] if bursts else start_s
+    while t <= until_s:
+        begin = t + rng.exponential(mean_good_s)
+        t = begin + rng.exponential(mean_burst_s)
+        bursts.append((begin, t))
+    return bursts
 
 
 @dataclass(frozen=True)
@@ -85,27 +94,23 @@ class ChannelDecision:
     reordered: bool = False
     corrupt_bit: int | None = None  # index of the flipped bit
     duplicate: bool = False
-    bad_state: bool = False  # Gilbert state after this packet
 
 
-def decide(spec: ChannelFaultSpec, t_s: float, n_bytes: int, u: np.ndarray, bad_state: bool,
-           p_gb: float, p_bg: float) -> ChannelDecision:
-    """The fate of one packet of ``n_bytes`` submitted at ``t_s``, from seven uniforms ``u`` and the
-    Gilbert state before it (pure: the module docstring gives the order of the steps)."""
+def decide(spec: ChannelFaultSpec, t_s: float, n_bytes: int, u: np.ndarray, in_burst: bool) -> ChannelDecision:
+    """The fate of one packet of ``n_bytes`` submitted at ``t_s``, from seven uniforms ``u`` (``u[0]``
+    is spare) and whether ``t_s`` falls in a burst (pure: the module docstring gives the order)."""
     if any(start <= t_s < start + duration for start, duration in spec.outages):
-        return ChannelDecision("outage", bad_state=bad_state)
-    if spec.burst_loss_pct > 0.0:
-        bad_state = (u[0] >= p_bg) if bad_state else (u[0] < p_gb)
-        if bad_state:
-            return ChannelDecision("burst", bad_state=True)
+        return ChannelDecision("outage")
+    if in_burst:
+        return ChannelDecision("burst")
     if u[1] < spec.loss_pct / 100.0:
-        return ChannelDecision("loss", bad_state=bad_state)
+        return ChannelDecision("loss")
     corrupt_bit = int(u[2] * n_bytes * 8) if u[3] < spec.corrupt_pct / 100.0 and n_bytes > 0 else None
     delay_s = max(0.0, (spec.latency_ms + spec.jitter_ms * (2.0 * u[4] - 1.0)) / 1000.0)
     reordered = u[5] < spec.reorder_pct / 100.0
     if reordered:
         delay_s += spec.reorder_ms / 1000.0
-    return ChannelDecision(None, delay_s, reordered, corrupt_bit, u[6] < spec.duplicate_pct / 100.0, bad_state)
+    return ChannelDecision(None, delay_s, reordered, corrupt_bit, u[6] < spec.duplicate_pct / 100.0)
 
 
 class FaultyChannel:
@@ -115,9 +120,10 @@ class FaultyChannel:
     def __init__(self, spec: ChannelFaultSpec, rng: np.random.Generator, name: str = "channel"):
         self.spec = spec
         self.name = name
-        self._rngs = dict(zip(PACKET_CLASSES, rng.spawn(len(PACKET_CLASSES))))
-        self._bad = {c: False for c in PACKET_CLASSES}
-        self._p_gb, self._p_bg = gilbert_transition_probabilities(spec.burst_loss_pct / 100.0, spec.burst_length)
+        *class_rngs, self._burst_rng = rng.spawn(len(PACKET_CLASSES) + 1)
+        self._rngs = dict(zip(PACKET_CLASSES, class_rngs))
+        self._bursts: list[tuple[float, float]] = []
+        self._burst_index = 0
         self._queue: list[tuple[float, int, bytes, object]] = []
         self._order = 0
         self._last_in_order_s = {c: -math.inf for c in PACKET_CLASSES}
@@ -127,8 +133,7 @@ class FaultyChannel:
         """Pass one packet (sent or received at ``t_s``) into the channel; ``meta`` travels with it."""
         cls = packet_class(packet)
         u = self._rngs[cls].random(7)
-        d = decide(self.spec, t_s, len(packet), u, self._bad[cls], self._p_gb, self._p_bg)
-        self._bad[cls] = d.bad_state
+        d = decide(self.spec, t_s, len(packet), u, self.in_burst(t_s))
         self.counts["packets"] += 1
         if d.drop is not None:
             self.counts[f"dropped_{d.drop}"] += 1
@@ -152,6 +157,17 @@ class FaultyChannel:
         for _ in range(copies):
             heapq.heappush(self._queue, (release, self._order, packet, (meta, d.corrupt_bit is not None)))
             self._order += 1
+
+    def in_burst(self, t_s: float) -> bool:
+        """Does ``t_s`` fall in a burst? (Times asked for must not decrease by more than a burst.)"""
+        if self.spec.burst_loss_pct <= 0.0:
+            return False
+        burst_schedule(self._burst_rng, self.spec.burst_loss_pct / 100.0, self.spec.burst_ms / 1000.0, t_s,
+                       bursts=self._bursts)
+        while self._burst_index < len(self._bursts) and self._bursts[self._burst_index][1] <= t_s:
+            self._burst_index += 1
+        i = self._burst_index
+        return i < len(self._bursts) and self._bursts[i][0] <= t_s
 
     def due(self, t_s: float) -> list[tuple[bytes, object, bool]]:
         """Packets whose release time is ``<= t_s``: ``(packet, meta, corrupted)`` in delivery order."""

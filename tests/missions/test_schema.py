@@ -148,7 +148,8 @@ def test_link_faults_parse_per_direction_and_round_trip():
     ("[link.faults]\nlos_pct = 1", "link.faults.los_pct: unknown key"),
     ("[link.faults.to_vehicle]\noutages = [[60]]", "link.faults.to_vehicle.outages: must be a list of"),
     ("[link.faults]\noutages = [[-1, 5]]", "need start_s >= 0"),
-    ("[link.faults]\nburst_loss_pct = 90\nburst_length = 2", "burst_loss_pct: at most 67 %"),
+    ("[link.faults]\nburst_loss_pct = 100", "burst_loss_pct: must be below 100"),
+    ("[link.faults]\nburst_ms = 0", "burst_ms: must be > 0"),
     ("[link.faults]\ncompanion_kill_at_s = [0]", "companion_kill_at_s: must be sim times > 0"),
 ])
 def test_bad_fault_settings_name_the_key(extra, expected):

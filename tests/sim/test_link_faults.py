@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from link.datagram import parse_datagram
 from missions import ChannelFaultSpec
-from sim.link_faults import FaultyChannel, decide, gilbert_transition_probabilities, packet_class
+from sim.link_faults import FaultyChannel, burst_schedule, decide, packet_class
 
 
 class _Sink:
@@ -56,20 +56,37 @@ def test_independent_loss_rate():
     assert len(out) == 20000 - ch.counts["dropped_loss"]
 
 
-def test_gilbert_burst_loss_rate_and_mean_burst_length():
-    spec = ChannelFaultSpec(burst_loss_pct=10.0, burst_length=5.0)
-    ch, out = _run(spec, _packets("timed", 40000))
-    delivered = np.zeros(40000, dtype=bool)
-    delivered[[m for _, m, _ in out]] = True
-    lost = ~delivered
-    assert abs(lost.mean() - 0.10) < 0.02
+def test_bursts_in_time_rate_and_mean_duration():
+    """Packets every 10 ms for 2000 s: lost 10 % of the time, in bursts of 200 ms on average."""
+    spec = ChannelFaultSpec(burst_loss_pct=10.0, burst_ms=200.0)
+    packets = _packets("timed", 1)
+    ch = FaultyChannel(spec, np.random.default_rng(5))
+    n = 200_000
+    lost = np.zeros(n, dtype=bool)
+    for k in range(n):
+        before = ch.counts["dropped_burst"]
+        ch.submit(k * 0.01, packets[0])
+        lost[k] = ch.counts["dropped_burst"] > before
+        ch.due(k * 0.01)
+    assert abs(lost.mean() - 0.10) < 0.015
     edges = np.flatnonzero(np.diff(np.concatenate([[0], lost.astype(int), [0]])))
-    bursts = edges[1::2] - edges[::2]
-    assert abs(bursts.mean() - 5.0) < 0.5
-    p_gb, p_bg = gilbert_transition_probabilities(0.10, 5.0)
-    assert p_bg == pytest.approx(0.2) and p_gb == pytest.approx(0.1 * 0.2 / 0.9)
+    durations_s = (edges[1::2] - edges[::2]) * 0.01
+    assert durations_s.mean() == pytest.approx(0.2, rel=0.15)
     with pytest.raises(ValueError):
-        gilbert_transition_probabilities(0.9, 1.0)
+        burst_schedule(np.random.default_rng(0), 1.0, 0.2, 10.0)
+
+
+def test_a_burst_hits_every_class_alike():
+    spec = ChannelFaultSpec(burst_loss_pct=30.0, burst_ms=500.0)
+    ch = FaultyChannel(spec, np.random.default_rng(2))
+    timed, beat = _packets("timed", 1)[0], _packets("heartbeat", 1)[0]
+    for k in range(5000):
+        t = k * 0.01
+        before = ch.counts["dropped_burst"]
+        ch.submit(t, timed)
+        ch.submit(t, beat)
+        assert ch.counts["dropped_burst"] - before in (0, 2)  # both or neither
+    assert ch.counts["dropped_burst"] > 0
 
 
 def test_latency_jitter_bounds_and_order_within_a_class():
@@ -152,8 +169,9 @@ def test_same_seed_same_fates_and_classes_do_not_disturb_each_other():
 def test_decide_is_pure_and_follows_the_order_of_the_steps():
     spec = ChannelFaultSpec(loss_pct=50.0, latency_ms=10.0, jitter_ms=10.0, outages=((0.0, 1.0),))
     u = np.array([0.9, 0.1, 0.5, 0.9, 0.5, 0.9, 0.9])
-    assert decide(spec, 0.5, 20, u, False, 0.0, 1.0).drop == "outage"
-    assert decide(spec, 1.5, 20, u, False, 0.0, 1.0).drop == "loss"  # u[1] = 0.1 < 0.5
+    assert decide(spec, 0.5, 20, u, True).drop == "outage"
+    assert decide(spec, 1.5, 20, u, True).drop == "burst"
+    assert decide(spec, 1.5, 20, u, False).drop == "loss"  # u[1] = 0.1 < 0.5
     u[1] = 0.9
-    d = decide(spec, 1.5, 20, u, False, 0.0, 1.0)
+    d = decide(spec, 1.5, 20, u, False)
     assert d.drop is None and d.delay_s == pytest.approx(0.010) and not d.duplicate and d.corrupt_bit is None
