@@ -80,7 +80,10 @@ UNIFORM_SPACING_RTOL = 1e-6
 """Relative tolerance on the spacing of a grid axis for it to count as evenly spaced."""
 
 EVALUATION_CHUNK = 8192
-"""Points per block in the numpy evaluation (keeps the (chunk, 16) work arrays in cache; measured best)."""
+"""Points per block in the numpy evaluation (keeps the 16 gathered ``(chunk,)`` coefficient rows and the temporaries
+in cache and each temporary, 64 KiB, under malloc's mmap threshold; measured best of 2048..32768: 16384 is faster for
+values alone on 10⁶ points, but 2x slower for gradients on 10⁵). Changing it can change the last bit of a gradient:
+a block of one point takes another BLAS path for its weight derivatives (measured; values were not affected)."""
 
 WGS84_A_M = 6378137.0
 """WGS84 semi-major axis, metres."""
@@ -185,6 +188,17 @@ def cubic_bspline_weight_derivatives(u: np.ndarray) -> np.ndarray:
     """
     powers = _powers(np.ravel(u))[:, :3] * np.array([1.0, 2.0, 3.0])
     return powers @ CUBIC_BSPLINE_POWER_MATRIX[1:]
+
+
+def _dot4(x, w, out: np.ndarray, scratch: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``out = (x0 w0 + x2 w2) + (x1 w1 + x3 w3)`` elementwise over four rows ``x[k]``, ``w[k]`` (each ``(N,)``)."""
+    s0, s1 = scratch
+    np.multiply(x[0], w[0], out=out)
+    out += np.multiply(x[2], w[2], out=s0)
+    np.multiply(x[1], w[1], out=s0)
+    s0 += np.multiply(x[3], w[3], out=s1)
+    out += s0
+    return out
 
 
 def uniform_knots(x0: float, spacing: float, n_points: int) -> np.ndarray:
@@ -347,36 +361,49 @@ class TerrainMap:
         results = [np.empty(north.size) for _ in range(n_out)]
         for start in range(0, north.size, EVALUATION_CHUNK):
             block = slice(start, start + EVALUATION_CHUNK)
-            for result, values in zip(results, self._evaluate_block(north[block], east[block], with_gradient)):
-                result[block] = values
+            self._evaluate_block(north[block], east[block], [result[block] for result in results])
         return tuple(result.reshape(shape)[()] for result in results)
 
-    def _evaluate_block(self, north: np.ndarray, east: np.ndarray, with_gradient: bool) -> tuple[np.ndarray, ...]:
-        """Evaluate ``(N,)`` points: gather the 4 x 4 coefficient patch of each point's cell, then contract.
+    def _evaluate_block(self, north: np.ndarray, east: np.ndarray, out: list[np.ndarray]) -> None:
+        """Evaluate ``(N,)`` points into ``out`` (``[h]`` or ``[h, dh/dnorth, dh/deast]``, each ``(N,)``).
 
         ``h = Σ_ab wu_a C[i+a, j+b] wv_b``; ``dh/dn`` uses ``wu'/h_n``, ``dh/de`` uses ``wv'/h_e``.
+        Structure of arrays: each of the 16 coefficients of the points' patches is gathered into
+        its own ``(N,)`` row (one ``take`` from a shifted view of the flat coefficients), and the
+        contractions are elementwise operations over those rows, in a fixed order: a 4-term
+        product sum is ``(x0 w0 + x2 w2) + (x1 w1 + x3 w3)`` and the north contraction of the
+        gradient runs ``a = 0..3`` in sequence (the order numpy's ``einsum`` used before on x86, so
+        the values are bit for bit the same as that version's, and now fixed on every machine).
         """
         inside = self.contains(north, east)
         n0, _, e0, _ = self.extent
         rows, u = self._cell_coordinates(np.where(inside, north, n0), n0, self._d_north, self.north_m.size)
         cols, v = self._cell_coordinates(np.where(inside, east, e0), e0, self._d_east, self.east_m.size)
         row_length = self._coefficients.shape[1]
-        patch_offsets = (np.arange(4)[:, None] * row_length + np.arange(4)[None, :]).ravel()
+        flat = self._coefficients.ravel()
         first = rows * row_length + cols
-        patches = np.take(self._coefficients.ravel(), first[:, None] + patch_offsets).reshape(-1, 4, 4)  # (N, 4, 4)
-        wu = cubic_bspline_weights(u)
-        wv = cubic_bspline_weights(v)
-        along_east = np.einsum("nij,nj->ni", patches, wv)  # (N, 4): patch contracted with the east weights
-        h = np.einsum("ni,ni->n", wu, along_east)
-        outputs = [h]
-        if with_gradient:
-            dh_dnorth = np.einsum("ni,ni->n", cubic_bspline_weight_derivatives(u), along_east) / self._d_north
-            along_north = np.einsum("ni,nij->nj", wu, patches)
-            dh_deast = np.einsum("nj,nj->n", along_north, cubic_bspline_weight_derivatives(v)) / self._d_east
-            outputs += [dh_dnorth, dh_deast]
-        for values in outputs:
-            values[~inside] = np.nan
-        return tuple(outputs)
+        # patch[a][b][k] = C[rows[k] + a, cols[k] + b]
+        patch = [[np.take(flat[a * row_length + b:], first) for b in range(4)] for a in range(4)]
+        wu = cubic_bspline_weights(u).T  # (4, N)
+        wv = cubic_bspline_weights(v).T
+        n = first.size
+        scratch = (np.empty(n), np.empty(n))
+        along_east = [_dot4(patch[a], wv, np.empty(n), scratch) for a in range(4)]  # Σ_b C[i+a, j+b] wv_b
+        _dot4(along_east, wu, out[0], scratch)
+        if len(out) == 3:
+            _dot4(along_east, cubic_bspline_weight_derivatives(u).T, out[1], scratch)
+            out[1] /= self._d_north
+            along_north = []  # Σ_a wu_a C[i+a, j+b], a in sequence
+            for b in range(4):
+                total = np.multiply(wu[0], patch[0][b])
+                for a in range(1, 4):
+                    total += np.multiply(wu[a], patch[a][b], out=scratch[0])
+                along_north.append(total)
+            _dot4(along_north, cubic_bspline_weight_derivatives(v).T, out[2], scratch)
+            out[2] /= self._d_east
+        outside = ~inside
+        for values in out:
+            values[outside] = np.nan
 
     @staticmethod
     def _cell_coordinates(x: np.ndarray, x0: float, spacing: float, n_points: int) -> tuple[np.ndarray, np.ndarray]:
