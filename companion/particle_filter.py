@@ -439,22 +439,28 @@ class ParticleFilter:
         n = self.n_particles
         self._noise = np.empty((STATE_DIM, n))  # scratch: prediction noise
         self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))  # scratch: moments
-        state = mean[:, None] + std[:, None] * rng.standard_normal((STATE_DIM, n))
+        self._draw_from(mean, std)
+        self._posterior: Posterior | None = None
+
+    def _draw_from(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """A fresh cloud ``x_l = mean + std ⊙ eps_l`` (one (6, N) draw from the filter's generator), uniform
+        weights; with ``marginalise_down`` the down column holds ``m_l = mean_d`` and ``P = std_d²``.
+
+        While no prediction has mixed the components, the cloud's velocity and its down position are
+        i.i.d. Gaussian draws independent of everything else: the first velocity and altimeter readings
+        are then assimilated exactly (``_first_velocity_update`` and ``_first_altitude_update``).
+        """
+        state = mean[:, None] + std[:, None] * self.rng.standard_normal((STATE_DIM, self.n_particles))
         self._down_var = 0.0  # P of the marginalised down position (0 when d is sampled)
         if self.marginalise_down:
             state[2] = mean[2]
             self._down_var = float(std[2]) ** 2
         self._state = _read_only(state)
         self._set_uniform_weights()
-        # While no prediction has mixed the components, the cloud's velocity and its down
-        # position are i.i.d. Gaussian draws independent of everything else (the prior):
-        # the first velocity and altimeter readings are then assimilated exactly (see
-        # ``_first_velocity_update`` and ``_first_altitude_update``).
         self._prior_mean = mean
         self._prior_std = std
         self._velocity_from_prior = bool(np.all(std[3:] > 0.0))
         self._down_from_prior = bool(std[2] > 0.0) and not self.marginalise_down
-        self._posterior: Posterior | None = None
 
     # -- state -----------------------------------------------------------------------------------
 
@@ -568,17 +574,7 @@ class ParticleFilter:
         if np.any(std < 0.0):
             raise ParticleFilterError(f"std: must be >= 0 (got {std!r})")
         n = self.n_particles
-        state = mean[:, None] + std[:, None] * self.rng.standard_normal((STATE_DIM, n))
-        self._down_var = 0.0
-        if self.marginalise_down:
-            state[2] = mean[2]
-            self._down_var = float(std[2]) ** 2
-        self._state = _read_only(state)
-        self._set_uniform_weights()
-        self._prior_mean = mean
-        self._prior_std = std
-        self._velocity_from_prior = bool(np.all(std[3:] > 0.0))
-        self._down_from_prior = bool(std[2] > 0.0) and not self.marginalise_down
+        self._draw_from(mean, std)
         self.time_s = to_time
         self._last_resample_time = to_time
         self._posterior = self._summarise(resampled=False, ess=float(n))
