@@ -29,7 +29,8 @@ HERE = Path(__file__).resolve().parent
 BENCHMARKS = {
     "particle_filter": ("bench_particle_filter.py", [], ["--n", "1000", "10000", "100000", "--steps", "20"]),
     "terrain": ("bench_terrain.py", [], ["--points", "100000", "--repeats", "3"]),
-    "mpc": ("bench_mpc.py", [], ["--quick"]),
+    "mpc": ("bench_mpc.py", ["--flight", "{mpc_flight}"],
+            ["--flight", "{mpc_flight}", "--stride", "10", "--n-scenarios", "20", "--horizons", "10"]),
     "flight": ("bench_flight.py", [], ["--time-limit", "120"]),
 }
 
@@ -69,7 +70,13 @@ def main(argv=None) -> int:
         script, full, quick = BENCHMARKS[name]
         load = wait_for_quiet(args.max_load, args.max_wait)
         path = args.out / f"{name}{'-quick' if args.quick else ''}.json"
-        command = [sys.executable, str(HERE / script), *(quick if args.quick else full), "--json", str(path)]
+        options = [o.format(mpc_flight=args.out / "mpc-flight") for o in (quick if args.quick else full)]
+        if name == "mpc" and not (args.out / "mpc-flight" / "truth.csv").exists():
+            # the MPC benchmark replays a recorded flight's posteriors: record one first
+            log.info("== recording the jacksboro fisher-drift flight the MPC benchmark replays")
+            subprocess.call([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--policy", "fisher-drift",
+                             "--out", str(args.out / "mpc-flight"), "--no-plots"])
+        command = [sys.executable, str(HERE / script), *options, "--json", str(path)]
         log.info("== %s (load %.2f): %s", name, load, " ".join(command[1:]))
         started = time.monotonic()
         code = subprocess.call(command)
@@ -79,7 +86,7 @@ def main(argv=None) -> int:
             failures += 1
             continue
         data = json.loads(path.read_text())
-        data["_run"] = {"command": " ".join(["python", f"benchmarks/{script}", *(quick if args.quick else full)]),
+        data["_run"] = {"command": " ".join(["python", f"benchmarks/{script}", *options]),
                         "load_average_at_start": round(load, 2), "wall_s": round(wall, 1),
                         "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime())}
         path.write_text(json.dumps(data, indent=2) + "\n")

@@ -33,12 +33,41 @@ limited-memory Hessian) with the scenarios, ``x̂``, ``J_0`` and the normaliser 
 warm-started from the previous plan shifted by one step. A solve that fails, runs out of its CPU
 budget or returns a ``u0`` that violates the drift constraint (checked again in numpy) is reported
 as a failure, and the service applies ``α(x̂)``.
+
+Solver variants (``solver_variant``, :data:`SOLVER_VARIANTS`; measured with ``benchmarks/bench_mpc.py``
+over 475 posteriors of a recorded jacksboro flight, ``N_s = 20``, ``T = 10``, ``N_dr = 50``, one core).
+Most of a solve is the map's B-spline (200 points per evaluation) and Ipopt's own L-BFGS algebra, in
+about equal parts, at ~50 iterations. The default, ``ipopt-lbfgs-mx-extended``, is the same
+algorithm as before (``ipopt-lbfgs-mx-wrapped``, still selectable) with three changes that leave the
+solutions alone:
+
+- the B-spline is mapped over the scenarios directly, the clamping to the map done on whole rows,
+  instead of calling the field's wrapper function once per point (bit-identical; ~0.8x the time);
+- ``calc_lam_p = False``: the parameters' multipliers were computed after every solve and never used;
+- ``ipopt.limited_memory_aug_solver = "extended"``: the L-BFGS step from one factorisation of the
+  augmented system instead of Sherman-Morrison updates (the same step up to rounding; ~0.85x).
+
+Median 64 -> 43 ms, p95 146 -> 95 ms. From the same start, ``u0`` agrees with the old path to ~1e-13
+(median) wherever both solve; along a flight's warm-start chain, rounding differences grow into another
+local minimum at a quarter to a third of the states, as they do for any rounding-level change (an SX
+graph of the same expressions: 25 %). ``codegen_dir`` compiles the NLP's
+functions to C once and caches the library (bit-identical, another ~0.75x; the C file carries the
+B-spline tables: minutes and ~5.5 GB to compile, per problem, since the drift samples and the target
+are constants of the code). An exact Hessian (Ipopt or ``sqpmethod``) cuts the iterations by half but
+costs ~10 ms per Hessian and lands in other local minima; ``sqpmethod`` stops early on many of these
+problems.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
+import shutil
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import casadi
 import numpy as np
@@ -57,12 +86,53 @@ from companion.plant_model import PlantModel, discretise
 from companion.policy import PolicyResult
 from companion.resampling import systematic_resample
 
-__all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "scenario_horizontal_criterion"]
+__all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
+           "scenario_horizontal_criterion"]
 
 #: How the scenarios enter the information term: ``"information"`` (the paper, DESIGN section 7: one
 #: recursion on the scenario-averaged information, cost ``g_fish(J_i)``) or ``"criterion"`` (each
 #: scenario its own horizontal recursion, cost the scenarios' mean ``tr(J_l⁻¹)``).
 INFORMATION_AVERAGES = ("information", "criterion")
+
+#: How the NLP is built and solved, by name (measured by ``benchmarks/bench_mpc.py``):
+#:
+#: - ``graph``: ``MX``, or ``SX`` (the map's B-spline stays a call node: it cannot be expanded);
+#: - ``wrapped``: the information field's own function called once per scenario point (the clamping
+#:   inside it), as before; otherwise the same B-spline is mapped over the scenarios and the clamping
+#:   done on whole rows (the same values, bit for bit, and half the evaluation time);
+#: - ``solver``: ``ipopt`` (MUMPS: the only linear solver this build has) or ``sqpmethod`` with
+#:   ``qpsol`` (DESIGN section 8: ``max_iter_ls = 10``, ``convexify_strategy = "eigen-reflect"``);
+#: - ``hessian``: ``limited-memory`` (L-BFGS) or ``exact``;
+#: - ``options``: further nlpsol options (``calc_lam_p = False``: the parameters' multipliers are never
+#:   used, so do not compute them after each solve);
+#: - ``warm_multipliers``: also warm-start the constraint multipliers (Ipopt's warm-start point).
+_LEAN = {"calc_lam_p": False}
+SOLVER_VARIANTS = {
+    "ipopt-lbfgs-mx-wrapped": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "wrapped": True},
+    "ipopt-lbfgs-mx": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "options": _LEAN},
+    "ipopt-lbfgs-mx-extended": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory",
+                                "options": {**_LEAN, "ipopt.limited_memory_aug_solver": "extended"}},
+    "ipopt-lbfgs-sx": {"graph": "SX", "solver": "ipopt", "hessian": "limited-memory", "options": _LEAN},
+    "ipopt-lbfgs-sx-wrapped": {"graph": "SX", "solver": "ipopt", "hessian": "limited-memory", "wrapped": True,
+                               "options": _LEAN},
+    "ipopt-lbfgs-mx-history20": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory",
+                                 "options": {**_LEAN, "ipopt.limited_memory_max_history": 20}},
+    "ipopt-lbfgs-mx-warm": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "warm_multipliers": True,
+                            "options": {**_LEAN, "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
+                                        "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6}},
+    "ipopt-exact-mx": {"graph": "MX", "solver": "ipopt", "hessian": "exact", "options": _LEAN},
+    "ipopt-exact-sx": {"graph": "SX", "solver": "ipopt", "hessian": "exact", "options": _LEAN},
+    "sqp-qrqp-mx": {"graph": "MX", "solver": "sqpmethod", "qpsol": "qrqp", "hessian": "exact", "options": _LEAN},
+    "sqp-qrqp-sx": {"graph": "SX", "solver": "sqpmethod", "qpsol": "qrqp", "hessian": "exact", "options": _LEAN},
+    "sqp-osqp-sx": {"graph": "SX", "solver": "sqpmethod", "qpsol": "osqp", "hessian": "exact", "options": _LEAN},
+    "sqp-qrqp-lbfgs-mx": {"graph": "MX", "solver": "sqpmethod", "qpsol": "qrqp", "hessian": "limited-memory",
+                          "options": _LEAN},
+}
+#: The variant the policy flies (see the module docstring): the fastest that gives the previous path's
+#: solutions bit for bit ("ipopt-lbfgs-mx-extended" is faster, 43 against 50 ms median, but takes the
+#: same steps only up to rounding, which along a flight leads to other local minima at a third of the
+#: states; code generation is bit-identical and faster still, but compiles for minutes per mission).
+DEFAULT_SOLVER_VARIANT = "ipopt-lbfgs-mx"
 
 
 def scenario_horizontal_criterion(j_nn, j_ne, j_ee, q, k, m_nn, m_ne, m_ee):
@@ -88,7 +158,12 @@ log = logging.getLogger(__name__)
 
 
 class FisherDriftMpc:
-    """The ``fisher-drift`` policy: ``result = policy.step(posterior)``."""
+    """The ``fisher-drift`` policy: ``result = policy.step(posterior)``.
+
+    ``solver_variant`` names an entry of :data:`SOLVER_VARIANTS` (None: :data:`DEFAULT_SOLVER_VARIANT`;
+    ``"ipopt-lbfgs-mx-wrapped"`` is the solver as it was); ``solver_options`` are nlpsol options applied
+    last; ``codegen_dir`` (a folder) compiles the NLP to C there once and reuses the library.
+    """
 
     name = "fisher-drift"
 
@@ -97,7 +172,8 @@ class FisherDriftMpc:
                  n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, solve_deadline_s: float = 0.5,
                  stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0,
                  information_blur: float = 1.0, information_field: InformationField | None = None,
-                 information_average: str = "criterion"):
+                 information_average: str = "criterion", solver_variant: str | None = None,
+                 solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None):
         self.feedback = feedback
         self.drift = drift
         self.name = "fisher-drift" if drift is not None else "fisher-distance"
@@ -125,26 +201,34 @@ class FisherDriftMpc:
             raise ValueError(f"information_average: must be one of {INFORMATION_AVERAGES} (got {information_average!r})")
         self.information_average = information_average
         self._field = information_field if information_field is not None else InformationField(terrain)
+        self.solver_variant = DEFAULT_SOLVER_VARIANT if solver_variant is None else solver_variant
+        if self.solver_variant not in SOLVER_VARIANTS:
+            raise ValueError(f"solver_variant: must be one of {tuple(SOLVER_VARIANTS)} (got {solver_variant!r})")
+        self.solver_options = dict(solver_options or {})
+        self.codegen_dir = None if codegen_dir is None else Path(codegen_dir)
         self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
+        self._warm_lam_g: np.ndarray | None = None
 
-    def _build(self, w_eco: float, solve_deadline_s: float):
+    def _problem(self, w_eco: float, sym, wrapped: bool = False):
+        """The NLP ``{x, p, f, g}`` on ``sym`` symbols (``casadi.MX`` or ``casadi.SX``; in SX the map's
+        B-spline stays a call node, since a B-spline cannot be expanded)."""
         T, S = self.horizon, self.n_scenarios
-        u = casadi.MX.sym("u", 3, T)
-        x_hat = casadi.MX.sym("x_hat", 6)
-        x0 = casadi.MX.sym("x0", 6, S)
-        noise = casadi.MX.sym("noise", 6, S * T)
-        j0 = casadi.MX.sym("j0", 6, 6)
-        scale = casadi.MX.sym("scale")
-        fish_weight = casadi.MX.sym("fish_weight")  # fisher-distance: the time-decreasing weight
-        distance_scale = casadi.MX.sym("distance_scale")
-        blur = casadi.MX.sym("blur")
-        jh0 = casadi.MX.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
-        scale_h = casadi.MX.sym("scale_h")  # tr of the posterior's horizontal covariance
+        u = sym.sym("u", 3, T)
+        x_hat = sym.sym("x_hat", 6)
+        x0 = sym.sym("x0", 6, S)
+        noise = sym.sym("noise", 6, S * T)
+        j0 = sym.sym("j0", 6, 6)
+        scale = sym.sym("scale")
+        fish_weight = sym.sym("fish_weight")  # fisher-distance: the time-decreasing weight
+        distance_scale = sym.sym("distance_scale")
+        blur = sym.sym("blur")
+        jh0 = sym.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
+        scale_h = sym.sym("scale_h")  # tr of the posterior's horizontal covariance
         target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
-        moments_of = self._field.casadi_function().map(S)
+        moments_of = self._moments_of(S, blur, sym, wrapped)
         x = x0
         J = j0
         jl = [casadi.repmat(jh0[k], 1, S) for k in range(3)]
@@ -152,7 +236,7 @@ class FisherDriftMpc:
         cost = 0
         for i in range(T):
             x = casadi.mtimes(A, x) + casadi.repmat(casadi.mtimes(B, u[:, i]), 1, S) + noise[:, i * S:(i + 1) * S]
-            per_scenario = moments_of(x[0, :], x[1, :], casadi.repmat(blur, 1, S))  # (5, S)
+            per_scenario = moments_of(x[0, :], x[1, :])  # (5, S)
             if self.information_average == "information":
                 moments = casadi.sum2(per_scenario) / S
                 info = self.stage_periods * casadi_moment_measurement_information(moments, self.R)
@@ -174,14 +258,79 @@ class FisherDriftMpc:
             constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
         params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, fish_weight,
                                 distance_scale, blur, jh0, scale_h)
-        nlp = {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
-        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                   "ipopt.max_wall_time": solve_deadline_s, "ipopt.hessian_approximation": "limited-memory",
-                   "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100}
+        return {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
+
+    def _moments_of(self, S: int, blur, sym, wrapped: bool):
+        """``moments_of(north (1, S), east (1, S)) -> (5, S)``: the information field at the scenarios.
+
+        Unless ``wrapped``, the field's B-spline is mapped over the scenarios directly, the clamping to
+        the map and to the tabulated blur levels done on whole rows, instead of calling the field's
+        function (clamping, then the same B-spline) once per point: the same values, half the time.
+        The two are compared once here, on and off the map; any difference falls back to the field's.
+        """
+        field = self._field.casadi_function()
+        blur_row = casadi.repmat(blur, 1, S)
+        wrapped_map = field.map(S)
+        if not wrapped:
+            try:
+                spline = field.find_function("information_bspline")
+            except RuntimeError:
+                spline = None
+            if spline is not None:
+                n0, n1, e0, e1 = self._field.terrain.extent
+                levels = self._field.levels_m
+                if sym is casadi.SX:  # an SX graph keeps the B-spline as a call node
+                    point = casadi.MX.sym("point", 3)
+                    spline = casadi.Function("information_spline", [point], [spline(point)], {"never_inline": True})
+                spline_map = spline.map(S)
+
+                def lean(north, east, blur_row):
+                    return spline_map(casadi.vertcat(casadi.fmin(casadi.fmax(north, n0), n1),
+                                                     casadi.fmin(casadi.fmax(east, e0), e1),
+                                                     casadi.fmin(casadi.fmax(blur_row, levels[0]), levels[-1])))
+
+                rows = [casadi.MX.sym(label, 1, S) for label in ("north", "east", "blur")]
+                check = casadi.Function("check", rows, [lean(*rows) - wrapped_map(*rows)])
+                probe = np.random.default_rng(0).uniform(-0.1, 1.1, (3, S))  # 10 % beyond every edge
+                probe = probe * np.array([[n1 - n0], [e1 - e0], [levels[-1]]]) + np.array([[n0], [e0], [0.0]])
+                if float(np.max(np.abs(np.asarray(check(*probe))))) == 0.0:
+                    return lambda north, east: lean(north, east, blur_row)
+                log.warning("the mapped information B-spline differs from the field's function: using the field's")
+        return lambda north, east: wrapped_map(north, east, blur_row)
+
+    def _build(self, w_eco: float, solve_deadline_s: float):
+        T, S = self.horizon, self.n_scenarios
+        variant = SOLVER_VARIANTS[self.solver_variant]
+        nlp = self._problem(w_eco, casadi.SX if variant["graph"] == "SX" else casadi.MX,
+                            wrapped=variant.get("wrapped", False))
+        options = {"print_time": False}
+        if variant["solver"] == "ipopt":
+            options.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_wall_time": solve_deadline_s,
+                            "ipopt.hessian_approximation": variant["hessian"], "ipopt.tol": 1e-6,
+                            "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100})
+        else:  # sqpmethod (DESIGN section 8: eigen-reflect convexification and a 10-step line search)
+            qp_options = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False,
+                                   "error_on_fail": False},
+                          "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 4000},
+                                   "error_on_fail": False}}[variant["qpsol"]]
+            options.update({"qpsol": variant["qpsol"], "qpsol_options": qp_options,
+                            "hessian_approximation": variant["hessian"], "max_iter_ls": 10, "max_iter": 100,
+                            "tol_pr": 1e-6, "tol_du": 1e-6,
+                            "print_header": False, "print_iteration": False, "print_status": False,
+                            "error_on_fail": False})
+            if variant["hessian"] == "exact":
+                options["convexify_strategy"] = "eigen-reflect"
+        options.update(variant.get("options", {}))
+        options.update(self.solver_options)
         started = time.perf_counter()
-        solver = casadi.nlpsol(self.name.replace("-", "_") + "_mpc", "ipopt", nlp, options)
-        log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d)", self.name, time.perf_counter() - started, T,
-                 self.stage_periods, S)
+        name = self.name.replace("-", "_") + "_mpc"
+        solver = None
+        if self.codegen_dir is not None:
+            solver = self._compiled_solver(name, variant, nlp, options)
+        if solver is None:
+            solver = casadi.nlpsol(name, variant["solver"], nlp, options)
+        log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d, %s)", self.name, time.perf_counter() - started,
+                 T, self.stage_periods, S, self.solver_variant)
         self._ubg = np.full(T, self.feedback.u_max**2 * (1 - 1e-6))
         if self.drift is not None:
             # Margin on the drift bound: the smoothed CasADi form differs from the exact one by at most
@@ -189,6 +338,45 @@ class FisherDriftMpc:
             margin = 2.0 * self.drift.theta * 1e-3 * (1.0 + self.feedback.kappa_s) + 1e-6
             self._ubg = np.concatenate([self._ubg, [self.drift.log_lambda - margin]])
         return solver
+
+    def _compiled_solver(self, name: str, variant: dict, nlp: dict, options: dict):
+        """The solver on C code of the NLP's functions, compiled once and cached in ``codegen_dir``.
+
+        The cache key is a SHA-256 of the CasADi version, the Hessian choice and the serialised NLP
+        (every constant in it included: the map's B-spline, the drift samples, the target), so a
+        cached library is used only for the very problem it was generated from. The C file holds the
+        B-spline tables: on the jacksboro map about 600 MB of C, 2-3 minutes and 5.5 GB of memory for
+        ``gcc -O1``, a 200 MB library. Returns None (the caller builds the usual solver) when no
+        compiler works.
+        """
+        key = hashlib.sha256()
+        key.update(f"{casadi.__version__} {variant['solver']} {variant['hessian']}".encode())
+        key.update(casadi.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize().encode())
+        library = self.codegen_dir / f"{name}_{key.hexdigest()[:24]}.so"
+        if not library.exists():
+            compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+            if compiler is None:
+                log.warning("codegen_dir given but no C compiler found: solving without code generation")
+                return None
+            self.codegen_dir.mkdir(parents=True, exist_ok=True)
+            symbolic = casadi.nlpsol(name, variant["solver"], nlp, options)
+            started = time.perf_counter()
+            with tempfile.TemporaryDirectory(dir=self.codegen_dir) as scratch:
+                generator = casadi.CodeGenerator(f"{name}.c")
+                generator.add(symbolic.oracle())  # "nlp": nlpsol loads it first, then its derivatives
+                for function in symbolic.get_function():
+                    generator.add(symbolic.get_function(function))
+                source = Path(generator.generate(scratch + os.sep))
+                built = Path(scratch) / library.name
+                try:
+                    subprocess.run([compiler, "-O1", "-fPIC", "-shared", str(source), "-o", str(built)], check=True,
+                                   capture_output=True)
+                except (OSError, subprocess.CalledProcessError) as exc:
+                    log.warning("compiling the MPC's C code failed (%s): solving without code generation", exc)
+                    return None
+                os.replace(built, library)  # atomic: a concurrent build never loads half a library
+            log.info("%s MPC: C code compiled in %.0f s -> %s", self.name, time.perf_counter() - started, library)
+        return casadi.nlpsol(name, variant["solver"], str(library), options)
 
     def fisher_weight_at(self, t_s: float) -> float:
         """``fisher-distance``'s information weight ``w(t) = w_0 exp(-t/τ)`` (the 2017 paper needed a
@@ -217,12 +405,15 @@ class FisherDriftMpc:
                                  [scale, self.fisher_weight_at(posterior.time_s), distance, blur,
                                   jh[0, 0], jh[0, 1], jh[1, 1], float(np.trace(horizontal))]])
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
+        arguments = {"x0": guess, "p": params, "lbg": -np.inf, "ubg": self._ubg}
+        if self._warm_lam_g is not None and self._warm is not None:
+            arguments["lam_g0"] = self._warm_lam_g
         try:
-            solution = self._solver(x0=guess, p=params, lbg=-np.inf, ubg=self._ubg)
+            solution = self._solver(**arguments)
+            stats = self._solver.stats()  # sqpmethod's can raise (a null status string) after a failed QP
         except RuntimeError as exc:
             return PolicyResult(alpha, "fallback", success=False, status=str(exc),
                                 solve_time_s=time.perf_counter() - start)
-        stats = self._solver.stats()
         plan = np.asarray(solution["x"]).reshape(-1)
         u0 = plan[:3].copy()
         status = str(stats.get("return_status", ""))
@@ -231,7 +422,11 @@ class FisherDriftMpc:
             self.drift is None or self.drift.satisfied(x_hat, u0))
         if success:
             self._warm = np.concatenate([plan[3:], plan[-3:]])
+            if SOLVER_VARIANTS[self.solver_variant].get("warm_multipliers"):
+                lam = np.asarray(solution["lam_g"]).reshape(-1)
+                self._warm_lam_g = np.concatenate([lam[1:T], lam[T - 1:T], lam[T:]])
         else:
             self._warm = None
+            self._warm_lam_g = None
         return PolicyResult(u0 if success else alpha, "mpc" if success else "fallback", success=success, status=status,
                             iterations=int(stats.get("iter_count", 0)), solve_time_s=time.perf_counter() - start)
