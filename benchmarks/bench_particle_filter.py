@@ -90,7 +90,7 @@ import numpy as np  # noqa: E402
 
 from companion.particle_filter import ParticleFilter  # noqa: E402
 from companion.plant_model import PlantModel  # noqa: E402
-from cpu_pinning import least_busy_cpu  # noqa: E402
+from cpu_pinning import pin_to_cpu  # noqa: E402
 from terrain import load_map  # noqa: E402
 
 logger = logging.getLogger("bench_particle_filter")
@@ -143,16 +143,7 @@ def pin_to_one_cpu(cpu: int | None) -> str:
     blas = _blas_threads()
     if blas is not None:
         threads += f"; threadpoolctl sees {blas}"
-    if not hasattr(os, "sched_setaffinity"):
-        return f"{threads}; CPU pinning not available on this platform"
-    allowed = sorted(os.sched_getaffinity(0))
-    if cpu is None:
-        busy = least_busy_cpu(allowed)
-        chosen, how = (allowed[-1], "the highest-numbered allowed") if busy is None else (busy[0], busy[1])
-    else:
-        chosen, how = cpu, "--cpu"
-    os.sched_setaffinity(0, {chosen})
-    return f"{threads}; pinned to CPU {chosen} ({how}; allowed {allowed}, {os.cpu_count()} online)"
+    return f"{threads}; {pin_to_cpu(cpu)}"
 
 
 def _blas_threads() -> str | None:

@@ -51,7 +51,7 @@ import numpy as np  # noqa: E402
 import scipy  # noqa: E402
 from scipy.interpolate import NdBSpline, RectBivariateSpline  # noqa: E402
 
-from cpu_pinning import least_busy_cpu  # noqa: E402
+from cpu_pinning import pin_to_cpu  # noqa: E402
 from terrain import load_map  # noqa: E402
 
 logger = logging.getLogger("bench_terrain")
@@ -78,16 +78,7 @@ def pin_to_one_cpu(cpu: int | None) -> str:
     threads = "BLAS/OpenMP threads = 1"
     if _NUMPY_WAS_LOADED:
         threads += " [numpy was imported before this module: the thread settings may not apply]"
-    if not hasattr(os, "sched_setaffinity"):
-        return f"{threads}; CPU pinning not available on this platform"
-    allowed = sorted(os.sched_getaffinity(0))
-    if cpu is None:
-        busy = least_busy_cpu(allowed)
-        chosen, how = (allowed[-1], "the highest-numbered allowed") if busy is None else (busy[0], busy[1])
-    else:
-        chosen, how = cpu, "--cpu"
-    os.sched_setaffinity(0, {chosen})
-    return f"{threads}; pinned to CPU {chosen} ({how}; allowed {allowed}, {os.cpu_count()} online)"
+    return f"{threads}; {pin_to_cpu(cpu)}"
 
 
 def load_average() -> float | None:

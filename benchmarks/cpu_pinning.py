@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import time
 
-__all__ = ["least_busy_cpu"]
+__all__ = ["least_busy_cpu", "pin_to_cpu"]
 
 
 def least_busy_cpu(allowed: list[int], interval_s: float = 1.0) -> tuple[int, str] | None:
@@ -37,3 +38,18 @@ def least_busy_cpu(allowed: list[int], interval_s: float = 1.0) -> tuple[int, st
     chosen = min(busy, key=busy.get)
     note = "least busy over 1 s: " + ", ".join(f"CPU {c} {100 * b:.0f} %" for c, b in sorted(busy.items()))
     return chosen, note
+
+
+def pin_to_cpu(cpu: int | None) -> str:
+    """Pin this process to ``cpu`` (None: the allowed CPU least busy over a second) where the platform
+    allows it; a clause saying what was done."""
+    if not hasattr(os, "sched_setaffinity"):
+        return "CPU pinning not available on this platform"
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu is None:
+        busy = least_busy_cpu(allowed)
+        chosen, how = (allowed[-1], "the highest-numbered allowed") if busy is None else (busy[0], busy[1])
+    else:
+        chosen, how = cpu, "--cpu"
+    os.sched_setaffinity(0, {chosen})
+    return f"pinned to CPU {chosen} ({how}; allowed {allowed}, {os.cpu_count()} online)"
