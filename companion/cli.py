@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from missions import MissionError, load_mission
-from missions.schema import POLICY_NAMES
+from missions.schema import POLICY_NAMES, SOLVE_BUDGETS
 
 log = logging.getLogger("companion")
 
@@ -28,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="MAVLink URL of the vehicle, e.g. udpout:127.0.0.1:14600 (pymavlink syntax)")
     parser.add_argument("--seed", type=int, help="override the mission seed")
     parser.add_argument("--policy", choices=POLICY_NAMES, help="override the mission policy")
+    parser.add_argument("--solve-budget", choices=SOLVE_BUDGETS,
+                        help="MPC solve budget: wall (policy.solve_deadline_s of wall time), iterations (Ipopt's "
+                             "iteration limit only: load-independent), auto (iterations in lockstep; the default)")
     parser.add_argument("--log-dir", type=Path, help="write the log and particle snapshots here")
     parser.add_argument("--signing-key-file", type=Path,
                         help="sign the link (MAVLink 2) with this key: 32 bytes, 64 hex digits or a passphrase "
@@ -58,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
 
     tlog = None
     try:
-        mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy)
+        mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy,
+                                                                  policy__solve_budget=args.solve_budget)
         key_path = args.signing_key_file or mission.resolve_signing_key_path()
         key = None if key_path is None else load_signing_key(key_path)
         terrain = load_map(mission.resolve_map_path())

@@ -83,7 +83,8 @@ from companion.information_field import InformationField, casadi_moment_measurem
 from companion.lyapunov import StabilisingFeedback
 from companion.particle_filter import Posterior
 from companion.plant_model import PlantModel, discretise
-from companion.policy import PolicyResult
+from companion.localisation import Localisation
+from companion.policy import PolicyResult, ipopt_budget_options, ipopt_failure_cause
 from companion.resampling import systematic_resample
 
 __all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
@@ -173,8 +174,14 @@ class FisherDriftMpc:
                  stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0,
                  information_blur: float = 1.0, information_field: InformationField | None = None,
                  information_average: str = "criterion", solver_variant: str | None = None,
-                 solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None):
+                 solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None,
+                 solve_budget: str = "wall", seek_radius_m: float = 0.0, localised_feedback: bool = True):
         self.feedback = feedback
+        self.solve_budget = solve_budget
+        # With a localisation verdict (step's ``localisation``): while seeking, the drift constraint
+        # holds only outside {s <= max(R, seek_radius_m)}; once localised, alpha flies (progress).
+        self.seek_radius_m = float(seek_radius_m)
+        self.localised_feedback = bool(localised_feedback)
         self.drift = drift
         self.name = "fisher-drift" if drift is not None else "fisher-distance"
         self.fisher_weight = float(fisher_weight)
@@ -305,9 +312,10 @@ class FisherDriftMpc:
                             wrapped=variant.get("wrapped", False))
         options = {"print_time": False}
         if variant["solver"] == "ipopt":
-            options.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_wall_time": solve_deadline_s,
+            options.update({"ipopt.print_level": 0, "ipopt.sb": "yes",
                             "ipopt.hessian_approximation": variant["hessian"], "ipopt.tol": 1e-6,
-                            "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100})
+                            "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100,
+                            **ipopt_budget_options(self.solve_budget, solve_deadline_s)})
         else:  # sqpmethod (DESIGN section 8: eigen-reflect convexification and a 10-step line search)
             qp_options = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False,
                                    "error_on_fail": False},
@@ -383,12 +391,33 @@ class FisherDriftMpc:
         decreasing weight, or the vehicle settled far from the target)."""
         return self.fisher_weight * float(np.exp(-t_s / self.fisher_decay_s))
 
-    def step(self, posterior: Posterior) -> PolicyResult:
+    def drift_active(self, x_hat: np.ndarray, localisation: Localisation | None) -> bool:
+        """Does the drift constraint bind ``u0``? Outside ``C`` always, except for fisher-drift while
+        the filter seeks information: then only outside ``{s(x̂) <= max(R, seek_radius_m)}``, so that a
+        vehicle that reached the target's neighbourhood unlocalised may go to informative terrain
+        within that radius (outside it the constraint brings it back: the drift guarantee of the
+        larger set)."""
+        if self.drift is None:
+            return False
+        s = float(self.feedback.s(x_hat))
+        if localisation is None or not localisation.seeking:
+            return s > self.feedback.target_radius_m
+        return s > max(self.feedback.target_radius_m, self.seek_radius_m)
+
+    def step(self, posterior: Posterior, localisation: Localisation | None = None) -> PolicyResult:
+        """The control for one period from the posterior; ``localisation`` is the service's verdict
+        (:mod:`companion.localisation`; None: the paper's rule, ``α(x̂)`` inside ``C``)."""
         start = time.perf_counter()
         x_hat = np.asarray(posterior.mean, dtype=float)
         alpha = self.feedback.control(x_hat)
-        if self.feedback.in_target_set(x_hat):
+        in_c = bool(self.feedback.in_target_set(x_hat))
+        seeking = self.drift is not None and localisation is not None and localisation.seeking
+        if in_c and not seeking:
             return PolicyResult(alpha, "inside_target", solve_time_s=time.perf_counter() - start)
+        if (self.drift is not None and localisation is not None and not localisation.seeking
+                and self.localised_feedback):
+            return PolicyResult(alpha, "localised", solve_time_s=time.perf_counter() - start)
+        drift_active = self.drift_active(x_hat, localisation)
         T, S = self.horizon, self.n_scenarios
         weights = np.asarray(posterior.weights, dtype=float)
         chosen = systematic_resample(weights / weights.sum(), self.rng, S)
@@ -405,7 +434,11 @@ class FisherDriftMpc:
                                  [scale, self.fisher_weight_at(posterior.time_s), distance, blur,
                                   jh[0, 0], jh[0, 1], jh[1, 1], float(np.trace(horizontal))]])
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
-        arguments = {"x0": guess, "p": params, "lbg": -np.inf, "ubg": self._ubg}
+        ubg = self._ubg
+        if self.drift is not None and not drift_active:
+            ubg = ubg.copy()
+            ubg[-1] = np.inf
+        arguments = {"x0": guess, "p": params, "lbg": -np.inf, "ubg": ubg}
         if self._warm_lam_g is not None and self._warm is not None:
             arguments["lam_g0"] = self._warm_lam_g
         try:
@@ -413,13 +446,18 @@ class FisherDriftMpc:
             stats = self._solver.stats()  # sqpmethod's can raise (a null status string) after a failed QP
         except RuntimeError as exc:
             return PolicyResult(alpha, "fallback", success=False, status=str(exc),
-                                solve_time_s=time.perf_counter() - start)
+                                solve_time_s=time.perf_counter() - start, cause="solver_error")
         plan = np.asarray(solution["x"]).reshape(-1)
         u0 = plan[:3].copy()
         status = str(stats.get("return_status", ""))
-        success = (bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level") and bool(
-            np.all(np.isfinite(u0))) and np.linalg.norm(u0) <= self.feedback.u_max + 1e-6 and (
-            self.drift is None or self.drift.satisfied(x_hat, u0))
+        cause = ""
+        if not (bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"):
+            cause = ipopt_failure_cause(status)
+        elif not (np.all(np.isfinite(u0)) and np.linalg.norm(u0) <= self.feedback.u_max + 1e-6):
+            cause = "bound"
+        elif drift_active and not self.drift.satisfied(x_hat, u0):
+            cause = "drift_check"
+        success = not cause
         if success:
             self._warm = np.concatenate([plan[3:], plan[-3:]])
             if SOLVER_VARIANTS[self.solver_variant].get("warm_multipliers"):
@@ -429,4 +467,5 @@ class FisherDriftMpc:
             self._warm = None
             self._warm_lam_g = None
         return PolicyResult(u0 if success else alpha, "mpc" if success else "fallback", success=success, status=status,
-                            iterations=int(stats.get("iter_count", 0)), solve_time_s=time.perf_counter() - start)
+                            iterations=int(stats.get("iter_count", 0)), solve_time_s=time.perf_counter() - start,
+                            cause=cause)

@@ -18,9 +18,10 @@ position error of ``L_p`` costs as much as a full-thrust input; the defaults are
 ``L_v = 10 m/s``.
 
 The solver (Ipopt through CasADi) is built once per flight with ``x̂`` as a parameter and is
-warm-started from the previous solution shifted by one step. Each solve has a wall-clock budget
-(Ipopt's ``max_wall_time`` = the mission's ``policy.solve_deadline_s``); a failed or late solve
-returns ``success = False`` and the service applies ``α(x̂)``.
+warm-started from the previous solution shifted by one step. In real time each solve has a
+wall-clock budget (Ipopt's ``max_wall_time`` = the mission's ``policy.solve_deadline_s``); in
+lockstep only Ipopt's iteration limit (``policy.solve_budget``). A failed or late solve returns
+``success = False`` and the service applies ``α(x̂)``.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ import scipy.linalg
 from companion.lyapunov import StabilisingFeedback
 from companion.particle_filter import Posterior
 from companion.plant_model import discretise
-from companion.policy import PolicyResult
+from companion.localisation import Localisation
+from companion.policy import PolicyResult, ipopt_budget_options, ipopt_failure_cause
 
 __all__ = ["LqMpc", "lqr_gain"]
 
@@ -55,7 +57,7 @@ class LqMpc:
     name = "lq"
 
     def __init__(self, feedback: StabilisingFeedback, horizon: int = 10, position_scale_m: float = 100.0,
-                 velocity_scale_m_s: float = 10.0, solve_deadline_s: float = 0.5):
+                 velocity_scale_m_s: float = 10.0, solve_deadline_s: float = 0.5, solve_budget: str = "wall"):
         self.feedback = feedback
         self.horizon = int(horizon)
         A, B = discretise(feedback.damping_c, feedback.period_s)
@@ -64,6 +66,7 @@ class LqMpc:
         self.R = np.eye(3) / feedback.u_max**2
         self.K, self.P = lqr_gain(A, B, self.Q, self.R)
         self.target_state = np.concatenate([feedback.target, np.zeros(3)])
+        self.solve_budget = solve_budget
         self._solver = self._build(solve_deadline_s)
         self._warm = np.zeros(3 * self.horizon)
 
@@ -81,11 +84,11 @@ class LqMpc:
             e = A @ e + B @ u[:, i]
         cost += casadi.bilin(P, e, e)
         nlp = {"x": casadi.vec(u), "p": x0, "f": cost, "g": casadi.vertcat(*constraints)}
-        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                   "ipopt.max_wall_time": solve_deadline_s, "ipopt.tol": 1e-8}
+        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
+                   **ipopt_budget_options(self.solve_budget, solve_deadline_s)}
         return casadi.nlpsol("lq_mpc", "ipopt", nlp, options)
 
-    def step(self, posterior: Posterior) -> PolicyResult:
+    def step(self, posterior: Posterior, localisation: Localisation | None = None) -> PolicyResult:
         start = time.perf_counter()
         x_hat = np.asarray(posterior.mean, dtype=float)
         if self.feedback.in_target_set(x_hat):
@@ -95,12 +98,15 @@ class LqMpc:
             solution = self._solver(x0=self._warm, p=x_hat - self.target_state, lbg=-np.inf, ubg=u_max2)
         except RuntimeError as exc:  # CasADi raises on evaluation errors
             return PolicyResult(self.feedback.control(x_hat), "fallback", success=False, status=str(exc),
-                                solve_time_s=time.perf_counter() - start)
+                                solve_time_s=time.perf_counter() - start, cause="solver_error")
         stats = self._solver.stats()
         plan = np.asarray(solution["x"]).reshape(-1)
         u0 = plan[:3].copy()
-        success = bool(stats.get("success", False)) and np.all(np.isfinite(u0))
+        status = str(stats.get("return_status", ""))
+        solved = bool(stats.get("success", False))
+        success = solved and bool(np.all(np.isfinite(u0)))
         if success:
             self._warm = np.concatenate([plan[3:], plan[-3:]])  # shift by one step, repeat the last
-        return PolicyResult(u0, "mpc", success=success, status=str(stats.get("return_status", "")),
-                            iterations=int(stats.get("iter_count", 0)), solve_time_s=time.perf_counter() - start)
+        cause = "" if success else ("bound" if solved else ipopt_failure_cause(status))
+        return PolicyResult(u0, "mpc", success=success, status=status, iterations=int(stats.get("iter_count", 0)),
+                            solve_time_s=time.perf_counter() - start, cause=cause)

@@ -6,7 +6,9 @@ over the next control period. Every policy returns a :class:`PolicyResult` carry
 ``α(x̂)``, which is always admissible). Nothing silently returns a stale input.
 
 Policies are chosen by name from :data:`POLICIES`; the MPC policies register themselves there too.
-Inside the target set ``C`` every policy applies ``α(x̂)`` (no probing, as in the paper).
+Inside the target set ``C`` every policy applies ``α(x̂)`` (no probing, as in the paper), except
+``fisher-drift`` while the filter is not localised (:mod:`companion.localisation`): the service
+passes the gate's verdict as ``step(posterior, localisation)``; the other policies ignore it.
 """
 
 from __future__ import annotations
@@ -17,13 +19,40 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from companion.localisation import Localisation
 from companion.lyapunov import StabilisingFeedback
 from companion.particle_filter import Posterior
+from link.diagnostics import FALLBACK_CAUSES, MODE_CODES
 
-__all__ = ["PolicyResult", "Policy", "AlphaPolicy", "POLICIES", "make_policy", "MODE_CODES"]
+__all__ = ["PolicyResult", "Policy", "AlphaPolicy", "POLICIES", "make_policy", "MODE_CODES", "FALLBACK_CAUSES",
+           "ipopt_failure_cause", "ipopt_budget_options"]
 
-#: Numeric codes of the policy modes, as published in NAMED_VALUE_FLOAT ``mode``.
-MODE_CODES = {"alpha": 0.0, "inside_target": 1.0, "mpc": 2.0, "fallback": 3.0}
+#: Ipopt return statuses by fallback cause (:data:`link.diagnostics.FALLBACK_CAUSES`); any other
+#: unsuccessful status is a ``solver_error``.
+_IPOPT_CAUSES = {
+    "Maximum_Iterations_Exceeded": "iteration_limit",
+    "Maximum_WallTime_Exceeded": "deadline",
+    "Maximum_CpuTime_Exceeded": "deadline",
+    "Infeasible_Problem_Detected": "infeasible",
+    "Restoration_Failed": "infeasible",
+    "Not_Enough_Degrees_Of_Freedom": "infeasible",
+}
+
+
+def ipopt_budget_options(solve_budget: str, solve_deadline_s: float) -> dict:
+    """Ipopt options of a solve budget (``policy.solve_budget``, resolved): ``"wall"`` sets
+    ``max_wall_time`` to the deadline; ``"iterations"`` leaves only ``max_iter`` (set by the caller),
+    so that the solution does not depend on how busy the machine is."""
+    if solve_budget == "wall":
+        return {"ipopt.max_wall_time": float(solve_deadline_s)}
+    if solve_budget == "iterations":
+        return {}
+    raise ValueError(f"solve_budget: must be 'wall' or 'iterations' (got {solve_budget!r})")
+
+
+def ipopt_failure_cause(status: str) -> str:
+    """The fallback cause of an unsuccessful Ipopt ``return_status`` (``solver_error`` if unknown)."""
+    return _IPOPT_CAUSES.get(status, "solver_error")
 
 
 @dataclass(frozen=True)
@@ -33,7 +62,8 @@ class PolicyResult:
     u_ned: (3,) acceleration in m/s², ``||u|| <= U_max``; mode: one of :data:`MODE_CODES`;
     success: the policy produced its intended control (False means the caller should fall back);
     status: solver or policy status text; iterations: solver iterations (0 for feedback laws);
-    solve_time_s: wall time spent in ``step``.
+    solve_time_s: wall time spent in ``step``; cause: when ``success`` is False, why (a key of
+    :data:`FALLBACK_CAUSES`).
     """
 
     u_ned: np.ndarray
@@ -42,14 +72,15 @@ class PolicyResult:
     status: str = "ok"
     iterations: int = 0
     solve_time_s: float = 0.0
+    cause: str = ""
 
 
 class Policy(Protocol):
-    """The policy interface: a name and ``step(posterior) -> PolicyResult``."""
+    """The policy interface: a name and ``step(posterior, localisation=None) -> PolicyResult``."""
 
     name: str
 
-    def step(self, posterior: Posterior) -> PolicyResult: ...
+    def step(self, posterior: Posterior, localisation: Localisation | None = None) -> PolicyResult: ...
 
 
 class AlphaPolicy:
@@ -60,7 +91,7 @@ class AlphaPolicy:
     def __init__(self, feedback: StabilisingFeedback):
         self.feedback = feedback
 
-    def step(self, posterior: Posterior) -> PolicyResult:
+    def step(self, posterior: Posterior, localisation: Localisation | None = None) -> PolicyResult:
         start = time.perf_counter()
         u = self.feedback.control(posterior.mean)
         mode = "inside_target" if self.feedback.in_target_set(posterior.mean) else "alpha"
@@ -71,7 +102,8 @@ class AlphaPolicy:
 def _lq(mission, feedback, terrain) -> Policy:
     from companion.mpc_lq import LqMpc  # CasADi is imported only when an MPC flies
 
-    return LqMpc(feedback, horizon=mission.policy.horizon, solve_deadline_s=mission.policy.solve_deadline_s)
+    return LqMpc(feedback, horizon=mission.policy.horizon, solve_deadline_s=mission.policy.solve_deadline_s,
+                 solve_budget=mission.policy.resolved_solve_budget(mission.sim.mode))
 
 
 def _fisher_drift(mission, feedback, terrain) -> Policy:
@@ -90,7 +122,9 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
                           mission.sensors.velocity_sigma_m_s, rng, horizon=pol.horizon, n_scenarios=pol.n_scenarios,
                           fisher_kind=pol.g_fish, w_eco=pol.w_eco, stage_periods=pol.stage_periods,
                           information_blur=pol.information_blur, information_average=pol.information_average,
-                          solve_deadline_s=pol.solve_deadline_s)
+                          solve_deadline_s=pol.solve_deadline_s,
+                          solve_budget=pol.resolved_solve_budget(mission.sim.mode), seek_radius_m=pol.seek_radius_m,
+                          localised_feedback=pol.localised_feedback)
 
 
 def _fisher_distance(mission, feedback, terrain) -> Policy:
@@ -105,7 +139,8 @@ def _fisher_distance(mission, feedback, terrain) -> Policy:
                           horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,
                           stage_periods=pol.stage_periods, fisher_weight=pol.fisher_weight,
                           fisher_decay_s=pol.fisher_decay_s, information_blur=pol.information_blur,
-                          information_average=pol.information_average, solve_deadline_s=pol.solve_deadline_s)
+                          information_average=pol.information_average, solve_deadline_s=pol.solve_deadline_s,
+                          solve_budget=pol.resolved_solve_budget(mission.sim.mode))
 
 
 POLICIES: dict[str, Callable[..., Policy]] = {

@@ -27,11 +27,12 @@ import numpy as np
 
 from companion.filter_health import (FilterHealthMonitor, HealthSettings, altimeter_nis, posterior_height_moments,
                                      recovery_distribution)
+from companion.localisation import LocalisationGate
 from companion.lyapunov import StabilisingFeedback
 from companion.mavlink_io import CompanionLink
 from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
 from companion.plant_model import PlantModel
-from companion.policy import MODE_CODES, PolicyResult, make_policy
+from companion.policy import FALLBACK_CAUSES, MODE_CODES, PolicyResult, make_policy
 from companion.restart import CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, widened_prior
 from missions import Mission, seed_streams
 
@@ -58,6 +59,12 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                           n_acquisition=max(f.n_particles_acquisition, f.n_particles),
                           acquisition_radius_m=f.acquisition_radius_m, acquisition_max_s=f.acquisition_max_s,
                           marginalise_down=f.marginalise_down)
+
+
+def build_localisation_gate(mission: Mission) -> LocalisationGate:
+    """The arrival/seek gate of :mod:`companion.localisation` from the mission's ``[target]`` keys."""
+    t = mission.target
+    return LocalisationGate(t.localised_2sigma_m, t.relocalise_2sigma_m, required=t.require_localised)
 
 
 def build_health_monitor(mission: Mission) -> FilterHealthMonitor | None:
@@ -121,6 +128,7 @@ class ServiceStats:
     implausible_echoes: int = 0
     filter_resets: int = 0
     deadline_misses: int = 0
+    fallback_causes: dict = field(default_factory=dict)
     solve_times_s: list = field(default_factory=list)
 
 
@@ -139,6 +147,10 @@ class CompanionService:
         self.terrain = terrain
         self.health = build_health_monitor(mission)
         self.policy = make_policy(policy_name or mission.policy.name, mission, self.feedback, terrain)
+        self.localisation = build_localisation_gate(mission)
+        #: "wall": a solve over policy.solve_deadline_s is late and applies alpha; "iterations"
+        #: (lockstep by default): only the solver's iteration limit, so load cannot change the flight.
+        self.solve_budget = mission.policy.resolved_solve_budget(mission.sim.mode)
         self.control_period_ms = round(mission.plant.control_period_s * 1000)
         self.u_cmd = np.zeros(3)
         self.u_in_force = np.zeros(3)
@@ -454,22 +466,38 @@ class CompanionService:
             self.last_sent_ms = t_ms
             self.u_in_force = self.u_cmd.copy()
 
+    def _fallback_cause(self, result: PolicyResult, late: bool, u: np.ndarray) -> str | None:
+        """Why this step must apply ``α(x̂)`` instead of the policy's control (None: it need not)."""
+        if late:
+            return "deadline"
+        if not result.success:
+            return result.cause if result.cause in FALLBACK_CAUSES else "solver_error"
+        if u.shape != (3,) or not np.all(np.isfinite(u)):
+            return "bound"
+        return None
+
     def _control_step(self, t_ms: int) -> None:
         posterior = self.posterior
+        localisation = self.localisation.update(posterior.cov, bool(self.feedback.in_target_set(posterior.mean)))
         started = time.perf_counter()
-        result = self.policy.step(posterior)
+        result = self.policy.step(posterior, localisation)
         self.profile_s["policy"] += time.perf_counter() - started
         u = np.asarray(result.u_ned, dtype=float)
         mode = result.mode
-        late = result.solve_time_s > self.mission.policy.solve_deadline_s
+        late = self.solve_budget == "wall" and result.solve_time_s > self.mission.policy.solve_deadline_s
         if late:
             self.stats.deadline_misses += 1
-            log.warning("t=%.1f s: policy took %.0f ms, over its %.0f ms deadline: applying alpha", t_ms / 1000,
-                        result.solve_time_s * 1000, self.mission.policy.solve_deadline_s * 1000)
-        if late or not result.success or u.shape != (3,) or not np.all(np.isfinite(u)):
+        cause = self._fallback_cause(result, late, u)
+        if cause is not None:
             self.stats.fallbacks += 1
             if not result.success:
                 self.stats.policy_failures += 1
+            self.stats.fallback_causes[cause] = self.stats.fallback_causes.get(cause, 0) + 1
+            count = self.stats.fallback_causes[cause]
+            if count <= 10 or count % 100 == 0:
+                log.warning("t=%.1f s: %s fallback to alpha (%s; %s, %d iterations, %.0f ms)%s", t_ms / 1000,
+                            self.policy.name, cause, result.status or "-", result.iterations,
+                            result.solve_time_s * 1000, f" [{count} so far]" if count > 10 else "")
             u = self.feedback.control(posterior.mean)
             mode = "fallback"
             if not np.all(np.isfinite(u)):
@@ -479,14 +507,19 @@ class CompanionService:
         self.last_result = result
         self.stats.control_steps += 1
         self.stats.solve_times_s.append(result.solve_time_s)
-        in_target = bool(self.feedback.in_target_set(posterior.mean))
+        in_target = localisation.arrived
         self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
         sigma_h = float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
-        for name, value in (("ess", posterior.ess), ("mode", MODE_CODES[mode]), ("s_m", float(self.feedback.s(posterior.mean))),
-                            ("sigma_h_m", sigma_h), ("solve_ms", result.solve_time_s * 1000.0),
-                            ("iters", float(result.iterations)), ("solver_ok", 1.0 if result.success else 0.0),
-                            ("in_target", 1.0 if in_target else 0.0), ("pf_resets", float(self.stats.filter_resets)),
-                            ("late", float(self.stats.deadline_misses))):
+        diagnostics = [("ess", posterior.ess), ("mode", MODE_CODES[mode]), ("s_m", float(self.feedback.s(posterior.mean))),
+                       ("sigma_h_m", sigma_h), ("solve_ms", result.solve_time_s * 1000.0),
+                       ("iters", float(result.iterations)), ("solver_ok", 1.0 if result.success else 0.0),
+                       ("in_c", 1.0 if localisation.in_target_set else 0.0),
+                       ("localised", 1.0 if localisation.localised else 0.0),
+                       ("in_target", 1.0 if in_target else 0.0), ("pf_resets", float(self.stats.filter_resets)),
+                       ("late", float(self.stats.deadline_misses))]
+        if cause is not None:
+            diagnostics.append(("fb_cause", FALLBACK_CAUSES[cause]))
+        for name, value in diagnostics:
             self.link.send_named_float(t_ms, name, value)
         started = time.perf_counter()
         self.write_checkpoint()
@@ -524,7 +557,7 @@ class CompanionService:
         s = self.stats
         log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks "
                  "(%d late), %d stale, %d no-measurement, %d refused, %d setpoints, %d filter resets, "
-                 "%d telemetry losses, signing refused %s", s.altimeter_updates, s.velocity_updates, s.control_steps,
-                 s.fallbacks, s.deadline_misses, s.stale_measurements, s.no_measurement, s.rejected_readings,
+                 "%d telemetry losses, signing refused %s; fallback causes %s", s.altimeter_updates, s.velocity_updates,
+                 s.control_steps, s.fallbacks, s.deadline_misses, s.stale_measurements, s.no_measurement, s.rejected_readings,
                  s.setpoints_sent, s.filter_resets, s.telemetry_losses,
-                 dict(getattr(self.link, "signature_rejections", {})) or "nothing")
+                 dict(getattr(self.link, "signature_rejections", {})) or "nothing", s.fallback_causes or "none")

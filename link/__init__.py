@@ -1,2 +1,2 @@
-"""The MAVLink link itself, shared by the vehicle (``sim``) and the companion: ``.tlog`` writing and
-MAVLink 2 signing keys. Imports neither side."""
+"""The MAVLink link itself, shared by the vehicle (``sim``) and the companion: ``.tlog`` writing,
+MAVLink 2 signing keys and the diagnostics' codes. Imports neither side."""

@@ -61,6 +61,13 @@ __all__ = [
 POLICY_NAMES = ("alpha", "lq", "fisher-drift", "fisher-distance")
 
 
+#: How an MPC solve is budgeted (``policy.solve_budget``): ``"wall"``, Ipopt's ``max_wall_time`` =
+#: ``policy.solve_deadline_s`` and a late solve applies alpha; ``"iterations"``, only Ipopt's iteration
+#: limit, so that a lockstep flight does not depend on the machine's load; ``"auto"``, iterations in
+#: lockstep and wall time in real time.
+SOLVE_BUDGETS = ("auto", "wall", "iterations")
+
+
 class MissionError(ValueError):
     """A mission file that cannot be flown; the message names the file and the key."""
 
@@ -114,9 +121,18 @@ class PriorSpec:
 
 @dataclass(frozen=True)
 class TargetSpec:
-    """``[target]``: the target position ``p*`` (velocity target is zero)."""
+    """``[target]``: the target position ``p*`` (velocity target is zero) and what "arrived" means.
+
+    The flight ends "arrived" when the estimate is in the target set ``C`` and, with
+    ``require_localised``, the filter's horizontal 2-sigma ``2 sqrt(P_nn + P_ee)`` is at most
+    ``localised_2sigma_m``; a localised filter counts as lost again above ``relocalise_2sigma_m``
+    (hysteresis of the dual policy's seek/progress switch, :mod:`companion.localisation`).
+    """
 
     position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    require_localised: bool = True
+    localised_2sigma_m: float = 50.0
+    relocalise_2sigma_m: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -192,6 +208,15 @@ class PolicySpec:
     information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
     information_average: str = "criterion"  # or "information" (the paper): see companion/mpc_fisher.py
     solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
+    solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
+    seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while s(x̂) <= this
+    localised_feedback: bool = True  # fisher-drift, localised: apply alpha (progress) instead of the MPC
+
+    def resolved_solve_budget(self, sim_mode: str) -> str:
+        """``"iterations"`` in lockstep, ``"wall"`` in real time, unless ``solve_budget`` names one."""
+        if self.solve_budget != "auto":
+            return self.solve_budget
+        return "iterations" if sim_mode == "lockstep" else "wall"
 
 
 @dataclass(frozen=True)
@@ -588,6 +613,14 @@ def _validate(m: Mission, source: str) -> None:
            f"must be 'information' or 'criterion' (got {pol.information_average!r})")
     _check(0 < pol.solve_deadline_s < p.control_period_s, source, "policy.solve_deadline_s",
            f"must be in (0, plant.control_period_s = {p.control_period_s:g}) (got {pol.solve_deadline_s})")
+    _check(pol.solve_budget in SOLVE_BUDGETS, source, "policy.solve_budget",
+           f"must be one of {', '.join(repr(b) for b in SOLVE_BUDGETS)} (got {pol.solve_budget!r})")
+    _check(pol.seek_radius_m >= 0, source, "policy.seek_radius_m", f"must be >= 0 (got {pol.seek_radius_m})")
+    t = m.target
+    _check(t.localised_2sigma_m > 0, source, "target.localised_2sigma_m",
+           f"must be > 0 (got {t.localised_2sigma_m})")
+    _check(t.relocalise_2sigma_m >= t.localised_2sigma_m, source, "target.relocalise_2sigma_m",
+           f"must be >= target.localised_2sigma_m = {t.localised_2sigma_m:g} (got {t.relocalise_2sigma_m})")
     _check(0 <= pol.information_blur <= 10, source, "policy.information_blur",
            f"must be in [0, 10] (got {pol.information_blur})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",

@@ -324,7 +324,8 @@ class Flight:
                 if progress is not None:
                     progress(self, t, state)
             if self.outcome.reached_target:
-                self.vehicle.send_statustext(t, f"arrival: estimate inside the target set at t={t:.1f} s")
+                self.vehicle.send_statustext(t, f"arrival: estimate inside the target set"
+                                             f"{' and localised' if m.target.require_localised else ''} at t={t:.1f} s")
                 break
             if t_ms >= limit_ms:
                 self.vehicle.send_statustext(t, f"time limit {m.time_limit_s:.0f} s reached")

@@ -22,10 +22,12 @@ import logging
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
+from link.diagnostics import MODE_CODES, fallback_cause_name
 from missions import Mission, dump_mission
 from sim.flight import Flight
 from sim.flight_report import estimation_errors, read_particle_snapshots
@@ -264,6 +266,39 @@ def _errors_of(flight: Flight):
     return truth, est_mean, estimation_errors(truth[:, 0], truth[:, 1:3], est_t, est_mean, est_cov)
 
 
+def first_time(diag_log, name: str, default: float | None = None) -> float | None:
+    """Sim time of the first ``name`` diagnostic at 1 (``in_c``, ``localised``), else ``default``."""
+    for t, n, v in diag_log:
+        if n == name and v >= 0.5:
+            return round(t, 3)
+    return None if default is None else round(default, 3)
+
+
+def last_value(diag_log, name: str) -> float | None:
+    """The last published value of diagnostic ``name`` (None if never published)."""
+    for _, n, v in reversed(diag_log):
+        if n == name:
+            return v
+    return None
+
+
+def end_detail(mission: Mission, outcome, diag_log) -> str:
+    """Why the flight ended, in words: for a time limit, whether the estimate was in ``C`` and how far
+    the filter was from localised (``sigma_h_m`` is ``sqrt(P_nn + P_ee)``, so 2σ is twice it)."""
+    if outcome.end_reason != "time_limit":
+        return {"target_set": "estimate in the target set with the filter localised" if
+                mission.target.require_localised else "estimate in the target set"}.get(outcome.end_reason,
+                                                                                       outcome.end_reason)
+    sigma_h = last_value(diag_log, "sigma_h_m")
+    two_sigma = "unknown" if sigma_h is None else f"{2 * sigma_h:.0f} m"
+    bound = mission.target.localised_2sigma_m
+    if last_value(diag_log, "in_c") == 1.0:
+        return f"time limit: estimate in the target set, filter not localised (2σ {two_sigma} > {bound:g} m)"
+    if first_time(diag_log, "in_c") is not None:
+        return f"time limit: estimate left the target set unlocalised and had not returned (2σ {two_sigma})"
+    return f"time limit: estimate never reached the target set (2σ {two_sigma})"
+
+
 def counter_total(values) -> int:
     """Total of a counter published over time that restarts from 0 when its process restarts:
     the sum of its increases, a drop counting as a fresh start."""
@@ -299,7 +334,10 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "sim_time_s": round(outcome.sim_time_s, 3),
         "wall_time_s": round(outcome.wall_time_s, 3),
         "realtime_factor": round(outcome.sim_time_s / outcome.wall_time_s, 2) if outcome.wall_time_s > 0 else None,
-        "time_to_target_s": round(outcome.sim_time_s, 3) if outcome.reached_target else None,
+        "time_to_target_s": first_time(diag_log, "in_c", outcome.sim_time_s if outcome.reached_target else None),
+        "time_to_localised_s": first_time(diag_log, "localised"),
+        "localised_at_end": last_value(diag_log, "localised") == 1.0,
+        "end_detail": end_detail(mission, outcome, diag_log),
         "final_horizontal_error_m": None if final_err is None else round(final_err, 3),
         "horizontal_rmse_m": None if not len(series.t_s) else round(series.rmse_m, 3),
         "final_miss_distance_m": round(float(np.linalg.norm(final_state[:2] - target[:2])), 3),
@@ -310,7 +348,9 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "failsafes": flight.autopilot.failsafe_count,
         "failsafe_modes": dict(sorted(flight.autopilot.mode_counts.items())),
         "control_steps": len(modes),
-        "fallbacks": int(sum(1 for v in modes if v == 3.0)),  # NAMED_VALUE_FLOAT mode 3: α(x̂) after a failed solve
+        "fallbacks": int(sum(1 for v in modes if v == MODE_CODES["fallback"])),  # α(x̂) after a failed solve
+        "fallback_causes": dict(sorted(Counter(fallback_cause_name(v) for _, name, v in diag_log
+                                               if name == "fb_cause").items())),
         "solver_failures": int(sum(1 for _, name, v in diag_log if name == "solver_ok" and v == 0.0)),
         "solver_deadline_misses": counter_total(v for _, name, v in diag_log if name == "late"),
         "filter_resets": counter_total(v for _, name, v in diag_log if name == "pf_resets"),

@@ -91,7 +91,7 @@ def test_non_finite_policy_output_falls_back_to_alpha(service):
     class Broken:
         name = "broken"
 
-        def step(self, posterior):
+        def step(self, posterior, localisation=None):
             from companion.policy import PolicyResult
 
             return PolicyResult(u_ned=np.array([np.nan, 0.0, 0.0]), mode="mpc")
@@ -151,19 +151,41 @@ def test_telemetry_loss_is_warned_once_and_its_return_announced(service, monkeyp
     assert texts[-1] == "telemetry back after 6.0 s"
 
 
-def test_a_solve_over_its_deadline_applies_alpha(service):
+@pytest.mark.parametrize("budget", ["wall", "iterations"])
+def test_a_solve_over_its_deadline_applies_alpha_only_on_a_wall_clock_budget(budget):
+    """Real time (``wall``): a late solve applies alpha and is counted with its cause; lockstep
+    (``iterations``, the default there): wall time never changes the control, so load cannot either."""
     from companion.policy import PolicyResult
+
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, policy__solve_budget=budget)
+    service = CompanionService(mission, load_map("jacksboro"), FakeLink())
 
     class Slow:
         name = "slow"
 
-        def step(self, posterior):
+        def step(self, posterior, localisation=None):
             return PolicyResult(u_ned=np.array([1.0, 1.0, 0.0]), mode="mpc", solve_time_s=0.7)
 
     service.policy = Slow()
     _tick(service, 0.0, 400.0)
-    assert service.stats.deadline_misses == 1 and service.stats.fallbacks == 1
-    np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean), rtol=2e-6)
+    named = [a for n, a in service.link.sent if n == "send_named_float"]
+    if budget == "wall":
+        assert service.stats.deadline_misses == 1 and service.stats.fallbacks == 1
+        assert service.stats.fallback_causes == {"deadline": 1}
+        assert any(a[1] == "fb_cause" and a[2] == 2.0 for a in named)
+        np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean), rtol=2e-6)
+    else:
+        assert service.stats.deadline_misses == 0 and service.stats.fallbacks == 0
+        assert not any(a[1] == "fb_cause" for a in named)
+        np.testing.assert_allclose(service.u_cmd, [1.0, 1.0, 0.0], rtol=1e-6)
+
+
+def test_lockstep_defaults_to_an_iteration_budget_and_real_time_to_the_wall_clock():
+    mission = load_mission("jacksboro")
+    assert mission.policy.solve_budget == "auto"
+    assert mission.policy.resolved_solve_budget("lockstep") == "iterations"
+    assert mission.policy.resolved_solve_budget("realtime") == "wall"
+    assert mission.with_overrides(policy__solve_budget="wall").policy.resolved_solve_budget("lockstep") == "wall"
 
 
 def test_a_lost_filter_is_reinitialised_and_reported(service):

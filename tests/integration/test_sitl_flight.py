@@ -176,13 +176,18 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
 
 
 def test_default_mission_flies(tmp_path):
-    """The README's fly command: no argument flies the built-in detour mission with alpha."""
+    """The README's fly command: no argument flies the built-in detour mission with fisher-drift, which
+    localises on the relief beside the plateau before it arrives (alpha would arrive 300 m off)."""
     out = tmp_path / "default"
     proc = run_sim("fly", "--out", out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["mission"] == "detour" and summary["policy"] == "alpha"
+    assert summary["mission"] == "detour" and summary["policy"] == "fisher-drift"
     assert summary["reached_target"] is True and summary["crashed"] is False
+    assert summary["localised_at_end"] is True and summary["final_filter_2sigma_m"] <= 50.0
+    assert 0 < summary["time_to_localised_s"] < summary["time_to_target_s"] <= summary["sim_time_s"]
+    assert summary["final_horizontal_error_m"] < 50.0
+    assert sum(summary["fallback_causes"].values()) == summary["fallbacks"]
     assert (out / "trajectory.png").stat().st_size > 1000
 
 

@@ -20,10 +20,23 @@ def test_builtin_missions_load():
         assert mission.time_limit_s > 0
 
 
-def test_default_mission_is_detour_alpha():
+def test_default_mission_is_detour_with_the_dual_controller():
     mission = load_mission(None)
     assert mission.map.name == "detour"
-    assert mission.policy.name == "alpha"
+    assert mission.policy.name == "fisher-drift"
+    assert mission.target.require_localised and mission.target.localised_2sigma_m == 50.0
+
+
+def test_arrival_and_budget_keys_are_checked():
+    base = tomllib.loads(dump_mission(load_mission("detour")))
+    for section, key, value, message in (("target", "localised_2sigma_m", 0.0, "must be > 0"),
+                                         ("target", "relocalise_2sigma_m", 10.0, "must be >= target.localised"),
+                                         ("policy", "solve_budget", "cpu", "must be one of"),
+                                         ("policy", "seek_radius_m", -1.0, "must be >= 0")):
+        data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+        data[section][key] = value
+        with pytest.raises(MissionError, match=f"{section}.{key}: {message}"):
+            parse_mission(data, source="m.toml")
 
 
 def test_dump_round_trip():
