@@ -121,8 +121,8 @@ def run(args) -> int:
 
 
 def _log_table(report: dict, out: Path) -> None:
-    header = f"{'policy':<16}{'done':>6}{'reached':>9}{'crash':>7}{'final err med':>15}{'p90':>9}{'t->C med':>10}" \
-             f"{'fallback %':>12}{'solve med':>11}{'p95 ms':>8}"
+    header = f"{'policy':<16}{'done':>6}{'arrived':>9}{'crash':>7}{'final err med':>15}{'p90':>9}{'t->C med':>10}" \
+             f"{'t->loc med':>11}{'fallback %':>12}{'solve med':>11}{'p95 ms':>8}"
     lines = [header]
     for policy, e in report["per_policy"].items():
         solve = e["solve_time_ms"] or {}
@@ -130,6 +130,7 @@ def _log_table(report: dict, out: Path) -> None:
         lines.append(f"{policy:<16}{e['completed']:>6}{e['reached_target']:>9}{e['crashes']:>7}"
                      f"{fmt(e['final_error_m']['median'], '15.1f')}{fmt(e['final_error_m']['p90'], '9.1f')}"
                      f"{fmt(e['time_to_target_s']['median'], '10.0f')}"
+                     f"{fmt((e.get('time_to_localised_s') or {}).get('median'), '11.0f')}"
                      f"{fmt(None if e['fallback_fraction'] is None else 100 * e['fallback_fraction'], '12.2f')}"
                      f"{fmt(solve.get('median'), '11.1f')}{fmt(solve.get('p95'), '8.1f')}")
     log.info("campaign report -> %s\n%s", out / "campaign.json", "\n".join(lines))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -172,14 +173,21 @@ def policy_figures(records: list[FlightRecord], failed: list[dict], runs: int, g
         "failed": len(failed),
         "failed_flights": failed,
         "reached_target": sum(bool(s["reached_target"]) for s in summaries),
+        "localised_at_end": sum(bool(s.get("localised_at_end")) for s in summaries),
+        "end_reasons": dict(sorted(Counter(s["end_reason"] for s in summaries).items())),
         "crashes": sum(bool(s["crashed"]) for s in summaries),
         "final_error_m": quantiles([s["final_horizontal_error_m"] for s in summaries]),
+        "final_error_under_50_m": sum(1 for s in summaries if s["final_horizontal_error_m"] is not None
+                                      and s["final_horizontal_error_m"] < 50.0),
         "miss_distance_m": quantiles([s["final_miss_distance_m"] for s in summaries]),
         "time_to_target_s": quantiles([s["time_to_target_s"] for s in summaries]),
+        "time_to_localised_s": quantiles([s.get("time_to_localised_s") for s in summaries]),
         "horizontal_rmse_m_at_s": at,
         "control_steps": steps,
         "fallbacks": fallbacks,
         "fallback_fraction": round(fallbacks / steps, 5) if steps else None,
+        "fallback_causes": dict(sorted(sum((Counter(s.get("fallback_causes") or {}) for s in summaries),
+                                           Counter()).items())),
         "solver_failures": sum(s.get("solver_failures", 0) for s in summaries),
         "solve_time_ms": ({"median": round(float(np.median(solve)), 3), "p95": round(float(np.percentile(solve, 95)), 3),
                            "max": round(float(np.max(solve)), 3)} if solve.size else None),
@@ -247,8 +255,9 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
         for rec in recs:
             s = rec.summary
             report["flights"].append({k: s.get(k) for k in (
-                "policy", "seed", "end_reason", "reached_target", "crashed", "sim_time_s", "wall_time_s",
-                "final_horizontal_error_m", "final_miss_distance_m", "fallbacks", "control_steps")} | {"run": rec.task.run})
+                "policy", "seed", "end_reason", "reached_target", "localised_at_end", "crashed", "sim_time_s",
+                "wall_time_s", "time_to_target_s", "time_to_localised_s", "final_horizontal_error_m",
+                "final_filter_2sigma_m", "final_miss_distance_m", "fallbacks", "control_steps")} | {"run": rec.task.run})
     return report, series
 
 
@@ -259,18 +268,22 @@ def markdown_table(report: dict) -> str:
 
     times = [t for t in ("60", "300", "600") if any(e["horizontal_rmse_m_at_s"].get(t) is not None
                                                     for e in report["per_policy"].values())]
-    header = ["policy", "flights", "reached C", "crashes", "final error median (m)", "p90 (m)",
-              "miss distance median (m)", "time to C median (s)"] + [f"RMSE at {t} s (m)" for t in times] + [
-              "fallbacks to α", "solve median (ms)", "solve p95 (ms)"]
+    header = ["policy", "flights", "arrived (in C, localised)", "crashes", "final error median (m)", "p90 (m)",
+              "under 50 m", "miss distance median (m)", "time to C median (s)", "time to localised median (s)"] + [
+              f"RMSE at {t} s (m)" for t in times] + ["fallbacks to α", "solve median (ms)", "solve p95 (ms)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for policy, e in report["per_policy"].items():
         solve = e["solve_time_ms"] or {}
         fraction = e["fallback_fraction"]
         row = [f"`{policy}`", f"{e['completed']}/{e['runs']}", str(e["reached_target"]), str(e["crashes"]),
                cell(e["final_error_m"]["median"], ".1f"), cell(e["final_error_m"]["p90"], ".1f"),
-               cell(e["miss_distance_m"]["median"], ".0f"), cell(e["time_to_target_s"]["median"], ".0f")]
+               str(e.get("final_error_under_50_m", "–")), cell(e["miss_distance_m"]["median"], ".0f"),
+               cell(e["time_to_target_s"]["median"], ".0f"),
+               cell((e.get("time_to_localised_s") or {}).get("median"), ".0f")]
         row += [cell(e["horizontal_rmse_m_at_s"].get(t), ".1f") for t in times]
-        row += [f"{e['fallbacks']} ({cell(None if fraction is None else 100 * fraction, '.2f')} %)",
+        causes = ", ".join(f"{k} {v}" for k, v in (e.get("fallback_causes") or {}).items())
+        row += [f"{e['fallbacks']} ({cell(None if fraction is None else 100 * fraction, '.2f')} %)"
+                + (f": {causes}" if causes else ""),
                 cell(solve.get("median"), ".1f"), cell(solve.get("p95"), ".1f")]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
