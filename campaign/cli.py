@@ -36,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="seed of run 0 (run j uses seed + j; default: the mission's)")
     parser.add_argument("--time-limit", type=float, metavar="S", help="override the mission time limit")
     parser.add_argument("--flight-plots", action="store_true", help="also write every flight's own PNGs")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
+                        help="set any mission key for every flight (a TOML value), e.g. --set map.cell_m=600")
     parser.add_argument("--report-only", action="store_true", help="fly nothing; rebuild the report from --out")
     parser.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                         help="run the flights as tasks on this Dask distributed scheduler (default: a local pool "
@@ -47,6 +49,8 @@ def _command_line(args) -> str:
     for flag, value in (("--seed", args.seed), ("--time-limit", args.time_limit)):
         if value is not None:
             parts += [flag, str(value)]
+    for setting in getattr(args, "settings", []):
+        parts += ["--set", setting]
     return shlex.join(parts)
 
 
@@ -64,11 +68,12 @@ def run(args) -> int:
     from campaign.flights import CampaignError, campaign_shape, parse_policies, plan_tasks, run_campaign
     from campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
     from campaign.report import build_report, markdown_table
-    from missions import MissionError, load_mission
+    from missions import MissionError, load_mission, with_settings
     from terrain import TerrainError, load_map
 
     try:
-        mission = load_mission(args.mission).with_overrides(seed=args.seed, time_limit_s=args.time_limit)
+        mission = with_settings(load_mission(args.mission), args.settings).with_overrides(
+            seed=args.seed, time_limit_s=args.time_limit)
         out = args.out or Path("campaigns") / mission.name
         if args.report_only and (args.runs is None or args.policies is None):
             found_runs, found_policies = campaign_shape(out)

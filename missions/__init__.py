@@ -13,6 +13,7 @@ from missions.schema import (
     parse_mission,
     seed_streams,
     with_fault_settings,
+    with_settings,
 )
 
 __all__ = [
@@ -28,4 +29,5 @@ __all__ = [
     "parse_mission",
     "seed_streams",
     "with_fault_settings",
+    "with_settings",
 ]

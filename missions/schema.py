@@ -694,6 +694,40 @@ def _plain(value: Any) -> Any:
     return [_plain(v) for v in value] if isinstance(value, (tuple, list)) else value
 
 
+def with_settings(mission: "Mission", settings: list[str], source: str = "command line") -> "Mission":
+    """The mission with any keys set from ``"SECTION.KEY=VALUE"`` strings (a TOML value), e.g.
+    ``policy.horizon=8``, ``target.localised_2sigma_m=30``, ``time_limit_s=600``. The result is
+    validated as a mission file is (a bad key or value raises :class:`MissionError` naming it);
+    ``[link.faults]`` keys go through :func:`with_fault_settings`."""
+    if not settings:
+        return mission
+    data = tomllib.loads(dump_mission(mission))
+    for item in settings:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"] if sep and key else None
+        except tomllib.TOMLDecodeError:
+            value = None
+        if value is None:
+            raise MissionError(f"{source}: {item!r}: expected SECTION.KEY=VALUE with a TOML value, e.g. "
+                               f"policy.horizon=8")
+        parts = key.split(".")
+        if parts[:2] == ["link", "faults"]:
+            raise MissionError(f"{source}: {key!r}: set link faults with --fault KEY=VALUE")
+        table = data
+        for part in parts[:-1]:
+            table = table.setdefault(part, {})
+            if not isinstance(table, dict):
+                raise MissionError(f"{source}: {key!r}: {part!r} is not a section")
+        table[parts[-1]] = value
+        if parts[0] == "start" and parts[-1] == "sample_from_prior" and value is True:
+            data["start"].pop("position_ned_m", None)
+        if parts[0] == "map" and parts[-1] in ("name", "file"):
+            data["map"].pop("file" if parts[-1] == "name" else "name", None)
+    return parse_mission(data, source=mission.source)
+
+
 def with_fault_settings(mission: "Mission", settings: list[str], source: str = "command line") -> "Mission":
     """The mission with ``[link.faults]`` settings applied, each ``"KEY=VALUE"`` with a TOML value:
     ``loss_pct=20`` (both directions), ``to_vehicle.latency_ms=100`` (one direction),

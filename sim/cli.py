@@ -1,6 +1,6 @@
 """``dualnav-sim``: the vehicle side and the mission runner.
 
-    dualnav-sim fly                          # the default mission (detour map, alpha policy)
+    dualnav-sim fly                          # the default mission (detour map, fisher-drift policy)
     dualnav-sim fly jacksboro --out runs/j1 --seed 3
     dualnav-sim fly missions/my.toml --realtime 1 --gcs udpout:127.0.0.1:14550
     dualnav-sim missions                     # list the built-in missions
@@ -18,7 +18,7 @@ import logging
 import sys
 from pathlib import Path
 
-from missions import MissionError, builtin_missions, load_mission, with_fault_settings
+from missions import MissionError, builtin_missions, load_mission, with_fault_settings, with_settings
 from missions.schema import POLICY_NAMES
 
 log = logging.getLogger("sim")
@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="do not spawn the companion; wait for one to connect (use --port)")
     fly.add_argument("--port", type=int, help="UDP port on 127.0.0.1 for the companion (default: any free)")
     fly.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    fly.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
+                     help="set any mission key (a TOML value), e.g. --set policy.horizon=8 --set "
+                          "target.localised_2sigma_m=30; repeatable")
     faults = fly.add_argument_group("link faults and security (see [link.faults] in the README)")
     faults.add_argument("--loss", type=float, metavar="PCT", help="independent packet loss, both directions")
     faults.add_argument("--latency", type=float, metavar="MS", help="one-way latency, both directions")
@@ -101,7 +104,7 @@ def _fly(args) -> int:
         mission = load_mission(args.mission).with_overrides(
             seed=args.seed, policy__name=args.policy, time_limit_s=args.time_limit,
             sim__mode="realtime" if realtime else None, sim__realtime_factor=args.realtime)
-        mission = with_fault_settings(mission, fault_settings(args))
+        mission = with_fault_settings(with_settings(mission, args.settings), fault_settings(args))
         if args.signing_key_file:
             mission = mission.with_overrides(link__signing_key_file=str(Path(args.signing_key_file).resolve()))
         out = args.out or Path("flights") / f"{mission.name}-{mission.policy.name}-s{mission.seed}"

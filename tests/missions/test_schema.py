@@ -195,3 +195,21 @@ def test_signing_key_path_is_relative_to_the_mission_file(tmp_path):
     mission = load_mission(path)
     assert mission.resolve_signing_key_path() == str((tmp_path / "keys" / "k.key").resolve())
     assert str(tmp_path / "keys" / "k.key") in dump_mission(mission)
+
+
+def test_any_key_can_be_set_from_the_command_line_and_bad_ones_are_named():
+    from missions import with_settings
+
+    mission = load_mission("detour")
+    changed = with_settings(mission, ["policy.horizon=8", "target.localised_2sigma_m=30", "time_limit_s=600",
+                                      "start.sample_from_prior=true", "map.name='jacksboro'"])
+    assert changed.policy.horizon == 8 and changed.target.localised_2sigma_m == 30.0
+    assert changed.time_limit_s == 600.0 and changed.start.sample_from_prior and changed.map.name == "jacksboro"
+    assert changed.prior == mission.prior and changed.source == mission.source
+    assert with_settings(mission, []) is mission
+    for bad, message in (("policy.horizon=0", "policy.horizon: must be in 1..100"),
+                         ("policy.nope=1", "policy.nope: unknown key"),
+                         ("policy.horizon", "expected SECTION.KEY=VALUE"),
+                         ("link.faults.loss_pct=5", "--fault")):
+        with pytest.raises(MissionError, match=message):
+            with_settings(mission, [bad])
