@@ -32,6 +32,26 @@ at every grid point plus the not-a-knot rows ``c_0 - 4c_1 + 6c_2 - 4c_3 + c_4 = 
 the third derivative at the second and the penultimate grid point). The spline is C² everywhere,
 and its error for a smooth surface is ``O(h⁴)`` in value and ``O(h³)`` in gradient.
 
+Sea level
+---------
+With ``sea_level_m = s`` the altimeter sees the water surface, not the sea floor: the grid values are
+``g = max(f, s)`` and the surface is
+
+.. math::
+
+    h_s(n, e) = \\max\\big(h_m(n, e),\\, s\\big), \\qquad \\nabla h_s = \\nabla h_m \\text{ where } h_m > s, \\; 0 \\text{ where } h_m \\le s,
+
+with ``h_m`` the interpolating spline of ``g``. The interpolating spline of a steep coast rings:
+across a 500 m cliff in one cell it dips 54 m below the water (96 m for a cliff ringed round an
+island), so the floor is what keeps the altimeter truth and the filter's likelihood above the
+water. ``h_s`` still interpolates every grid value exactly (``g ≥ s`` at the nodes), is ``≥ s``
+everywhere, and is C² except along the waterline ``h_m = s``, where it has a kink, as a real coast
+has (land slope meeting flat water). Clamping the B-spline coefficients instead
+(``C' = max(C, s)``, a convex combination so also ``≥ s``, and C²) was measured and rejected: it
+moves grid values next to the coast by up to 122 m on the one-cell cliff and 283 m round the
+island (``docs/maps.md``). The floor costs one comparison per evaluated point, paid only by maps
+that have a sea level.
+
 Outside the extent
 ------------------
 - numpy queries (:meth:`TerrainMap.elevation`, :meth:`TerrainMap.elevation_and_gradient`) return
@@ -268,6 +288,17 @@ def _check_axis(values, label: str, name: str) -> tuple[np.ndarray, float]:
     return axis, float(spacing)
 
 
+def _floor_at_sea_level(out: list[np.ndarray], sea_level_m: float) -> None:
+    """In place: ``h = max(h, s)``; where the spline was below ``s`` the gradient rows (if any) are 0."""
+    if len(out) == 1:
+        np.maximum(out[0], sea_level_m, out=out[0])
+        return
+    water = out[0] < sea_level_m
+    np.maximum(out[0], sea_level_m, out=out[0])
+    for gradient in out[1:]:
+        np.copyto(gradient, 0.0, where=water)
+
+
 class TerrainMap:
     """Elevation above MSL on a regular local NED grid, with a C² bicubic spline interpolant.
 
@@ -278,15 +309,29 @@ class TerrainMap:
     elevation_m : (nr, nc) array, metres above MSL; ``elevation_m[i, j]`` is at ``(north_m[i], east_m[j])``.
     name : label used in messages and logs.
     origin : geodetic point of the local origin, if known.
+    sea_level_m : optional water surface, metres above MSL. The altimeter sees the surface over
+        water: the grid becomes ``max(elevation, s)`` and every evaluation (numpy and CasADi) is
+        ``max(spline, s)`` (module docstring, "Sea level").
 
     Raises :class:`TerrainError` on wrong shapes, non-finite values, uneven axes, or a grid smaller
     than 4 x 4. The arrays are copied and made read-only.
     """
 
-    def __init__(self, north_m, east_m, elevation_m, name: str = "", origin: GeodeticOrigin | None = None):
+    def __init__(
+        self,
+        north_m,
+        east_m,
+        elevation_m,
+        name: str = "",
+        origin: GeodeticOrigin | None = None,
+        sea_level_m: float | None = None,
+    ):
         label = name or "TerrainMap"
         self.name = name
         self.origin = origin
+        if sea_level_m is not None and not math.isfinite(sea_level_m):
+            raise TerrainError(f"{label}: sea_level_m must be finite (got {sea_level_m})")
+        self.sea_level_m = None if sea_level_m is None else float(sea_level_m)
         self.north_m, self._d_north = _check_axis(north_m, "north_m", label)
         self.east_m, self._d_east = _check_axis(east_m, "east_m", label)
         elevation = np.array(elevation_m, dtype=float)
@@ -296,6 +341,8 @@ class TerrainMap:
         if not np.all(np.isfinite(elevation)):
             bad = int(np.count_nonzero(~np.isfinite(elevation)))
             raise TerrainError(f"{label}: {bad} non-finite values in elevation_m")
+        if self.sea_level_m is not None:
+            elevation = np.maximum(elevation, self.sea_level_m)
         elevation.setflags(write=False)
         self.elevation_m = elevation
         coefficients = bicubic_coefficients(elevation)
@@ -319,7 +366,10 @@ class TerrainMap:
 
     @property
     def bspline_coefficients(self) -> np.ndarray:
-        """``(nr + 2, nc + 2)`` read-only coefficients ``C`` of the uniform-knot bicubic B-spline."""
+        """``(nr + 2, nc + 2)`` read-only coefficients ``C`` of the uniform-knot bicubic B-spline.
+
+        With a sea level the map's surface is ``max(spline, sea_level_m)``, not the spline alone.
+        """
         return self._coefficients
 
     @property
@@ -401,6 +451,8 @@ class TerrainMap:
                 along_north.append(total)
             _dot4(along_north, cubic_bspline_weight_derivatives(v).T, out[2], scratch)
             out[2] /= self._d_east
+        if self.sea_level_m is not None:
+            _floor_at_sea_level(out, self.sea_level_m)
         outside = ~inside
         for values in out:
             values[outside] = np.nan
@@ -420,10 +472,11 @@ class TerrainMap:
         """CasADi ``Function('terrain_elevation', [north, east], [h])`` evaluating the same spline.
 
         Inputs are scalars; they are clamped to :attr:`extent` first (constant extension outside, zero
-        derivative across the border). The function is differentiable by CasADi (the B-spline node
-        has exact derivatives) and is created with ``never_inline`` so that calls on SX symbols become
-        call nodes in the SX graph (the B-spline node itself has no SX form); for the same reason an MX
-        graph using it can be expanded (``nlpsol(..., {"expand": True})`` works). Built once and cached.
+        derivative across the border). With a sea level the output is ``fmax(spline, sea_level_m)``.
+        The function is differentiable by CasADi (the B-spline node has exact derivatives) and is
+        created with ``never_inline`` so that calls on SX symbols become call nodes in the SX graph
+        (the B-spline node itself has no SX form); for the same reason an MX graph using it can be
+        expanded (``nlpsol(..., {"expand": True})`` works). Built once and cached.
         """
         if self._casadi_function is None:
             knots_north, knots_east = self.bspline_knots
@@ -439,8 +492,11 @@ class TerrainMap:
             east = casadi.MX.sym("east")
             n0, n1, e0, e1 = self.extent
             clamped = casadi.vertcat(casadi.fmin(casadi.fmax(north, n0), n1), casadi.fmin(casadi.fmax(east, e0), e1))
+            h = spline(clamped)
+            if self.sea_level_m is not None:
+                h = casadi.fmax(h, self.sea_level_m)  # the water surface, as in the numpy evaluation
             self._casadi_function = casadi.Function(
-                "terrain_elevation", [north, east], [spline(clamped)], ["north", "east"], ["h"], {"never_inline": True}
+                "terrain_elevation", [north, east], [h], ["north", "east"], ["h"], {"never_inline": True}
             )
         return self._casadi_function
 
@@ -451,8 +507,9 @@ class TerrainMap:
     def save_npz(self, path) -> None:
         """Write the map to ``path`` (exact name) in the format :func:`terrain.load_map` reads back.
 
-        Keys: ``elevation_m (nr, nc)``, ``north_m (nr,)``, ``east_m (nc,)``, ``name`` (0-d string) and,
-        if the origin is known, ``origin_lat_deg``, ``origin_lon_deg``, ``origin_alt_m``.
+        Keys: ``elevation_m (nr, nc)``, ``north_m (nr,)``, ``east_m (nc,)``, ``name`` (0-d string),
+        if the origin is known, ``origin_lat_deg``, ``origin_lon_deg``, ``origin_alt_m``, and if a sea
+        level is set, ``sea_level_m``.
         """
         arrays = {
             "elevation_m": self.elevation_m, "north_m": self.north_m, "east_m": self.east_m, "name": np.str_(self.name)
@@ -463,13 +520,25 @@ class TerrainMap:
                 origin_lon_deg=np.float64(self.origin.lon_deg),
                 origin_alt_m=np.float64(self.origin.alt_m),
             )
+        if self.sea_level_m is not None:
+            arrays["sea_level_m"] = np.float64(self.sea_level_m)
         with open(os.fspath(path), "wb") as stream:
             np.savez(stream, **arrays)
         logger.info("saved terrain map %r to %s", self.name, os.fspath(path))
 
     def with_origin(self, origin: GeodeticOrigin | None) -> TerrainMap:
-        """A copy of this map (same grid and values) that records a different geodetic origin."""
-        return TerrainMap(self.north_m, self.east_m, self.elevation_m, name=self.name, origin=origin)
+        """A copy of this map (same grid, values and sea level) that records a different geodetic origin."""
+        return TerrainMap(
+            self.north_m, self.east_m, self.elevation_m, name=self.name, origin=origin, sea_level_m=self.sea_level_m
+        )
+
+    def with_sea_level(self, sea_level_m: float | None) -> TerrainMap:
+        """A copy of this map with the water surface at ``sea_level_m`` (None: this map as it is)."""
+        if sea_level_m is None:
+            return self
+        return TerrainMap(
+            self.north_m, self.east_m, self.elevation_m, name=self.name, origin=self.origin, sea_level_m=sea_level_m
+        )
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -477,6 +546,7 @@ class TerrainMap:
         return state
 
     def __setstate__(self, state: dict) -> None:
+        state.setdefault("sea_level_m", None)  # pickles written before sea levels existed
         self.__dict__.update(state)
         for array in (self.north_m, self.east_m, self.elevation_m, self._coefficients):
             array.setflags(write=False)
@@ -485,5 +555,7 @@ class TerrainMap:
         n0, n1, e0, e1 = self.extent
         return (
             f"TerrainMap(name={self.name!r}, shape={self.elevation_m.shape}, north {n0:g}..{n1:g} m, "
-            f"east {e0:g}..{e1:g} m, spacing {self._d_north:g} x {self._d_east:g} m, origin={self.origin})"
+            f"east {e0:g}..{e1:g} m, spacing {self._d_north:g} x {self._d_east:g} m, origin={self.origin}"
+            + ("" if self.sea_level_m is None else f", sea level {self.sea_level_m:g} m")
+            + ")"
         )

@@ -285,3 +285,77 @@ def test_projection_round_trip_and_scale():
 def test_origin_validation(values):
     with pytest.raises(TerrainError, match="GeodeticOrigin"):
         GeodeticOrigin(*values)
+
+
+# ------------------------------------------------------------------------------------------------
+# Sea level
+# ------------------------------------------------------------------------------------------------
+
+COAST_SPACING_M = 30.0
+CLIFF_M = 500.0
+
+
+def steep_coast(sea_level_m: float | None) -> tuple[TerrainMap, np.ndarray]:
+    """A 500 m cliff over one 30 m cell along a wavy coast line, sea floor 40 m below the sea level 0."""
+    axis = np.arange(40) * COAST_SPACING_M
+    coast_col = 20 + np.round(3 * np.sin(np.arange(40) / 5.0)).astype(int)
+    land = np.arange(40)[None, :] >= coast_col[:, None]
+    grid = np.where(land, CLIFF_M + 0.05 * axis[:, None], -40.0)
+    return TerrainMap(axis, axis, grid, name="coast", sea_level_m=sea_level_m), grid
+
+
+def dense_points(terrain: TerrainMap, per_cell: int = 8):
+    n = np.linspace(*terrain.extent[:2], (terrain.north_m.size - 1) * per_cell + 1)
+    e = np.linspace(*terrain.extent[2:], (terrain.east_m.size - 1) * per_cell + 1)
+    north, east = np.meshgrid(n, e, indexing="ij")
+    return north.ravel(), east.ravel()
+
+
+def test_plain_spline_rings_below_the_sea_at_a_steep_coast():
+    """The problem the sea level solves: the interpolant of max(h, 0) dips tens of metres below 0."""
+    plain, grid = steep_coast(None)
+    floored_grid = TerrainMap(plain.north_m, plain.east_m, np.maximum(grid, 0.0))
+    assert float(np.min(floored_grid.elevation(*dense_points(floored_grid)))) < -30.0
+
+
+def test_sea_level_no_value_below_the_water_numpy_and_casadi():
+    coast, grid = steep_coast(0.0)
+    spline = TerrainMap(coast.north_m, coast.east_m, np.maximum(grid, 0.0))  # the same surface without the floor
+    north, east = dense_points(coast)
+    h, dh_dn, dh_de = coast.elevation_and_gradient(north, east)
+    raw = spline.elevation(north, east)
+    assert h.min() >= 0.0
+    np.testing.assert_array_equal(coast.elevation(north, east), h)
+    water = raw < 0.0
+    assert water.mean() > 0.1 and np.all(h[water] == 0.0) and np.all(dh_dn[water] == 0.0) and np.all(dh_de[water] == 0.0)
+    np.testing.assert_array_equal(h[~water], raw[~water])
+    subset = slice(None, None, 7)
+    values, gradients = _casadi_value_and_gradient(coast.casadi_function(), casadi.MX, north[subset], east[subset])
+    assert values.min() >= -1e-9
+    np.testing.assert_allclose(values, h[subset], atol=1e-9)
+    n0, n1, e0, e1 = coast.extent  # off the waterline, where the floor has a kink, and off the border
+    clear = (np.abs(raw[subset]) > 1e-6) & (north[subset] > n0) & (north[subset] < n1)
+    clear &= (east[subset] > e0) & (east[subset] < e1)
+    np.testing.assert_allclose(gradients[0][clear], dh_dn[subset][clear], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(gradients[1][clear], dh_de[subset][clear], rtol=1e-6, atol=1e-6)
+
+
+def test_sea_level_exact_at_every_grid_point():
+    coast, grid = steep_coast(0.0)
+    nodes = coast.elevation(coast.north_m[:, None], coast.east_m[None, :])
+    np.testing.assert_allclose(nodes, np.maximum(grid, 0.0), atol=1e-9)
+    np.testing.assert_array_equal(coast.elevation_m, np.maximum(grid, 0.0))
+
+
+def test_sea_level_survives_npz_pickle_and_origin_change(tmp_path):
+    from terrain import load_map
+
+    coast, _ = steep_coast(-2.5)
+    path = tmp_path / "coast.npz"
+    coast.save_npz(path)
+    for copy in (load_map(path), pickle.loads(pickle.dumps(coast)), coast.with_origin(GeodeticOrigin(1.0, 2.0))):
+        assert copy.sea_level_m == -2.5
+        assert float(np.min(copy.elevation(*dense_points(copy, 3)))) >= -2.5
+    assert "sea level -2.5 m" in repr(coast)
+    with pytest.raises(TerrainError, match="sea_level_m must be finite"):
+        TerrainMap(coast.north_m, coast.east_m, coast.elevation_m, sea_level_m=float("nan"))
