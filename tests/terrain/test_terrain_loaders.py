@@ -270,7 +270,8 @@ CORRUPT_FILES = {
         "a.asc", _asc(GOOD_ASC_HEADER + ["nodata_value -1"], "\n".join(["-1 -1 -1 4"] * 4)), "75.0 % of the cells are void"
     ),
     "npz not a zip": ("m.npz", b"this is not a zip archive", "not a readable .npz archive"),
-    "unknown extension": ("m.tif", b"II*\x00", "unknown map extension '.tif'"),
+    "truncated tif": ("m.tif", b"II*\x00", "not a raster GDAL can read"),
+    "unknown extension": ("m.xyz", b"not a raster at all", "not a raster GDAL can read"),
 }
 
 
@@ -331,5 +332,5 @@ def test_missing_file(tmp_path, name):
 
 
 def test_unknown_builtin_name_lists_the_builtins():
-    with pytest.raises(TerrainError, match="detuor: unknown map extension '' .*detour, jacksboro"):
+    with pytest.raises(TerrainError, match="detuor: no such map file, and not a built-in map .*detour, jacksboro"):
         load_map("detuor")
