@@ -27,9 +27,12 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:  # terrain is imported when a map is resolved, not with the schema
+    from terrain import MapSource
 
 __all__ = [
     "MissionError",
@@ -72,10 +75,18 @@ class MissionError(ValueError):
 
 @dataclass(frozen=True)
 class MapSpec:
-    """``[map]``: a built-in map name or a file (relative paths are relative to the mission file)."""
+    """``[map]``: a built-in map name or a file, and how to load it.
+
+    ``file`` is a map file, a folder (of SRTM ``.hgt`` tiles, or an ArcInfo grid) or a glob pattern of
+    SRTM tiles (a mosaic); relative paths are relative to the mission file. ``max_void_fraction``:
+    refuse a map with more void cells than this (None: the loader's default, 0.5). ``sea_level_m``:
+    the water surface the altimeter sees (None: no water).
+    """
 
     name: str | None = None
     file: str | None = None
+    max_void_fraction: float | None = None
+    sea_level_m: float | None = None
 
     @property
     def spec(self) -> str:
@@ -311,7 +322,8 @@ class Mission:
         (the sim's ``truth_start`` stream of ``seed``, so every policy of run ``seed`` starts at the same
         true state), and a map file path made absolute so the mission can be written anywhere."""
         start = StartSpec(position_ned_m=None, velocity_ned_m_s=self.start.velocity_ned_m_s, sample_from_prior=True)
-        map_spec = self.map if self.map.file is None else MapSpec(file=str(Path(self.resolve_map_path()).resolve()))
+        map_spec = self.map if self.map.file is None else dataclasses.replace(
+            self.map, file=str(Path(self.resolve_map_path()).resolve()))
         new = dataclasses.replace(self, start=start, map=map_spec, seed=int(seed),
                                   policy=dataclasses.replace(self.policy, name=policy))
         _validate(new, self.source)
@@ -326,14 +338,25 @@ class Mission:
             path = Path(self.source).parent / path
         return str(path.resolve())
 
-    def resolve_map_path(self) -> str:
-        """The map spec with a relative file path made relative to the mission file."""
+    def resolve_map_path(self) -> MapSource:
+        """What :func:`terrain.load_map` takes: the map (a relative file path made relative to the mission
+        file) with its load options, ``[map] max_void_fraction``, ``sea_level_m`` and the local origin
+        ``[sim] origin_lat_deg, origin_lon_deg`` if given. A path-like object (``os.fspath`` gives the path
+        or built-in name), so ``load_map(mission.resolve_map_path())`` loads the map as the mission says."""
+        from terrain import GeodeticOrigin, MapSource
+
         if self.map.file is None:
-            return str(self.map.name)
-        path = Path(self.map.file)
-        if not path.is_absolute() and self.source not in ("<memory>",) and not self.source.startswith("builtin:"):
-            path = Path(self.source).parent / path
-        return str(path)
+            spec = str(self.map.name)
+        else:
+            path = Path(self.map.file).expanduser()
+            if not path.is_absolute() and self.source not in ("<memory>",) and not self.source.startswith("builtin:"):
+                path = Path(self.source).parent / path
+            spec = str(path)
+        origin = None
+        if self.sim.origin_lat_deg is not None:
+            origin = GeodeticOrigin(self.sim.origin_lat_deg, self.sim.origin_lon_deg, 0.0)
+        return MapSource(spec, origin=origin, max_void_fraction=self.map.max_void_fraction,
+                         sea_level_m=self.map.sea_level_m)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -510,6 +533,11 @@ def _validate(m: Mission, source: str) -> None:
                 raise _err(source, f"{name}.{fld.name}", f"must be finite (got {value!r})")
     _check(math.isfinite(m.time_limit_s), source, "time_limit_s", f"must be finite (got {m.time_limit_s})")
     _check((m.map.name is None) != (m.map.file is None), source, "map", "give exactly one of name or file")
+    _check(m.map.file is None or m.map.file.strip() != "", source, "map.file", "must name a file, folder or pattern")
+    _check(m.map.max_void_fraction is None or 0 <= m.map.max_void_fraction < 1, source, "map.max_void_fraction",
+           f"must be in [0, 1) (got {m.map.max_void_fraction})")
+    _check(m.map.sea_level_m is None or abs(m.map.sea_level_m) <= 11000, source, "map.sea_level_m",
+           f"must be within ±11000 m (got {m.map.sea_level_m})")
     if m.start.sample_from_prior:
         _check(m.start.position_ned_m is None, source, "start.position_ned_m",
                "give either position_ned_m or sample_from_prior = true, not both")

@@ -1,5 +1,6 @@
 """Mission schema: built-ins load, round trips, and every bad value names its key."""
 
+import os
 import tomllib
 
 import pytest
@@ -50,6 +51,12 @@ def test_dump_round_trip():
     ("link", "port", 70000, "link.port"),
     (None, "time_limit_s", "long", "time_limit_s: must be a number"),
     ("filter", "regularise", "yes", "filter.regularise: must be true or false"),
+    ("map", "max_void_fraction", 1.0, "map.max_void_fraction: must be in [0, 1) (got 1.0)"),
+    ("map", "max_void_fraction", -0.1, "map.max_void_fraction: must be in [0, 1)"),
+    ("map", "max_void_fraction", "half", "map.max_void_fraction: must be a number"),
+    ("map", "sea_level_m", "low", "map.sea_level_m: must be a number"),
+    ("map", "sea_level_m", 2e4, "map.sea_level_m: must be within"),
+    ("map", "sealevel_m", 0.0, "map.sealevel_m: unknown key"),
 ])
 def test_bad_values_name_the_key(section, key, value, expected):
     data = _base()
@@ -91,7 +98,7 @@ def test_map_file_relative_to_mission(tmp_path):
     data = _base()
     data["map"] = {"file": "maps/m.npz"}
     mission = parse_mission(data, source=str(tmp_path / "x.toml"))
-    assert mission.resolve_map_path() == str(tmp_path / "maps" / "m.npz")
+    assert os.fspath(mission.resolve_map_path()) == str(tmp_path / "maps" / "m.npz")
 
 
 def test_dump_round_trip_with_control_characters():
@@ -182,3 +189,90 @@ def test_signing_key_path_is_relative_to_the_mission_file(tmp_path):
     mission = load_mission(path)
     assert mission.resolve_signing_key_path() == str((tmp_path / "keys" / "k.key").resolve())
     assert str(tmp_path / "keys" / "k.key") in dump_mission(mission)
+
+
+# ------------------------------------------------------------------------------------------------
+# [map]: files, mosaics, load options, reaching terrain.load_map
+# ------------------------------------------------------------------------------------------------
+
+
+def _write_geotiff(path, lat_north=46.0, lon_west=7.0, step=0.001, size=40):
+    import numpy as np
+    import rasterio
+    from rasterio.transform import from_origin
+
+    r, c = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    values = (300.0 * np.sin(r / 6.0) * np.cos(c / 9.0) + 50.0).astype("float32")  # below 0 in places
+    with rasterio.open(path, "w", driver="GTiff", height=size, width=size, count=1, dtype="float32",
+                       crs="EPSG:4326", transform=from_origin(lon_west, lat_north, step, step)) as dst:
+        dst.write(values[None])
+    return values
+
+
+def test_map_options_reach_load_map_geotiff_sea_level_and_origin(tmp_path):
+    import numpy as np
+
+    from terrain import GeodeticOrigin, MapSource, load_map
+
+    (tmp_path / "maps").mkdir()
+    _write_geotiff(tmp_path / "maps" / "dem.tif")
+    data = _base()
+    data["map"] = {"file": "maps/dem.tif", "sea_level_m": 0.0, "max_void_fraction": 0.1}
+    mission = parse_mission(data, source=str(tmp_path / "m.toml"))
+    source = mission.resolve_map_path()
+    assert isinstance(source, MapSource) and source.sea_level_m == 0.0 and source.max_void_fraction == 0.1
+    terrain = load_map(source)
+    assert terrain.sea_level_m == 0.0 and terrain.elevation_m.min() == 0.0
+    assert terrain.origin.lat_deg == pytest.approx(46.0 - 39.5 * 0.001)
+    # the [sim] origin moves the local frame of a geodetic map
+    data["sim"] = {**data.get("sim", {}), "origin_lat_deg": 45.98, "origin_lon_deg": 7.02}
+    centred = load_map(parse_mission(data, source=str(tmp_path / "m.toml")).resolve_map_path())
+    assert centred.origin == GeodeticOrigin(45.98, 7.02)
+    assert centred.extent[0] < 0.0 < centred.extent[1]
+    # the options survive the mission the runner writes for the companion, and a campaign run
+    again = parse_mission(tomllib.loads(dump_mission(mission)), source=str(tmp_path / "elsewhere" / "m.toml"))
+    assert again.map.sea_level_m == 0.0 and again.map.max_void_fraction == 0.1
+    assert os.fspath(again.resolve_map_path()) == str((tmp_path / "maps" / "dem.tif").resolve())
+    run = mission.for_campaign_run(3, "alpha")
+    assert run.map.sea_level_m == 0.0 and os.path.isabs(run.map.file)
+    np.testing.assert_array_equal(load_map(again.resolve_map_path()).elevation_m, terrain.elevation_m)
+
+
+def test_map_mosaic_folder_and_glob_through_the_mission(tmp_path):
+    import numpy as np
+
+    from terrain import load_map
+
+    tiles = tmp_path / "srtm"
+    tiles.mkdir()
+    for lon in (6, 7):
+        (np.full((1201, 1201), 400 + lon, dtype=">i2")).tofile(tiles / f"N45E{lon:03d}.hgt")
+    for spec in ("srtm", "srtm/N45E00*.hgt"):
+        data = _base()
+        data["map"] = {"file": spec}
+        terrain = load_map(parse_mission(data, source=str(tmp_path / "m.toml")).resolve_map_path())
+        assert terrain.elevation_m.shape == (1201, 2401)
+        assert terrain.elevation_m[0, 0] == 406 and terrain.elevation_m[0, -1] == 407
+
+
+def test_map_void_limit_from_the_mission_refuses_naming_the_file(tmp_path):
+    from terrain import TerrainError, load_map
+
+    (tmp_path / "holes.asc").write_text("ncols 4\nnrows 4\nxllcorner 0\nyllcorner 0\ncellsize 10\n"
+                                        "NODATA_value -1\n" + "\n".join(["-1 2 3 4"] * 4) + "\n")
+    data = _base()
+    data["map"] = {"file": "holes.asc", "max_void_fraction": 0.2}
+    with pytest.raises(TerrainError, match=r"holes.asc: 25.0 % of the cells are void \(at most 20 % allowed\)"):
+        load_map(parse_mission(data, source=str(tmp_path / "m.toml")).resolve_map_path())
+    data["map"]["max_void_fraction"] = 0.3
+    assert load_map(parse_mission(data, source=str(tmp_path / "m.toml")).resolve_map_path()).elevation_m.shape == (4, 4)
+
+
+def test_builtin_map_with_sea_level():
+    from terrain import load_map
+
+    data = _base()
+    data["map"] = {"name": "jacksboro", "sea_level_m": 500.0}
+    terrain = load_map(parse_mission(data, source="m.toml").resolve_map_path())
+    assert terrain.elevation_m.min() == 500.0 and terrain.sea_level_m == 500.0
+    assert load_map("jacksboro").sea_level_m is None  # the cached built-in is not touched

@@ -2,11 +2,13 @@
 
 import logging
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import rasterio
+import rasterio.errors
 from rasterio.transform import Affine, from_origin
 from rasterio.warp import transform as warp_transform
 
@@ -235,8 +237,10 @@ def test_no_crs_is_projected_metres_with_a_warning(tmp_path, caplog):
 
 def test_no_georeferencing_refused(tmp_path):
     path = tmp_path / "plain.tif"
-    with rasterio.open(path, "w", driver="GTiff", height=5, width=5, count=1, dtype="float32") as dst:
-        dst.write(relief(5, 5)[None])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)
+        with rasterio.open(path, "w", driver="GTiff", height=5, width=5, count=1, dtype="float32") as dst:
+            dst.write(relief(5, 5)[None])
     with pytest.raises(TerrainError, match="no georeferencing") as info:
         load_map(path)
     assert_one_line_naming(info, path)
@@ -283,3 +287,20 @@ def test_real_luxembourg_geotiff_from_terra(caplog):
     assert lux.origin.lon_deg == pytest.approx(5.745833, abs=1e-5)
     assert (lux.elevation_m.min(), lux.elevation_m.max()) == (141.0, 547.0)
     assert any("filled 3942 void cells (46.11 % of the grid)" in r.getMessage() for r in caplog.records)
+
+
+def test_jacksboro_as_a_geotiff_equals_the_builtin(tmp_path):
+    """Real terrain through rasterio: matplotlib's DEM written as an EPSG:4326 GeoTIFF loads as the built-in."""
+    from matplotlib import cbook
+
+    raw = np.load(cbook.get_sample_data("jacksboro_fault_dem.npz", asfileobj=False))
+    north_edge = max(float(raw["ymin"]), float(raw["ymax"]))
+    path = tmp_path / "jacksboro.tif"
+    write_tif(path, raw["elevation"], "EPSG:4326", from_origin(float(raw["xmin"]), north_edge,
+                                                               float(raw["dx"]), float(raw["dy"])))
+    builtin = load_map("jacksboro")
+    loaded = load_map(path)
+    assert loaded.origin == builtin.origin
+    np.testing.assert_array_equal(loaded.elevation_m, builtin.elevation_m)
+    np.testing.assert_allclose(loaded.north_m, builtin.north_m, atol=1e-6)
+    np.testing.assert_allclose(loaded.east_m, builtin.east_m, atol=1e-6)
