@@ -72,7 +72,9 @@ def fill_voids(
         passes += 1
     if pending_flat.any():  # unreachable while at least one cell is valid; guards the result
         raise TerrainError(f"{source}: void cells with no valid cell to fill from")
-    logger.warning("%s: filled %d void cells (%.2f %% of the grid) in %d passes", source, n_void, 100 * fraction, passes)
+    logger.warning(
+        "%s: filled %d void cells (%.2f %% of the grid) in %d passes", source, n_void, 100 * fraction, passes
+    )
     return values[1:-1, 1:-1].copy()
 
 

@@ -139,7 +139,8 @@ def load_map(
     if isinstance(spec, str) and spec in BUILTIN_MAPS:
         return load_builtin(spec, origin).with_sea_level(sea_level_m)
     if isinstance(spec, str) and not Path(spec).suffix and not Path(spec).exists() and not glob.has_magic(spec):
-        raise TerrainError(f"{spec}: no such map file, and not a built-in map (built-in: {', '.join(sorted(BUILTIN_MAPS))})")
+        builtins = ", ".join(sorted(BUILTIN_MAPS))
+        raise TerrainError(f"{spec}: no such map file, and not a built-in map (built-in: {builtins})")
     files = resolve_map_files(spec)
     label = os.fspath(spec)
     if len(files) > 1 or (files[0].is_dir() and not (files[0] / ARCINFO_GRID_HEADER).is_file()):
@@ -173,7 +174,9 @@ def resolve_map_files(spec: str | os.PathLike) -> list[Path]:
             raise TerrainError(f"{text}: no file matches this pattern")
         if len(matches) > 1 and not all(is_srtm_file(match) for match in matches):
             others = ", ".join(str(match) for match in matches if not is_srtm_file(match))
-            raise TerrainError(f"{text}: a pattern may match several files only if all are SRTM tiles (also matched {others})")
+            raise TerrainError(
+                f"{text}: a pattern may match several files only if all are SRTM tiles (also matched {others})"
+            )
         return matches
     raise TerrainError(f"{path}: no such map file")
 
@@ -427,7 +430,8 @@ def load_esri_ascii(
     grid = fill_voids(values.reshape(nrows, ncols), void.reshape(nrows, ncols), str(path), limit)[::-1]  # row 0 south
     logger.info("%s: local origin is the lower-left sample at projected (x %.3f, y %.3f)", path, x0, y0)
     name = path.stem
-    return build_map(path, name, TerrainMap, dy * np.arange(nrows), dx * np.arange(ncols), grid, name=name, origin=origin)
+    north, east = dy * np.arange(nrows), dx * np.arange(ncols)
+    return build_map(path, name, TerrainMap, north, east, grid, name=name, origin=origin)
 
 
 def _is_float(token: str) -> bool:

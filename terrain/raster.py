@@ -1,4 +1,4 @@
-"""Read any raster GDAL reads (GeoTIFF, ESRI ``.flt``/``.hdr`` and ArcInfo ``.adf`` grids, ``.img``, ``.dem``, ``.vrt`` ...) through ``rasterio``.
+"""Read any raster GDAL reads through ``rasterio``: GeoTIFF, ESRI ``.flt``/``.hdr``, ArcInfo ``.adf``, ``.img``, ...
 
 Band 1 is the elevation (a multi-band raster is read from band 1, logged at INFO). Values are
 ``raw · scale + offset`` (the band's scale and offset, GDAL's convention) in the band's vertical
@@ -212,7 +212,9 @@ def load_raster(
             raise TerrainError(f"{path}: latitudes {lat_south:g}..{lat_south + (rows - 1) * dlat:g} deg out of range")
         return build_map(path, name, geodetic_grid_to_map, elevation, lat_south, lon_west, dlat, dlon, name, origin)
     if crs is None:
-        logger.warning("%s: no CRS; x and y taken as projected metres (east, north), origin at the south-west sample", path)
+        logger.warning(
+            "%s: no CRS; x and y taken as projected metres (east, north), origin at the south-west sample", path
+        )
         north, east = y[::-1] - y[-1], x - x[0]
         return build_map(path, name, TerrainMap, north, east, elevation[::-1], name=name, origin=origin)
     return _projected_map(path, name, crs, x, y, elevation, origin)
