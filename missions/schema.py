@@ -94,6 +94,9 @@ class MapSpec:
     file: str | None = None
     max_void_fraction: float | None = None
     sea_level_m: float | None = None
+    crop_north_m: tuple[float, float] | None = None  # keep the samples in [lo, hi] (local metres)
+    crop_east_m: tuple[float, float] | None = None
+    cell_m: float | None = None  # resample to square cells of this size (terrain.resample)
 
     @property
     def spec(self) -> str:
@@ -381,7 +384,8 @@ class Mission:
         if self.sim.origin_lat_deg is not None:
             origin = GeodeticOrigin(self.sim.origin_lat_deg, self.sim.origin_lon_deg, 0.0)
         return MapSource(spec, origin=origin, max_void_fraction=self.map.max_void_fraction,
-                         sea_level_m=self.map.sea_level_m)
+                         sea_level_m=self.map.sea_level_m, crop_north_m=self.map.crop_north_m,
+                         crop_east_m=self.map.crop_east_m, cell_m=self.map.cell_m)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -435,12 +439,13 @@ def _coerce(source: str, key: str, value: Any, annotation: str) -> Any:
             raise _err(source, key, f"must be a string (got {value!r})")
         return value
     if base.startswith("tuple[float"):
-        if not isinstance(value, list) or len(value) != 3:
-            raise _err(source, key, f"must be a list of 3 numbers (got {value!r})")
+        count = base.count("float")
+        if not isinstance(value, list) or len(value) != count:
+            raise _err(source, key, f"must be a list of {count} numbers (got {value!r})")
         out = []
         for v in value:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-                raise _err(source, key, f"must be a list of 3 finite numbers (got {value!r})")
+                raise _err(source, key, f"must be a list of {count} finite numbers (got {value!r})")
             out.append(float(v))
         return tuple(out)
     raise AssertionError(f"unhandled annotation {annotation}")  # programming error, not user input
@@ -563,6 +568,11 @@ def _validate(m: Mission, source: str) -> None:
            f"must be in [0, 1) (got {m.map.max_void_fraction})")
     _check(m.map.sea_level_m is None or abs(m.map.sea_level_m) <= 11000, source, "map.sea_level_m",
            f"must be within ±11000 m (got {m.map.sea_level_m})")
+    _check(m.map.cell_m is None or m.map.cell_m > 0, source, "map.cell_m", f"must be > 0 (got {m.map.cell_m})")
+    for key in ("crop_north_m", "crop_east_m"):
+        crop = getattr(m.map, key)
+        _check(crop is None or crop[0] < crop[1], source, f"map.{key}", f"must be [low, high] with low < high "
+               f"(got {None if crop is None else list(crop)})")
     if m.start.sample_from_prior:
         _check(m.start.position_ned_m is None, source, "start.position_ned_m",
                "give either position_ned_m or sample_from_prior = true, not both")

@@ -56,6 +56,7 @@ Every unusable file raises :class:`TerrainError` with a one-line message naming 
 
 from __future__ import annotations
 
+import functools
 import glob
 import logging
 import math
@@ -75,6 +76,7 @@ from terrain.grids import (  # noqa: F401  (fill_voids, geodetic_grid_to_map: pa
     require_file,
 )
 from terrain.mosaic import SRTM_VOID, is_srtm_file, load_srtm_mosaic, srtm_tile_corner  # noqa: F401
+from terrain.resample import crop_map, resample_map
 from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
 
 logger = logging.getLogger(__name__)
@@ -96,13 +98,18 @@ class MapSource(os.PathLike):
     A path-like object (``os.fspath`` gives ``spec``), so code that takes a map path keeps working;
     :func:`load_map` reads the options from it. ``origin`` overrides the local origin,
     ``max_void_fraction`` the void limit (None: :data:`MAX_VOID_FRACTION`), ``sea_level_m`` sets a
-    water surface (None: none).
+    water surface (None: none). ``crop_north_m``/``crop_east_m`` keep the samples in those local
+    ranges, and ``cell_m`` resamples to square cells of that size (area means when coarser, the
+    spline when finer; :mod:`terrain.resample`), in that order, before the sea level applies.
     """
 
     spec: str
     origin: GeodeticOrigin | None = None
     max_void_fraction: float | None = None
     sea_level_m: float | None = None
+    crop_north_m: tuple[float, float] | None = None
+    crop_east_m: tuple[float, float] | None = None
+    cell_m: float | None = None
 
     def __fspath__(self) -> str:
         return self.spec
@@ -131,13 +138,16 @@ def load_map(
     """
     from terrain.builtin import BUILTIN_MAPS, load_builtin
 
+    reshape = lambda terrain: terrain  # noqa: E731
     if isinstance(spec, MapSource):
         origin = spec.origin if origin is None else origin
         max_void_fraction = spec.max_void_fraction if max_void_fraction is None else max_void_fraction
         sea_level_m = spec.sea_level_m if sea_level_m is None else sea_level_m
+        reshape = functools.partial(reshape_map, crop_north_m=spec.crop_north_m, crop_east_m=spec.crop_east_m,
+                                    cell_m=spec.cell_m)
         spec = spec.spec
     if isinstance(spec, str) and spec in BUILTIN_MAPS:
-        return load_builtin(spec, origin).with_sea_level(sea_level_m)
+        return reshape(load_builtin(spec, origin)).with_sea_level(sea_level_m)
     if isinstance(spec, str) and not Path(spec).suffix and not Path(spec).exists() and not glob.has_magic(spec):
         builtins = ", ".join(sorted(BUILTIN_MAPS))
         raise TerrainError(f"{spec}: no such map file, and not a built-in map (built-in: {builtins})")
@@ -148,13 +158,25 @@ def load_map(
         terrain = load_srtm_mosaic(tiles, origin, max_void_fraction, label=label)
     else:
         terrain = _read_file(files[0], origin, max_void_fraction)
-    terrain = terrain.with_sea_level(sea_level_m)
+    terrain = reshape(terrain).with_sea_level(sea_level_m)
     n0, n1, e0, e1 = terrain.extent
     logger.info(
         "loaded %s: %d x %d, north %.0f..%.0f m, east %.0f..%.0f m, elevation %.1f..%.1f m%s",
         label, *terrain.elevation_m.shape, n0, n1, e0, e1, terrain.elevation_m.min(), terrain.elevation_m.max(),
         "" if sea_level_m is None else f", sea level {sea_level_m:g} m",
     )
+    return terrain
+
+
+def reshape_map(terrain: TerrainMap, crop_north_m=None, crop_east_m=None, cell_m: float | None = None) -> TerrainMap:
+    """``terrain`` cropped to the given local ranges (either may be None: the whole axis), then resampled
+    to ``cell_m`` cells (None: its own grid); see :mod:`terrain.resample`."""
+    if crop_north_m is not None or crop_east_m is not None:
+        n0, n1, e0, e1 = terrain.extent
+        terrain = crop_map(terrain, crop_north_m or (n0, n1), crop_east_m or (e0, e1), name=terrain.name)
+    if cell_m is not None:
+        terrain = resample_map(terrain, cell_m, name=f"{terrain.name}@{cell_m:g}m")
+        logger.info("%s: resampled to %g m cells (%d x %d)", terrain.name, cell_m, *terrain.elevation_m.shape)
     return terrain
 
 

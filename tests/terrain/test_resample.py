@@ -67,3 +67,32 @@ def test_crop_keeps_the_samples_and_the_coordinates():
     np.testing.assert_allclose(crop.elevation(np.array([700.0]), np.array([800.0])), [700.0 + 1600.0])
     with pytest.raises(TerrainError, match="crop"):
         crop_map(m, (0.0, 100.0), (0.0, 2000.0))
+
+
+def test_a_map_source_crops_then_resamples_then_floors_at_the_sea_level():
+    from terrain import load_map
+    from terrain.loaders import MapSource
+
+    source = MapSource("topobathy", sea_level_m=0.0, crop_north_m=(10000.0, 50000.0),
+                       crop_east_m=(130000.0, 170000.0), cell_m=600.0)
+    t = load_map(source)
+    assert t.spacing_m == (600.0, 600.0) and t.sea_level_m == 0.0
+    n0, n1, e0, e1 = t.extent
+    assert 10000.0 <= n0 < 12500.0 and 47500.0 < n1 <= 50000.0 and 130000.0 <= e0 < 132500.0
+    assert t.elevation_m.min() == 0.0  # the sea floor is under the water surface
+    raw = load_map("topobathy")
+    inside = np.array([[25000.0, 150000.0], [30000.0, 140000.0]])
+    np.testing.assert_allclose(t.elevation(inside[:, 0], inside[:, 1]),
+                               np.maximum(raw.elevation(inside[:, 0], inside[:, 1]), 0.0), atol=40.0)
+
+
+def test_mission_map_keys_are_checked():
+    from missions import MissionError, load_mission, with_settings
+
+    mission = load_mission("detour")
+    assert with_settings(mission, ["map.cell_m=50.0"]).resolve_map_path().cell_m == 50.0
+    for bad, message in (("map.cell_m=0.0", "map.cell_m: must be > 0"),
+                         ("map.crop_north_m=[5.0, 1.0]", "map.crop_north_m: must be \\[low, high\\]"),
+                         ("map.crop_east_m=[1.0]", "map.crop_east_m: must be a list of 2 numbers")):
+        with pytest.raises(MissionError, match=message):
+            with_settings(mission, [bad])
