@@ -126,7 +126,8 @@ def main() -> None:
             rows.append((label, scheme_figures(surface, scheme, north, east, f, sea, far)))
         rows[-2][1]["casadi_undershoot_m"] = casadi_undershoot(floored)
     print("worst undershoot below sea level (dense grid), node errors, spurious rise at sea > 1 cell from land (m)")
-    print(f"{'grid':<34} {'scheme':<7} {'undershoot':>10} {'land node':>10} {'sea node':>9} {'far sea':>8} {'casadi':>9}")
+    columns = ("undershoot", 10), ("land node", 10), ("sea node", 9), ("far sea", 8), ("casadi", 9)
+    print(f"{'grid':<34} {'scheme':<7} " + " ".join(f"{label:>{width}}" for label, width in columns))
     for label, row in rows:
         casadi_text = f"{row['casadi_undershoot_m']:>9.2e}" if "casadi_undershoot_m" in row else ""
         print(f"{label:<34} {row['scheme']:<7} {row['undershoot_m']:>10.3g} {row['land_node_error_m']:>10.3g} "

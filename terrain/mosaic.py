@@ -157,8 +157,8 @@ def load_srtm_mosaic(
 ) -> TerrainMap:
     """Read one SRTM tile or a rectangle of them into one map (module docstring).
 
-    ``label`` names the mosaic in messages and is the map's name (default: the single tile's stem,
-    or ``"<first>..<last>"`` of the tile names).
+    ``label`` (the folder or glob the tiles came from) names the mosaic in messages, its last part
+    is the map's name (default: the single tile's stem, or ``"<first>..<last>"`` of the tile names).
     """
     paths = [Path(path) for path in paths]
     if not paths:
@@ -185,7 +185,7 @@ def load_srtm_mosaic(
         source = str(paths[0])
     else:
         ordered = sorted(corners)
-        name = label or f"{tile_name(*ordered[0])}..{tile_name(*ordered[-1])}"
+        name = Path(label).name if label else f"{tile_name(*ordered[0])}..{tile_name(*ordered[-1])}"
         source = label or name
     missing = missing_tiles(set(corners))
     if missing:

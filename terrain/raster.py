@@ -230,14 +230,22 @@ def _projected_map(path: Path, name: str, crs, x, y, elevation, origin: Geodetic
     except CRSError:
         to_metres = None
     if not to_metres or not math.isfinite(to_metres):
-        raise TerrainError(f"{path}: unknown linear units of the CRS {crs}")
+        raise TerrainError(
+            f"{path}: unknown linear units of the CRS {crs_label(crs)} (not a geographic or projected CRS GDAL knows)"
+        )
     if origin is None:
         x0, y0 = float(x[0]), float(y[-1])
         lons, lats = warp_transform(crs, "EPSG:4326", [x0], [y0])
-        origin = GeodeticOrigin(float(lats[0]), float(lons[0]), 0.0)
+        try:
+            origin = GeodeticOrigin(float(lats[0]), float(lons[0]), 0.0)
+        except TerrainError as err:
+            label = crs_label(crs)
+            raise TerrainError(f"{path}: the south-west sample has no WGS84 position in {label} ({err})") from None
     else:
         xs, ys = warp_transform("EPSG:4326", crs, [origin.lon_deg], [origin.lat_deg])
         x0, y0 = float(xs[0]), float(ys[0])
+        if not (math.isfinite(x0) and math.isfinite(y0)):
+            raise TerrainError(f"{path}: origin {origin.lat_deg:g} N {origin.lon_deg:g} E is outside {crs_label(crs)}")
     gamma, scale = grid_convergence(crs, x0, y0, to_metres)
     logger.info(
         "%s: projected CRS %s (%s); local origin at x %.3f, y %.3f = %.6f N, %.6f E; grid convergence %.3f deg "

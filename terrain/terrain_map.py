@@ -39,7 +39,8 @@ With ``sea_level_m = s`` the altimeter sees the water surface, not the sea floor
 
 .. math::
 
-    h_s(n, e) = \\max\\big(h_m(n, e),\\, s\\big), \\qquad \\nabla h_s = \\nabla h_m \\text{ where } h_m > s, \\; 0 \\text{ where } h_m \\le s,
+    h_s(n, e) = \\max\\big(h_m(n, e),\\, s\\big), \\qquad
+    \\nabla h_s = \\nabla h_m \\text{ where } h_m > s, \\quad 0 \\text{ where } h_m \\le s,
 
 with ``h_m`` the interpolating spline of ``g``. The interpolating spline of a steep coast rings:
 across a 500 m cliff in one cell it dips 54 m below the water (96 m for a cliff ringed round an

@@ -327,7 +327,8 @@ def test_sea_level_no_value_below_the_water_numpy_and_casadi():
     assert h.min() >= 0.0
     np.testing.assert_array_equal(coast.elevation(north, east), h)
     water = raw < 0.0
-    assert water.mean() > 0.1 and np.all(h[water] == 0.0) and np.all(dh_dn[water] == 0.0) and np.all(dh_de[water] == 0.0)
+    assert water.mean() > 0.1 and np.all(h[water] == 0.0)
+    assert np.all(dh_dn[water] == 0.0) and np.all(dh_de[water] == 0.0)
     np.testing.assert_array_equal(h[~water], raw[~water])
     subset = slice(None, None, 7)
     values, gradients = _casadi_value_and_gradient(coast.casadi_function(), casadi.MX, north[subset], east[subset])

@@ -94,7 +94,7 @@ def test_mosaic_by_glob_equals_mosaic_by_folder(two_tiles):
     by_glob = load_map(str(two_tiles / "N45E00[67].hgt*"))
     by_folder = load_map(two_tiles)
     np.testing.assert_array_equal(by_glob.elevation_m, by_folder.elevation_m)
-    assert by_glob.name == str(two_tiles / "N45E00[67].hgt*")
+    assert by_glob.name == "N45E00[67].hgt*" and by_folder.name == two_tiles.name
 
 
 def test_mosaic_voids_filled_with_warning(tmp_path, caplog):

@@ -200,7 +200,8 @@ def test_nodata_voids_filled_with_a_warning_naming_the_file_and_fraction(tmp_pat
         loaded = load_map(path)
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1
-    assert str(path) in warnings[0].getMessage() and "filled 7 void cells (1.75 % of the grid)" in warnings[0].getMessage()
+    message = warnings[0].getMessage()
+    assert str(path) in message and "filled 7 void cells (1.75 % of the grid)" in message
     filled = loaded.elevation_m[::-1]
     truth = relief(20, 20)
     assert np.max(np.abs(filled[5:7, 8:11] - truth[5:7, 8:11])) < 10.0
@@ -242,6 +243,18 @@ def test_no_georeferencing_refused(tmp_path):
         with rasterio.open(path, "w", driver="GTiff", height=5, width=5, count=1, dtype="float32") as dst:
             dst.write(relief(5, 5)[None])
     with pytest.raises(TerrainError, match="no georeferencing") as info:
+        load_map(path)
+    assert_one_line_naming(info, path)
+
+
+def test_local_engineering_crs_refused_for_unknown_units(tmp_path):
+    from rasterio.crs import CRS
+
+    local = CRS.from_wkt('LOCAL_CS["site grid",LOCAL_DATUM["site",0],UNIT["chain",20.1168],'
+                         'AXIS["Easting",EAST],AXIS["Northing",NORTH]]')
+    path = tmp_path / "site.tif"
+    write_tif(path, relief(6, 6), local, from_origin(0.0, 100.0, 1.0, 1.0))
+    with pytest.raises(TerrainError, match="unknown linear units of the CRS") as info:
         load_map(path)
     assert_one_line_naming(info, path)
 
