@@ -16,25 +16,50 @@ has the property that matters over a wide flat area: where every scenario sits o
 exact moments are zero with zero gradient (the optimiser cannot see the rough relief 1 km away and
 flies straight), while the smoothed field still slopes towards the relief.
 
-Computation: the exact moments on the map grid (from the spline's gradient), a Gaussian filter per
-level ``b ∈ levels`` (``scipy.ndimage.gaussian_filter``, nearest-value edges), and one CasADi B-spline
-(bicubic in ``(n, e)`` with the map's not-a-knot coefficients, linear in ``b``) returning all five
-moments of every level at once; built once per flight in well under a second.
+Resolution (measured, see the README's "What is flown"): the field is computed on its own lattices,
+never on the DEM's grid, so the MPC sees the same field on a 30 m and on a 2.5 km DEM of the same
+surface. The rule, from the physics of the plan (:func:`field_levels`):
+
+- *blur floor* ``b_min`` = the distance one MPC stage can fly, ``stage_periods × Δ × U_max / c``
+  (100 m at the defaults): the plan samples the terrain at stage ends that far apart, so it cannot
+  steer by finer detail; and a Gaussian narrower than a cell does nothing (on a 2 km DEM the old
+  field at small blur was the raw piecewise cubic of 2 km cells, and Ipopt stopped at its iteration
+  limit on 37-80 % of the steps);
+- *levels* ``b_k = b_min 2^{k/2}`` (ratio √2, as the old 0-1200 m table), the field linear in ``b``
+  between two adjacent levels;
+- per level, the slopes are *sampled* at ``b_k / 4`` from the map's C² spline (four samples per blur
+  standard deviation: sampling then errs by ~exp(-2π² 4²), the truncation at 4 std by ~6e-5), smoothed
+  there, and
+  the smoothed moments tabulated at ``b_k / 2`` (two nodes per blur standard deviation: the bicubic
+  interpolant of a field smoothed by ``b`` at spacing ``b/2`` is within ~1e-3 of it, measured in the
+  tests), so every level costs the same whatever the map's size and spacing.
+
+:func:`smoothed_moments` computes one level's smoothed moments on a block of its lattice;
+:mod:`companion.field_window` keeps a fixed-size window of them around the vehicle for the MPC.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import casadi
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from terrain.terrain_map import bicubic_coefficients
 
-__all__ = ["InformationField", "DEFAULT_BLUR_LEVELS_M", "moment_measurement_information",
-           "casadi_moment_measurement_information", "terrain_moments"]
+__all__ = ["FieldLevels", "field_levels", "smoothed_moments", "moment_measurement_information",
+           "casadi_moment_measurement_information", "terrain_moments", "blur_interpolation"]
 
-#: Smoothing levels ``b`` (m, per-axis standard deviation) at which the field is tabulated.
-DEFAULT_BLUR_LEVELS_M = (0.0, 50.0, 100.0, 200.0, 300.0, 450.0, 650.0, 900.0, 1200.0)
+#: Levels per doubling of the blur (ratio √2 between adjacent levels).
+LEVELS_PER_DOUBLING = 2
+#: Number of levels: ``b_min`` to ``16 b_min`` (100-1600 m at the defaults; the old table went to 1200 m).
+N_LEVELS = 9
+#: Slope samples per blur standard deviation (the lattice on which the Gaussian is applied).
+SAMPLES_PER_BLUR = 4
+#: Field nodes per blur standard deviation (the bicubic spline the MPC evaluates).
+NODES_PER_BLUR = 2
+#: Gaussian truncation, standard deviations (``scipy.ndimage.gaussian_filter``'s default).
+GAUSSIAN_TRUNCATE = 4.0
 
 N_MOMENTS = 5
 
@@ -82,57 +107,72 @@ def casadi_moment_measurement_information(moments, measurement_cov):
     return w00 * eaa + cross + cross.T + casadi.DM(g.T @ wvv @ g)
 
 
-class InformationField:
-    """``E[m](n, e; b)`` of a :class:`terrain.TerrainMap` (numpy on the tabulated levels, CasADi anywhere).
 
-    Args:
-        terrain: the map (its grid and spline).
-        levels_m: increasing smoothing levels, the first 0.
+
+@dataclass(frozen=True)
+class FieldLevels:
+    """The blur levels ``b_k`` (m, increasing) and, per level, its sample and node spacings (m)."""
+
+    blur_m: tuple[float, ...]
+
+    @property
+    def sample_spacing_m(self) -> tuple[float, ...]:
+        """``b_k / SAMPLES_PER_BLUR``: where the slopes are sampled and smoothed."""
+        return tuple(b / SAMPLES_PER_BLUR for b in self.blur_m)
+
+    @property
+    def node_spacing_m(self) -> tuple[float, ...]:
+        """``b_k / NODES_PER_BLUR``: the nodes of the level's bicubic spline."""
+        return tuple(b / NODES_PER_BLUR for b in self.blur_m)
+
+
+def stage_distance_m(stage_periods: int, period_s: float, u_max: float, damping_c: float) -> float:
+    """The farthest one MPC stage flies: ``stage_periods × Δ × v_max`` with ``v_max = U_max / c``."""
+    return float(stage_periods) * float(period_s) * float(u_max) / float(damping_c)
+
+
+def field_levels(stage_distance: float) -> FieldLevels:
+    """``b_k = b_min 2^{k / LEVELS_PER_DOUBLING}``, ``k = 0 .. N_LEVELS - 1``, with ``b_min`` the stage distance
+    (see the module docstring for why)."""
+    if not np.isfinite(stage_distance) or stage_distance <= 0:
+        raise ValueError(f"stage distance must be > 0 (got {stage_distance!r})")
+    return FieldLevels(tuple(float(stage_distance) * 2.0 ** (k / LEVELS_PER_DOUBLING) for k in range(N_LEVELS)))
+
+
+def blur_interpolation(levels_m, blur_m: float) -> tuple[int, float]:
+    """``(k, w)`` with ``E[m](b) = (1 - w) E_k + w E_{k+1}``: linear in ``b`` between the levels around
+    ``b``, which is clamped to ``[b_0, b_{L-1}]`` (at the top, ``k = L - 2`` and ``w = 1``)."""
+    levels = np.asarray(levels_m, dtype=float)
+    b = float(np.clip(blur_m, levels[0], levels[-1]))
+    k = int(np.clip(np.searchsorted(levels, b, side="right") - 1, 0, levels.size - 2))
+    return k, float((b - levels[k]) / (levels[k + 1] - levels[k]))
+
+
+def gaussian_radius_samples(blur_m: float, spacing_m: float) -> int:
+    """Half-width in samples of ``scipy.ndimage.gaussian_filter``'s kernel: ``int(truncate σ + 0.5)``, σ in samples."""
+    return int(GAUSSIAN_TRUNCATE * blur_m / spacing_m + 0.5)
+
+
+def smoothed_moments(terrain, blur_m: float, spacing_m: float, first: tuple[int, int],
+                     shape: tuple[int, int]) -> np.ndarray:
+    r"""``E[m]`` smoothed by ``b`` on a block of the lattice ``(i Δ_s, j Δ_s)`` (``Δ_s`` = ``spacing_m``):
+
+    .. math::  E[m](n_i, e_j; b) = \sum_{p, q} g_b(i - p) g_b(j - q)\, m(\mathrm{clamp}(p Δ_s), \mathrm{clamp}(q Δ_s)),
+
+    ``g_b`` the normalised sampled Gaussian of std ``b/Δ_s`` samples truncated at 4 std, the slopes of
+    the map's C² spline at lattice points clamped to the map (the nearest edge value beyond it). The
+    block ``i = first[0] .. first[0] + shape[0] - 1`` (likewise ``j``) is padded by the kernel's
+    half-width before filtering, so its values do not depend on the block: two blocks agree exactly
+    where they overlap. Returns ``(5, shape[0], shape[1])``.
     """
-
-    def __init__(self, terrain, levels_m=DEFAULT_BLUR_LEVELS_M):
-        levels = np.asarray(levels_m, dtype=float)
-        if levels.ndim != 1 or levels.size < 2 or levels[0] != 0.0 or np.any(np.diff(levels) <= 0):
-            raise ValueError(f"levels_m: expected increasing levels starting at 0 (got {list(levels_m)})")
-        self.terrain = terrain
-        self.levels_m = levels
-        north, east = terrain.north_m, terrain.east_m
-        grid_n, grid_e = np.meshgrid(north, east, indexing="ij")
-        _, grad_n, grad_e = terrain.elevation_and_gradient(grid_n.ravel(), grid_e.ravel())
-        exact = np.moveaxis(terrain_moments(grad_n, grad_e).reshape(north.size, east.size, N_MOMENTS), -1, 0)
-        d_north, d_east = terrain.spacing_m
-        tables = np.empty((N_MOMENTS, north.size, east.size, levels.size))
-        for k, level in enumerate(levels):
-            for i in range(N_MOMENTS):
-                tables[i, :, :, k] = exact[i] if level == 0 else gaussian_filter(
-                    exact[i], (level / d_north, level / d_east), mode="nearest")
-        self.tables = tables  # (5, nr, nc, L): the smoothed moments on the map grid
-        self._casadi_function = None
-
-    def on_grid(self, level_index: int) -> np.ndarray:
-        """The tabulated moments at level ``levels_m[level_index]``: ``(5, nr, nc)``."""
-        return self.tables[:, :, :, level_index]
-
-    def casadi_function(self) -> casadi.Function:
-        """``Function('information_moments', [north, east, blur], [m (5,)])``: bicubic in ``(n, e)`` (the
-        map's not-a-knot spline of each tabulated field), linear in ``blur``; inputs clamped to the map
-        and to ``[0, levels_m[-1]]``. Built once and cached."""
-        if self._casadi_function is None:
-            knots_north, knots_east = self.terrain.bspline_knots
-            levels = self.levels_m
-            knots_level = np.concatenate([[levels[0]], levels, [levels[-1]]])  # degree 1, clamped
-            coefficients = np.empty((N_MOMENTS, self.terrain.north_m.size + 2, self.terrain.east_m.size + 2, levels.size))
-            for k in range(levels.size):
-                for i in range(N_MOMENTS):
-                    coefficients[i, :, :, k] = bicubic_coefficients(self.tables[i, :, :, k])
-            spline = casadi.Function.bspline(
-                "information_bspline", [knots_north.tolist(), knots_east.tolist(), knots_level.tolist()],
-                coefficients.ravel(order="F").tolist(), [3, 3, 1], N_MOMENTS,
-                {"lookup_mode": ["exact", "exact", "binary"]})
-            north, east, blur = casadi.MX.sym("north"), casadi.MX.sym("east"), casadi.MX.sym("blur")
-            n0, n1, e0, e1 = self.terrain.extent
-            point = casadi.vertcat(casadi.fmin(casadi.fmax(north, n0), n1), casadi.fmin(casadi.fmax(east, e0), e1),
-                                   casadi.fmin(casadi.fmax(blur, levels[0]), levels[-1]))
-            self._casadi_function = casadi.Function("information_moments", [north, east, blur], [spline(point)],
-                                                    ["north", "east", "blur"], ["moments"], {"never_inline": True})
-        return self._casadi_function
+    pad = gaussian_radius_samples(blur_m, spacing_m)
+    rows = (np.arange(first[0] - pad, first[0] + shape[0] + pad)) * spacing_m
+    cols = (np.arange(first[1] - pad, first[1] + shape[1] + pad)) * spacing_m
+    n0, n1, e0, e1 = terrain.extent
+    grid_n, grid_e = np.meshgrid(np.clip(rows, n0, n1), np.clip(cols, e0, e1), indexing="ij")
+    _, grad_n, grad_e = terrain.elevation_and_gradient(grid_n.ravel(), grid_e.ravel())
+    exact = terrain_moments(grad_n, grad_e).reshape(rows.size, cols.size, N_MOMENTS)
+    sigma = blur_m / spacing_m
+    inner = (slice(pad, pad + shape[0]), slice(pad, pad + shape[1]))
+    return np.stack([gaussian_filter(exact[:, :, i], sigma, mode="nearest", truncate=GAUSSIAN_TRUNCATE)[inner]
+                     for i in range(N_MOMENTS)])

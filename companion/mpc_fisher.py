@@ -15,7 +15,9 @@ At each control period, with the filter's posterior:
     information is satisfied once *some* scenarios are informed; the averaged criterion wants all of
     them informed, which is what moves the whole cloud (and so the truth) onto the relief;
 
-  the scenario information uses the smoothed slope moments of :mod:`companion.information_field`;
+  the scenario information uses the smoothed slope moments of :mod:`companion.information_field`,
+  read from a fixed-size window around the cloud whose B-spline coefficients are NLP parameters
+  (:mod:`companion.field_window`): the solver's size and build time do not depend on the map's;
 - minimise
 
   .. math::
@@ -79,7 +81,8 @@ from companion.fisher import (
     g_fish,
     initial_information,
 )
-from companion.information_field import InformationField, casadi_moment_measurement_information
+from companion.field_window import SLOT_PARAMETERS, InformationWindow, window_cells
+from companion.information_field import casadi_moment_measurement_information, field_levels, stage_distance_m
 from companion.lyapunov import StabilisingFeedback
 from companion.particle_filter import Posterior
 from companion.plant_model import PlantModel, discretise
@@ -171,7 +174,7 @@ class FisherDriftMpc:
                  sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
                  n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, solve_deadline_s: float = 0.5,
                  stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0,
-                 information_blur: float = 1.0, information_field: InformationField | None = None,
+                 information_blur: float = 1.0, information_field: InformationWindow | None = None,
                  information_average: str = "criterion", solver_variant: str | None = None,
                  solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None):
         self.feedback = feedback
@@ -200,7 +203,8 @@ class FisherDriftMpc:
         if information_average not in INFORMATION_AVERAGES:
             raise ValueError(f"information_average: must be one of {INFORMATION_AVERAGES} (got {information_average!r})")
         self.information_average = information_average
-        self._field = information_field if information_field is not None else InformationField(terrain)
+        self._field = information_field if information_field is not None else self._window(terrain)
+        self._parameters = None  # the NLP's parameter vector (casadi.DM), built at the first step
         self.solver_variant = DEFAULT_SOLVER_VARIANT if solver_variant is None else solver_variant
         if self.solver_variant not in SOLVER_VARIANTS:
             raise ValueError(f"solver_variant: must be one of {tuple(SOLVER_VARIANTS)} (got {solver_variant!r})")
@@ -222,13 +226,14 @@ class FisherDriftMpc:
         scale = sym.sym("scale")
         fish_weight = sym.sym("fish_weight")  # fisher-distance: the time-decreasing weight
         distance_scale = sym.sym("distance_scale")
-        blur = sym.sym("blur")
+        field = [sym.sym("field_slots", 2 * SLOT_PARAMETERS)] + [
+            sym.sym(f"field_{label}", self._field.coefficients_per_slot) for label in ("a", "b")]
         jh0 = sym.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
         scale_h = sym.sym("scale_h")  # tr of the posterior's horizontal covariance
         target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
-        moments_of = self._moments_of(S, blur, sym, wrapped)
+        moments_of = self._moments_of(S, field, sym, wrapped)
         x = x0
         J = j0
         jl = [casadi.repmat(jh0[k], 1, S) for k in range(3)]
@@ -257,46 +262,63 @@ class FisherDriftMpc:
         if self.drift is not None:
             constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
         params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, fish_weight,
-                                distance_scale, blur, jh0, scale_h)
+                                distance_scale, jh0, scale_h, *field)
         return {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
 
-    def _moments_of(self, S: int, blur, sym, wrapped: bool):
-        """``moments_of(north (1, S), east (1, S)) -> (5, S)``: the information field at the scenarios.
+    def _window(self, terrain) -> InformationWindow:
+        """The field's window, sized by the physics of the plan (:mod:`companion.information_field`): the blur
+        floor is the distance one stage flies, the window covers the plan's reach, a re-centring margin of
+        the same length and three standard deviations of the cloud."""
+        fb = self.feedback
+        stage = stage_distance_m(self.stage_periods, fb.period_s, fb.u_max, fb.damping_c)
+        levels = field_levels(stage)
+        reach = self.horizon * stage
+        n_cells = window_cells(reach, reach, levels.blur_m[0], self.information_blur)
+        return InformationWindow(terrain, levels, n_cells, reach)
 
-        Unless ``wrapped``, the field's B-spline is mapped over the scenarios directly, the clamping to
-        the map and to the tabulated blur levels done on whole rows, instead of calling the field's
-        function (clamping, then the same B-spline) once per point: the same values, half the time.
-        The two are compared once here, on and off the map; any difference falls back to the field's.
+    def _moments_of(self, S: int, field, sym, wrapped: bool):
+        """``moments_of(north (1, S), east (1, S)) -> (5, S)``: the information field at the scenarios, from the
+        field's parameters ``field`` (slot parameters, two coefficient blocks).
+
+        The window's B-spline is evaluated on whole rows; ``wrapped`` evaluates it point by point (the same
+        operations, one call per scenario). In an SX graph the window is a call node (its symbolic index
+        into the coefficients exists only in MX).
         """
-        field = self._field.casadi_function()
-        blur_row = casadi.repmat(blur, 1, S)
-        wrapped_map = field.map(S)
-        if not wrapped:
-            try:
-                spline = field.find_function("information_bspline")
-            except RuntimeError:
-                spline = None
-            if spline is not None:
-                n0, n1, e0, e1 = self._field.terrain.extent
-                levels = self._field.levels_m
-                if sym is casadi.SX:  # an SX graph keeps the B-spline as a call node
-                    point = casadi.MX.sym("point", 3)
-                    spline = casadi.Function("information_spline", [point], [spline(point)], {"never_inline": True})
-                spline_map = spline.map(S)
+        window = self._field
+        if sym is casadi.SX or wrapped:
+            points = 1 if wrapped else S
+            rows = [casadi.MX.sym(label, 1, points) for label in ("north", "east")]
+            parameters = [casadi.MX.sym(f"p{i}", f.shape[0]) for i, f in enumerate(field)]
+            function = casadi.Function("information_window", rows + parameters,
+                                       [window.casadi_moments(*rows, *parameters)], {"never_inline": True})
+            if wrapped:
+                return lambda north, east: casadi.horzcat(*[function(north[:, l], east[:, l], *field)
+                                                            for l in range(S)])
+            return lambda north, east: function(north, east, *field)
+        return lambda north, east: window.casadi_moments(north, east, *field)
 
-                def lean(north, east, blur_row):
-                    return spline_map(casadi.vertcat(casadi.fmin(casadi.fmax(north, n0), n1),
-                                                     casadi.fmin(casadi.fmax(east, e0), e1),
-                                                     casadi.fmin(casadi.fmax(blur_row, levels[0]), levels[-1])))
+    def _field_parameters(self, posterior: Posterior, step_parameters: np.ndarray) -> casadi.DM:
+        """The NLP's parameter vector: this step's ``step_parameters`` then the field's (:mod:`companion.field_window`).
 
-                rows = [casadi.MX.sym(label, 1, S) for label in ("north", "east", "blur")]
-                check = casadi.Function("check", rows, [lean(*rows) - wrapped_map(*rows)])
-                probe = np.random.default_rng(0).uniform(-0.1, 1.1, (3, S))  # 10 % beyond every edge
-                probe = probe * np.array([[n1 - n0], [e1 - e0], [levels[-1]]]) + np.array([[n0], [e0], [0.0]])
-                if float(np.max(np.abs(np.asarray(check(*probe))))) == 0.0:
-                    return lambda north, east: lean(north, east, blur_row)
-                log.warning("the mapped information B-spline differs from the field's function: using the field's")
-        return lambda north, east: wrapped_map(north, east, blur_row)
+        The blur is ``b = information_blur × σ_h`` (σ_h the cloud's horizontal std per axis), clamped to the
+        field's levels; the window is re-centred or re-levelled when needed. The vector is one ``casadi.DM``
+        kept between steps, only its changed parts written (a fresh numpy vector of the field's ~10⁵ values
+        costs ~10 ms to convert per solve; a slice of it, 0.2 ms).
+        """
+        cov = np.asarray(posterior.cov, dtype=float)
+        sigma_h = float(np.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0)))
+        changed = self._field.update(np.asarray(posterior.mean, dtype=float)[:2], sigma_h,
+                                     self.information_blur * sigma_h)
+        n_step, n_coefficients = step_parameters.size, self._field.coefficients_per_slot
+        if self._parameters is None:
+            self._parameters = casadi.DM.zeros(n_step + self._field.n_parameters, 1)
+            changed = [0, 1]
+        slots = np.concatenate([step_parameters, self._field.slot_parameters()])
+        self._parameters[:slots.size] = slots
+        for slot in changed:
+            first = slots.size + slot * n_coefficients
+            self._parameters[first:first + n_coefficients] = self._field.slot_coefficients(slot)
+        return self._parameters
 
     def _build(self, w_eco: float, solve_deadline_s: float):
         T, S = self.horizon, self.n_scenarios
@@ -398,12 +420,12 @@ class FisherDriftMpc:
         scale = max(g_fish(j0, self.fisher_kind), 1e-9) if self.fisher_kind == "A" else 1.0
         distance = max(float(np.linalg.norm(x_hat[:3] - self.feedback.target)), 100.0)
         cov = np.asarray(posterior.cov, dtype=float)
-        blur = self.information_blur * float(np.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0)))
         horizontal = cov[:2, :2] + 1e-6 * np.eye(2)
         jh = np.linalg.inv(horizontal)
-        params = np.concatenate([x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
-                                 [scale, self.fisher_weight_at(posterior.time_s), distance, blur,
-                                  jh[0, 0], jh[0, 1], jh[1, 1], float(np.trace(horizontal))]])
+        params = self._field_parameters(posterior, np.concatenate([
+            x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
+            [scale, self.fisher_weight_at(posterior.time_s), distance, jh[0, 0], jh[0, 1], jh[1, 1],
+             float(np.trace(horizontal))]]))
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         arguments = {"x0": guess, "p": params, "lbg": -np.inf, "ubg": self._ubg}
         if self._warm_lam_g is not None and self._warm is not None:

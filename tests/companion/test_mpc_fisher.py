@@ -131,3 +131,43 @@ def test_an_unknown_solver_variant_is_refused():
     with pytest.raises(ValueError, match="solver_variant"):
         FisherDriftMpc(feedback, None, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2), horizon=4,
                        n_scenarios=4, solver_variant="fastest-please")
+
+
+def wavy_surface(north, east):
+    """A smooth surface of 8-10 km wavelengths (relief ±90 m, slopes up to ~0.05)."""
+    return (300.0 + 60.0 * np.sin(2 * np.pi * north / 10000.0) * np.cos(2 * np.pi * east / 8000.0)
+            + 30.0 * np.sin(2 * np.pi * (north + east) / 9000.0))
+
+
+def sampled_map(spacing):
+    from terrain import TerrainMap
+
+    axis = np.arange(0.0, 20000.0 + spacing / 2, spacing)
+    return TerrainMap(axis, axis, wavy_surface(axis[:, None], axis[None, :]), name=f"wavy {spacing:g} m")
+
+
+def test_the_same_surface_on_a_50_m_and_a_1_km_grid_gives_the_same_plan():
+    """The field is built on its own lattices from the map's spline, so the DEM's spacing only enters through
+    the spline's own error: on 1 km cells the slope errs by up to (kh)³/24 ≈ 2 % (k = 2π/8 km) pointwise, and
+    the Gaussian (b ≥ 300 m here) averages that oscillating error down to ~0.1 % (measured); the plans from
+    the same scenarios must then agree to ~0.1 % of U_max, and both solve well inside the iteration limit.
+    (The field on the DEM's own grid, before: |Δu0| = 6.8e-3 m/s², 15 and 21 iterations.)"""
+    fine, coarse = sampled_map(50.0), sampled_map(1000.0)
+    target = np.array([16000.0, 12000.0, -700.0])
+    feedback = StabilisingFeedback.from_parameters(target, 0.1, 1.0, 2.0, 20.0)
+    mean = np.array([6000.0, 5000.0, -700.0, 2.0, 1.0, 0.0])
+    posterior = cloud_posterior(mean, np.array([300.0, 300.0, 10.0, 0.5, 0.5, 0.2]), seed=5)
+    results = []
+    for terrain in (fine, coarse):
+        drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
+                                                np.random.default_rng(1))
+        policy = FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
+                                horizon=8, n_scenarios=10)
+        result = policy.step(posterior)
+        assert result.success and result.mode == "mpc", (terrain.name, result.status)
+        assert 0 < result.iterations <= 50, (terrain.name, result.iterations)
+        assert np.linalg.norm(result.u_ned) <= 2.0 + 1e-6 and drift.satisfied(posterior.mean, result.u_ned)
+        results.append((result, policy._field.values(np.array([6000.0]), np.array([5000.0]))))
+    (a, field_a), (b, field_b) = results
+    assert np.abs(field_a - field_b).max() <= 0.01 * np.abs(field_a).max()  # the two fields: the spline's error
+    assert np.linalg.norm(a.u_ned - b.u_ned) <= 1e-3 * 2.0, (a.u_ned, b.u_ned)
