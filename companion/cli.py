@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     # Heavy imports after argument parsing so that --help is fast.
     from companion.mavlink_io import CompanionLink
     from companion.service import CompanionService
+    from companion.startup import StartupAnnouncer
     from link.signing import key_fingerprint, load_signing_key
     from link.tlog import TlogWriter
     from terrain import TerrainError, load_map
@@ -61,7 +62,6 @@ def main(argv: list[str] | None = None) -> int:
         mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy)
         key_path = args.signing_key_file or mission.resolve_signing_key_path()
         key = None if key_path is None else load_signing_key(key_path)
-        terrain = load_map(mission.resolve_map_path())
         lk = mission.link
         if args.log_dir is not None:
             tlog = TlogWriter(args.log_dir / "companion.tlog", append=args.resume)
@@ -70,7 +70,15 @@ def main(argv: list[str] | None = None) -> int:
         if key is not None:
             link.enable_signing(key)
             log.info("MAVLink 2 signing on (key id %s)", key_fingerprint(key))
-        service = CompanionService(mission, terrain, link, log_dir=args.log_dir, resume=args.resume)
+        # The map and the solver can take seconds on a full-size DEM: heart-beat (MAV_STATE_BOOT) meanwhile and
+        # say what is being done, so that the vehicle tells a slow start from a dead link.
+        with StartupAnnouncer(link) as announce:
+            announce.say(f"loading map {mission.map.spec}")
+            terrain = load_map(mission.resolve_map_path())
+            rows, cols = terrain.elevation_m.shape
+            policy = args.policy or mission.policy.name
+            announce.say(f"building {policy} for a {rows}x{cols} map")
+            service = CompanionService(mission, terrain, link, log_dir=args.log_dir, resume=args.resume)
     except (MissionError, TerrainError, ConnectionError, ValueError, OSError) as exc:
         log.error("%s", exc)
         if tlog is not None:

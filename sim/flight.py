@@ -196,15 +196,6 @@ class Flight:
         if self.signing_key is not None:
             self.vehicle.report_signature_rejections(self.t_s)
 
-    def wait_for_companion(self, timeout_s: float, alive=lambda: True) -> bool:
-        """Block until the companion's first HEARTBEAT (wall time); False on timeout or if ``alive()`` fails."""
-        deadline = time.monotonic() + timeout_s
-        while self.vehicle.companion.heartbeat_wall_s is None:
-            if time.monotonic() > deadline or not alive():
-                return False
-            self.poll(0.05)
-        return True
-
     def _write_truth(self, row) -> None:
         self.outcome.truth.append(row)
         self._truth_csv.writerow([f"{v:.6f}" if isinstance(v, float) else v for v in row])

@@ -31,7 +31,8 @@ from sim.flight import Flight
 from sim.flight_report import estimation_errors, read_particle_snapshots
 from sim.plots import plot_errors, plot_trajectory
 
-__all__ = ["fly", "FlightError", "write_plots", "last_error_line", "die_with_parent", "CompanionProcess"]
+__all__ = ["fly", "FlightError", "write_plots", "last_error_line", "die_with_parent", "CompanionProcess",
+           "wait_until_ready"]
 
 log = logging.getLogger(__name__)
 
@@ -126,14 +127,14 @@ class CompanionProcess:
                     self.restart_at_s = t_s + faults.companion_restart_after_s
         if self.restart_at_s is not None and t_s >= self.restart_at_s - 1e-9:
             self.restart_at_s = None
-            heard = flight.vehicle.companion.heartbeat_count
+            heard = flight.vehicle.companion.ready_count
             self.start(self.port, resume=True)
             self.restarted_at_s.append(t_s)
             flight.vehicle.send_statustext(t_s, f"fault injection: companion restarted at t={t_s:.1f} s", severity=5)
             if self.mission.sim.mode == "lockstep":
-                deadline = time.monotonic() + self.mission.link.connect_timeout_s
-                while flight.vehicle.companion.heartbeat_count == heard and time.monotonic() < deadline and self.alive():
-                    flight.poll(0.05)
+                reason = wait_until_ready(flight, self.mission.link.connect_timeout_s, self.alive, ready_before=heard)
+                if reason is not None:
+                    log.warning("restarted companion not ready: %s", reason)
 
     def stop(self) -> int | None:
         code = _stop(self.proc)
@@ -141,6 +142,41 @@ class CompanionProcess:
             self.stderr_file.close()
             self.stderr_file = None
         return code
+
+
+def wait_until_ready(flight: Flight, timeout_s: float, alive=lambda: True, ready_before: int = 0) -> str | None:
+    """Wait (wall time, up to ``timeout_s``) until the companion sends a HEARTBEAT that is not MAV_STATE_BOOT
+    (more than ``ready_before`` of them: a restarted companion's first), logging what it says meanwhile.
+
+    A companion heart-beats with MAV_STATE_BOOT and announces each long start-up step by STATUSTEXT
+    ("loading map ...", "building fisher-drift MPC ..."), so that a slow start is told from a dead link.
+    Returns None once it is ready, else why not, in one line: the companion exited, or it was heard but
+    not ready (naming the last thing it said and when), or nothing was heard at all.
+    """
+    view = flight.vehicle.companion
+    started = time.monotonic()
+    deadline = started + timeout_s
+    booting_logged = False
+    while view.ready_count <= ready_before:
+        if not alive():
+            return "the companion exited"
+        if view.heartbeat_count and not booting_logged:
+            booting_logged = True
+            log.info("companion heard after %.1f s, starting up (MAV_STATE_BOOT)", time.monotonic() - started)
+        now = time.monotonic()
+        if now > deadline:
+            if view.texts:
+                wall, text = view.texts[-1]
+                return (f"the companion was still starting up after {timeout_s:.0f} s (link.connect_timeout_s); "
+                        f"its last message, {now - wall:.1f} s before: {text!r}")
+            if view.heartbeat_count:
+                return f"the companion heart-beats but was still starting up after {timeout_s:.0f} s " \
+                       "(link.connect_timeout_s)"
+            return (f"no companion heartbeat on udp 127.0.0.1:{flight.port} within {timeout_s:.0f} s "
+                    "(link.connect_timeout_s): nothing heard from it")
+        flight.poll(0.05)
+    log.info("companion ready after %.1f s", time.monotonic() - started)
+    return None
 
 
 def last_error_line(path: Path, fallback_to_last_line: bool = False) -> str:
@@ -213,14 +249,14 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
             companion = CompanionProcess(mission, mission_path, out_dir)
             companion.start(flight.port)
             alive, on_frame = companion.alive, companion.on_frame
-        if not flight.wait_for_companion(mission.link.connect_timeout_s, alive):
+        not_ready = wait_until_ready(flight, mission.link.connect_timeout_s, alive)
+        if not_ready is not None:
             if companion is not None and not companion.alive():
                 companion.stderr_file.flush()
                 reason = last_error_line(out_dir / "companion.stderr")
                 raise FlightError(f"the companion exited with status {companion.proc.returncode} before connecting"
                                   + (f": {reason}" if reason else f" (see {out_dir / 'companion.stderr'})"))
-            raise FlightError(f"no companion heartbeat on udp 127.0.0.1:{flight.port} within "
-                              f"{mission.link.connect_timeout_s:.0f} s (link.connect_timeout_s)")
+            raise FlightError(not_ready)
         log.info("companion connected; flying %s (%s, policy %s, seed %d)", mission.name, mission.sim.mode,
                  mission.policy.name, mission.seed)
         outcome = flight.run(alive=alive, progress=_Progress(mission), on_frame=on_frame)

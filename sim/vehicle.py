@@ -41,6 +41,10 @@ class CompanionView:
 
     heartbeat_wall_s: float | None = None
     heartbeat_count: int = 0
+    #: heartbeats whose ``system_status`` is not MAV_STATE_BOOT (a booting companion heart-beats while it builds)
+    ready_count: int = 0
+    system_status: int | None = None
+    texts: list = field(default_factory=list)  # (wall_s, text) of the companion's STATUSTEXTs
     last_setpoint_stamp_ms: int = -1
     in_target: bool = False
     in_target_stamp_ms: int = -1
@@ -205,6 +209,9 @@ class VehicleProtocol:
             if from_companion:
                 self.companion.heartbeat_wall_s = wall_s
                 self.companion.heartbeat_count += 1
+                self.companion.system_status = msg.system_status
+                if msg.system_status != mavlink.MAV_STATE_BOOT:
+                    self.companion.ready_count += 1
                 self.autopilot.note_heartbeat(t_s)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_setpoint(t_s, msg, from_companion)
@@ -220,6 +227,7 @@ class VehicleProtocol:
                 self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, msg.time_boot_ms)
         elif kind == "STATUSTEXT" and from_companion:
             text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+            self.companion.texts.append((wall_s, text.rstrip("\x00")))
             log.info("companion: %s", text.rstrip("\x00"))
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
