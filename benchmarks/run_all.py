@@ -1,7 +1,7 @@
 """Run every benchmark, one after the other, and keep their JSON in ``benchmarks/results/``.
 
     python benchmarks/run_all.py                 # all of them (about 30-40 min on a 2-core machine)
-    python benchmarks/run_all.py --only terrain particle_filter
+    python benchmarks/run_all.py --only terrain particle_filter startup
     python benchmarks/run_all.py --quick         # smaller settings, to check that they run
 
 Each benchmark is its own script (run it alone for its options); this one runs them in sequence,
@@ -32,6 +32,7 @@ BENCHMARKS = {
     "mpc": ("bench_mpc.py", ["--flight", "{mpc_flight}"],
             ["--flight", "{mpc_flight}", "--stride", "10", "--n-scenarios", "20", "--horizons", "10"]),
     "flight": ("bench_flight.py", [], ["--time-limit", "120"]),
+    "startup": ("bench_startup.py", [], ["--sizes", "200", "1201", "--policies", "alpha", "fisher-drift"]),
 }
 
 log = logging.getLogger("run_all")
