@@ -58,6 +58,10 @@ B-spline tables: minutes and ~5.5 GB to compile, per problem, since the drift sa
 are constants of the code). An exact Hessian (Ipopt or ``sqpmethod``) cuts the iterations by half but
 costs ~10 ms per Hessian and lands in other local minima; ``sqpmethod`` stops early on many of these
 problems.
+
+These figures predate the field window (:mod:`companion.field_window`): the field is no longer a
+B-spline of the map baked into the NLP but a gather from its parameters, ``wrapped`` evaluates it point
+by point instead of on whole rows (bit-identical), and the generated C code holds no tables.
 """
 
 from __future__ import annotations
@@ -99,10 +103,10 @@ INFORMATION_AVERAGES = ("information", "criterion")
 
 #: How the NLP is built and solved, by name (measured by ``benchmarks/bench_mpc.py``):
 #:
-#: - ``graph``: ``MX``, or ``SX`` (the map's B-spline stays a call node: it cannot be expanded);
-#: - ``wrapped``: the information field's own function called once per scenario point (the clamping
-#:   inside it), as before; otherwise the same B-spline is mapped over the scenarios and the clamping
-#:   done on whole rows (the same values, bit for bit, and half the evaluation time);
+#: - ``graph``: ``MX``, or ``SX`` (the field window stays a call node: its symbolic index is MX only);
+#: - ``wrapped``: the field window evaluated once per scenario point (a call node each), as the map's
+#:   B-spline was before; otherwise the same spline is evaluated on whole rows, the clamping too
+#:   done on whole rows (the same values, bit for bit);
 #: - ``solver``: ``ipopt`` (MUMPS: the only linear solver this build has) or ``sqpmethod`` with
 #:   ``qpsol`` (DESIGN section 8: ``max_iter_ls = 10``, ``convexify_strategy = "eigen-reflect"``);
 #: - ``hessian``: ``limited-memory`` (L-BFGS) or ``exact``;
