@@ -181,13 +181,16 @@ class InformationWindow:
 
     def update(self, mean_ne, spread_m: float, blur_m: float) -> list[int]:
         """Point the slots at the two levels around ``blur_m`` (:func:`blur_interpolation`), re-centring a level's
-        window on ``mean_ne`` when the box ``mean ± (reach + 3 spread)`` leaves it; returns the slots recomputed."""
+        window on ``mean_ne`` when the box ``mean ± (reach + 3 spread)`` leaves it; returns the slots recomputed.
+        A level of weight 0 (at the floor, the blur is exactly ``b_0``) is left as it is: it contributes nothing."""
         k, w = blur_interpolation(self.levels.blur_m, blur_m)
         need = self.reach_m + SPREAD_STDS * float(spread_m)
         changed = []
-        for level in (k, k + 1):
+        for level, weight in ((k, 1.0 - w), (k + 1, w)):
             slot = level % 2
             current = self.slots[slot]
+            if weight == 0.0:
+                continue
             if current is None or current.level != level or not current.covers(mean_ne, need):
                 started = time.perf_counter()
                 self.slots[slot] = WindowLevel.compute(self.terrain, self.levels, level, mean_ne, self.n_cells)

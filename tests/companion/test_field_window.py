@@ -114,8 +114,9 @@ def test_casadi_values_and_gradients_equal_numpy(terrain):
 
 def test_the_window_follows_the_cloud_and_keeps_the_other_level(terrain):
     field = InformationWindow(terrain, LEVELS, N_CELLS, 500.0)
-    assert field.update((3000.0, 4000.0), 100.0, 100.0) == [0, 1]
-    assert field.update((3010.0, 4010.0), 100.0, 105.0) == []  # small drift, same levels: nothing recomputed
+    assert field.update((3000.0, 4000.0), 100.0, 100.0) == [0]  # at the floor: level 0 alone
+    assert field.update((3010.0, 4010.0), 100.0, 105.0) == [1]  # level 1 weighs in; level 0 is still good
+    assert field.update((3020.0, 4000.0), 100.0, 110.0) == []  # small drift, same levels: nothing recomputed
     half = field.slots[0].half_width_m
     assert field.update((3000.0 + half, 4000.0), 100.0, 105.0) == [0, 1]  # drifted past the margin
     assert field.update((3000.0 + half, 4000.0), 100.0, 150.0) == [0]  # one level up: level 1 stays in slot 1
