@@ -3,13 +3,8 @@
 import numpy as np
 import pytest
 
-from companion.drift import DriftConstraint
 from companion.localisation import LocalisationGate, horizontal_two_sigma
-from companion.lyapunov import StabilisingFeedback
-from companion.mpc_fisher import FisherDriftMpc
 from companion.particle_filter import Posterior
-from companion.plant_model import PlantModel
-from terrain import load_map
 
 TARGET = np.array([11000.0, 9000.0, -1150.0])
 
@@ -61,13 +56,8 @@ def test_gate_refuses_bounds_in_the_wrong_order():
 
 
 @pytest.fixture(scope="module")
-def policy():
-    terrain = load_map("jacksboro")
-    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
-    drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
-                                            np.random.default_rng(1))
-    return FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                          horizon=8, n_scenarios=10, solve_budget="iterations", seek_radius_m=1500.0)
+def policy(fisher_drift_factory):
+    return fisher_drift_factory(solve_budget="iterations", seek_radius_m=1500.0)
 
 
 def cloud(mean, std, n=2000, seed=3):

@@ -14,13 +14,8 @@ TARGET = np.array([11000.0, 9000.0, -1150.0])
 
 
 @pytest.fixture(scope="module")
-def policy():
-    terrain = load_map("jacksboro")
-    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
-    drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
-                                            np.random.default_rng(1))
-    return FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                          horizon=8, n_scenarios=10)
+def policy(fisher_drift_factory):
+    return fisher_drift_factory()
 
 
 def cloud_posterior(mean, std, n=2000, seed=3):
