@@ -20,17 +20,18 @@ from sim.flight_report import ErrorSeries
 __all__ = ["plot_trajectory", "plot_errors", "draw_terrain", "pick_snapshots"]
 
 
-def draw_terrain(ax, terrain, window=None) -> None:
-    """Hill-shaded elevation (``LightSource`` from the north-west) with a colour bar of metres."""
-    n, e, z = terrain.north_m, terrain.east_m, terrain.elevation_m
-    if window is not None:
-        n0, n1, e0, e1 = window
-        rows = np.flatnonzero((n >= n0) & (n <= n1))
-        cols = np.flatnonzero((e >= e0) & (e <= e1))
-        if len(rows) > 2 and len(cols) > 2:
-            n, e, z = n[rows], e[cols], z[np.ix_(rows, cols)]
+def draw_terrain(ax, terrain, window=None, pixels: int = 400) -> None:
+    """Hill-shaded elevation (``LightSource`` from the north-west) with a colour bar of metres.
+
+    The surface drawn is the map's own interpolant (what the altimeter sees) sampled on a
+    ``pixels × pixels`` raster over ``window`` (default: the whole map), so a coarse DEM shows the
+    smooth surface that is flown, not blocks, and any window is filled to its edges."""
+    n0, n1, e0, e1 = terrain.extent if window is None else window
+    n, e = np.linspace(n0, n1, pixels), np.linspace(e0, e1, pixels)
+    grid_n, grid_e = np.meshgrid(n, e, indexing="ij")
+    z = terrain.elevation(grid_n.ravel(), grid_e.ravel()).reshape(grid_n.shape)
     light = LightSource(azdeg=315, altdeg=45)
-    dn, de = terrain.spacing_m
+    dn, de = n[1] - n[0], e[1] - e[0]
     shaded = light.shade(z[::-1], cmap=plt.cm.gist_earth, vert_exag=2.0, dx=de, dy=dn, blend_mode="soft",
                          vmin=float(np.min(z)), vmax=float(np.max(z)))
     ax.imshow(shaded, extent=(e[0], e[-1], n[0], n[-1]), origin="upper", interpolation="bilinear")
