@@ -16,8 +16,9 @@ The dual policy also uses the verdict to decide between *seeking* information an
 - the filter becomes *localised* when ``σ₂ ≤ L``, and stays so until ``σ₂ > L_lost``
   (``target.relocalise_2sigma_m``, 100 m by default: flying over flat ground the position
   uncertainty grows like a random walk, ``σ² ≈ σ₀² + σ_p² t/Δ`` per axis, so this is minutes);
-- the policy *seeks* unless the filter is localised; and inside ``C`` it also seeks whenever
-  ``σ₂ > L`` (arriving needs ``σ₂ ≤ L`` there, and waiting would not shrink it).
+- the policy *seeks* unless the filter is localised; and inside ``C`` with ``σ₂ > L`` the latch
+  is released (arriving needs ``σ₂ ≤ L`` there, and waiting would not shrink it), so the search
+  goes on until ``σ₂ ≤ L`` even where it leaves ``C``.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ class Localisation:
     two_sigma_m: ``σ₂`` of the posterior; localised: ``σ₂ ≤ L`` now; latched: localised with
     hysteresis (set at ``σ₂ ≤ L``, cleared at ``σ₂ > L_lost``); in_target_set: the estimate is in
     ``C``; arrived: in ``C`` and localised (or in ``C`` when localisation is not required);
-    seeking: the dual policy should seek information rather than make progress.
+    seeking: the dual policy should seek information rather than make progress; relocalising:
+    seeking after the filter was localised once, or with the estimate in ``C``.
     """
 
     two_sigma_m: float
@@ -51,6 +53,7 @@ class Localisation:
     in_target_set: bool
     arrived: bool
     seeking: bool
+    relocalising: bool = False
 
 
 class LocalisationGate:
@@ -71,6 +74,7 @@ class LocalisationGate:
         self.lost_two_sigma_m = float(lost_two_sigma_m)
         self.required = bool(required)
         self.latched = False
+        self.ever_localised = False
 
     def update(self, cov, in_target_set: bool) -> Localisation:
         """The verdict for a posterior of covariance ``cov`` whose mean is (or is not) in ``C``."""
@@ -78,9 +82,16 @@ class LocalisationGate:
         localised = sigma2 <= self.two_sigma_m
         if localised:
             self.latched = True
+            self.ever_localised = True
         elif not sigma2 <= self.lost_two_sigma_m:  # also clears on NaN
             self.latched = False
         in_c = bool(in_target_set)
-        seeking = not self.latched or (in_c and not localised)
+        if in_c and not localised:
+            # Arrived unlocalised: seek until localised again, even once the search leaves C (else alpha,
+            # still latched, flies back into C at once, and the two alternate at C's edge: measured on
+            # lake-ridge-west, 600 s of it while 2σ grew from 61 to 100 m).
+            self.latched = False
+        seeking = not self.latched
         arrived = in_c and (localised or not self.required)
-        return Localisation(sigma2, localised, self.latched, in_c, arrived, seeking)
+        relocalising = seeking and (in_c or self.ever_localised)
+        return Localisation(sigma2, localised, self.latched, in_c, arrived, seeking, relocalising)

@@ -308,7 +308,19 @@ class FisherDriftMpc:
             return lambda north, east: function(north, east, *field)
         return lambda north, east: window.casadi_moments(north, east, *field)
 
-    def _field_parameters(self, posterior: Posterior, step_parameters: np.ndarray) -> casadi.DM:
+    def relocalise_blur_m(self, localisation: Localisation | None) -> float:
+        """The least blur of the field while the filter *re*-localises (it was localised once, or the
+        estimate is in ``C`` unlocalised): half the seek radius. The cloud is compact then, so the blur
+        of ``information_blur × σ_h`` would show the plan only the flat ground around it, with zero
+        gradient (measured on lake-ridge-west: in ``C`` with 2σ = 61 m over the water, the vehicle hovered
+        for 1100 s while the ridge 0.9 km away could have relocalised it); blurred by half the radius,
+        relief anywhere in the seek set shows its gradient. 0 otherwise (the first search keeps its blur)."""
+        if self.drift is None or localisation is None or not localisation.relocalising:
+            return 0.0
+        return 0.5 * self.seek_radius_m
+
+    def _field_parameters(self, posterior: Posterior, step_parameters: np.ndarray,
+                          blur_floor_m: float = 0.0) -> casadi.DM:
         """The NLP's parameter vector: this step's ``step_parameters`` then the field's (:mod:`companion.field_window`).
 
         The blur is ``b = information_blur × σ_h`` (σ_h the cloud's horizontal std per axis), clamped to the
@@ -319,7 +331,7 @@ class FisherDriftMpc:
         cov = np.asarray(posterior.cov, dtype=float)
         sigma_h = float(np.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0)))
         changed = self._field.update(np.asarray(posterior.mean, dtype=float)[:2], sigma_h,
-                                     self.information_blur * sigma_h)
+                                     max(self.information_blur * sigma_h, blur_floor_m))
         n_step, n_coefficients = step_parameters.size, self._field.coefficients_per_slot
         if self._parameters is None:
             self._parameters = casadi.DM.zeros(n_step + self._field.n_parameters, 1)
@@ -458,7 +470,7 @@ class FisherDriftMpc:
         params = self._field_parameters(posterior, np.concatenate([
             x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
             [scale, self.fisher_weight_at(posterior.time_s), distance, jh[0, 0], jh[0, 1], jh[1, 1],
-             float(np.trace(horizontal))]]))
+             float(np.trace(horizontal))]]), blur_floor_m=self.relocalise_blur_m(localisation))
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         ubg = self._ubg
         if self.drift is not None and not drift_active:

@@ -41,11 +41,32 @@ def test_arrival_needs_the_target_set_and_the_bound_and_inside_c_an_unlocalised_
     gate = LocalisationGate(50.0, 100.0)
     gate.update(cov_with_two_sigma(40.0), in_target_set=False)  # latched on the way
     v = gate.update(cov_with_two_sigma(70.0), in_target_set=True)
-    assert v.in_target_set and v.latched and not v.arrived and v.seeking  # waiting in C would not help
+    assert v.in_target_set and not v.latched and not v.arrived and v.seeking  # waiting in C would not help
+    v = gate.update(cov_with_two_sigma(72.0), in_target_set=False)  # the search left C: it goes on
+    assert v.seeking and not v.latched
     v = gate.update(cov_with_two_sigma(45.0), in_target_set=True)
     assert v.arrived and not v.seeking
     lenient = LocalisationGate(50.0, 100.0, required=False)
     assert lenient.update(cov_with_two_sigma(700.0), in_target_set=True).arrived
+
+
+def test_relocalising_is_seeking_after_a_fix_or_inside_the_target_set():
+    gate = LocalisationGate(50.0, 100.0)
+    v = gate.update(cov_with_two_sigma(800.0), in_target_set=False)
+    assert v.seeking and not v.relocalising  # the first search
+    assert gate.update(cov_with_two_sigma(800.0), in_target_set=True).relocalising  # arrived lost
+    gate.update(cov_with_two_sigma(40.0), in_target_set=False)
+    v = gate.update(cov_with_two_sigma(120.0), in_target_set=False)  # lost again after a fix
+    assert v.seeking and v.relocalising
+
+
+def test_relocalising_blurs_the_field_by_half_the_seek_radius(policy):
+    gate = LocalisationGate(50.0, 100.0)
+    first = gate.update(cov_with_two_sigma(800.0), in_target_set=False)
+    assert policy.relocalise_blur_m(first) == 0.0 and policy.relocalise_blur_m(None) == 0.0
+    gate.update(cov_with_two_sigma(40.0), in_target_set=False)
+    again = gate.update(cov_with_two_sigma(120.0), in_target_set=False)
+    assert policy.relocalise_blur_m(again) == pytest.approx(0.5 * policy.seek_radius_m)
 
 
 def test_gate_refuses_bounds_in_the_wrong_order():
