@@ -449,11 +449,11 @@ class FisherDriftMpc:
         x_hat = np.asarray(posterior.mean, dtype=float)
         alpha = self.feedback.control(x_hat)
         in_c = bool(self.feedback.in_target_set(x_hat))
-        seeking = self.drift is not None and localisation is not None and localisation.seeking
+        gated = self.drift is not None and localisation is not None  # fisher-drift with a verdict
+        seeking = gated and localisation.seeking
         if in_c and not seeking:
             return PolicyResult(alpha, "inside_target", solve_time_s=time.perf_counter() - start)
-        if (self.drift is not None and localisation is not None and not localisation.seeking
-                and self.localised_feedback):
+        if gated and not seeking and self.localised_feedback:
             return PolicyResult(alpha, "localised", solve_time_s=time.perf_counter() - start)
         drift_active = self.drift_active(x_hat, localisation)
         T, S = self.horizon, self.n_scenarios

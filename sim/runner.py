@@ -321,10 +321,10 @@ def last_value(diag_log, name: str) -> float | None:
 def end_detail(mission: Mission, outcome, diag_log) -> str:
     """Why the flight ended, in words: for a time limit, whether the estimate was in ``C`` and how far
     the filter was from localised (``sigma_h_m`` is ``sqrt(P_nn + P_ee)``, so 2σ is twice it)."""
+    if outcome.end_reason == "target_set":
+        return "estimate in the target set" + (" with the filter localised" if mission.target.require_localised else "")
     if outcome.end_reason != "time_limit":
-        return {"target_set": "estimate in the target set with the filter localised" if
-                mission.target.require_localised else "estimate in the target set"}.get(outcome.end_reason,
-                                                                                       outcome.end_reason)
+        return outcome.end_reason
     sigma_h = last_value(diag_log, "sigma_h_m")
     two_sigma = "unknown" if sigma_h is None else f"{2 * sigma_h:.0f} m"
     bound = mission.target.localised_2sigma_m

@@ -56,7 +56,6 @@ Every unusable file raises :class:`TerrainError` with a one-line message naming 
 
 from __future__ import annotations
 
-import functools
 import glob
 import logging
 import math
@@ -138,16 +137,15 @@ def load_map(
     """
     from terrain.builtin import BUILTIN_MAPS, load_builtin
 
-    reshape = lambda terrain: terrain  # noqa: E731
+    shape: dict = {}
     if isinstance(spec, MapSource):
         origin = spec.origin if origin is None else origin
         max_void_fraction = spec.max_void_fraction if max_void_fraction is None else max_void_fraction
         sea_level_m = spec.sea_level_m if sea_level_m is None else sea_level_m
-        reshape = functools.partial(reshape_map, crop_north_m=spec.crop_north_m, crop_east_m=spec.crop_east_m,
-                                    cell_m=spec.cell_m)
+        shape = {"crop_north_m": spec.crop_north_m, "crop_east_m": spec.crop_east_m, "cell_m": spec.cell_m}
         spec = spec.spec
     if isinstance(spec, str) and spec in BUILTIN_MAPS:
-        return reshape(load_builtin(spec, origin)).with_sea_level(sea_level_m)
+        return reshape_map(load_builtin(spec, origin), **shape).with_sea_level(sea_level_m)
     if isinstance(spec, str) and not Path(spec).suffix and not Path(spec).exists() and not glob.has_magic(spec):
         builtins = ", ".join(sorted(BUILTIN_MAPS))
         raise TerrainError(f"{spec}: no such map file, and not a built-in map (built-in: {builtins})")
@@ -158,7 +156,7 @@ def load_map(
         terrain = load_srtm_mosaic(tiles, origin, max_void_fraction, label=label)
     else:
         terrain = _read_file(files[0], origin, max_void_fraction)
-    terrain = reshape(terrain).with_sea_level(sea_level_m)
+    terrain = reshape_map(terrain, **shape).with_sea_level(sea_level_m)
     n0, n1, e0, e1 = terrain.extent
     logger.info(
         "loaded %s: %d x %d, north %.0f..%.0f m, east %.0f..%.0f m, elevation %.1f..%.1f m%s",
