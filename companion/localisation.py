@@ -18,7 +18,15 @@ The dual policy also uses the verdict to decide between *seeking* information an
   uncertainty grows like a random walk, ``σ² ≈ σ₀² + σ_p² t/Δ`` per axis, so this is minutes);
 - the policy *seeks* unless the filter is localised; and inside ``C`` with ``σ₂ > L`` the latch
   is released (arriving needs ``σ₂ ≤ L`` there, and waiting would not shrink it), so the search
-  goes on until ``σ₂ ≤ L`` even where it leaves ``C``.
+  goes on until ``σ₂ ≤ L`` even where it leaves ``C``;
+- *return margin*: the way back to ``C`` may be over flat ground, where ``σ₂²`` grows at
+  ``g = 8 σ_p² / Δ`` (two axes, ``σ₂² = 4 (P_nn + P_ee)``, ``σ_p²`` of process noise per axis and period;
+  measured over flat ground on detour and lake-front: 7.8-9.1 m²/s median against the model's 8). So
+  the latch is set only at ``σ₂² ≤ L² - g t_go`` (``t_go`` the time to the target, passed by the
+  service) where that is at least ``L²/4``; farther out the return is too long for any fix to last
+  and the latch is set at ``L`` (the filter will re-localise near the target). Without it a
+  vehicle that re-localised 1.2 km from the target arrived at ``σ₂`` 52-60 m, six times over
+  (detour seed 6, 1100 s).
 """
 
 from __future__ import annotations
@@ -27,13 +35,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["horizontal_two_sigma", "Localisation", "LocalisationGate"]
+__all__ = ["horizontal_two_sigma", "flat_ground_growth_m2_s", "time_to_go_s", "Localisation", "LocalisationGate"]
 
 
 def horizontal_two_sigma(cov) -> float:
     """``σ₂ = 2 sqrt(P_nn + P_ee)`` of a (6, 6) (or at least (2, 2)) state covariance, metres."""
     p = np.asarray(cov, dtype=float)
     return float(2.0 * np.sqrt(max(p[0, 0] + p[1, 1], 0.0)))
+
+
+def flat_ground_growth_m2_s(sigma_p_m: float, period_s: float) -> float:
+    """``g = 8 σ_p² / Δ``: the growth rate of ``σ₂² = 4 (P_nn + P_ee)`` with no information (m²/s)."""
+    return 8.0 * float(sigma_p_m) ** 2 / float(period_s)
+
+
+def time_to_go_s(distance_m: float, u_max: float, damping_c: float) -> float:
+    """``d c / U_max + 1 / c``: the time to fly ``distance_m`` at the top speed ``U_max / c`` from rest
+    (the ``1 / c`` is the speed's time constant)."""
+    return float(distance_m) * float(damping_c) / float(u_max) + 1.0 / float(damping_c)
 
 
 @dataclass(frozen=True)
@@ -63,9 +82,14 @@ class LocalisationGate:
         two_sigma_m: ``L``, the localisation bound (m).
         lost_two_sigma_m: ``L_lost >= L``, above which a localised filter counts as lost again.
         required: arrival needs localisation (False: arriving is entering ``C``, as in the paper).
+        growth_m2_s: ``g``, the growth of ``σ₂²`` over flat ground (m²/s; 0: no return margin).
     """
 
-    def __init__(self, two_sigma_m: float, lost_two_sigma_m: float, required: bool = True):
+    def __init__(self, two_sigma_m: float, lost_two_sigma_m: float, required: bool = True,
+                 growth_m2_s: float = 0.0):
+        if not (np.isfinite(growth_m2_s) and growth_m2_s >= 0):
+            raise ValueError(f"growth_m2_s: must be >= 0 (got {growth_m2_s})")
+        self.growth_m2_s = float(growth_m2_s)
         if not (np.isfinite(two_sigma_m) and two_sigma_m > 0):
             raise ValueError(f"two_sigma_m: must be a positive number (got {two_sigma_m})")
         if not (np.isfinite(lost_two_sigma_m) and lost_two_sigma_m >= two_sigma_m):
@@ -76,11 +100,17 @@ class LocalisationGate:
         self.latched = False
         self.ever_localised = False
 
-    def update(self, cov, in_target_set: bool) -> Localisation:
-        """The verdict for a posterior of covariance ``cov`` whose mean is (or is not) in ``C``."""
+    def latch_bound_m(self, time_to_go_s: float) -> float:
+        """The ``σ₂`` at which the latch is set ``time_to_go_s`` from the target (the return margin)."""
+        margin = self.two_sigma_m**2 - self.growth_m2_s * max(float(time_to_go_s), 0.0)
+        return float(np.sqrt(margin)) if margin >= 0.25 * self.two_sigma_m**2 else self.two_sigma_m
+
+    def update(self, cov, in_target_set: bool, time_to_go_s: float = 0.0) -> Localisation:
+        """The verdict for a posterior of covariance ``cov`` whose mean is (or is not) in ``C``,
+        ``time_to_go_s`` from the target."""
         sigma2 = horizontal_two_sigma(cov)
         localised = sigma2 <= self.two_sigma_m
-        if localised:
+        if sigma2 <= self.latch_bound_m(time_to_go_s):
             self.latched = True
             self.ever_localised = True
         elif not sigma2 <= self.lost_two_sigma_m:  # also clears on NaN

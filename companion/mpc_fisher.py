@@ -44,7 +44,7 @@ algorithm as before (``ipopt-lbfgs-mx-wrapped``, still selectable) with three ch
 solutions alone:
 
 - the B-spline is mapped over the scenarios directly, the clamping to the map done on whole rows,
-  instead of calling the field's wrapper function once per point (bit-identical; ~0.8x the time);
+  instead of calling the field's wrapper function once per point (bit-identical when measured, to rounding since the seek-set constraints; ~0.8x the time);
 - ``calc_lam_p = False``: the parameters' multipliers were computed after every solve and never used;
 - ``ipopt.limited_memory_aug_solver = "extended"``: the L-BFGS step from one factorisation of the
   augmented system instead of Sherman-Morrison updates (the same step up to rounding; ~0.85x).
@@ -92,6 +92,7 @@ from companion.particle_filter import Posterior
 from companion.plant_model import PlantModel, discretise
 from companion.localisation import Localisation
 from companion.policy import PolicyResult, ipopt_budget_options, ipopt_failure_cause
+from companion.seek_set import SeekSet
 from companion.resampling import systematic_resample
 
 __all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
@@ -164,6 +165,12 @@ def scenario_horizontal_criterion(j_nn, j_ne, j_ee, q, k, m_nn, m_ne, m_ee):
 
 log = logging.getLogger(__name__)
 
+#: :meth:`FisherDriftMpc.plan_seek_radius_m` when the plan is not held in the seek set.
+NO_SEEK_SET_M = float("inf")
+#: Weight of the guide ``(|p̄_T - q| / (T d_stage))²`` to the nearest localising node ``q`` (companion.seek_set):
+#: a plan that closes its whole reach towards ``q`` gains about as much as one stage's information term.
+GUIDE_WEIGHT = 1.0
+
 
 class FisherDriftMpc:
     """The ``fisher-drift`` policy: ``result = policy.step(posterior)``.
@@ -182,12 +189,16 @@ class FisherDriftMpc:
                  information_blur: float = 1.0, information_field: InformationWindow | None = None,
                  information_average: str = "criterion", solver_variant: str | None = None,
                  solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None,
-                 solve_budget: str = "wall", seek_radius_m: float = 0.0, localised_feedback: bool = True):
+                 solve_budget: str = "wall", seek_radius_m: float = 0.0, localised_feedback: bool = True,
+                 seek_set: SeekSet | None = None):
         self.feedback = feedback
         self.solve_budget = solve_budget
         # With a localisation verdict (step's ``localisation``): while seeking, the drift constraint
-        # holds only outside {s <= max(R, seek_radius_m)}; once localised, alpha flies (progress).
-        self.seek_radius_m = float(seek_radius_m)
+        # holds only outside {s <= max(R, seek_radius_m)} and the plan is kept inside it; once
+        # localised, alpha flies (progress). ``seek_set`` (companion.seek_set) sizes the radius from
+        # the map and gives the distance to localising terrain.
+        self.seek_set = seek_set
+        self.seek_radius_m = float(seek_radius_m) if seek_set is None else float(seek_set.radius_m)
         self.localised_feedback = bool(localised_feedback)
         self.drift = drift
         self.name = "fisher-drift" if drift is not None else "fisher-distance"
@@ -202,6 +213,7 @@ class FisherDriftMpc:
         # ahead; the stage's information counts one reading per period (``stage_periods`` of them).
         self.stage_periods = int(stage_periods)
         stage_s = feedback.period_s * self.stage_periods
+        self.stage_m = stage_distance_m(self.stage_periods, feedback.period_s, feedback.u_max, feedback.damping_c)
         self.A, self.B = discretise(feedback.damping_c, stage_s)
         self.Q = model.process_noise_cov(stage_s)
         self._noise_factor = np.linalg.cholesky(self.Q)
@@ -223,6 +235,8 @@ class FisherDriftMpc:
         self.codegen_dir = None if codegen_dir is None else Path(codegen_dir)
         self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
+        #: The last successful plan ``u_0 .. u_{T-1}`` (T, 3), m/s² (None before one).
+        self.last_plan: np.ndarray | None = None
         self._warm_lam_g: np.ndarray | None = None
 
     def _problem(self, w_eco: float, sym, wrapped: bool = False):
@@ -241,10 +255,12 @@ class FisherDriftMpc:
             sym.sym(f"field_{label}", self._field.coefficients_per_slot) for label in ("a", "b")]
         jh0 = sym.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
         scale_h = sym.sym("scale_h")  # tr of the posterior's horizontal covariance
+        guide = sym.sym("guide", 3)  # the guide's node (north, east) and weight (0: off)
         target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
         moments_of = self._moments_of(S, field, sym, wrapped)
+        seek_offsets = []
         x = x0
         J = j0
         jl = [casadi.repmat(jh0[k], 1, S) for k in range(3)]
@@ -263,6 +279,11 @@ class FisherDriftMpc:
                                                            per_scenario[3, :], per_scenario[4, :])
                 information_term = casadi.sum2(trace) / (S * scale_h)
             cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2
+            if self.drift is not None:  # the scenarios' mean position, held in the seek set by ubg
+                offset = casadi.sum2(x[0:2, :]) / S - target[0:2]
+                seek_offsets.append(casadi.sumsqr(offset))
+                if i == T - 1:  # the guide to localising terrain (companion.seek_set)
+                    cost += guide[2] * casadi.sumsqr(offset + target[0:2] - guide[0:2]) / (T * self.stage_m) ** 2
             if self.drift is not None:
                 cost += information_term
             else:  # CDC 2017: mean squared distance of the scenarios to the target + weighted information
@@ -272,8 +293,9 @@ class FisherDriftMpc:
         constraints = [casadi.sumsqr(u[:, i]) for i in range(T)]
         if self.drift is not None:
             constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
+            constraints.extend(seek_offsets)
         params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, fish_weight,
-                                distance_scale, jh0, scale_h, *field)
+                                distance_scale, jh0, scale_h, guide, *field)
         return {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
 
     def _window(self, terrain) -> InformationWindow:
@@ -310,14 +332,43 @@ class FisherDriftMpc:
 
     def relocalise_blur_m(self, localisation: Localisation | None) -> float:
         """The least blur of the field while the filter *re*-localises (it was localised once, or the
-        estimate is in ``C`` unlocalised): half the seek radius. The cloud is compact then, so the blur
-        of ``information_blur × σ_h`` would show the plan only the flat ground around it, with zero
-        gradient (measured on lake-ridge-west: in ``C`` with 2σ = 61 m over the water, the vehicle hovered
-        for 1100 s while the ridge 0.9 km away could have relocalised it); blurred by half the radius,
-        relief anywhere in the seek set shows its gradient. 0 otherwise (the first search keeps its blur)."""
+        estimate is in ``C`` unlocalised) without a guide (no seek set, or no localising terrain in it):
+        half the seek radius. The cloud is compact then, so the blur of ``information_blur × σ_h`` would
+        show the plan only the flat ground around it, with zero gradient (measured on lake-ridge-west: in
+        ``C`` with 2σ = 61 m over the water, the vehicle hovered for 1100 s while the ridge 0.9 km away
+        could have relocalised it). With a guide, 0: the guide leads to the relief, and a field blurred
+        wider than the cloud credits flat ground near relief with the relief's information
+        (:mod:`companion.seek_set`). 0 also for the first search (it keeps its blur)."""
         if self.drift is None or localisation is None or not localisation.relocalising:
             return 0.0
+        if self.seek_set is not None and np.isfinite(self.seek_set.localising_distance_m):
+            return 0.0
         return 0.5 * self.seek_radius_m
+
+    def guide(self, x_hat, localisation: Localisation | None) -> tuple[float, float, float]:
+        """The guide's parameters ``(north, east, weight)``: the nearest localising node in the seek set
+        while the plan is held in the set and the estimate is not on localising terrain
+        (:meth:`companion.seek_set.SeekSet.guide_ne`), else ``(0, 0, 0)``."""
+        if self.seek_set is None or self.plan_seek_radius_m(x_hat, localisation) >= NO_SEEK_SET_M:
+            return 0.0, 0.0, 0.0
+        node = self.seek_set.guide_ne(np.asarray(x_hat, dtype=float)[:2])
+        if node is None:
+            return 0.0, 0.0, 0.0
+        return float(node[0]), float(node[1]), GUIDE_WEIGHT
+
+    def plan_seek_radius_m(self, x_hat, localisation: Localisation | None) -> float:
+        """The seek-set radius the plan is held in: ``R_seek`` while the drift constraint is released for
+        seeking, else :data:`NO_SEEK_SET_M`. The constraints ``|p̄_i - p*|² ≤ (R_seek + d_stage/2)²`` on the
+        scenarios' mean positions ``p̄_i`` (``d_stage`` the distance one stage flies, a margin for the
+        zero-order hold and the noise's mean) are feasible from ``s(x̂) ≤ R_seek``, since
+        ``κ ||v||`` covers the braking distance (61 m from the top speed, κ = 5 s). Without them the
+        vehicle planned past the set's edge, the drift constraint stopped it there, and it hovered on
+        the edge over flat ground (lake-front at 600 m cells, 800 s). A soft penalty in the cost was
+        measured first: Ipopt hit its iteration limit on 29 % of the steps."""
+        if (self.drift is None or localisation is None or not localisation.seeking
+                or self.drift_active(x_hat, localisation)):
+            return NO_SEEK_SET_M
+        return self.seek_radius_m
 
     def _field_parameters(self, posterior: Posterior, step_parameters: np.ndarray,
                           blur_floor_m: float = 0.0) -> casadi.DM:
@@ -382,7 +433,7 @@ class FisherDriftMpc:
             # Margin on the drift bound: the smoothed CasADi form differs from the exact one by at most
             # 2 θ ε (1 + κ) (ε = 1e-3 m), and the solution is checked again against the exact numpy form.
             margin = 2.0 * self.drift.theta * 1e-3 * (1.0 + self.feedback.kappa_s) + 1e-6
-            self._ubg = np.concatenate([self._ubg, [self.drift.log_lambda - margin]])
+            self._ubg = np.concatenate([self._ubg, [self.drift.log_lambda - margin], np.full(T, np.inf)])
         return solver
 
     def _compiled_solver(self, name: str, variant: dict, nlp: dict, options: dict):
@@ -470,12 +521,17 @@ class FisherDriftMpc:
         params = self._field_parameters(posterior, np.concatenate([
             x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
             [scale, self.fisher_weight_at(posterior.time_s), distance, jh[0, 0], jh[0, 1], jh[1, 1],
-             float(np.trace(horizontal))]]), blur_floor_m=self.relocalise_blur_m(localisation))
+             float(np.trace(horizontal)), *self.guide(x_hat, localisation)]]),
+            blur_floor_m=self.relocalise_blur_m(localisation))
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         ubg = self._ubg
-        if self.drift is not None and not drift_active:
+        seek_radius = self.plan_seek_radius_m(x_hat, localisation)
+        if self.drift is not None and (not drift_active or seek_radius < NO_SEEK_SET_M):
             ubg = ubg.copy()
-            ubg[-1] = np.inf
+            if not drift_active:
+                ubg[T] = np.inf
+            if seek_radius < NO_SEEK_SET_M:
+                ubg[T + 1:] = (seek_radius + 0.5 * self.stage_m) ** 2
         arguments = {"x0": guess, "p": params, "lbg": -np.inf, "ubg": ubg}
         if self._warm_lam_g is not None and self._warm is not None:
             arguments["lam_g0"] = self._warm_lam_g
@@ -497,10 +553,14 @@ class FisherDriftMpc:
             cause = "drift_check"
         success = not cause
         if success:
+            self.last_plan = plan.reshape(T, 3)
             self._warm = np.concatenate([plan[3:], plan[-3:]])
             if SOLVER_VARIANTS[self.solver_variant].get("warm_multipliers"):
                 lam = np.asarray(solution["lam_g"]).reshape(-1)
-                self._warm_lam_g = np.concatenate([lam[1:T], lam[T - 1:T], lam[T:]])
+                shifted = [lam[1:T], lam[T - 1:T]]  # the bounds on u_i, shifted as the plan
+                if lam.size > T:  # the drift constraint, then the seek set's T stages, shifted too
+                    shifted += [lam[T:T + 1], lam[T + 2:], lam[-1:]]
+                self._warm_lam_g = np.concatenate(shifted)
         else:
             self._warm = None
             self._warm_lam_g = None

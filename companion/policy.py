@@ -13,6 +13,7 @@ passes the gate's verdict as ``step(posterior, localisation)``; the other polici
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
@@ -23,6 +24,8 @@ from companion.localisation import Localisation
 from companion.lyapunov import StabilisingFeedback
 from companion.particle_filter import Posterior
 from link.diagnostics import FALLBACK_CAUSES, MODE_CODES
+
+log = logging.getLogger(__name__)
 
 __all__ = ["PolicyResult", "Policy", "AlphaPolicy", "POLICIES", "make_policy", "MODE_CODES", "FALLBACK_CAUSES",
            "ipopt_failure_cause", "ipopt_budget_options"]
@@ -124,7 +127,27 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
                           information_blur=pol.information_blur, information_average=pol.information_average,
                           solve_deadline_s=pol.solve_deadline_s,
                           solve_budget=pol.resolved_solve_budget(mission.sim.mode), seek_radius_m=pol.seek_radius_m,
-                          localised_feedback=pol.localised_feedback)
+                          localised_feedback=pol.localised_feedback, seek_set=_seek_set(mission, terrain))
+
+
+def _seek_set(mission, terrain):
+    """fisher-drift's seek set (:mod:`companion.seek_set`): localising terrain is what one MPC horizon of
+    altimeter readings localises to ``target.localised_2sigma_m``, mapped at the field's finest blur
+    (the distance one stage flies) within ``policy.seek_radius_max_m`` of the target (0: none)."""
+    from companion.information_field import stage_distance_m
+    from companion.seek_set import SeekSet, localising_trace_bound
+
+    p, pol = mission.plant, mission.policy
+    if pol.seek_radius_max_m <= 0:
+        return None
+    horizon_s = pol.horizon * pol.stage_periods * p.control_period_s
+    bound = localising_trace_bound(mission.sensors.altimeter_sigma_m, mission.sensors.altimeter_rate_hz * horizon_s,
+                                   mission.target.localised_2sigma_m)
+    blur = stage_distance_m(pol.stage_periods, p.control_period_s, p.u_max_m_s2, p.damping_c)
+    seek = SeekSet.around(terrain, mission.target.position_ned_m[:2], pol.seek_radius_m,
+                          max(pol.seek_radius_max_m, pol.seek_radius_m), blur, bound)
+    (log.info if np.isfinite(seek.localising_distance_m) else log.warning)("fisher-drift: %s", seek.describe())
+    return seek
 
 
 def _fisher_distance(mission, feedback, terrain) -> Policy:

@@ -27,7 +27,7 @@ import numpy as np
 
 from companion.filter_health import (FilterHealthMonitor, HealthSettings, altimeter_nis, posterior_height_moments,
                                      recovery_distribution)
-from companion.localisation import LocalisationGate
+from companion.localisation import LocalisationGate, flat_ground_growth_m2_s, time_to_go_s
 from companion.lyapunov import StabilisingFeedback
 from companion.mavlink_io import CompanionLink
 from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
@@ -63,8 +63,10 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
 
 def build_localisation_gate(mission: Mission) -> LocalisationGate:
     """The arrival/seek gate of :mod:`companion.localisation` from the mission's ``[target]`` keys."""
-    t = mission.target
-    return LocalisationGate(t.localised_2sigma_m, t.relocalise_2sigma_m, required=t.require_localised)
+    t, p = mission.target, mission.plant
+    growth = flat_ground_growth_m2_s(p.sigma_p_m, p.control_period_s) if t.return_margin else 0.0
+    return LocalisationGate(t.localised_2sigma_m, t.relocalise_2sigma_m, required=t.require_localised,
+                            growth_m2_s=growth)
 
 
 def build_health_monitor(mission: Mission) -> FilterHealthMonitor | None:
@@ -478,7 +480,11 @@ class CompanionService:
 
     def _control_step(self, t_ms: int) -> None:
         posterior = self.posterior
-        localisation = self.localisation.update(posterior.cov, bool(self.feedback.in_target_set(posterior.mean)))
+        p = self.mission.plant
+        to_go = time_to_go_s(float(np.linalg.norm(np.asarray(posterior.mean[:2]) - self.feedback.target[:2])),
+                             p.u_max_m_s2, p.damping_c)
+        localisation = self.localisation.update(posterior.cov, bool(self.feedback.in_target_set(posterior.mean)),
+                                                to_go)
         started = time.perf_counter()
         result = self.policy.step(posterior, localisation)
         self.profile_s["policy"] += time.perf_counter() - started

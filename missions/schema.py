@@ -147,6 +147,7 @@ class TargetSpec:
     require_localised: bool = True
     localised_2sigma_m: float = 50.0
     relocalise_2sigma_m: float = 100.0
+    return_margin: bool = True  # localised only with room for the way back over flat ground (companion.localisation)
 
 
 @dataclass(frozen=True)
@@ -224,6 +225,7 @@ class PolicySpec:
     solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
     solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
     seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while s(x̂) <= this
+    seek_radius_max_m: float = 8000.0  # ... or farther, to reach localising terrain within this (0: fixed radius)
     localised_feedback: bool = True  # fisher-drift, localised: apply alpha (progress) instead of the MPC
 
     def resolved_solve_budget(self, sim_mode: str) -> str:
@@ -654,6 +656,8 @@ def _validate(m: Mission, source: str) -> None:
     _check(pol.solve_budget in SOLVE_BUDGETS, source, "policy.solve_budget",
            f"must be one of {', '.join(repr(b) for b in SOLVE_BUDGETS)} (got {pol.solve_budget!r})")
     _check(pol.seek_radius_m >= 0, source, "policy.seek_radius_m", f"must be >= 0 (got {pol.seek_radius_m})")
+    _check(pol.seek_radius_max_m >= 0, source, "policy.seek_radius_max_m",
+           f"must be >= 0 (got {pol.seek_radius_max_m})")
     t = m.target
     _check(t.localised_2sigma_m > 0, source, "target.localised_2sigma_m",
            f"must be > 0 (got {t.localised_2sigma_m})")

@@ -156,3 +156,22 @@ def test_a_solution_that_breaks_the_drift_check_is_a_drift_check_fallback(policy
     monkeypatch.setattr(type(policy.drift), "satisfied", lambda self, x, u: False)
     result = policy.step(posterior)
     assert not result.success and result.cause == "drift_check"
+
+
+def test_the_latch_keeps_a_return_margin_for_the_flat_way_back():
+    from companion.localisation import flat_ground_growth_m2_s, time_to_go_s
+
+    assert flat_ground_growth_m2_s(1.0, 1.0) == 8.0
+    assert time_to_go_s(1200.0, 2.0, 0.1) == pytest.approx(70.0)
+    gate = LocalisationGate(50.0, 100.0, growth_m2_s=8.0)
+    assert gate.latch_bound_m(0.0) == 50.0
+    assert gate.latch_bound_m(70.0) == pytest.approx(np.sqrt(2500.0 - 560.0))  # 44.0 m
+    assert gate.latch_bound_m(400.0) == 50.0  # no fix would last the way: latch at L, re-localise near C
+    v = gate.update(cov_with_two_sigma(47.0), in_target_set=False, time_to_go_s=70.0)
+    assert v.localised and not v.latched and v.seeking  # under L, but it would arrive above it
+    v = gate.update(cov_with_two_sigma(43.0), in_target_set=False, time_to_go_s=70.0)
+    assert v.latched and not v.seeking
+    # In C (time to go ~ 1/c) arrival is still sigma2 <= L.
+    assert LocalisationGate(50.0, 100.0, growth_m2_s=8.0).update(cov_with_two_sigma(49.0), True, 10.0).arrived
+    with pytest.raises(ValueError, match="growth_m2_s"):
+        LocalisationGate(50.0, 100.0, growth_m2_s=-1.0)

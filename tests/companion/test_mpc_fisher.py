@@ -101,7 +101,7 @@ def test_criterion_average_solves_and_respects_the_drift_constraint():
                        horizon=3, n_scenarios=2, information_average="median")
 
 
-def test_the_default_solver_gives_the_wrapped_paths_solutions_bit_for_bit():
+def test_the_default_solver_gives_the_wrapped_paths_solutions_to_rounding():
     """The mapped B-spline (the default) against the field's own function per point (the previous path)."""
     terrain = load_map("jacksboro")
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
@@ -117,7 +117,9 @@ def test_the_default_solver_gives_the_wrapped_paths_solutions_bit_for_bit():
         posterior = cloud_posterior(np.concatenate([TARGET + offset, [2.0, 1.0, 0.0]]),
                                     np.array([150.0, 150.0, 10.0, 0.5, 0.5, 0.2]), seed=seed)
         a, b = default.step(posterior), wrapped.step(posterior)
-        assert a.success == b.success and np.array_equal(a.u_ned, b.u_ned) and a.iterations == b.iterations
+        # Bit for bit until the seek-set constraints joined the graph; since then to rounding (measured 1.1e-16).
+        assert a.success == b.success and a.iterations == b.iterations
+        np.testing.assert_allclose(a.u_ned, b.u_ned, rtol=0, atol=1e-12)
 
 
 def test_an_unknown_solver_variant_is_refused():
