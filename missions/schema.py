@@ -140,7 +140,8 @@ class TargetSpec:
     The flight ends "arrived" when the estimate is in the target set ``C`` and, with
     ``require_localised``, the filter's horizontal 2-sigma ``2 sqrt(P_nn + P_ee)`` is at most
     ``localised_2sigma_m``; a localised filter counts as lost again above ``relocalise_2sigma_m``
-    (hysteresis of the dual policy's seek/progress switch, :mod:`companion.localisation`).
+    (hysteresis of the dual policy's seek/progress switch, :mod:`companion.localisation`); with
+    ``return_margin`` the switch to progress also leaves room for the flat way back.
     """
 
     position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
