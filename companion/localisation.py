@@ -23,8 +23,10 @@ The dual policy also uses the verdict to decide between *seeking* information an
   ``g = 8 σ_p² / Δ`` (two axes, ``σ₂² = 4 (P_nn + P_ee)``, ``σ_p²`` of process noise per axis and period;
   measured over flat ground on detour and lake-front: 7.8-9.1 m²/s median against the model's 8). So
   the latch is set only at ``σ₂² ≤ L² - g t_go`` (``t_go`` the time to the target, passed by the
-  service) where that is at least ``L²/4``; farther out the return is too long for any fix to last
-  and the latch is set at ``L`` (the filter will re-localise near the target). Without it a
+  service) where ``t_go`` is within ``margin_within_s`` (the dual policy's seek set: there it
+  re-localises for the last time) and the bound is at least ``L²/4``; farther out the latch is set at
+  ``L`` (the filter will re-localise near the target if it must: measured on detour, a margin
+  applied 4.5 km out, 25 m there, kept the vehicle seeking at the drift's pace and cost 100-250 s). Without it a
   vehicle that re-localised 1.2 km from the target arrived at ``σ₂`` 52-60 m, six times over
   (detour seed 6, 1100 s).
 """
@@ -83,10 +85,12 @@ class LocalisationGate:
         lost_two_sigma_m: ``L_lost >= L``, above which a localised filter counts as lost again.
         required: arrival needs localisation (False: arriving is entering ``C``, as in the paper).
         growth_m2_s: ``g``, the growth of ``σ₂²`` over flat ground (m²/s; 0: no return margin).
+        margin_within_s: the margin applies only up to this time to go (s).
     """
 
     def __init__(self, two_sigma_m: float, lost_two_sigma_m: float, required: bool = True,
-                 growth_m2_s: float = 0.0):
+                 growth_m2_s: float = 0.0, margin_within_s: float = float("inf")):
+        self.margin_within_s = float(margin_within_s)
         if not (np.isfinite(growth_m2_s) and growth_m2_s >= 0):
             raise ValueError(f"growth_m2_s: must be >= 0 (got {growth_m2_s})")
         self.growth_m2_s = float(growth_m2_s)
@@ -102,8 +106,11 @@ class LocalisationGate:
 
     def latch_bound_m(self, time_to_go_s: float) -> float:
         """The ``σ₂`` at which the latch is set ``time_to_go_s`` from the target (the return margin)."""
-        margin = self.two_sigma_m**2 - self.growth_m2_s * max(float(time_to_go_s), 0.0)
-        return float(np.sqrt(margin)) if margin >= 0.25 * self.two_sigma_m**2 else self.two_sigma_m
+        to_go = max(float(time_to_go_s), 0.0)
+        margin = self.two_sigma_m**2 - self.growth_m2_s * to_go
+        if to_go > self.margin_within_s or margin < 0.25 * self.two_sigma_m**2:
+            return self.two_sigma_m
+        return float(np.sqrt(margin))
 
     def update(self, cov, in_target_set: bool, time_to_go_s: float = 0.0) -> Localisation:
         """The verdict for a posterior of covariance ``cov`` whose mean is (or is not) in ``C``,

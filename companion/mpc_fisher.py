@@ -167,6 +167,14 @@ log = logging.getLogger(__name__)
 
 #: :meth:`FisherDriftMpc.plan_seek_radius_m` when the plan is not held in the seek set.
 NO_SEEK_SET_M = float("inf")
+#: Reward ``w Σ_i |v̄_i|² / v_max²`` for the scenarios' mean speed while the plan is held in the seek set. A
+#: hovering vehicle's altimeter informs one direction only (its slope's), which the field, blurred by at
+#: least one stage's distance, cannot show: it credited hovering with information in both axes, and
+#: seeking vehicles hovered on one slope while their 2σ grew (lake-front seed 2: 50 to 140 m in 1000 s).
+#: At 0.2 a cruise at half the top speed outweighs its control cost (w_eco 0.1) twice over.
+SEEK_SPEED_WEIGHT = 0.2
+#: Control steps the plan may sit on the seek set's edge before the set grows by half the plan's reach.
+SEEK_PINNED_STEPS = 30
 #: Weight of the guide ``(|p̄_T - q| / (T d_stage))²`` to the nearest localising node ``q`` (companion.seek_set):
 #: a plan that closes its whole reach towards ``q`` gains about as much as one stage's information term.
 GUIDE_WEIGHT = 1.0
@@ -190,7 +198,8 @@ class FisherDriftMpc:
                  information_average: str = "criterion", solver_variant: str | None = None,
                  solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None,
                  solve_budget: str = "wall", seek_radius_m: float = 0.0, localised_feedback: bool = True,
-                 seek_set: SeekSet | None = None):
+                 seek_set: SeekSet | None = None, seek_radius_max_m: float = 0.0,
+                 seek_speed_weight: float = SEEK_SPEED_WEIGHT):
         self.feedback = feedback
         self.solve_budget = solve_budget
         # With a localisation verdict (step's ``localisation``): while seeking, the drift constraint
@@ -199,6 +208,12 @@ class FisherDriftMpc:
         # the map and gives the distance to localising terrain.
         self.seek_set = seek_set
         self.seek_radius_m = float(seek_radius_m) if seek_set is None else float(seek_set.radius_m)
+        # The set grows (up to seek_radius_max_m) while the plan sits on its edge (seek_radius_now_m).
+        self.seek_radius_max_m = max(float(seek_radius_max_m), self.seek_radius_m)
+        self.seek_growth_m = 0.0
+        self._pinned_steps = 0
+        self._last_seeking = False
+        self.seek_speed_weight = float(seek_speed_weight)
         self.localised_feedback = bool(localised_feedback)
         self.drift = drift
         self.name = "fisher-drift" if drift is not None else "fisher-distance"
@@ -255,7 +270,7 @@ class FisherDriftMpc:
             sym.sym(f"field_{label}", self._field.coefficients_per_slot) for label in ("a", "b")]
         jh0 = sym.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
         scale_h = sym.sym("scale_h")  # tr of the posterior's horizontal covariance
-        guide = sym.sym("guide", 3)  # the guide's node (north, east) and weight (0: off)
+        guide = sym.sym("guide", 4)  # the guide's node (north, east), its weight and the speed reward's (0: off)
         target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
@@ -282,6 +297,8 @@ class FisherDriftMpc:
             if self.drift is not None:  # the scenarios' mean position, held in the seek set by ubg
                 offset = casadi.sum2(x[0:2, :]) / S - target[0:2]
                 seek_offsets.append(casadi.sumsqr(offset))
+                speed = casadi.sum2(x[3:5, :]) / S
+                cost -= guide[3] * casadi.sumsqr(speed) / (self.feedback.u_max / self.feedback.damping_c) ** 2
                 if i == T - 1:  # the guide to localising terrain (companion.seek_set)
                     cost += guide[2] * casadi.sumsqr(offset + target[0:2] - guide[0:2]) / (T * self.stage_m) ** 2
             if self.drift is not None:
@@ -345,30 +362,61 @@ class FisherDriftMpc:
             return 0.0
         return 0.5 * self.seek_radius_m
 
-    def guide(self, x_hat, localisation: Localisation | None) -> tuple[float, float, float]:
-        """The guide's parameters ``(north, east, weight)``: the nearest localising node in the seek set
-        while the plan is held in the set and the estimate is not on localising terrain
-        (:meth:`companion.seek_set.SeekSet.guide_ne`), else ``(0, 0, 0)``."""
-        if self.seek_set is None or self.plan_seek_radius_m(x_hat, localisation) >= NO_SEEK_SET_M:
-            return 0.0, 0.0, 0.0
-        node = self.seek_set.guide_ne(np.asarray(x_hat, dtype=float)[:2])
+    def guide(self, x_hat, localisation: Localisation | None) -> tuple[float, float, float, float]:
+        """The guide's parameters ``(north, east, weight, speed weight)`` while the plan is held in the seek
+        set: the nearest localising node (:meth:`companion.seek_set.SeekSet.guide_ne`) unless the estimate
+        is on localising terrain, and the speed reward (``seek_speed_weight``); else zeros."""
+        if self.plan_seek_radius_m(x_hat, localisation) >= NO_SEEK_SET_M:
+            return 0.0, 0.0, 0.0, 0.0
+        node = None if self.seek_set is None else self.seek_set.guide_ne(np.asarray(x_hat, dtype=float)[:2])
         if node is None:
-            return 0.0, 0.0, 0.0
-        return float(node[0]), float(node[1]), GUIDE_WEIGHT
+            return 0.0, 0.0, 0.0, self.seek_speed_weight
+        return float(node[0]), float(node[1]), GUIDE_WEIGHT, self.seek_speed_weight
 
     def plan_seek_radius_m(self, x_hat, localisation: Localisation | None) -> float:
         """The seek-set radius the plan is held in: ``R_seek`` while the drift constraint is released for
         seeking, else :data:`NO_SEEK_SET_M`. The constraints ``|p̄_i - p*|² ≤ (R_seek + d_stage/2)²`` on the
-        scenarios' mean positions ``p̄_i`` (``d_stage`` the distance one stage flies, a margin for the
-        zero-order hold and the noise's mean) are feasible from ``s(x̂) ≤ R_seek``, since
-        ``κ ||v||`` covers the braking distance (61 m from the top speed, κ = 5 s). Without them the
+        scenarios' mean positions ``p̄_i`` (``d_stage`` the distance one stage flies: a margin for the
+        zero-order hold, the noise's mean and braking) hold from ``|p̂ - p*| ≤ R_seek`` unless the vehicle
+        is on the edge flying outwards faster than ~17 m/s (50 m of braking); then Ipopt reports the
+        problem infeasible and ``α`` flies (a logged fallback). Without them the
         vehicle planned past the set's edge, the drift constraint stopped it there, and it hovered on
         the edge over flat ground (lake-front at 600 m cells, 800 s). A soft penalty in the cost was
         measured first: Ipopt hit its iteration limit on 29 % of the steps."""
         if (self.drift is None or localisation is None or not localisation.seeking
                 or self.drift_active(x_hat, localisation)):
             return NO_SEEK_SET_M
-        return self.seek_radius_m
+        return self.seek_radius_now_m
+
+    @property
+    def seek_radius_now_m(self) -> float:
+        """The seek set's radius now: ``R_seek`` plus its growth, at most ``seek_radius_max_m``."""
+        return min(self.seek_radius_m + self.seek_growth_m, self.seek_radius_max_m)
+
+    def _track_pinning(self, x_hat: np.ndarray, plan: np.ndarray, seek_radius: float) -> None:
+        """Grow the seek set by half the plan's reach after :data:`SEEK_PINNED_STEPS` consecutive plans
+        whose noise-free mean path reaches its edge. A plan pinned to the edge wants the relief beyond it,
+        and the vehicle held there hovers: its information is then of one slope, in one direction, and the
+        filter's 2σ grew from 45 to 245 m over 800 s (detour seed 4). Growing the set keeps a bounded set,
+        so the drift guarantee of the grown set holds."""
+        if self.seek_radius_now_m >= self.seek_radius_max_m:
+            return
+        if seek_radius >= NO_SEEK_SET_M:  # the drift binds: on the edge band, still pinned; else not
+            seeking_on_edge = (self._last_seeking and
+                               self._seek_distance_m(x_hat) <= self.seek_radius_now_m + self.stage_m)
+            self._pinned_steps = self._pinned_steps + 1 if seeking_on_edge else 0
+            return
+        x = np.asarray(x_hat, dtype=float)
+        reach = 0.0
+        for u in plan.reshape(-1, 3):
+            x = self.A @ x + self.B @ u
+            reach = max(reach, float(np.hypot(*(x[:2] - self.feedback.target[:2]))))
+        self._pinned_steps = self._pinned_steps + 1 if reach >= seek_radius else 0
+        if self._pinned_steps >= SEEK_PINNED_STEPS:
+            self._pinned_steps = 0
+            self.seek_growth_m += 0.5 * self.horizon * self.stage_m
+            log.info("seek set grown to %.0f m: the plan sat on its edge for %d steps", self.seek_radius_now_m,
+                     SEEK_PINNED_STEPS)
 
     def _field_parameters(self, posterior: Posterior, step_parameters: np.ndarray,
                           blur_floor_m: float = 0.0) -> casadi.DM:
@@ -482,16 +530,23 @@ class FisherDriftMpc:
 
     def drift_active(self, x_hat: np.ndarray, localisation: Localisation | None) -> bool:
         """Does the drift constraint bind ``u0``? Outside ``C`` always, except for fisher-drift while
-        the filter seeks information: then only outside ``{s(x̂) <= max(R, seek_radius_m)}``, so that a
-        vehicle that reached the target's neighbourhood unlocalised may go to informative terrain
-        within that radius (outside it the constraint brings it back: the drift guarantee of the
-        larger set)."""
+        the filter seeks information: then only outside the seek set ``{|p̂ - p*| <= R_seek}`` (horizontal,
+        :attr:`seek_radius_now_m`), so that a vehicle that reached the target's neighbourhood unlocalised
+        may go to informative terrain within that radius (outside it the constraint brings it back:
+        ``s ≥ |p̂ - p*|`` decreases, the drift guarantee of the larger set). The set is on the position,
+        not on ``s``: ``s`` adds ``κ ||v||`` (100 m at the top speed), and a vehicle cruising along the
+        edge crossed ``s = R_seek`` every few steps, each crossing another problem for the warm start
+        (lake-front at 600 m cells: 65 iteration-limit fallbacks at ``s`` = 1983-2000 m)."""
         if self.drift is None:
             return False
         s = float(self.feedback.s(x_hat))
         if localisation is None or not localisation.seeking:
             return s > self.feedback.target_radius_m
-        return s > max(self.feedback.target_radius_m, self.seek_radius_m)
+        return s > self.feedback.target_radius_m and self._seek_distance_m(x_hat) > self.seek_radius_now_m
+
+    def _seek_distance_m(self, x_hat) -> float:
+        """``|p̂ - p*|``, horizontal (m)."""
+        return float(np.hypot(*(np.asarray(x_hat, dtype=float)[:2] - self.feedback.target[:2])))
 
     def step(self, posterior: Posterior, localisation: Localisation | None = None) -> PolicyResult:
         """The control for one period from the posterior; ``localisation`` is the service's verdict
@@ -526,6 +581,7 @@ class FisherDriftMpc:
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         ubg = self._ubg
         seek_radius = self.plan_seek_radius_m(x_hat, localisation)
+        self._last_seeking = bool(localisation is not None and localisation.seeking)
         if self.drift is not None and (not drift_active or seek_radius < NO_SEEK_SET_M):
             ubg = ubg.copy()
             if not drift_active:
@@ -554,6 +610,7 @@ class FisherDriftMpc:
         success = not cause
         if success:
             self.last_plan = plan.reshape(T, 3)
+            self._track_pinning(x_hat, plan, seek_radius)
             self._warm = np.concatenate([plan[3:], plan[-3:]])
             if SOLVER_VARIANTS[self.solver_variant].get("warm_multipliers"):
                 lam = np.asarray(solution["lam_g"]).reshape(-1)

@@ -127,7 +127,8 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
                           information_blur=pol.information_blur, information_average=pol.information_average,
                           solve_deadline_s=pol.solve_deadline_s,
                           solve_budget=pol.resolved_solve_budget(mission.sim.mode), seek_radius_m=pol.seek_radius_m,
-                          localised_feedback=pol.localised_feedback, seek_set=_seek_set(mission, terrain))
+                          localised_feedback=pol.localised_feedback, seek_set=_seek_set(mission, terrain),
+                          seek_radius_max_m=pol.seek_radius_max_m, seek_speed_weight=pol.seek_speed_weight)
 
 
 def _seek_set(mission, terrain):

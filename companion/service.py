@@ -61,12 +61,14 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                           marginalise_down=f.marginalise_down)
 
 
-def build_localisation_gate(mission: Mission) -> LocalisationGate:
-    """The arrival/seek gate of :mod:`companion.localisation` from the mission's ``[target]`` keys."""
+def build_localisation_gate(mission: Mission, seek_radius_m: float = float("inf")) -> LocalisationGate:
+    """The arrival/seek gate of :mod:`companion.localisation` from the mission's ``[target]`` keys; the
+    return margin applies within ``seek_radius_m`` of the target (the dual policy's seek set)."""
     t, p = mission.target, mission.plant
     growth = flat_ground_growth_m2_s(p.sigma_p_m, p.control_period_s) if t.return_margin else 0.0
     return LocalisationGate(t.localised_2sigma_m, t.relocalise_2sigma_m, required=t.require_localised,
-                            growth_m2_s=growth)
+                            growth_m2_s=growth,
+                            margin_within_s=time_to_go_s(seek_radius_m, p.u_max_m_s2, p.damping_c))
 
 
 def build_health_monitor(mission: Mission) -> FilterHealthMonitor | None:
@@ -149,7 +151,7 @@ class CompanionService:
         self.terrain = terrain
         self.health = build_health_monitor(mission)
         self.policy = make_policy(policy_name or mission.policy.name, mission, self.feedback, terrain)
-        self.localisation = build_localisation_gate(mission)
+        self.localisation = build_localisation_gate(mission, getattr(self.policy, "seek_radius_m", float("inf")))
         #: "wall": a solve over policy.solve_deadline_s is late and applies alpha; "iterations"
         #: (lockstep by default): only the solver's iteration limit, so load cannot change the flight.
         self.solve_budget = mission.policy.resolved_solve_budget(mission.sim.mode)

@@ -227,6 +227,7 @@ class PolicySpec:
     solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
     seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while s(x̂) <= this
     seek_radius_max_m: float = 8000.0  # ... or farther, to reach localising terrain within this (0: fixed radius)
+    seek_speed_weight: float = 0.2  # reward for the plan's speed while seeking in the seek set
     localised_feedback: bool = True  # fisher-drift, localised: apply alpha (progress) instead of the MPC
 
     def resolved_solve_budget(self, sim_mode: str) -> str:
@@ -657,6 +658,8 @@ def _validate(m: Mission, source: str) -> None:
     _check(pol.solve_budget in SOLVE_BUDGETS, source, "policy.solve_budget",
            f"must be one of {', '.join(repr(b) for b in SOLVE_BUDGETS)} (got {pol.solve_budget!r})")
     _check(pol.seek_radius_m >= 0, source, "policy.seek_radius_m", f"must be >= 0 (got {pol.seek_radius_m})")
+    _check(pol.seek_speed_weight >= 0, source, "policy.seek_speed_weight",
+           f"must be >= 0 (got {pol.seek_speed_weight})")
     _check(pol.seek_radius_max_m >= 0, source, "policy.seek_radius_max_m",
            f"must be >= 0 (got {pol.seek_radius_max_m})")
     t = m.target

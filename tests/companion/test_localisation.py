@@ -171,6 +171,8 @@ def test_the_latch_keeps_a_return_margin_for_the_flat_way_back():
     assert v.localised and not v.latched and v.seeking  # under L, but it would arrive above it
     v = gate.update(cov_with_two_sigma(43.0), in_target_set=False, time_to_go_s=70.0)
     assert v.latched and not v.seeking
+    near = LocalisationGate(50.0, 100.0, growth_m2_s=8.0, margin_within_s=110.0)  # a 2 km seek set
+    assert near.latch_bound_m(70.0) == pytest.approx(np.sqrt(2500.0 - 560.0)) and near.latch_bound_m(150.0) == 50.0
     # In C (time to go ~ 1/c) arrival is still sigma2 <= L.
     assert LocalisationGate(50.0, 100.0, growth_m2_s=8.0).update(cov_with_two_sigma(49.0), True, 10.0).arrived
     with pytest.raises(ValueError, match="growth_m2_s"):

@@ -99,11 +99,14 @@ def test_with_localising_terrain_relocalising_keeps_the_cloud_blur_and_the_guide
     v = relocalising_verdict(posterior, seeker)
     assert v.relocalising and seeker.relocalise_blur_m(v) == 0.0
     node = seeker.seek_set.guide_ne(posterior.mean)
-    north, east, weight = seeker.guide(posterior.mean, v)
+    north, east, weight, speed = seeker.guide(posterior.mean, v)
     if node is None:  # the estimate is on localising terrain already
         assert weight == 0.0
     else:
         assert (north, east) == tuple(node) and weight > 0
+    assert speed > 0  # seeking in the set: the speed reward is on
+    far = cloud(np.concatenate([FISHER_TARGET + [4000.0, 0.0, 0.0], np.zeros(3)]), [60.0, 60.0, 1.0, 0.1, 0.1, 0.1])
+    assert seeker.guide(far.mean, relocalising_verdict(far, seeker)) == (0.0, 0.0, 0.0, 0.0)  # the drift binds
 
 
 def test_the_guide_points_at_the_nearest_localising_node_and_switches_off_on_it():
@@ -166,7 +169,7 @@ def test_the_guide_leads_a_plan_over_flat_ground_towards_localising_terrain(guid
     on the nearest localising node; unguided, the cloud-blurred field is flat and the plan stays put."""
     policy, target = hills_policy(2500.0, 3000.0, seek_set=True)
     if not guided:
-        monkeypatch.setattr(policy, "guide", lambda *args: (0.0, 0.0, 0.0))
+        monkeypatch.setattr(policy, "guide", lambda *args: (0.0, 0.0, 0.0, 0.0))
     posterior = cloud(np.concatenate([target + [0.0, 100.0, 0.0], np.zeros(3)]), [60.0, 60.0, 1.0, 0.1, 0.1, 0.1])
     v = relocalising_verdict(posterior, policy)
     node = policy.seek_set.guide_ne(posterior.mean)
@@ -185,7 +188,7 @@ def test_a_plan_pulled_beyond_the_seek_set_stops_at_its_edge(held, monkeypatch):
     """A guide 1 km beyond the edge of a 1.5 km seek set, the vehicle 1.4 km east of the target: held in
     the set, the plan's mean path ends within half a stage of the edge (the constraint's margin); without the constraint the same plan flies past it."""
     policy, target = hills_policy(6000.0, 1500.0, seek_set=False)
-    monkeypatch.setattr(policy, "guide", lambda *args: (5000.0, 7500.0, 1.0))
+    monkeypatch.setattr(policy, "guide", lambda *args: (5000.0, 7500.0, 1.0, 0.0))
     if not held:
         monkeypatch.setattr(policy, "plan_seek_radius_m", lambda *args: NO_SEEK_SET_M)
     posterior = cloud(np.concatenate([target + [0.0, 1400.0, 0.0], [0.0, 2.0, 0.0]]), [60.0, 60.0, 1.0, 0.1, 0.1, 0.1])
@@ -199,3 +202,23 @@ def test_a_plan_pulled_beyond_the_seek_set_stops_at_its_edge(held, monkeypatch):
         assert reach <= 1500.0 + 0.6 * policy.stage_m
     else:
         assert reach > 1500.0 + 2.0 * policy.stage_m
+
+
+def test_a_plan_pinned_to_the_edge_grows_the_seek_set_up_to_its_cap(monkeypatch):
+    """The plan of the test above, held on the edge step after step: after SEEK_PINNED_STEPS steps the
+    set grows by half the plan's reach, and never past ``seek_radius_max_m``."""
+    from companion.mpc_fisher import SEEK_PINNED_STEPS
+
+    policy, target = hills_policy(6000.0, 1500.0, seek_set=False)
+    policy.seek_radius_max_m = 1700.0
+    monkeypatch.setattr(policy, "guide", lambda *args: (5000.0, 7500.0, 1.0, 0.0))
+    posterior = cloud(np.concatenate([target + [0.0, 1400.0, 0.0], [0.0, 2.0, 0.0]]), [60.0, 60.0, 1.0, 0.1, 0.1, 0.1])
+    v = relocalising_verdict(posterior, policy)
+    for step in range(SEEK_PINNED_STEPS - 1):
+        policy.step(posterior, v)
+    assert policy.seek_radius_now_m == 1500.0
+    policy.step(posterior, v)
+    assert policy.seek_radius_now_m == 1700.0  # 1500 + 0.5 x 8 x 100 = 1900, capped
+    for step in range(SEEK_PINNED_STEPS):
+        policy.step(posterior, v)
+    assert policy.seek_radius_now_m == 1700.0
