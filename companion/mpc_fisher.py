@@ -30,7 +30,22 @@ At each control period, with the filter's posterior:
   mean of ``V = exp(θ s)`` must shrink by ``λ`` per step, which guarantees progress to the target
   while leaving a cone of directions in which the information term can steer.
 
-Inside ``C`` the policy applies ``α(x̂)``. The NLP is built once per flight (CasADi MX, Ipopt with a
+While the filter seeks information near the target (the service's localisation verdict), the
+policy seeks in the *seek set* ``{|p̂ - p*| ≤ R_seek}`` (:mod:`companion.seek_set`): there the drift
+constraint is released, and instead
+
+.. math::
+
+    |\bar p_i - p^*|^2 \le (R_{seek} + d_{stage}/2)^2 \ (i = 1..T), \qquad
+    \text{cost} \mathrel{+}= w_g \frac{|\bar p_T - q|^2}{(T d_{stage})^2}
+        - w_v \sum_{i=1}^{T} \frac{|\bar v_i|^2}{v_{max}^2},
+
+``p̄_i, v̄_i`` the scenarios' mean position and velocity, ``q`` the guide's node (the nearest localising
+node, while the estimate is not on localising terrain), ``w_g`` = :data:`GUIDE_WEIGHT`, ``w_v`` =
+``seek_speed_weight``; the set grows while the plan sits on its edge (:meth:`FisherDriftMpc._track_pinning`).
+Once localised the policy applies ``α(x̂)``, and so it does inside ``C`` without a verdict (the paper).
+
+The NLP is built once per flight (CasADi MX, Ipopt with a
 limited-memory Hessian) with the scenarios, ``x̂``, ``J_0`` and the normaliser as parameters, and
 warm-started from the previous plan shifted by one step. A solve that fails, runs out of its CPU
 budget or returns a ``u0`` that violates the drift constraint (checked again in numpy) is reported
@@ -44,7 +59,8 @@ algorithm as before (``ipopt-lbfgs-mx-wrapped``, still selectable) with three ch
 solutions alone:
 
 - the B-spline is mapped over the scenarios directly, the clamping to the map done on whole rows,
-  instead of calling the field's wrapper function once per point (bit-identical when measured, to rounding since the seek-set constraints; ~0.8x the time);
+  instead of calling the field's wrapper function once per point (bit-identical when measured; to
+  rounding, 1e-16, since the seek set's constraints joined the graph; ~0.8x the time);
 - ``calc_lam_p = False``: the parameters' multipliers were computed after every solve and never used;
 - ``ipopt.limited_memory_aug_solver = "extended"``: the L-BFGS step from one factorisation of the
   augmented system instead of Sherman-Morrison updates (the same step up to rounding; ~0.85x).
@@ -203,9 +219,9 @@ class FisherDriftMpc:
         self.feedback = feedback
         self.solve_budget = solve_budget
         # With a localisation verdict (step's ``localisation``): while seeking, the drift constraint
-        # holds only outside {s <= max(R, seek_radius_m)} and the plan is kept inside it; once
-        # localised, alpha flies (progress). ``seek_set`` (companion.seek_set) sizes the radius from
-        # the map and gives the distance to localising terrain.
+        # holds only outside the seek set {|p - p*| <= R_seek} and the plan is kept inside it; once
+        # localised, alpha flies (progress). ``seek_set`` (companion.seek_set) sizes R_seek from the
+        # map and gives the guide's nodes.
         self.seek_set = seek_set
         self.seek_radius_m = float(seek_radius_m) if seek_set is None else float(seek_set.radius_m)
         # The set grows (up to seek_radius_max_m) while the plan sits on its edge (seek_radius_now_m).
