@@ -222,3 +222,22 @@ def test_a_plan_pinned_to_the_edge_grows_the_seek_set_up_to_its_cap(monkeypatch)
     for step in range(SEEK_PINNED_STEPS):
         policy.step(posterior, v)
     assert policy.seek_radius_now_m == 1700.0
+
+
+def test_a_mission_builds_fisher_drift_with_its_seek_set_and_the_gate_with_its_margin():
+    from companion.policy import make_policy
+    from companion.service import build_feedback, build_localisation_gate
+    from missions import load_mission, with_settings
+    from terrain import load_map
+
+    mission = load_mission("detour")
+    terrain = load_map(mission.resolve_map_path())
+    policy = make_policy("fisher-drift", mission, build_feedback(mission), terrain)
+    assert policy.seek_set is not None and np.isfinite(policy.seek_set.localising_distance_m)
+    assert policy.seek_radius_m == max(2000.0, policy.seek_set.localising_distance_m + 3 * policy.stage_m)
+    assert policy.seek_radius_max_m == 8000.0
+    gate = build_localisation_gate(mission, policy.seek_radius_m)
+    assert gate.growth_m2_s == 8.0 and gate.margin_within_s == pytest.approx(2000.0 * 0.1 / 2.0 + 10.0)
+    fixed = with_settings(mission, ["policy.seek_radius_max_m=0", "target.return_margin=false"])
+    assert make_policy("fisher-drift", fixed, build_feedback(fixed), terrain).seek_set is None
+    assert build_localisation_gate(fixed).growth_m2_s == 0.0
