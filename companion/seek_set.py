@@ -1,22 +1,25 @@
 r"""Where the dual policy may look for a fix near the target: the localising terrain and the seek set.
 
 While the filter is not localised, ``fisher-drift`` releases its drift constraint inside the *seek set*
-``{s(x̂) ≤ R_seek}`` around the target (:meth:`companion.mpc_fisher.FisherDriftMpc.drift_active`) and
-keeps its plan inside it. A fixed radius fails in two ways, both measured: where the relief that can
+``{|p̂ - p*| ≤ R_seek}`` around the target (:meth:`companion.mpc_fisher.FisherDriftMpc.drift_active`) and
+keeps its plan inside it (the policy also grows the set while its plan sits on the edge). A fixed radius fails in two ways, both measured: where the relief that can
 localise the filter lies beyond the radius, the vehicle rides the set's edge over flat ground, and
 where the relief is inside but farther than the blur of the plan's field, the plan cannot see it.
 This module sizes both from the map, once per flight, on a lattice around the target.
 
 **Localising terrain.** With ``M_b(n, e)`` the slope moments smoothed by ``b`` (the field's finest level,
 :func:`companion.information_field.smoothed_moments`) as the 2 × 2 matrix
-``[[E h_n², E h_n h_e], [E h_n h_e, E h_e²]]``, one MPC stage of altimeter readings there (``n = f_alt T_stage``
-readings of variance ``σ_alt²``) gives the linearised information ``J = (n / σ_alt²) M_b``. A node
-*localises* when that alone meets the arrival bound ``2 sqrt(tr J⁻¹) ≤ L``:
+``[[E h_n², E h_n h_e], [E h_n h_e, E h_e²]]``, ``n`` altimeter readings there of variance ``σ_alt²``
+give the linearised information ``J = (n / σ_alt²) M_b``; the policy takes the readings of one MPC
+horizon, ``n = f_alt T Δ_stage`` (:func:`companion.policy` ``_seek_set``). A node *localises* when that
+alone meets the arrival bound ``2 sqrt(tr J⁻¹) ≤ L``:
 
 .. math::  \operatorname{tr} M_b^{-1} = \frac{M_{nn} + M_{ee}}{M_{nn} M_{ee} - M_{ne}^2} \;\le\; \frac{n L^2}{4 σ_{alt}^2}.
 
-(``L`` = 50 m, ``σ_alt`` = 2 m, 10 Hz, 5 s stages: ``tr M⁻¹ ≤ 7.8·10³``, e.g. isotropic slopes of
-1.6 %; a ridge whose slopes all point one way never localises, however steep.)
+(``L`` = 50 m, ``σ_alt`` = 2 m, 10 Hz, a 50 s horizon: ``tr M⁻¹ ≤ 7.8·10⁴``, e.g. isotropic slopes of
+0.5 %; a ridge whose slopes all point one way never localises, however steep. The bound is
+linearised and optimistic: the particle filter needs more than it says, which is why the set is
+only where the search is allowed, not a promise of a fix.)
 
 **Seek radius.** ``R_seek = max(R_0, d_loc + 3 b)``, ``d_loc`` the distance from the target to the nearest
 localising node within ``R_max`` (``policy.seek_radius_m`` and ``policy.seek_radius_max_m``): the set holds
