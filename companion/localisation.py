@@ -26,9 +26,9 @@ The dual policy also uses the verdict to decide between *seeking* information an
   service) where ``t_go`` is within ``margin_within_s`` (the dual policy's seek set: there it
   re-localises for the last time) and the bound is at least ``L²/4``; farther out the latch is set at
   ``L`` (the filter will re-localise near the target if it must: measured on detour, a margin
-  applied 4.5 km out, 25 m there, kept the vehicle seeking at the drift's pace and cost 100-250 s). Without it a
-  vehicle that re-localised 1.2 km from the target arrived at ``σ₂`` 52-60 m, six times over
-  (detour seed 6, 1100 s).
+  applied 4.5 km out, 25 m there, kept the vehicle seeking at the drift's pace and cost 100-250 s).
+  Without it a vehicle that re-localised 1.2 km from the target arrived at ``σ₂`` 52-60 m, six
+  times over (detour seed 6, 1100 s).
 """
 
 from __future__ import annotations
@@ -90,10 +90,10 @@ class LocalisationGate:
 
     def __init__(self, two_sigma_m: float, lost_two_sigma_m: float, required: bool = True,
                  growth_m2_s: float = 0.0, margin_within_s: float = float("inf")):
-        self.margin_within_s = float(margin_within_s)
         if not (np.isfinite(growth_m2_s) and growth_m2_s >= 0):
             raise ValueError(f"growth_m2_s: must be >= 0 (got {growth_m2_s})")
         self.growth_m2_s = float(growth_m2_s)
+        self.margin_within_s = float(margin_within_s)
         if not (np.isfinite(two_sigma_m) and two_sigma_m > 0):
             raise ValueError(f"two_sigma_m: must be a positive number (got {two_sigma_m})")
         if not (np.isfinite(lost_two_sigma_m) and lost_two_sigma_m >= two_sigma_m):

@@ -228,7 +228,6 @@ class FisherDriftMpc:
         self.seek_radius_max_m = max(float(seek_radius_max_m), self.seek_radius_m)
         self.seek_growth_m = 0.0
         self._pinned_steps = 0
-        self._last_seeking = False
         self.seek_speed_weight = float(seek_speed_weight)
         self.localised_feedback = bool(localised_feedback)
         self.drift = drift
@@ -409,7 +408,17 @@ class FisherDriftMpc:
         """The seek set's radius now: ``R_seek`` plus its growth, at most ``seek_radius_max_m``."""
         return min(self.seek_radius_m + self.seek_growth_m, self.seek_radius_max_m)
 
-    def _track_pinning(self, x_hat: np.ndarray, plan: np.ndarray, seek_radius: float) -> None:
+    def plan_path(self, x_hat, plan) -> np.ndarray:
+        """``x_{i+1} = A x_i + B u_i`` from ``x_0 = x̂`` without noise: the states ``x_1 .. x_T`` (T, 6) of ``plan``
+        (``T × 3`` controls, flat or not)."""
+        x = np.asarray(x_hat, dtype=float)
+        path = []
+        for u in np.asarray(plan, dtype=float).reshape(-1, 3):
+            x = self.A @ x + self.B @ u
+            path.append(x)
+        return np.array(path)
+
+    def _track_pinning(self, x_hat: np.ndarray, plan: np.ndarray, seek_radius: float, seeking: bool) -> None:
         """Grow the seek set by half the plan's reach after :data:`SEEK_PINNED_STEPS` consecutive plans
         whose noise-free mean path reaches its edge. A plan pinned to the edge wants the relief beyond it,
         and the vehicle held there hovers: its information is then of one slope, in one direction, and the
@@ -418,15 +427,11 @@ class FisherDriftMpc:
         if self.seek_radius_now_m >= self.seek_radius_max_m:
             return
         if seek_radius >= NO_SEEK_SET_M:  # the drift binds: on the edge band, still pinned; else not
-            seeking_on_edge = (self._last_seeking and
-                               self._seek_distance_m(x_hat) <= self.seek_radius_now_m + self.stage_m)
+            seeking_on_edge = seeking and self._seek_distance_m(x_hat) <= self.seek_radius_now_m + self.stage_m
             self._pinned_steps = self._pinned_steps + 1 if seeking_on_edge else 0
             return
-        x = np.asarray(x_hat, dtype=float)
-        reach = 0.0
-        for u in plan.reshape(-1, 3):
-            x = self.A @ x + self.B @ u
-            reach = max(reach, float(np.hypot(*(x[:2] - self.feedback.target[:2]))))
+        offsets = self.plan_path(x_hat, plan)[:, :2] - self.feedback.target[:2]
+        reach = float(np.hypot(offsets[:, 0], offsets[:, 1]).max())
         self._pinned_steps = self._pinned_steps + 1 if reach >= seek_radius else 0
         if self._pinned_steps >= SEEK_PINNED_STEPS:
             self._pinned_steps = 0
@@ -597,7 +602,6 @@ class FisherDriftMpc:
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         ubg = self._ubg
         seek_radius = self.plan_seek_radius_m(x_hat, localisation)
-        self._last_seeking = bool(localisation is not None and localisation.seeking)
         if self.drift is not None and (not drift_active or seek_radius < NO_SEEK_SET_M):
             ubg = ubg.copy()
             if not drift_active:
@@ -626,7 +630,7 @@ class FisherDriftMpc:
         success = not cause
         if success:
             self.last_plan = plan.reshape(T, 3)
-            self._track_pinning(x_hat, plan, seek_radius)
+            self._track_pinning(x_hat, plan, seek_radius, seeking)
             self._warm = np.concatenate([plan[3:], plan[-3:]])
             if SOLVER_VARIANTS[self.solver_variant].get("warm_multipliers"):
                 lam = np.asarray(solution["lam_g"]).reshape(-1)

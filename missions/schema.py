@@ -225,7 +225,7 @@ class PolicySpec:
     information_average: str = "criterion"  # or "information" (the paper): see companion/mpc_fisher.py
     solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
     solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
-    seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while s(x̂) <= this
+    seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while |p̂ - p*| <= this
     seek_radius_max_m: float = 8000.0  # ... or farther, to reach localising terrain within this (0: fixed radius)
     seek_speed_weight: float = 0.2  # reward for the plan's speed while seeking in the seek set
     localised_feedback: bool = True  # fisher-drift, localised: apply alpha (progress) instead of the MPC

@@ -13,14 +13,14 @@ from terrain import load_map
 FISHER_TARGET = np.array([11000.0, 9000.0, -1150.0])
 
 
-def small_fisher_drift(**options) -> FisherDriftMpc:
-    """fisher-drift on jacksboro towards :data:`FISHER_TARGET`: T = 8, N_s = 10, the paper's feedback
-    and drift parameters (r = 20 m, θ = 0.2, λ = 0.3, N_dr = 50); ``options`` go to the constructor."""
-    feedback = StabilisingFeedback.from_parameters(FISHER_TARGET, 0.1, 1.0, 2.0, 20.0)
-    drift = DriftConstraint.from_parameters(FISHER_TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
+def small_fisher_drift(terrain=None, target=FISHER_TARGET, **options) -> FisherDriftMpc:
+    """fisher-drift on ``terrain`` (None: jacksboro) towards ``target``: T = 8, N_s = 10, the paper's
+    feedback and drift parameters (r = 20 m, θ = 0.2, λ = 0.3, N_dr = 50); ``options`` go to the constructor."""
+    feedback = StabilisingFeedback.from_parameters(target, 0.1, 1.0, 2.0, 20.0)
+    drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
                                             np.random.default_rng(1))
-    return FisherDriftMpc(feedback, drift, load_map("jacksboro"), PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                          **{"horizon": 8, "n_scenarios": 10, **options})
+    return FisherDriftMpc(feedback, drift, load_map("jacksboro") if terrain is None else terrain, PlantModel(), 2.0,
+                          0.1, np.random.default_rng(2), **{"horizon": 8, "n_scenarios": 10, **options})
 
 
 @pytest.fixture(scope="module")

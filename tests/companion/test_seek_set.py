@@ -137,30 +137,19 @@ def test_the_plan_is_held_in_the_seek_set_only_while_the_drift_constraint_is_rel
 
 def plan_positions(policy, x_hat):
     """The mean positions ``p̄_1 .. p̄_T`` of the policy's last plan from ``x_hat`` (no noise)."""
-    x = np.asarray(x_hat, dtype=float)
-    out = []
-    for u in policy.last_plan:
-        x = policy.A @ x + policy.B @ u
-        out.append(x[:2])
-    return np.array(out)
+    return policy.plan_path(x_hat, policy.last_plan)[:, :2]
 
 
 def hills_policy(hills_east_m: float, seek_radius_m: float, seek_set: bool):
     """A small fisher-drift (T = 8, N_s = 10) to a target over flat ground with hills ``hills_east_m`` east."""
-    from companion.drift import DriftConstraint
-    from companion.lyapunov import StabilisingFeedback
-    from companion.mpc_fisher import FisherDriftMpc
-    from companion.plant_model import PlantModel
+    from tests.companion.conftest import small_fisher_drift
 
     target = np.array([5000.0, 5000.0, -600.0])
     terrain = flat_with_hills(target[:2] + [0.0, hills_east_m])
-    feedback = StabilisingFeedback.from_parameters(target, 0.1, 1.0, 2.0, 20.0)
-    drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
-                                            np.random.default_rng(1))
     seek = SeekSet.around(terrain, target[:2], seek_radius_m, 8000.0, 100.0,
                           localising_trace_bound(2.0, 400, 50.0)) if seek_set else None
-    return FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2), horizon=8,
-                          n_scenarios=10, solve_budget="iterations", seek_radius_m=seek_radius_m, seek_set=seek), target
+    return small_fisher_drift(terrain, target, solve_budget="iterations", seek_radius_m=seek_radius_m,
+                              seek_set=seek), target
 
 
 @pytest.mark.parametrize("guided", [True, False])
