@@ -112,12 +112,13 @@ from companion.seek_set import SeekSet
 from companion.resampling import systematic_resample
 
 __all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
-           "scenario_horizontal_criterion"]
+           "scenario_horizontal_criterion", "scenario_position_criterion"]
 
 #: How the scenarios enter the information term: ``"information"`` (the paper, DESIGN section 7: one
-#: recursion on the scenario-averaged information, cost ``g_fish(J_i)``) or ``"criterion"`` (each
-#: scenario its own horizontal recursion, cost the scenarios' mean ``tr(J_l⁻¹)``).
-INFORMATION_AVERAGES = ("information", "criterion")
+#: recursion on the scenario-averaged information, cost ``g_fish(J_i)``), ``"criterion"`` (each
+#: scenario its own recursion on ``(n, e, d)``, cost the scenarios' mean ``tr([J_l⁻¹]_ne)``) or
+#: ``"criterion-horizontal"`` (the same on ``(n, e)`` alone, which credits a constant slope).
+INFORMATION_AVERAGES = ("information", "criterion", "criterion-horizontal")
 
 #: How the NLP is built and solved, by name (measured by ``benchmarks/bench_mpc.py``):
 #:
@@ -174,6 +175,31 @@ def scenario_horizontal_criterion(j_nn, j_ne, j_ee, q, k, m_nn, m_ne, m_ee):
     b = -p_ne / det_p + k * m_ne
     c = p_nn / det_p + k * m_ee
     return a, b, c, (a + c) / (a * c - b * b)
+
+
+def scenario_position_criterion(j_nn, j_ne, j_nd, j_ee, j_ed, j_dd, q, k, m_n, m_e, m_nn, m_ne, m_ee):
+    """One stage of the per-scenario position information recursion with the height (arrays, numpy or
+    CasADi rows): ``P = J⁻¹``, ``J⁺ = (P + q I₃)⁻¹ + k H̄`` on ``(n, e, d)``, where the altimeter row
+    ``H = -(h_n, h_e, 1)`` gives the expected ``H̄ = E[HᵀH] = [[M, m], [mᵀ, 1]]``, ``M`` the scenario's smoothed
+    slope moments and ``m = (E h_n, E h_e)`` its mean slope; returns ``(J⁺ entries, tr([J⁺⁻¹]_ne))``.
+
+    Unlike the horizontal recursion it does not credit a constant slope: the reading ``-d - h(p)`` sees only
+    ``d + ∇h·p`` there, so the horizontal information is that of the slope's *variation*
+    (``M - m mᵀ`` when ``d`` is unknown). Symmetric 3×3 inverses by cofactors.
+    """
+    def inverse(a, b, c, d, e, f):  # [[a, b, c], [b, d, e], [c, e, f]]⁻¹ as its 6 entries
+        c_aa, c_ab, c_ac = d * f - e * e, c * e - b * f, b * e - c * d
+        c_dd, c_de, c_ff = a * f - c * c, b * c - a * e, a * d - b * b
+        det = a * c_aa + b * c_ab + c * c_ac
+        return c_aa / det, c_ab / det, c_ac / det, c_dd / det, c_de / det, c_ff / det
+
+    p_nn, p_ne, p_nd, p_ee, p_ed, p_dd = inverse(j_nn, j_ne, j_nd, j_ee, j_ed, j_dd)
+    w = inverse(p_nn + q, p_ne, p_nd, p_ee + q, p_ed, p_dd + q)
+    a, b, c = w[0] + k * m_nn, w[1] + k * m_ne, w[2] + k * m_n
+    d, e, f = w[3] + k * m_ee, w[4] + k * m_e, w[5] + k
+    inv = inverse(a, b, c, d, e, f)
+    return a, b, c, d, e, f, inv[0] + inv[3]
+
 
 # ``fisher-distance`` (CDC 2017) is the same scenario MPC with ``drift=None``: no drift constraint,
 # and the cost ``Σ_i mean_l ||p_i^l - p*||² / D² + w(t) g_fish(J_i)/g_fish(J_0) + w_eco ...`` with
@@ -284,6 +310,7 @@ class FisherDriftMpc:
         field = [sym.sym("field_slots", 2 * SLOT_PARAMETERS)] + [
             sym.sym(f"field_{label}", self._field.coefficients_per_slot) for label in ("a", "b")]
         jh0 = sym.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
+        jp0 = sym.sym("jp0", 6)  # position information of the posterior: (J_nn, J_ne, J_nd, J_ee, J_ed, J_dd)
         scale_h = sym.sym("scale_h")  # tr of the posterior's horizontal covariance
         guide = sym.sym("guide", 4)  # the guide's node (north, east), its weight and the speed reward's (0: off)
         target = casadi.DM(self.feedback.target)
@@ -294,6 +321,7 @@ class FisherDriftMpc:
         x = x0
         J = j0
         jl = [casadi.repmat(jh0[k], 1, S) for k in range(3)]
+        jp = [casadi.repmat(jp0[k], 1, S) for k in range(6)]
         k_alt = self.stage_periods / self.R[0, 0]
         cost = 0
         for i in range(T):
@@ -304,6 +332,11 @@ class FisherDriftMpc:
                 info = self.stage_periods * casadi_moment_measurement_information(moments, self.R)
                 J = casadi_information_step(J, A, Q, info)
                 information_term = casadi_g_fish(J, self.fisher_kind) / scale
+            elif self.information_average == "criterion":
+                *jp, trace = scenario_position_criterion(*jp, self.Q[0, 0], k_alt, per_scenario[0, :],
+                                                         per_scenario[1, :], per_scenario[2, :],
+                                                         per_scenario[3, :], per_scenario[4, :])
+                information_term = casadi.sum2(trace) / (S * scale_h)
             else:
                 *jl, trace = scenario_horizontal_criterion(*jl, self.Q[0, 0], k_alt, per_scenario[2, :],
                                                            per_scenario[3, :], per_scenario[4, :])
@@ -327,7 +360,7 @@ class FisherDriftMpc:
             constraints.append(self.drift.casadi_expression(x_hat, u[:, 0]))
             constraints.extend(seek_offsets)
         params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, fish_weight,
-                                distance_scale, jh0, scale_h, guide, *field)
+                                distance_scale, jh0, jp0, scale_h, guide, *field)
         return {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
 
     def _window(self, terrain) -> InformationWindow:
@@ -594,10 +627,11 @@ class FisherDriftMpc:
         cov = np.asarray(posterior.cov, dtype=float)
         horizontal = cov[:2, :2] + 1e-6 * np.eye(2)
         jh = np.linalg.inv(horizontal)
+        jp = np.linalg.inv(cov[:3, :3] + 1e-6 * np.eye(3))
         params = self._field_parameters(posterior, np.concatenate([
             x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
             [scale, self.fisher_weight_at(posterior.time_s), distance, jh[0, 0], jh[0, 1], jh[1, 1],
-             float(np.trace(horizontal)), *self.guide(x_hat, localisation)]]),
+             jp[0, 0], jp[0, 1], jp[0, 2], jp[1, 1], jp[1, 2], jp[2, 2], float(np.trace(horizontal)), *self.guide(x_hat, localisation)]]),
             blur_floor_m=self.relocalise_blur_m(localisation))
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         ubg = self._ubg

@@ -68,9 +68,13 @@ def localising_trace_bound(sigma_alt_m: float, readings: float, bound_2sigma_m: 
 
 
 def localising_mask(moments: np.ndarray, trace_bound: float) -> np.ndarray:
-    """``tr M⁻¹ ≤ trace_bound`` per node of smoothed moments ``(5, ...)`` (``h_n, h_e, h_n², h_n h_e, h_e²``);
-    written as ``M_nn + M_ee ≤ bound · det M`` so that flat nodes (``det M = 0``) are simply False."""
-    a, b, c = moments[2], moments[3], moments[4]
+    """``tr C⁻¹ ≤ trace_bound`` per node of smoothed moments ``(5, ...)`` (``h_n, h_e, h_n², h_n h_e, h_e²``),
+    ``C = M - m mᵀ`` the slopes' covariance (``m = (E h_n, E h_e)``): the altimeter reads ``-d - h(p)``, and
+    with the height ``d`` unknown the horizontal block of ``[[M, m], [mᵀ, 1]]⁻¹`` is ``C⁻¹``; a constant
+    slope (``C = 0``) tells only ``d + ∇h·p``. Written as ``C_nn + C_ee ≤ bound · det C`` so that flat and
+    constant-slope nodes (``det C = 0``) are simply False."""
+    mean_n, mean_e = moments[0], moments[1]
+    a, b, c = moments[2] - mean_n * mean_n, moments[3] - mean_n * mean_e, moments[4] - mean_e * mean_e
     det = a * c - b * b
     return (det > 0) & (a + c <= trace_bound * det)
 

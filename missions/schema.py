@@ -222,7 +222,7 @@ class PolicySpec:
     fisher_weight: float = 1.0
     fisher_decay_s: float = 300.0
     information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
-    information_average: str = "criterion"  # or "information" (the paper): see companion/mpc_fisher.py
+    information_average: str = "criterion"  # or "criterion-horizontal", "information" (the paper): companion/mpc_fisher.py
     solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
     solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
     seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while |p̂ - p*| <= this
@@ -651,8 +651,9 @@ def _validate(m: Mission, source: str) -> None:
     _check(1 <= pol.stage_periods <= 60, source, "policy.stage_periods", f"must be in 1..60 (got {pol.stage_periods})")
     _check(pol.fisher_weight >= 0, source, "policy.fisher_weight", f"must be >= 0 (got {pol.fisher_weight})")
     _check(pol.fisher_decay_s > 0, source, "policy.fisher_decay_s", f"must be > 0 (got {pol.fisher_decay_s})")
-    _check(pol.information_average in ("information", "criterion"), source, "policy.information_average",
-           f"must be 'information' or 'criterion' (got {pol.information_average!r})")
+    _check(pol.information_average in ("information", "criterion", "criterion-horizontal"), source,
+           "policy.information_average",
+           f"must be 'information', 'criterion' or 'criterion-horizontal' (got {pol.information_average!r})")
     _check(0 < pol.solve_deadline_s < p.control_period_s, source, "policy.solve_deadline_s",
            f"must be in (0, plant.control_period_s = {p.control_period_s:g}) (got {pol.solve_deadline_s})")
     _check(pol.solve_budget in SOLVE_BUDGETS, source, "policy.solve_budget",

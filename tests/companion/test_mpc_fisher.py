@@ -83,6 +83,39 @@ def test_scenario_horizontal_criterion_matches_the_matrix_recursion():
     assert trace == pytest.approx(np.trace(np.linalg.inv(expected)), rel=1e-12)
 
 
+def test_scenario_position_criterion_matches_the_matrix_recursion():
+    from companion.mpc_fisher import scenario_position_criterion
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 3))
+    j = a @ a.T + 1e-3 * np.eye(3)
+    m = np.array([[0.02, -0.004], [-0.004, 0.01]])
+    slope = np.array([0.03, -0.02])
+    q, k = 5.0, 1.25
+    *entries, trace = scenario_position_criterion(j[0, 0], j[0, 1], j[0, 2], j[1, 1], j[1, 2], j[2, 2], q, k,
+                                                  slope[0], slope[1], m[0, 0], m[0, 1], m[1, 1])
+    h_bar = np.block([[m, slope[:, None]], [slope[None, :], np.ones((1, 1))]])
+    expected = np.linalg.inv(np.linalg.inv(j) + q * np.eye(3)) + k * h_bar
+    assert np.allclose(entries, expected[np.triu_indices(3)], rtol=1e-12)
+    assert trace == pytest.approx(np.trace(np.linalg.inv(expected)[:2, :2]), rel=1e-12)
+
+
+def test_scenario_position_criterion_gives_a_constant_slope_no_horizontal_information():
+    """With the height unknown, a constant slope (``M = m mᵀ``) tells only ``d + ∇h·p``: the horizontal bound
+    is the prior's grown by ``q``, while the horizontal-only recursion credits the slope."""
+    from companion.mpc_fisher import scenario_horizontal_criterion, scenario_position_criterion
+
+    slope = np.array([0.05, 0.02])
+    m = np.outer(slope, slope) + 1e-12 * np.eye(2)
+    j_h = 1.0 / 300.0**2
+    q, k = 1.0, 1e4
+    *_, with_height = scenario_position_criterion(j_h, 0.0, 0.0, j_h, 0.0, 1e-9, q, k, slope[0], slope[1],
+                                                  m[0, 0], m[0, 1], m[1, 1])
+    *_, horizontal = scenario_horizontal_criterion(j_h, 0.0, j_h, q, k, m[0, 0], m[0, 1], m[1, 1])
+    assert with_height == pytest.approx(2 * (300.0**2 + q), rel=1e-3)
+    assert horizontal < 0.6 * with_height
+
+
 def test_criterion_average_solves_and_respects_the_drift_constraint():
     terrain = load_map("jacksboro")
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
@@ -143,12 +176,15 @@ def sampled_map(spacing):
     return TerrainMap(axis, axis, wavy_surface(axis[:, None], axis[None, :]), name=f"wavy {spacing:g} m")
 
 
-def test_the_same_surface_on_a_50_m_and_a_1_km_grid_gives_the_same_plan():
+@pytest.mark.parametrize("average, tolerance", [("criterion-horizontal", 1e-3), ("criterion", 5e-3)])
+def test_the_same_surface_on_a_50_m_and_a_1_km_grid_gives_the_same_plan(average, tolerance):
     """The field is built on its own lattices from the map's spline, so the DEM's spacing only enters through
     the spline's own error: on 1 km cells the slope errs by up to (kh)³/24 ≈ 2 % (k = 2π/8 km) pointwise, and
     the Gaussian (b ≥ 300 m here) averages that oscillating error down to ~0.1 % (measured); the plans from
     the same scenarios must then agree to ~0.1 % of U_max, and both solve well inside the iteration limit.
-    (The field on the DEM's own grid, before: |Δu0| = 6.8e-3 m/s², 15 and 21 iterations.)"""
+    (The field on the DEM's own grid, before: |Δu0| = 6.8e-3 m/s², 15 and 21 iterations.) The default
+    criterion, with the height, sees the slopes' covariance ``M - m mᵀ``, a difference that amplifies the
+    spline's error: its plans agree to 0.34 % of U_max (measured), within 0.5 %."""
     fine, coarse = sampled_map(50.0), sampled_map(1000.0)
     target = np.array([16000.0, 12000.0, -700.0])
     feedback = StabilisingFeedback.from_parameters(target, 0.1, 1.0, 2.0, 20.0)
@@ -159,7 +195,7 @@ def test_the_same_surface_on_a_50_m_and_a_1_km_grid_gives_the_same_plan():
         drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
                                                 np.random.default_rng(1))
         policy = FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                                horizon=8, n_scenarios=10)
+                                horizon=8, n_scenarios=10, information_average=average)
         result = policy.step(posterior)
         assert result.success and result.mode == "mpc", (terrain.name, result.status)
         assert 0 < result.iterations <= 50, (terrain.name, result.iterations)
@@ -167,4 +203,4 @@ def test_the_same_surface_on_a_50_m_and_a_1_km_grid_gives_the_same_plan():
         results.append((result, policy._field.values(np.array([6000.0]), np.array([5000.0]))))
     (a, field_a), (b, field_b) = results
     assert np.abs(field_a - field_b).max() <= 0.01 * np.abs(field_a).max()  # the two fields: the spline's error
-    assert np.linalg.norm(a.u_ned - b.u_ned) <= 1e-3 * 2.0, (a.u_ned, b.u_ned)
+    assert np.linalg.norm(a.u_ned - b.u_ned) <= tolerance * 2.0, (a.u_ned, b.u_ned)
