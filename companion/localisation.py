@@ -28,7 +28,13 @@ The dual policy also uses the verdict to decide between *seeking* information an
   ``L`` (the filter will re-localise near the target if it must: measured on detour, a margin
   applied 4.5 km out, 25 m there, kept the vehicle seeking at the drift's pace and cost 100-250 s).
   Without it a vehicle that re-localised 1.2 km from the target arrived at ``σ₂`` 52-60 m, six
-  times over (detour seed 6, 1100 s).
+  times over (detour seed 6, 1100 s);
+- *return deadline*: a flight has an end (the mission's ``time_limit_s``: battery, airspace, a
+  campaign's budget). The search stops, for good, once the time left is what the way back takes,
+  ``t ≥ T_limit - t_go - t_reserve`` (``t_reserve`` = ``target.return_reserve_s``, to settle in ``C``):
+  the vehicle then flies to the target with the fix it has, and holds there until the time limit
+  (arriving, still, only if localised). Without it a vehicle that found no terrain good enough on
+  a 2 km grid ended 1500 s flights seeking 6 km from the target (lake-ridge-west).
 """
 
 from __future__ import annotations
@@ -65,7 +71,8 @@ class Localisation:
     hysteresis (set at ``σ₂ ≤ L``, cleared at ``σ₂ > L_lost``); in_target_set: the estimate is in
     ``C``; arrived: in ``C`` and localised (or in ``C`` when localisation is not required);
     seeking: the dual policy should seek information rather than make progress; relocalising:
-    seeking after the filter was localised once, or with the estimate in ``C``.
+    seeking after the filter was localised once, or with the estimate in ``C``; returning: the return
+    deadline has passed (no more seeking).
     """
 
     two_sigma_m: float
@@ -75,6 +82,7 @@ class Localisation:
     arrived: bool
     seeking: bool
     relocalising: bool = False
+    returning: bool = False
 
 
 class LocalisationGate:
@@ -86,10 +94,18 @@ class LocalisationGate:
         required: arrival needs localisation (False: arriving is entering ``C``, as in the paper).
         growth_m2_s: ``g``, the growth of ``σ₂²`` over flat ground (m²/s; 0: no return margin).
         margin_within_s: the margin applies only up to this time to go (s).
+        time_limit_s: ``T_limit``, the flight's end (s; inf: no return deadline).
+        return_reserve_s: ``t_reserve``, the return deadline's reserve (s).
     """
 
     def __init__(self, two_sigma_m: float, lost_two_sigma_m: float, required: bool = True,
-                 growth_m2_s: float = 0.0, margin_within_s: float = float("inf")):
+                 growth_m2_s: float = 0.0, margin_within_s: float = float("inf"),
+                 time_limit_s: float = float("inf"), return_reserve_s: float = 0.0):
+        if not return_reserve_s >= 0:
+            raise ValueError(f"return_reserve_s: must be >= 0 (got {return_reserve_s})")
+        self.time_limit_s = float(time_limit_s)
+        self.return_reserve_s = float(return_reserve_s)
+        self.returning = False
         if not (np.isfinite(growth_m2_s) and growth_m2_s >= 0):
             raise ValueError(f"growth_m2_s: must be >= 0 (got {growth_m2_s})")
         self.growth_m2_s = float(growth_m2_s)
@@ -112,10 +128,16 @@ class LocalisationGate:
             return self.two_sigma_m
         return float(np.sqrt(margin))
 
-    def update(self, cov, in_target_set: bool, time_to_go_s: float = 0.0) -> Localisation:
+    def return_due(self, time_s: float, time_to_go_s: float) -> bool:
+        """``t ≥ T_limit - t_go - t_reserve``: the time left is what the way back takes."""
+        return float(time_s) >= self.time_limit_s - max(float(time_to_go_s), 0.0) - self.return_reserve_s
+
+    def update(self, cov, in_target_set: bool, time_to_go_s: float = 0.0, time_s: float = 0.0) -> Localisation:
         """The verdict for a posterior of covariance ``cov`` whose mean is (or is not) in ``C``,
-        ``time_to_go_s`` from the target."""
+        ``time_to_go_s`` from the target, at flight time ``time_s``."""
         sigma2 = horizontal_two_sigma(cov)
+        if not self.returning and self.return_due(time_s, time_to_go_s):
+            self.returning = True
         localised = sigma2 <= self.two_sigma_m
         if sigma2 <= self.latch_bound_m(time_to_go_s):
             self.latched = True
@@ -128,7 +150,7 @@ class LocalisationGate:
             # still latched, flies back into C at once, and the two alternate at C's edge: measured on
             # lake-ridge-west, 600 s of it while 2σ grew from 61 to 100 m).
             self.latched = False
-        seeking = not self.latched
+        seeking = not self.latched and not self.returning
         arrived = in_c and (localised or not self.required)
         relocalising = seeking and (in_c or self.ever_localised)
-        return Localisation(sigma2, localised, self.latched, in_c, arrived, seeking, relocalising)
+        return Localisation(sigma2, localised, self.latched, in_c, arrived, seeking, relocalising, self.returning)

@@ -10,10 +10,16 @@ At each control period, with the filter's posterior:
   - ``"information"`` (the paper, DESIGN section 7): one posterior information recursion along the
     horizon, ``J_{i+1} = (Q + A J_i^{-1} A^T)^{-1} + (1/N_s) Σ_l E[H^T R^{-1} H](X_{i+1}^l)``, from
     ``J_0`` = the inverse of the particle covariance; stage term ``g_fish(J_i)/g_fish(J_0)``;
-  - ``"criterion"`` (default, measured): each scenario its own horizontal recursion
-    (:func:`scenario_horizontal_criterion`), stage term ``mean_l tr(J_l⁻¹) / tr(P_0)``. The averaged
+  - ``"criterion"`` (default, measured): each scenario its own recursion on its position ``(n, e, d)``
+    (:func:`scenario_position_criterion`), stage term ``mean_l tr([J_l⁻¹]_ne) / tr(P_0)``. The averaged
     information is satisfied once *some* scenarios are informed; the averaged criterion wants all of
-    them informed, which is what moves the whole cloud (and so the truth) onto the relief;
+    them informed, which is what moves the whole cloud (and so the truth) onto the relief. The height
+    is in it because the altimeter reads ``-d - h(p)``: on a constant slope that is ``d + ∇h·p`` alone,
+    so only the slope's *variation* along the path tells the horizontal position. Measured on
+    lake-ridge-west at 2 km cells: an ideal linearised filter along a flown path reaches 2σ = 25 m
+    without the height and 260-340 m with it, as the particle filter did; the horizontal-only
+    recursion (``"criterion-horizontal"``, :func:`scenario_horizontal_criterion`, the default before)
+    credited hovering on a ramp with that 25 m;
 
   the scenario information uses the smoothed slope moments of :mod:`companion.information_field`,
   read from a fixed-size window around the cloud whose B-spline coefficients are NLP parameters
@@ -613,6 +619,8 @@ class FisherDriftMpc:
         seeking = gated and localisation.seeking
         if in_c and not seeking:
             return PolicyResult(alpha, "inside_target", solve_time_s=time.perf_counter() - start)
+        if gated and localisation.returning:  # the return deadline: fly to the target with the fix there is
+            return PolicyResult(alpha, "returning", solve_time_s=time.perf_counter() - start)
         if gated and not seeking and self.localised_feedback:
             return PolicyResult(alpha, "localised", solve_time_s=time.perf_counter() - start)
         drift_active = self.drift_active(x_hat, localisation)

@@ -7,17 +7,23 @@ localise the filter lies beyond the radius, the vehicle rides the set's edge ove
 where the relief is inside but farther than the blur of the plan's field, the plan cannot see it.
 This module sizes both from the map, once per flight, on a lattice around the target.
 
-**Localising terrain.** With ``M_b(n, e)`` the slope moments smoothed by ``b`` (the field's finest level,
-:func:`companion.information_field.smoothed_moments`) as the 2 × 2 matrix
-``[[E h_n², E h_n h_e], [E h_n h_e, E h_e²]]``, ``n`` altimeter readings there of variance ``σ_alt²``
-give the linearised information ``J = (n / σ_alt²) M_b``; the policy takes the readings of one MPC
-horizon, ``n = f_alt T Δ_stage`` (:func:`companion.policy` ``_seek_set``). A node *localises* when that
-alone meets the arrival bound ``2 sqrt(tr J⁻¹) ≤ L``:
+**Localising terrain.** With ``C_b(n, e)`` the covariance of the slopes smoothed by ``b`` (the field's
+finest level, :func:`companion.information_field.smoothed_moments`), the 2 × 2 matrix
+``E[∇h ∇hᵀ] - E[∇h] E[∇h]ᵀ``, ``n`` altimeter readings there of variance ``σ_alt²`` give the linearised
+horizontal information ``J = (n / σ_alt²) C_b``: the reading is ``-d - h(p)`` with the height ``d``
+unknown too, and the horizontal block of the inverse of ``[[E ∇h∇hᵀ, E ∇h], [E ∇hᵀ, 1]]`` is ``C_b⁻¹``
+(a constant slope says nothing of where along it the vehicle is). The policy takes the readings of
+one MPC horizon, ``n = f_alt T Δ_stage`` (:func:`companion.policy` ``_seek_set``). A node *localises*
+when that alone meets the arrival bound ``2 sqrt(tr J⁻¹) ≤ L``:
 
-.. math::  \operatorname{tr} M_b^{-1} = \frac{M_{nn} + M_{ee}}{M_{nn} M_{ee} - M_{ne}^2} \;\le\; \frac{n L^2}{4 σ_{alt}^2}.
+.. math::  \operatorname{tr} C_b^{-1} = \frac{C_{nn} + C_{ee}}{C_{nn} C_{ee} - C_{ne}^2} \;\le\; \frac{n L^2}{4 σ_{alt}^2}.
 
-(``L`` = 50 m, ``σ_alt`` = 2 m, 10 Hz, a 50 s horizon: ``tr M⁻¹ ≤ 7.8·10⁴``, e.g. isotropic slopes of
-0.5 %; a ridge whose slopes all point one way never localises, however steep. The bound is
+(Measured on lake-ridge-west at 2 km cells, where area means make the relief a smooth ramp: the
+second moments called a slope 1.8 km from the target localising, and the vehicle circled over it for
+1300 s at a 2σ of 270-360 m; the covariance puts the nearest localising terrain 5.9 km out.)
+
+(``L`` = 50 m, ``σ_alt`` = 2 m, 10 Hz, a 50 s horizon: ``tr C⁻¹ ≤ 7.8·10⁴``, e.g. slopes varying by
+0.5 % in every direction; a ridge whose slopes all point one way never localises, however steep. The bound is
 linearised and optimistic: the particle filter needs more than it says, which is why the set is
 only where the search is allowed, not a promise of a fix.)
 
@@ -60,7 +66,7 @@ SEEK_DEPTH_BLURS = 3.0
 
 
 def localising_trace_bound(sigma_alt_m: float, readings: float, bound_2sigma_m: float) -> float:
-    """``n L² / (4 σ_alt²)``: the largest ``tr M⁻¹`` (m⁰, slopes are dimensionless) at which ``n`` readings
+    """``n L² / (4 σ_alt²)``: the largest ``tr C⁻¹`` (m⁰, slopes are dimensionless) at which ``n`` readings
     of variance ``σ_alt²`` bring the linearised posterior to ``2 sqrt(tr J⁻¹) ≤ L``."""
     if sigma_alt_m <= 0 or readings <= 0 or bound_2sigma_m <= 0:
         raise ValueError("sigma_alt_m, readings and bound_2sigma_m must be > 0")

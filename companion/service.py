@@ -68,7 +68,8 @@ def build_localisation_gate(mission: Mission, seek_radius_m: float = float("inf"
     growth = flat_ground_growth_m2_s(p.sigma_p_m, p.control_period_s) if t.return_margin else 0.0
     return LocalisationGate(t.localised_2sigma_m, t.relocalise_2sigma_m, required=t.require_localised,
                             growth_m2_s=growth,
-                            margin_within_s=time_to_go_s(seek_radius_m, p.u_max_m_s2, p.damping_c))
+                            margin_within_s=time_to_go_s(seek_radius_m, p.u_max_m_s2, p.damping_c),
+                            time_limit_s=mission.time_limit_s, return_reserve_s=t.return_reserve_s)
 
 
 def build_health_monitor(mission: Mission) -> FilterHealthMonitor | None:
@@ -485,8 +486,12 @@ class CompanionService:
         p = self.mission.plant
         to_go = time_to_go_s(float(np.linalg.norm(np.asarray(posterior.mean[:2]) - self.feedback.target[:2])),
                              p.u_max_m_s2, p.damping_c)
+        returning = self.localisation.returning
         localisation = self.localisation.update(posterior.cov, bool(self.feedback.in_target_set(posterior.mean)),
-                                                to_go)
+                                                to_go, posterior.time_s)
+        if localisation.returning and not returning:
+            log.info("return deadline at %.0f s: %.0f s to the target, %.0f s left; flying to it with 2σ = %.0f m",
+                     posterior.time_s, to_go, self.mission.time_limit_s - posterior.time_s, localisation.two_sigma_m)
         started = time.perf_counter()
         result = self.policy.step(posterior, localisation)
         self.profile_s["policy"] += time.perf_counter() - started
@@ -523,6 +528,7 @@ class CompanionService:
                        ("iters", float(result.iterations)), ("solver_ok", 1.0 if result.success else 0.0),
                        ("in_c", 1.0 if localisation.in_target_set else 0.0),
                        ("localised", 1.0 if localisation.localised else 0.0),
+                       ("returning", 1.0 if localisation.returning else 0.0),
                        ("in_target", 1.0 if in_target else 0.0), ("pf_resets", float(self.stats.filter_resets)),
                        ("late", float(self.stats.deadline_misses))]
         if cause is not None:

@@ -141,7 +141,8 @@ class TargetSpec:
     ``require_localised``, the filter's horizontal 2-sigma ``2 sqrt(P_nn + P_ee)`` is at most
     ``localised_2sigma_m``; a localised filter counts as lost again above ``relocalise_2sigma_m``
     (hysteresis of the dual policy's seek/progress switch, :mod:`companion.localisation`); with
-    ``return_margin`` the switch to progress also leaves room for the flat way back.
+    ``return_margin`` the switch to progress also leaves room for the flat way back; the search stops
+    for good once the time left, ``time_limit_s - t``, is the time to the target plus ``return_reserve_s``.
     """
 
     position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -149,6 +150,7 @@ class TargetSpec:
     localised_2sigma_m: float = 50.0
     relocalise_2sigma_m: float = 100.0
     return_margin: bool = True  # localised only with room for the way back over flat ground (companion.localisation)
+    return_reserve_s: float = 120.0  # stop seeking at time_limit_s - time to go - this (companion.localisation)
 
 
 @dataclass(frozen=True)
@@ -668,6 +670,8 @@ def _validate(m: Mission, source: str) -> None:
            f"must be > 0 (got {t.localised_2sigma_m})")
     _check(t.relocalise_2sigma_m >= t.localised_2sigma_m, source, "target.relocalise_2sigma_m",
            f"must be >= target.localised_2sigma_m = {t.localised_2sigma_m:g} (got {t.relocalise_2sigma_m})")
+    _check(math.isfinite(t.return_reserve_s) and t.return_reserve_s >= 0, source, "target.return_reserve_s",
+           f"must be a number >= 0 (got {t.return_reserve_s})")
     _check(0 <= pol.information_blur <= 10, source, "policy.information_blur",
            f"must be in [0, 10] (got {pol.information_blur})")
     _check(pol.r_m <= b_z * p.u_max_m_s2 + 1e-9, source, "policy.r_m",

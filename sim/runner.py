@@ -328,8 +328,10 @@ def end_detail(mission: Mission, outcome, diag_log) -> str:
     sigma_h = last_value(diag_log, "sigma_h_m")
     two_sigma = "unknown" if sigma_h is None else f"{2 * sigma_h:.0f} m"
     bound = mission.target.localised_2sigma_m
+    returned = first_time(diag_log, "returning")
+    after = "" if returned is None else f", back after the return deadline at {returned:.0f} s"
     if last_value(diag_log, "in_c") == 1.0:
-        return f"time limit: estimate in the target set, filter not localised (2σ {two_sigma} > {bound:g} m)"
+        return f"time limit: estimate in the target set, filter not localised (2σ {two_sigma} > {bound:g} m){after}"
     if first_time(diag_log, "in_c") is not None:
         return f"time limit: estimate left the target set unlocalised and had not returned (2σ {two_sigma})"
     return f"time limit: estimate never reached the target set (2σ {two_sigma})"
@@ -372,6 +374,7 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "realtime_factor": round(outcome.sim_time_s / outcome.wall_time_s, 2) if outcome.wall_time_s > 0 else None,
         "time_to_target_s": first_time(diag_log, "in_c", outcome.sim_time_s if outcome.reached_target else None),
         "time_to_localised_s": first_time(diag_log, "localised"),
+        "return_deadline_s": first_time(diag_log, "returning"),
         "localised_at_end": last_value(diag_log, "localised") == 1.0,
         "end_detail": end_detail(mission, outcome, diag_log),
         "final_horizontal_error_m": None if final_err is None else round(final_err, 3),

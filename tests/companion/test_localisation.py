@@ -177,3 +177,27 @@ def test_the_latch_keeps_a_return_margin_for_the_flat_way_back():
     assert LocalisationGate(50.0, 100.0, growth_m2_s=8.0).update(cov_with_two_sigma(49.0), True, 10.0).arrived
     with pytest.raises(ValueError, match="growth_m2_s"):
         LocalisationGate(50.0, 100.0, growth_m2_s=-1.0)
+
+
+def test_the_return_deadline_stops_the_search_for_good_and_flies_alpha_to_the_target(policy):
+    gate = LocalisationGate(50.0, 100.0, time_limit_s=1500.0, return_reserve_s=120.0)
+    assert not gate.return_due(1079.0, 300.0) and gate.return_due(1080.0, 300.0)
+    wide = cov_with_two_sigma(300.0)
+    v = gate.update(wide, in_target_set=False, time_to_go_s=300.0, time_s=1000.0)
+    assert v.seeking and not v.returning
+    v = gate.update(wide, in_target_set=False, time_to_go_s=300.0, time_s=1090.0)
+    assert v.returning and not v.seeking and not v.arrived
+    # For good: nearer the target (less to go) it does not resume the search, in C it holds unlocalised.
+    v = gate.update(wide, in_target_set=False, time_to_go_s=10.0, time_s=1100.0)
+    assert v.returning and not v.seeking
+    v = gate.update(wide, in_target_set=True, time_to_go_s=10.0, time_s=1300.0)
+    assert v.in_target_set and not v.seeking and not v.arrived
+    # Localised in C after the deadline still arrives.
+    assert gate.update(cov_with_two_sigma(40.0), in_target_set=True, time_to_go_s=10.0, time_s=1310.0).arrived
+    far = cloud([6000.0, 5000.0, -1150.0, 3.0, 2.0, 0.0], WIDE)
+    late = LocalisationGate(50.0, 100.0, time_limit_s=100.0)
+    result = policy.step(far, late.update(far.cov, False, 400.0, 0.0))
+    assert result.mode == "returning" and result.success
+    np.testing.assert_allclose(result.u_ned, policy.feedback.control(far.mean))
+    with pytest.raises(ValueError, match="return_reserve_s"):
+        LocalisationGate(50.0, 100.0, return_reserve_s=-1.0)

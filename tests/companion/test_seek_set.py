@@ -38,6 +38,20 @@ def test_isotropic_slopes_localise_one_way_slopes_and_flat_ground_do_not():
     assert localising_mask(np.hstack([isotropic, weak, ridge, flat]), bound).tolist() == [True, False, False, False]
 
 
+def test_a_slope_localises_by_its_variation_not_its_steepness():
+    """The reading is ``-d - h(p)`` with ``d`` unknown: what localises is the slopes' covariance ``C``, not
+    their second moment ``M = m mᵀ + C``. A 5 % ramp north whose slope varies only across it (east) has
+    ``tr M⁻¹`` = 2900 under the bound and ``tr C⁻¹`` = 10⁶ above it; varying along it too, it localises."""
+    bound = localising_trace_bound(2.0, 50, 50.0)  # 7812.5
+    mean = np.array([0.05, 0.0])
+    for along, expected in ((1e-6, False), (4e-4, True)):
+        second = np.outer(mean, mean) + np.diag([along, 4e-4])
+        moments = np.array([mean[0], mean[1], second[0, 0], second[0, 1], second[1, 1]])[:, None]
+        uncentred = moments * np.array([0.0, 0.0, 1.0, 1.0, 1.0])[:, None]  # the same second moments, mean 0
+        assert localising_mask(moments, bound).tolist() == [expected]
+        assert localising_mask(uncentred, bound).tolist() == [True]
+
+
 def test_the_seek_radius_grows_to_reach_localising_terrain_beyond_the_base_radius():
     hills = TARGET_NE + [0.0, 3500.0]  # the patch's edge is 2900 m east of the target
     terrain = flat_with_hills(hills)
