@@ -1,12 +1,12 @@
 """The companion's MAVLink endpoint (system 1, component 191, ``MAV_COMP_ID_ONBOARD_COMPUTER``).
 
 Built on pymavlink's ``mavutil.mavlink_connection``, so the companion runs against any vehicle that
-follows the contract of DESIGN section 9, over any link pymavlink knows (``udpout:HOST:PORT``,
-``udpin:HOST:PORT``, ``tcp:HOST:PORT``, a serial device). MAVLink 2 only: ``MAVLINK20=1`` is set
-before pymavlink is imported.
+follows the contract of :mod:`link.contract`, over any link pymavlink knows (``udpout:HOST:PORT``,
+``udpin:HOST:PORT``, ``tcp:HOST:PORT``, a serial device). MAVLink 2 only (the contract sets it before
+pymavlink is imported).
 
-Wire formats are converted here and nowhere else: the rest of the companion sees numpy arrays in
-SI units and NED.
+Wire formats are converted by the contract's codecs and nowhere else: the rest of the companion sees
+numpy arrays in SI units and NED.
 
 Signing (:meth:`CompanionLink.enable_signing`): everything sent is signed, nothing unsigned or
 wrongly signed is accepted (no unsigned-message callback is installed), and each refusal is counted
@@ -19,51 +19,20 @@ wall-clock time, as MAVProxy stamps its logs: the companion does not know the si
 
 from __future__ import annotations
 
-import os
-
-os.environ["MAVLINK20"] = "1"
-
 import logging
-import math
 import time
 from collections import Counter
 
 import numpy as np
-from pymavlink import mavutil
 
+from link.contract import AccelerationSetpoint, Diagnostic, EstimateOdometry, mavlink, statustext_chunks
 from link.datagram import parse_datagram
 from link.signing import is_signed_packet, setup_signing, signature_failure
+from pymavlink import mavutil  # after link.contract, which switches pymavlink to MAVLink 2
 
-__all__ = ["CompanionLink", "ACCEL_ONLY_TYPE_MASK", "covariance_upper_triangle"]
+__all__ = ["CompanionLink"]
 
 log = logging.getLogger(__name__)
-
-mavlink = mavutil.mavlink
-#: ``type_mask`` that ignores position, velocity, yaw and yaw rate: acceleration only.
-ACCEL_ONLY_TYPE_MASK = 3135
-
-
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
-
-
-def float32_field(value: float) -> float:
-    """A value as a MAVLink ``float`` field can carry it: beyond the float32 range it becomes ±inf
-    (``struct`` would raise), NaN stays NaN."""
-    value = float(value)
-    if math.isfinite(value) and abs(value) > _FLOAT32_MAX:
-        return math.copysign(math.inf, value)
-    return value
-
-
-def uint_field(value: int, bits: int) -> int:
-    """A stamp as an unsigned MAVLink field of ``bits`` bits can carry it (clipped to its range)."""
-    return min(max(int(value), 0), (1 << bits) - 1)
-
-
-def covariance_upper_triangle(cov: np.ndarray) -> list[float]:
-    """The 21 floats of a 6x6 covariance's upper triangle, row-major, as ODOMETRY carries them."""
-    cov = np.asarray(cov, dtype=float)
-    return [float32_field(v) for v in cov[np.triu_indices(6)]]
 
 
 class _LoggedWriter:
@@ -90,6 +59,7 @@ class CompanionLink:
             raise ConnectionError(f"cannot open MAVLink connection {url!r}: {exc}") from None
         self.mav = self.conn.mav
         self.vehicle_ids = vehicle_ids
+        self._statustext_id = 0
         self.bad_packets = 0
         self.signature_rejections: Counter[str] = Counter()
         self.tlog = tlog
@@ -175,43 +145,28 @@ class CompanionLink:
         self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                 mavlink.MAV_STATE_ACTIVE)
 
+    def _send(self, msg) -> None:
+        self.mav.send(msg)
+
     def send_setpoint(self, stamp_ms: int, u_ned: np.ndarray) -> None:
-        """SET_POSITION_TARGET_LOCAL_NED, acceleration only. Refuses non-finite values (caller's bug)."""
-        u = np.asarray(u_ned, dtype=float)
-        if u.shape != (3,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"refusing to send a non-finite setpoint {u!r}")
-        nan = float("nan")
-        self.mav.set_position_target_local_ned_send(
-            uint_field(stamp_ms, 32), self.vehicle_ids[0], self.vehicle_ids[1], mavlink.MAV_FRAME_LOCAL_NED,
-            ACCEL_ONLY_TYPE_MASK, nan, nan, nan, nan, nan, nan, float(u[0]), float(u[1]), float(u[2]), nan, nan)
+        """SET_POSITION_TARGET_LOCAL_NED, acceleration only (:class:`link.contract.AccelerationSetpoint`).
+        Refuses non-finite values (caller's bug) with ValueError."""
+        self._send(AccelerationSetpoint(stamp_ms, np.asarray(u_ned, dtype=float), self.vehicle_ids).encode(self.mav))
 
     def send_odometry(self, t_s: float, mean: np.ndarray, cov: np.ndarray) -> None:
-        """ODOMETRY in ``MAV_FRAME_LOCAL_NED`` (pose and NED velocity) with the filter's covariance.
-
-        Orientation is not estimated: its variances are NaN (the field's "unknown" convention
-        applies to the first element only, so the position block stays usable).
-        """
-        pose = np.zeros((6, 6))
-        pose[:3, :3] = cov[:3, :3]
-        pose[3:, 3:] = np.eye(3) * float("nan")
-        vel = np.zeros((6, 6))
-        vel[:3, :3] = cov[3:, 3:]
-        vel[3:, 3:] = np.eye(3) * float("nan")
-        self.mav.odometry_send(
-            uint_field(round(t_s * 1e6), 64), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-            *map(float32_field, mean[:3]), [1.0, 0.0, 0.0, 0.0], *map(float32_field, mean[3:6]),
-            float("nan"), float("nan"), float("nan"),
-            covariance_upper_triangle(pose), covariance_upper_triangle(vel), 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 0)
+        """ODOMETRY (:class:`link.contract.EstimateOdometry`): the filter's mean and covariance."""
+        self._send(EstimateOdometry(t_s, mean, cov).encode(self.mav))
 
     def send_named_float(self, stamp_ms: int, name: str, value: float) -> None:
-        if len(name) > 10:
-            raise ValueError(f"NAMED_VALUE_FLOAT name {name!r} is longer than 10 characters")
-        self.mav.named_value_float_send(uint_field(stamp_ms, 32), name.encode("ascii"),
-                                        float32_field(value) if math.isfinite(value) else float("nan"))
+        """NAMED_VALUE_FLOAT (:class:`link.contract.Diagnostic`); a name over 10 characters is a ValueError."""
+        self._send(Diagnostic(stamp_ms, name, value).encode(self.mav))
 
     def send_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """STATUSTEXT, in MAVLink 2 chunks when longer than 50 characters."""
         log.info("%s", text)
-        self.mav.statustext_send(severity, text.encode("ascii", "replace")[:50])
+        self._statustext_id = self._statustext_id % 65535 + 1
+        for chunk, message_id, seq in statustext_chunks(text, self._statustext_id):
+            self._send(self.mav.statustext_encode(severity, chunk, message_id, seq))
 
     def close(self) -> None:
         try:

@@ -34,6 +34,7 @@ from companion.particle_filter import ParticleFilter, ParticleFilterError, Poste
 from companion.plant_model import PlantModel
 from companion.policy import FALLBACK_CAUSES, MODE_CODES, PolicyResult, make_policy
 from companion.restart import CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, widened_prior
+from link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading
 from missions import Mission, seed_streams
 
 __all__ = ["CompanionService", "ServiceStats", "build_filter", "build_feedback"]
@@ -161,6 +162,7 @@ class CompanionService:
         self.u_in_force = np.zeros(3)
         self.last_alt_us = -1
         self.last_vel_us = -1
+        self._vehicle_texts = StatustextAssembler()
         self.last_meas_ms = -1
         self.last_sent_ms = -1
         self.next_control_ms = 0
@@ -277,60 +279,12 @@ class CompanionService:
         if not self.link.from_vehicle(msg):
             return False
         kind = msg.get_type()
-        if self._resuming and kind in ("ALTITUDE", "VISION_SPEED_ESTIMATE") and self._plausible(msg):
-            if kind == "ALTITUDE" or not self._resume(msg):
-                self.stats.skipped_while_resuming += 1
-                return False
-        if kind in ("ALTITUDE", "VISION_SPEED_ESTIMATE") and not self._plausible(msg):
-            self.stats.rejected_readings += 1
-            return False
         if kind == "ALTITUDE":
-            if msg.time_usec <= self.last_alt_us:
-                self.stats.stale_measurements += 1
-                return False
-            t_s = msg.time_usec / 1e6
-            if t_s < self.filter.time_s:  # older than a reading of the other sensor already used
-                self.stats.stale_measurements += 1
-                return False
-            self.last_alt_us = msg.time_usec
-            if not np.isfinite(msg.bottom_clearance) or msg.bottom_clearance < 0:
-                self.stats.no_measurement += 1
-                self._predict(t_s)
-            else:
-                try:
-                    self._update_altitude(t_s, float(msg.bottom_clearance))
-                except (ParticleFilterError, np.linalg.LinAlgError) as exc:
-                    self.stats.rejected_readings += 1
-                    log.warning("altimeter reading at t=%.3f s refused: %s", t_s, exc)
-                    return False
-                self.stats.altimeter_updates += 1
-            return self._note_time(msg.time_usec // 1000)
+            return self._handle_altimeter(AltimeterReading.decode(msg))
         if kind == "VISION_SPEED_ESTIMATE":
-            if msg.usec <= self.last_vel_us:
-                self.stats.stale_measurements += 1
-                return False
-            v = np.array([msg.x, msg.y, msg.z], dtype=float)
-            cov = np.asarray(msg.covariance, dtype=float).reshape(3, 3)
-            if not np.all(np.isfinite(v)):
-                self.stats.no_measurement += 1
-                return False
-            if msg.usec / 1e6 < self.filter.time_s:
-                self.stats.stale_measurements += 1
-                return False
-            cov = 0.5 * (cov + cov.T)
-            if not _is_covariance(cov):
-                cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
-            self.last_vel_us = msg.usec
-            try:
-                self.posterior = self.filter.update_velocity(msg.usec / 1e6, v, cov, self.u_in_force)
-            except (ParticleFilterError, np.linalg.LinAlgError) as exc:  # a refused reading must not stop us
-                self.stats.rejected_readings += 1
-                log.warning("velocity reading at t=%.3f s refused: %s", msg.usec / 1e6, exc)
-                return False
-            self.stats.velocity_updates += 1
-            return self._note_time(msg.usec // 1000)
+            return self._handle_velocity(VelocityReading.decode(msg))
         if kind == "POSITION_TARGET_LOCAL_NED":
-            u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+            u = AccelerationSetpoint.decode(msg).u_ned
             if np.all(np.isfinite(u)):
                 u_max = self.mission.plant.u_max_m_s2
                 if np.linalg.norm(u) > u_max * (1 + 1e-3):  # the vehicle never applies more than U_max
@@ -339,9 +293,68 @@ class CompanionService:
                 self.u_in_force = u  # float32 on the wire, as wire_setpoint() rounds the command
             return False
         if kind == "STATUSTEXT":
-            text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
-            log.info("vehicle: %s", text.rstrip("\x00"))
+            text = self._vehicle_texts.add(msg)
+            if text is not None:
+                log.info("vehicle: %s", text)
         return False
+
+    def _handle_altimeter(self, reading: AltimeterReading) -> bool:
+        if not self._plausible(reading):
+            self.stats.rejected_readings += 1
+            return False
+        if self._resuming:
+            self.stats.skipped_while_resuming += 1
+            return False
+        if reading.stamp_us <= self.last_alt_us:
+            self.stats.stale_measurements += 1
+            return False
+        t_s = reading.time_s
+        if t_s < self.filter.time_s:  # older than a reading of the other sensor already used
+            self.stats.stale_measurements += 1
+            return False
+        self.last_alt_us = reading.stamp_us
+        if reading.clearance_m is None:
+            self.stats.no_measurement += 1
+            self._predict(t_s)
+        else:
+            try:
+                self._update_altitude(t_s, float(reading.clearance_m))
+            except (ParticleFilterError, np.linalg.LinAlgError) as exc:
+                self.stats.rejected_readings += 1
+                log.warning("altimeter reading at t=%.3f s refused: %s", t_s, exc)
+                return False
+            self.stats.altimeter_updates += 1
+        return self._note_time(reading.stamp_us // 1000)
+
+    def _handle_velocity(self, reading: VelocityReading) -> bool:
+        if not self._plausible(reading):
+            self.stats.rejected_readings += 1
+            return False
+        if self._resuming and not self._resume(reading):
+            self.stats.skipped_while_resuming += 1
+            return False
+        if reading.stamp_us <= self.last_vel_us:
+            self.stats.stale_measurements += 1
+            return False
+        v, cov = reading.velocity_ned, reading.cov
+        if not np.all(np.isfinite(v)):
+            self.stats.no_measurement += 1
+            return False
+        if reading.time_s < self.filter.time_s:
+            self.stats.stale_measurements += 1
+            return False
+        cov = 0.5 * (cov + cov.T)
+        if not _is_covariance(cov):
+            cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
+        self.last_vel_us = reading.stamp_us
+        try:
+            self.posterior = self.filter.update_velocity(reading.time_s, v, cov, self.u_in_force)
+        except (ParticleFilterError, np.linalg.LinAlgError) as exc:  # a refused reading must not stop us
+            self.stats.rejected_readings += 1
+            log.warning("velocity reading at t=%.3f s refused: %s", reading.time_s, exc)
+            return False
+        self.stats.velocity_updates += 1
+        return self._note_time(reading.stamp_us // 1000)
 
     def _update_altitude(self, t_s: float, reading: float) -> None:
         """Altimeter update with the health check of :mod:`companion.filter_health`: the reading's NIS
@@ -368,31 +381,31 @@ class CompanionService:
                     "%.0f m, down %.0f m)", t_s, verdict.reason, max(std[0], std[1]), std[2])
         self.link.send_statustext(f"filter lost ({verdict.criterion}): re-initialised", 4)
 
-    def _plausible(self, msg) -> bool:
+    def _plausible(self, reading: AltimeterReading | VelocityReading) -> bool:
         """Readings a real vehicle can send: a timestamp that a setpoint's ``uint32`` milliseconds can
         echo (under 49.7 days), a clearance under :data:`MAX_CLEARANCE_M`, a speed under
-        :data:`MAX_SPEED_M_S`. Anything else is refused (counted in ``rejected_readings``); NaN and
-        negative clearances are "no measurement" and handled by the caller."""
-        if msg.get_type() == "ALTITUDE":
-            stamp_us, ok = msg.time_usec, not (math.isfinite(msg.bottom_clearance)
-                                              and msg.bottom_clearance > MAX_CLEARANCE_M)
+        :data:`MAX_SPEED_M_S`. Anything else is refused (counted in ``rejected_readings``); "no
+        measurement" (a negative or NaN clearance, a non-finite velocity) is handled by the caller."""
+        if isinstance(reading, AltimeterReading):
+            ok = reading.clearance_m is None or reading.clearance_m <= MAX_CLEARANCE_M
+            kind = "ALTITUDE"
         else:
-            speed = math.sqrt(msg.x * msg.x + msg.y * msg.y + msg.z * msg.z) if all(
-                math.isfinite(v) for v in (msg.x, msg.y, msg.z)) else 0.0
-            stamp_us, ok = msg.usec, speed <= MAX_SPEED_M_S
-        if stamp_us // 1000 >= 2**32 - 1:
+            v = reading.velocity_ned
+            ok = not np.all(np.isfinite(v)) or float(np.sqrt(v @ v)) <= MAX_SPEED_M_S
+            kind = "VISION_SPEED_ESTIMATE"
+        if reading.stamp_us // 1000 >= 2**32 - 1:
             ok = False
         if not ok:
             count = self.stats.rejected_readings + 1
             if count in (1, 10, 100) or count % 1000 == 0:
-                log.warning("implausible %s refused (x%d)", msg.get_type(), count)
+                log.warning("implausible %s refused (x%d)", kind, count)
         return ok
 
-    def _resume(self, msg) -> bool:
+    def _resume(self, reading: VelocityReading) -> bool:
         """Re-initialise the filter after a restart from the first usable velocity reading (see
         :mod:`companion.restart`); True when done (the reading is then assimilated as usual)."""
-        v = np.array([msg.x, msg.y, msg.z], dtype=float)
-        t_s = msg.usec / 1e6
+        v = reading.velocity_ned
+        t_s = reading.time_s
         if not np.all(np.isfinite(v)) or t_s <= 0:
             return False
         m, p = self.mission, self.mission.plant
@@ -417,7 +430,7 @@ class CompanionService:
             self.resumed_from = "widened prior"
             text = f"resumed from prior widened by {t_s:.0f} s"
         self._resuming = False
-        self.next_control_ms = (msg.usec // 1000 // self.control_period_ms) * self.control_period_ms
+        self.next_control_ms = (reading.stamp_us // 1000 // self.control_period_ms) * self.control_period_ms
         self.posterior = self.filter.posterior()
         self.link.send_statustext(text, 5)
         return True

@@ -7,15 +7,10 @@ resets the parser after each one, counts what was bad, and sorts out signature f
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MAVLINK20", "1")
-
 import logging
 from dataclasses import dataclass, field
 
-from pymavlink.dialects.v20 import common as mavlink
-
+from link.contract import mavlink
 from link.signing import is_signed_packet, signature_failure
 
 __all__ = ["Datagram", "parse_datagram", "reset_parser", "mavlink_msgid"]

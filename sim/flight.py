@@ -240,10 +240,9 @@ class Flight:
             # 1. telemetry due now
             if u_prev_frame_start is not None:
                 self.vehicle.send_setpoint_echo(u_prev_frame_start, u)
-            amsl = -float(state[2])
             if t_ms % alt_ms == 0:
                 self.vehicle.send_altitude(t, altimeter_reading(state, self.terrain, m.sensors.altimeter_sigma_m,
-                                                                rng_alt), amsl)
+                                                                rng_alt))
             if t_ms % vel_ms == 0:
                 self.vehicle.send_velocity(t, velocity_reading(state, m.sensors.velocity_sigma_m_s, rng_vel),
                                            m.sensors.velocity_sigma_m_s)

@@ -70,7 +70,7 @@ def read_truth_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 
 def _tlog(path):
-    os.environ.setdefault("MAVLINK20", "1")
+    import link.contract  # noqa: F401  (MAVLink 2, before pymavlink)
     from pymavlink import mavutil
 
     return mavutil.mavlink_connection(str(path), dialect="common")
@@ -78,7 +78,7 @@ def _tlog(path):
 
 def read_estimates_from_tlog(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every ODOMETRY in a ``.tlog``: ``(t_s (M,), mean (M, 6), cov (M, 6, 6))``."""
-    from sim.vehicle import odometry_to_arrays
+    from link.contract import EstimateOdometry
 
     conn = _tlog(path)
     times, means, covs = [], [], []
@@ -86,10 +86,10 @@ def read_estimates_from_tlog(path: str | os.PathLike) -> tuple[np.ndarray, np.nd
         msg = conn.recv_match(type="ODOMETRY")
         if msg is None:
             break
-        t, mean, cov = odometry_to_arrays(msg)
-        times.append(t)
-        means.append(mean)
-        covs.append(cov)
+        estimate = EstimateOdometry.decode(msg)
+        times.append(estimate.time_s)
+        means.append(estimate.mean)
+        covs.append(estimate.cov)
     conn.close()
     return np.array(times), np.array(means).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
 

@@ -20,17 +20,12 @@ next one of either direction is due.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MAVLINK20", "1")
-
 import logging
 import socket
 from collections import Counter
 from typing import Callable
 
-from pymavlink.dialects.v20 import common as mavlink
-
+from link.contract import mavlink
 from link.datagram import Datagram, parse_datagram, reset_parser
 
 __all__ = ["mavlink", "UdpEndpoint", "parse_udp_url", "parse_datagram", "reset_parser", "Datagram"]

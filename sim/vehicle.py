@@ -17,22 +17,29 @@ Every MAVLink timestamp is sim time since the start of the flight.
 from __future__ import annotations
 
 import logging
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from link.contract import (
+    ACCEL_ONLY_TYPE_MASK,
+    AccelerationSetpoint,
+    AltimeterReading,
+    Diagnostic,
+    EstimateOdometry,
+    StatustextAssembler,
+    VelocityReading,
+    mavlink,
+    statustext_chunks,
+    text_field,
+)
 from sim.autopilot import Autopilot
-from sim.mavlink_endpoint import UdpEndpoint, mavlink, parse_datagram
+from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
 
 log = logging.getLogger(__name__)
-
-#: ``type_mask`` that ignores position, velocity, yaw and yaw rate: acceleration only (bits 0-5, 10, 11).
-ACCEL_ONLY_TYPE_MASK = 3135
-
 
 
 @dataclass
@@ -54,17 +61,9 @@ class CompanionView:
 
 
 def odometry_to_arrays(msg) -> tuple[float, np.ndarray, np.ndarray]:
-    """ODOMETRY (331) -> ``(t_s, mean (6,), cov (6,6))``; pose covariance is the upper triangle, row-major."""
-    mean = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz], dtype=float)
-    cov = np.zeros((6, 6))
-    iu = np.triu_indices(6)
-    pose = np.zeros((6, 6))
-    pose[iu] = msg.pose_covariance
-    vel = np.zeros((6, 6))
-    vel[iu] = msg.velocity_covariance
-    cov[:3, :3] = np.triu(pose[:3, :3]) + np.triu(pose[:3, :3], 1).T
-    cov[3:, 3:] = np.triu(vel[:3, :3]) + np.triu(vel[:3, :3], 1).T
-    return msg.time_usec / 1e6, mean, cov
+    """ODOMETRY (331) -> ``(t_s, mean (6,), cov (6,6))`` (:class:`link.contract.EstimateOdometry`)."""
+    estimate = EstimateOdometry.decode(msg)
+    return estimate.time_s, estimate.mean, estimate.cov
 
 
 class SetpointTap:
@@ -116,6 +115,8 @@ class VehicleProtocol:
         self.crashed = False
         self.landed = False
         self._signature_reported: dict[tuple[str, str, str], int] = {}
+        self._statustext_id = 0
+        self._companion_texts = StatustextAssembler()
 
     # ------------------------------------------------------------------ sending
 
@@ -138,30 +139,26 @@ class VehicleProtocol:
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base_mode, self.autopilot.mode, status))
 
     def send_statustext(self, t_s: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """STATUSTEXT, in MAVLink 2 chunks when longer than 50 characters (:func:`link.contract.statustext_chunks`)."""
         self.statustexts.append((t_s, text))
         log.info("t=%7.1f s  %s", t_s, text)
-        self._both(self.link.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+        self._statustext_id = self._statustext_id % 65535 + 1
+        for chunk, message_id, seq in statustext_chunks(text, self._statustext_id):
+            self._both(self.link.mav.statustext_encode(severity, chunk, message_id, seq))
 
-    def send_altitude(self, t_s: float, clearance_m: float | None, altitude_amsl_m: float) -> None:
-        """ALTITUDE at sim time ``t_s``; ``clearance_m = None`` (off the map) goes out as -1: no measurement."""
-        clearance = -1.0 if clearance_m is None or not math.isfinite(clearance_m) else float(clearance_m)
-        amsl = float(altitude_amsl_m)
-        self._both(self.link.mav.altitude_encode(int(round(t_s * 1e6)), amsl, amsl, amsl, amsl,
-                                                 float("nan"), clearance), stamp_ms=int(round(t_s * 1000)))
+    def send_altitude(self, t_s: float, clearance_m: float | None) -> None:
+        """ALTITUDE at sim time ``t_s`` (:class:`link.contract.AltimeterReading`); ``clearance_m = None``
+        (off the map) goes out as -1: no measurement."""
+        self._both(AltimeterReading.at(t_s, clearance_m).encode(self.link.mav), stamp_ms=int(round(t_s * 1000)))
 
     def send_velocity(self, t_s: float, velocity_ned: np.ndarray, sigma_m_s: float) -> None:
-        """VISION_SPEED_ESTIMATE at sim time ``t_s``: NED velocity and its covariance (row-major 3x3)."""
-        var = float(sigma_m_s) ** 2
-        cov = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
-        self._both(self.link.mav.vision_speed_estimate_encode(int(round(t_s * 1e6)), *map(float, velocity_ned), cov),
+        """VISION_SPEED_ESTIMATE at sim time ``t_s`` (:class:`link.contract.VelocityReading`)."""
+        self._both(VelocityReading.isotropic(t_s, velocity_ned, sigma_m_s).encode(self.link.mav),
                    stamp_ms=int(round(t_s * 1000)))
 
     def send_setpoint_echo(self, t_s: float, u_ned: np.ndarray) -> None:
         """POSITION_TARGET_LOCAL_NED: the acceleration in force from ``t_s`` (the start of the last frame)."""
-        nan = float("nan")
-        self._both(self.link.mav.position_target_local_ned_encode(
-            int(round(t_s * 1000)), mavlink.MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK,
-            nan, nan, nan, nan, nan, nan, *map(float, u_ned), nan, nan))
+        self._both(AccelerationSetpoint(int(round(t_s * 1000)), np.asarray(u_ned, dtype=float)).encode_echo(self.link.mav))
 
     # ------------------------------------------------------------------ receiving
 
@@ -218,17 +215,17 @@ class VehicleProtocol:
         elif kind == "ODOMETRY" and from_companion:
             self.companion.estimates.append(odometry_to_arrays(msg))
         elif kind == "NAMED_VALUE_FLOAT" and from_companion:
-            name = msg.name if isinstance(msg.name, str) else msg.name.decode("ascii", "replace")
-            name = name.rstrip("\x00")
-            self.companion.diagnostics[name] = float(msg.value)
-            self.companion.diagnostics_log.append((msg.time_boot_ms / 1000.0, name, float(msg.value)))
-            if name == "in_target" and msg.value >= 0.5:
+            diagnostic = Diagnostic.decode(msg)
+            self.companion.diagnostics[diagnostic.name] = diagnostic.value
+            self.companion.diagnostics_log.append((diagnostic.stamp_ms / 1000.0, diagnostic.name, diagnostic.value))
+            if diagnostic.name == "in_target" and diagnostic.value >= 0.5:
                 self.companion.in_target = True
-                self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, msg.time_boot_ms)
+                self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, diagnostic.stamp_ms)
         elif kind == "STATUSTEXT" and from_companion:
-            text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
-            self.companion.texts.append((wall_s, text.rstrip("\x00")))
-            log.info("companion: %s", text.rstrip("\x00"))
+            text = self._companion_texts.add(msg)
+            if text is not None:
+                self.companion.texts.append((wall_s, text))
+                log.info("companion: %s", text)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
                 # tc1 = 0 marks a request, so a reply at sim time 0 says 1 ns
@@ -238,8 +235,7 @@ class VehicleProtocol:
                 self._reply(from_gcs, mav.param_value_encode(name.encode(), self._param(name),
                                                              mavlink.MAV_PARAM_TYPE_REAL32, len(VEHICLE_PARAMS), index))
         elif kind == "PARAM_REQUEST_READ":
-            pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
-            pid = pid.rstrip("\x00")
+            pid = text_field(msg.param_id)
             if pid in VEHICLE_PARAMS:
                 self._reply(from_gcs, mav.param_value_encode(pid.encode(), self._param(pid),
                                                              mavlink.MAV_PARAM_TYPE_REAL32, len(VEHICLE_PARAMS),
@@ -260,21 +256,13 @@ class VehicleProtocol:
         if not from_companion:
             self._reject(t_s, f"from {msg.get_srcSystem()}/{msg.get_srcComponent()}, not the companion")
             return
-        if msg.target_system not in (0, self.vehicle_ids[0]) or msg.target_component not in (0, self.vehicle_ids[1]):
-            self._reject(t_s, f"addressed to {msg.target_system}/{msg.target_component}")
+        refusal = AccelerationSetpoint.refusal(msg, self.vehicle_ids)
+        if refusal is not None:
+            self._reject(t_s, refusal)
             return
-        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
-            self._reject(t_s, f"frame {msg.coordinate_frame} is not MAV_FRAME_LOCAL_NED")
-            return
-        if msg.type_mask != ACCEL_ONLY_TYPE_MASK:
-            self._reject(t_s, f"type_mask {msg.type_mask} is not {ACCEL_ONLY_TYPE_MASK}")
-            return
-        u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
-        if not np.all(np.isfinite(u)):
-            self._reject(t_s, "non-finite acceleration")
-            return
-        if msg.time_boot_ms < self.companion.last_setpoint_stamp_ms:
+        setpoint = AccelerationSetpoint.decode(msg)
+        if setpoint.stamp_ms < self.companion.last_setpoint_stamp_ms:
             self._reject(t_s, "older than the setpoint in force")
             return
-        self.autopilot.accept_setpoint(t_s, u)
-        self.companion.last_setpoint_stamp_ms = max(self.companion.last_setpoint_stamp_ms, msg.time_boot_ms)
+        self.autopilot.accept_setpoint(t_s, setpoint.u_ned)
+        self.companion.last_setpoint_stamp_ms = max(self.companion.last_setpoint_stamp_ms, setpoint.stamp_ms)

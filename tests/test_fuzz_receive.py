@@ -480,8 +480,14 @@ def test_vehicle_counts_rejected_setpoints_and_keeps_the_one_in_force():
         assert sum(rig.vehicle.rejections.values()) == 7 and rig.vehicle.rejections["non-finite acceleration"] == 2
         np.testing.assert_allclose(rig.autopilot.setpoint, [0.5, 0.0, 0.0])  # still the first one
         # Every rejection is announced (the first of each reason at least), to the companion and the GCS.
-        texts = [m.text for m in _decode_cleanly(_receive_all(rig.sender)) if m.get_type() == "STATUSTEXT"]
+        # Texts over 50 characters arrive whole, in MAVLink 2 chunks.
+        from link.contract import StatustextAssembler
+
+        assembler = StatustextAssembler()
+        texts = [assembler.add(m) for m in _decode_cleanly(_receive_all(rig.sender)) if m.get_type() == "STATUSTEXT"]
+        texts = [t for t in texts if t is not None]
         assert len(texts) == 6 and all(t.startswith("rejected setpoint") for t in texts)
+        assert "rejected setpoint: frame 8 is not MAV_FRAME_LOCAL_NED (x1)" in texts
         # A huge but finite setpoint is accepted and clamped to U_max.
         handle(0.3, _setpoint(companion, stamp_ms=400, accel=(3e38, -3e38, 3e38)))
         _assert_admissible(rig.autopilot.command(0.3, np.zeros(6))[0])
