@@ -1,7 +1,8 @@
 """The vehicle's MAVLink behaviour (system 1, component 1), as the contract of DESIGN section 9 says.
 
-Sends: HEARTBEAT (1 Hz sim time; ``system_status`` ACTIVE, CRITICAL in failsafe, EMERGENCY after a
-crash), ALTITUDE (``bottom_clearance``, -1 = no measurement), VISION_SPEED_ESTIMATE (NED velocity with
+Sends: HEARTBEAT (1 Hz sim time; as PX4's, ``MAV_AUTOPILOT_PX4`` with its ``custom_mode`` encoding of
+Offboard, Hold and Land, :mod:`link.flight_modes`; ``system_status`` ACTIVE, CRITICAL in failsafe,
+EMERGENCY after a crash), ALTITUDE (``bottom_clearance``, -1 = no measurement), VISION_SPEED_ESTIMATE (NED velocity with
 covariance), POSITION_TARGET_LOCAL_NED (echo of the acceleration in force), STATUSTEXT (events),
 TIMESYNC answers, PARAM_VALUE / MISSION_COUNT / COMMAND_ACK answers so that a ground station
 finishes connecting.
@@ -34,7 +35,8 @@ from link.contract import (
     statustext_chunks,
     text_field,
 )
-from sim.autopilot import Autopilot
+from link.flight_modes import FLIGHT_MODES, heartbeat_base_mode
+from sim.autopilot import COMPANION_LOST, LAND, OFFBOARD, SETPOINT_LOSS, Autopilot
 from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
@@ -90,6 +92,10 @@ class SetpointTap:
                 self.stamp_ms = max(self.stamp_ms, int(msg.time_boot_ms))
 
 
+#: The PX4 flight mode (:mod:`link.flight_modes`) the HEARTBEAT shows for each autopilot mode: the two
+#: failsafe holds are PX4's Hold (the STATUSTEXT says which), the landing is Land.
+PX4_MODE_OF = {OFFBOARD: "Offboard", SETPOINT_LOSS: "Hold", COMPANION_LOST: "Hold", LAND: "Land"}
+
 #: Unsigned requests the vehicle answers on the GCS output when signing is on (they change nothing):
 #: HEARTBEAT, TIMESYNC, PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST.
 OBSERVER_MSGIDS = frozenset({0, 111, 20, 21, 43})
@@ -126,17 +132,16 @@ class VehicleProtocol:
             self.gcs.send(msg)
 
     def send_heartbeat(self) -> None:
-        """HEARTBEAT: ``custom_mode`` is the autopilot mode (:mod:`sim.autopilot`: 0 offboard, 1 setpoint-loss
-        hold, 2 companion-lost hold, 3 land); ``system_status`` ACTIVE, CRITICAL in a failsafe, EMERGENCY
-        after a crash, STANDBY once landed."""
+        """HEARTBEAT as PX4 sends it (``MAV_AUTOPILOT_PX4``): ``custom_mode`` the PX4 mode of the autopilot's
+        (:data:`PX4_MODE_OF`), ``base_mode`` with the armed flag until landed or crashed; ``system_status``
+        ACTIVE, CRITICAL in a failsafe, EMERGENCY after a crash, STANDBY once landed."""
         failsafe = self.autopilot.failsafe
         status = (mavlink.MAV_STATE_EMERGENCY if self.crashed else mavlink.MAV_STATE_STANDBY if self.landed
                   else mavlink.MAV_STATE_CRITICAL if failsafe else mavlink.MAV_STATE_ACTIVE)
         armed = not (self.crashed or self.landed)
-        base_mode = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-                     | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0))
         self._both(self.link.mav.heartbeat_encode(
-            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base_mode, self.autopilot.mode, status))
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, heartbeat_base_mode(armed),
+            FLIGHT_MODES[PX4_MODE_OF[self.autopilot.mode]], status))
 
     def send_statustext(self, t_s: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """STATUSTEXT, in MAVLink 2 chunks when longer than 50 characters (:func:`link.contract.statustext_chunks`)."""

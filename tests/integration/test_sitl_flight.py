@@ -167,7 +167,13 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
     heartbeats = [m for m in messages if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
     in_failsafe = [m for m in heartbeats if texts[0][0] < m._timestamp < texts[2][0]]
     assert in_failsafe and all(m.system_status == mavutil.mavlink.MAV_STATE_CRITICAL for m in in_failsafe)
-    assert {m.custom_mode for m in in_failsafe} == {1, 2}
+    from link.flight_modes import FLIGHT_MODES, flight_mode_name
+
+    assert all(m.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4 for m in heartbeats)
+    assert {flight_mode_name(m.custom_mode) for m in in_failsafe} == {"Hold"}  # both holds are PX4's Hold
+    assert flight_mode_name(heartbeats[0].custom_mode) == "Offboard"
+    assert heartbeats[-1].custom_mode == FLIGHT_MODES["Land"]
+    assert not heartbeats[-1].base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # landed: disarmed
     assert heartbeats[-1].system_status == mavutil.mavlink.MAV_STATE_STANDBY
     rows = (out / "truth.csv").read_text().strip().splitlines()
     last = [float(v) for v in rows[-1].split(",")]
