@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +38,7 @@ from link.contract import (
 )
 from link.flight_modes import FLIGHT_MODES, heartbeat_base_mode
 from sim.autopilot import COMPANION_LOST, LAND, OFFBOARD, SETPOINT_LOSS, Autopilot
+from sim.parameters import Parameter, ParameterTable
 from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
@@ -100,8 +102,41 @@ PX4_MODE_OF = {OFFBOARD: "Offboard", SETPOINT_LOSS: "Hold", COMPANION_LOST: "Hol
 #: HEARTBEAT, TIMESYNC, PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST.
 OBSERVER_MSGIDS = frozenset({0, 111, 20, 21, 43})
 
-#: Parameters the vehicle reports to a ground station (name -> getter on the protocol).
+#: The parameters a ground station sees, in index order (:func:`vehicle_parameters`).
 VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "FS_HB_TIMEOUT", "FS_LAND_AFTER", "U_MAX", "DAMPING_C")
+
+
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dualnav")
+    except PackageNotFoundError:
+        return "0.0.0"
+
+
+def vehicle_parameters(autopilot: Autopilot, damping_c: float) -> ParameterTable:
+    """The parameter table of :mod:`sim.parameters`: the failsafe timings set the autopilot's own
+    attributes, so a PARAM_SET takes effect at the next frame; ``U_MAX`` and ``DAMPING_C`` are read-only."""
+    ap = autopilot
+
+    def set_land_after(value: float) -> None:
+        ap.land_on_companion_loss = value >= 0
+        if value >= 0:
+            ap.land_after_s = value
+
+    table = ParameterTable([
+        Parameter("FS_SP_TIMEOUT", lambda: ap.setpoint_timeout_s, lambda v: setattr(ap, "setpoint_timeout_s", v),
+                  0.1, 60.0),
+        Parameter("FS_HB_TIMEOUT", lambda: ap.heartbeat_timeout_s, lambda v: setattr(ap, "heartbeat_timeout_s", v),
+                  0.5, 300.0),
+        Parameter("FS_LAND_AFTER", lambda: ap.land_after_s if ap.land_on_companion_loss else -1.0, set_land_after,
+                  0.0, 3600.0, also=(-1.0,)),
+        Parameter("U_MAX", lambda: ap.u_max),
+        Parameter("DAMPING_C", lambda: float(damping_c)),
+    ])
+    assert tuple(table.names()) == VEHICLE_PARAMS
+    return table
 
 
 class VehicleProtocol:
@@ -123,6 +158,7 @@ class VehicleProtocol:
         self._signature_reported: dict[tuple[str, str, str], int] = {}
         self._statustext_id = 0
         self._companion_texts = StatustextAssembler()
+        self.parameters = vehicle_parameters(autopilot, damping_c)
 
     # ------------------------------------------------------------------ sending
 
@@ -135,21 +171,21 @@ class VehicleProtocol:
         """HEARTBEAT as PX4 sends it (``MAV_AUTOPILOT_PX4``): ``custom_mode`` the PX4 mode of the autopilot's
         (:data:`PX4_MODE_OF`), ``base_mode`` with the armed flag until landed or crashed; ``system_status``
         ACTIVE, CRITICAL in a failsafe, EMERGENCY after a crash, STANDBY once landed."""
-        failsafe = self.autopilot.failsafe
-        status = (mavlink.MAV_STATE_EMERGENCY if self.crashed else mavlink.MAV_STATE_STANDBY if self.landed
-                  else mavlink.MAV_STATE_CRITICAL if failsafe else mavlink.MAV_STATE_ACTIVE)
-        armed = not (self.crashed or self.landed)
-        self._both(self.link.mav.heartbeat_encode(
-            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, heartbeat_base_mode(armed),
-            FLIGHT_MODES[PX4_MODE_OF[self.autopilot.mode]], status))
+        self._both(self._heartbeat_message())
 
-    def send_statustext(self, t_s: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        """STATUSTEXT, in MAVLink 2 chunks when longer than 50 characters (:func:`link.contract.statustext_chunks`)."""
+    def send_statustext(self, t_s: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO,
+                        only_to_gcs: bool = False) -> None:
+        """STATUSTEXT, in MAVLink 2 chunks when longer than 50 characters (:func:`link.contract.statustext_chunks`);
+        ``only_to_gcs``: an answer to the ground station, not sent to the companion."""
         self.statustexts.append((t_s, text))
         log.info("t=%7.1f s  %s", t_s, text)
         self._statustext_id = self._statustext_id % 65535 + 1
         for chunk, message_id, seq in statustext_chunks(text, self._statustext_id):
-            self._both(self.link.mav.statustext_encode(severity, chunk, message_id, seq))
+            message = self.link.mav.statustext_encode(severity, chunk, message_id, seq)
+            if only_to_gcs and self.gcs is not None:
+                self.gcs.send(message)
+            else:
+                self._both(message)
 
     def send_altitude(self, t_s: float, clearance_m: float | None) -> None:
         """ALTITUDE at sim time ``t_s`` (:class:`link.contract.AltimeterReading`); ``clearance_m = None``
@@ -235,27 +271,87 @@ class VehicleProtocol:
             if msg.tc1 == 0:
                 # tc1 = 0 marks a request, so a reply at sim time 0 says 1 ns
                 self._reply(from_gcs, mav.timesync_encode(max(1, int(round(t_s * 1e9))), msg.ts1))
-        elif kind == "PARAM_REQUEST_LIST":
-            for index, name in enumerate(VEHICLE_PARAMS):
-                self._reply(from_gcs, mav.param_value_encode(name.encode(), self._param(name),
-                                                             mavlink.MAV_PARAM_TYPE_REAL32, len(VEHICLE_PARAMS), index))
-        elif kind == "PARAM_REQUEST_READ":
-            pid = text_field(msg.param_id)
-            if pid in VEHICLE_PARAMS:
-                self._reply(from_gcs, mav.param_value_encode(pid.encode(), self._param(pid),
-                                                             mavlink.MAV_PARAM_TYPE_REAL32, len(VEHICLE_PARAMS),
-                                                             VEHICLE_PARAMS.index(pid)))
+        elif kind == "PARAM_REQUEST_LIST" and self._for_me(msg):
+            for index in range(len(self.parameters)):
+                self._reply(from_gcs, self._param_value(index))
+        elif kind == "PARAM_REQUEST_READ" and self._for_me(msg):
+            index = self.parameters.lookup(text_field(msg.param_id), int(msg.param_index))
+            if index is not None:
+                self._reply(from_gcs, self._param_value(index))
+        elif kind == "PARAM_SET" and self._for_me(msg):
+            self._param_set(t_s, from_gcs, text_field(msg.param_id), float(msg.param_value))
         elif kind == "MISSION_REQUEST_LIST":
             self._reply(from_gcs, mav.mission_count_encode(source[0], source[1], 0,
                                                            getattr(msg, "mission_type", 0)))
-        elif kind == "COMMAND_LONG":
-            self._reply(from_gcs, mav.command_ack_encode(msg.command, mavlink.MAV_RESULT_UNSUPPORTED))
+        elif kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_me(msg):
+            self._command(from_gcs, source, msg)
 
-    def _param(self, name: str) -> float:
-        ap = self.autopilot
-        return {"FS_SP_TIMEOUT": ap.setpoint_timeout_s, "FS_HB_TIMEOUT": ap.heartbeat_timeout_s,
-                "FS_LAND_AFTER": ap.land_after_s if ap.land_on_companion_loss else -1.0,
-                "U_MAX": ap.u_max, "DAMPING_C": self.damping_c}[name]
+    def _for_me(self, msg) -> bool:
+        """Addressed to this vehicle (or broadcast)? Requests for other systems get no answer."""
+        return (msg.target_system in (0, self.vehicle_ids[0])
+                and getattr(msg, "target_component", 0) in (0, self.vehicle_ids[1]))
+
+    # ------------------------------------------------------------------ parameters and commands
+
+    def _param_value(self, index: int):
+        name = self.parameters.parameters[index].name
+        return self.link.mav.param_value_encode(name.encode(), self.parameters.value(index),
+                                                mavlink.MAV_PARAM_TYPE_REAL32, len(self.parameters), index)
+
+    def _param_set(self, t_s: float, from_gcs: bool, name: str, value: float) -> None:
+        """Exactly one answer (:mod:`sim.parameters`): PARAM_VALUE, or a STATUSTEXT for an unknown name."""
+        result = self.parameters.set(name, value)
+        if result.index is None:
+            self.send_statustext(t_s, f"param set: {result.problem}", mavlink.MAV_SEVERITY_WARNING, only_to_gcs=from_gcs)
+            return
+        if result.accepted:
+            self.send_statustext(t_s, f"param {name} set to {result.value:g}", only_to_gcs=from_gcs)
+        else:
+            self.send_statustext(t_s, f"param set: {result.problem}", mavlink.MAV_SEVERITY_WARNING, only_to_gcs=from_gcs)
+        self._reply(from_gcs, self._param_value(result.index))
+
+    def _command(self, from_gcs: bool, source: tuple[int, int], msg) -> None:
+        """COMMAND_LONG / COMMAND_INT: exactly one COMMAND_ACK (to the sender), after any message it asked for.
+
+        ``REQUEST_MESSAGE`` (512) of AUTOPILOT_VERSION or HEARTBEAT, and the older
+        ``REQUEST_AUTOPILOT_CAPABILITIES`` (520): the message, then ACCEPTED; a REQUEST_MESSAGE of any other
+        message: DENIED; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
+        no PROTOCOL_VERSION message): UNSUPPORTED."""
+        mav = self.link.mav
+        command = int(msg.command)
+        result = mavlink.MAV_RESULT_UNSUPPORTED
+        if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            wanted = float(msg.param1)
+            replies = {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+                       mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat_message}
+            make = replies.get(int(wanted)) if math.isfinite(wanted) and wanted == int(wanted) else None
+            if make is None:
+                result = mavlink.MAV_RESULT_DENIED
+            else:
+                self._reply(from_gcs, make())
+                result = mavlink.MAV_RESULT_ACCEPTED
+        elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._reply(from_gcs, self._autopilot_version())
+            result = mavlink.MAV_RESULT_ACCEPTED
+        self._reply(from_gcs, mav.command_ack_encode(command, result, 0, 0, source[0], source[1]))
+
+    def _autopilot_version(self):
+        """AUTOPILOT_VERSION: MAVLink 2, float parameters, COMMAND_INT; dualnav's version as the flight software's."""
+        caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+        major, minor, patch = (int(x) for x in (_package_version().split(".") + ["0", "0"])[:3])
+        version = (major << 24) | (minor << 16) | (patch << 8) | 0xFF  # 0xFF: FIRMWARE_VERSION_TYPE_OFFICIAL
+        return self.link.mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+
+    def _heartbeat_message(self):
+        failsafe = self.autopilot.failsafe
+        status = (mavlink.MAV_STATE_EMERGENCY if self.crashed else mavlink.MAV_STATE_STANDBY if self.landed
+                  else mavlink.MAV_STATE_CRITICAL if failsafe else mavlink.MAV_STATE_ACTIVE)
+        armed = not (self.crashed or self.landed)
+        return self.link.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                              heartbeat_base_mode(armed), FLIGHT_MODES[PX4_MODE_OF[self.autopilot.mode]],
+                                              status)
 
     def _handle_setpoint(self, t_s: float, msg, from_companion: bool) -> None:
         if not from_companion:

@@ -1,0 +1,148 @@
+"""What a ground station asks the vehicle and what it answers: the parameter protocol and commands.
+
+The vehicle's protocol runs on small fake endpoints that keep what it sends (real pymavlink encoders);
+requests are packed by a GCS-side pymavlink encoder and parsed back, as on the wire.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from link.contract import StatustextAssembler, mavlink
+from sim.autopilot import Autopilot
+from sim.vehicle import VEHICLE_PARAMS, VehicleProtocol
+
+GCS_IDS = (255, 190)
+
+
+class CapturingEndpoint:
+    def __init__(self):
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.sent = []
+
+    def send(self, msg, stamp_ms=None):
+        self.sent.append(msg)
+
+    def forward(self, msg):
+        self.sent.append(msg)
+
+
+def parsed(msg, sender=GCS_IDS):
+    packer = mavlink.MAVLink(None, srcSystem=sender[0], srcComponent=sender[1])
+    return mavlink.MAVLink(None).parse_buffer(msg.pack(packer))[0]
+
+
+@pytest.fixture
+def vehicle():
+    link, gcs = CapturingEndpoint(), CapturingEndpoint()
+    autopilot = Autopilot(2.0, setpoint_timeout_s=1.0, heartbeat_timeout_s=5.0, land_after_s=60.0)
+    return VehicleProtocol(link, autopilot, (1, 191), (1, 1), 0.1, gcs=gcs)
+
+
+def ask(vehicle, msg):
+    """Send ``msg`` from the GCS; return what the vehicle answered on the GCS output."""
+    vehicle.gcs.sent.clear()
+    vehicle.handle_gcs(10.0, 0.0, [parsed(msg)])
+    return [parsed(m, (1, 1)) for m in vehicle.gcs.sent]
+
+
+def encoder():
+    return mavlink.MAVLink(None, srcSystem=GCS_IDS[0], srcComponent=GCS_IDS[1])
+
+
+def test_param_list_and_read_by_name_and_index(vehicle):
+    values = ask(vehicle, encoder().param_request_list_encode(1, 1))
+    assert [m.param_id for m in values] == list(VEHICLE_PARAMS)
+    assert [m.param_index for m in values] == list(range(5)) and all(m.param_count == 5 for m in values)
+    assert [m.param_value for m in values] == pytest.approx([1.0, 5.0, 60.0, 2.0, 0.1])
+    by_index = ask(vehicle, encoder().param_request_read_encode(1, 1, b"", 3))
+    assert len(by_index) == 1 and by_index[0].param_id == "U_MAX"
+    by_name = ask(vehicle, encoder().param_request_read_encode(1, 1, b"FS_HB_TIMEOUT", -1))
+    assert len(by_name) == 1 and by_name[0].param_value == pytest.approx(5.0)
+    assert ask(vehicle, encoder().param_request_read_encode(1, 1, b"NOPE", -1)) == []
+    assert ask(vehicle, encoder().param_request_list_encode(7, 1)) == []  # another system's
+
+
+def values_and_texts(answers):
+    assembler = StatustextAssembler()
+    texts = [assembler.add(m) for m in answers if m.get_type() == "STATUSTEXT"]
+    return [m for m in answers if m.get_type() == "PARAM_VALUE"], [t for t in texts if t is not None]
+
+
+def test_param_set_echoes_and_takes_effect(vehicle):
+    values, texts = values_and_texts(ask(vehicle, encoder().param_set_encode(1, 1, b"FS_SP_TIMEOUT", 2.5,
+                                                                             mavlink.MAV_PARAM_TYPE_REAL32)))
+    assert len(values) == 1 and values[0].param_id == "FS_SP_TIMEOUT" and values[0].param_value == pytest.approx(2.5)
+    assert vehicle.autopilot.setpoint_timeout_s == pytest.approx(2.5)
+    assert texts == ["param FS_SP_TIMEOUT set to 2.5"]
+    values, _ = values_and_texts(ask(vehicle, encoder().param_set_encode(1, 1, b"FS_LAND_AFTER", -1.0,
+                                                                         mavlink.MAV_PARAM_TYPE_REAL32)))
+    assert values[0].param_value == -1.0 and not vehicle.autopilot.land_on_companion_loss
+    ask(vehicle, encoder().param_set_encode(1, 1, b"FS_LAND_AFTER", 30.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert vehicle.autopilot.land_on_companion_loss and vehicle.autopilot.land_after_s == 30.0
+
+
+@pytest.mark.parametrize("name, value, problem", [
+    ("U_MAX", 5.0, "U_MAX is read-only"),
+    ("FS_HB_TIMEOUT", 0.0, "FS_HB_TIMEOUT = 0 refused: allowed 0.5-300"),
+    ("FS_SP_TIMEOUT", math.nan, "refused"),
+    ("FS_LAND_AFTER", -5.0, "or -1"),
+])
+def test_a_refused_param_set_answers_the_unchanged_value_and_why(vehicle, name, value, problem):
+    before = vehicle.parameters.value(vehicle.parameters.index_of(name))
+    values, texts = values_and_texts(ask(vehicle, encoder().param_set_encode(1, 1, name.encode(), value,
+                                                                             mavlink.MAV_PARAM_TYPE_REAL32)))
+    assert len(values) == 1 and values[0].param_value == pytest.approx(before)
+    assert len(texts) == 1 and problem in texts[0]
+
+
+def test_an_unknown_param_set_gets_one_warning(vehicle):
+    values, texts = values_and_texts(ask(vehicle, encoder().param_set_encode(1, 1, b"WPNAV_SPEED", 5.0,
+                                                                             mavlink.MAV_PARAM_TYPE_REAL32)))
+    assert values == [] and texts == ["param set: no parameter 'WPNAV_SPEED'"]
+
+
+def command_long(command, *params, target=(1, 1)):
+    p = list(params) + [0.0] * (7 - len(params))
+    return encoder().command_long_encode(target[0], target[1], command, 0, *p)
+
+
+def test_request_message_answers_the_message_then_one_ack(vehicle):
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+    assert [m.get_type() for m in answers] == ["AUTOPILOT_VERSION", "COMMAND_ACK"]
+    version = answers[0]
+    assert version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    ack = answers[1]
+    assert (ack.command, ack.result) == (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_RESULT_ACCEPTED)
+    assert (ack.target_system, ack.target_component) == GCS_IDS
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT))
+    assert answers[0].autopilot == mavlink.MAV_AUTOPILOT_PX4
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, 99999))
+    assert [(m.get_type(), m.result) for m in answers] == [("COMMAND_ACK", mavlink.MAV_RESULT_DENIED)]
+
+
+def test_command_int_is_answered_like_command_long(vehicle):
+    msg = encoder().command_int_encode(1, 1, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                                       0, 0, 1.0, 0, 0, 0, 0, 0, 0.0)
+    answers = ask(vehicle, msg)
+    assert [m.get_type() for m in answers] == ["AUTOPILOT_VERSION", "COMMAND_ACK"]
+    assert answers[1].result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def test_random_commands_get_exactly_one_ack_and_never_raise(vehicle):
+    """Every COMMAND_LONG addressed to the vehicle gets exactly one COMMAND_ACK for its command; none for
+    other systems; no input raises."""
+    rng = np.random.default_rng(11)
+    specials = [np.nan, np.inf, -np.inf, 3e38, -1.0, 0.0, 1e9]
+    for _ in range(400):
+        command = int(rng.choice([int(rng.integers(0, 65536)), mavlink.MAV_CMD_REQUEST_MESSAGE, 400, 176, 21, 20]))
+        params = [float(rng.choice(specials)) if rng.random() < 0.3 else float(rng.normal(0, 1e3)) for _ in range(7)]
+        target = (int(rng.choice([0, 1, 2])), int(rng.choice([0, 1, 5])))
+        answers = ask(vehicle, command_long(command, *params, target=target))
+        acks = [m for m in answers if m.get_type() == "COMMAND_ACK"]
+        if target[0] in (0, 1) and target[1] in (0, 1):
+            assert len(acks) == 1 and acks[0].command == command
+        else:
+            assert answers == []
