@@ -249,6 +249,7 @@ class Flight:
             if t_ms // 1000 != last_heartbeat_s:
                 last_heartbeat_s = t_ms // 1000
                 self.vehicle.send_heartbeat()
+            self.vehicle.send_streams(t)
             hat = height_above_terrain(state, self.terrain)
             prof["telemetry"] += clock() - mark
             mark = clock()

@@ -32,13 +32,16 @@ from link.contract import (
     EstimateOdometry,
     StatustextAssembler,
     VelocityReading,
+    float32_field,
     mavlink,
     statustext_chunks,
     text_field,
+    uint_field,
 )
 from link.flight_modes import FLIGHT_MODES, heartbeat_base_mode
 from sim.autopilot import COMPANION_LOST, LAND, OFFBOARD, SETPOINT_LOSS, Autopilot
 from sim.parameters import Parameter, ParameterTable
+from sim.telemetry import TelemetryStreams
 from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
@@ -102,6 +105,26 @@ PX4_MODE_OF = {OFFBOARD: "Offboard", SETPOINT_LOSS: "Hold", COMPANION_LOST: "Hol
 #: HEARTBEAT, TIMESYNC, PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST.
 OBSERVER_MSGIDS = frozenset({0, 111, 20, 21, 43})
 
+#: LOCAL_POSITION_NED stops when the companion's newest estimate is older than this (s of sim time).
+ESTIMATE_STALE_S = 5.0
+#: DISTANCE_SENSOR's range (cm): ``uint16`` centimetres stop at 655.35 m.
+DISTANCE_SENSOR_MIN_CM, DISTANCE_SENSOR_MAX_CM = 20, 65535
+
+
+def distance_sensor_message(mav, reading: AltimeterReading):
+    """DISTANCE_SENSOR of an altimeter reading (downward radar, ``MAV_SENSOR_ROTATION_PITCH_270``), or None
+    outside its range. ``covariance`` is 255, "unknown": a uint8 of cm² cannot carry the altimeter's 2 m σ,
+    which is why ALTITUDE stays the companion's reading."""
+    if reading.clearance_m is None:
+        return None
+    distance_cm = round(reading.clearance_m * 100.0)
+    if not DISTANCE_SENSOR_MIN_CM <= distance_cm <= DISTANCE_SENSOR_MAX_CM:
+        return None
+    return mav.distance_sensor_encode(uint_field(reading.stamp_us // 1000, 32), DISTANCE_SENSOR_MIN_CM,
+                                      DISTANCE_SENSOR_MAX_CM, distance_cm, mavlink.MAV_DISTANCE_SENSOR_RADAR, 0,
+                                      mavlink.MAV_SENSOR_ROTATION_PITCH_270, 255)
+
+
 #: The parameters a ground station sees, in index order (:func:`vehicle_parameters`).
 VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "FS_HB_TIMEOUT", "FS_LAND_AFTER", "U_MAX", "DAMPING_C")
 
@@ -159,6 +182,9 @@ class VehicleProtocol:
         self._statustext_id = 0
         self._companion_texts = StatustextAssembler()
         self.parameters = vehicle_parameters(autopilot, damping_c)
+        self.streams = TelemetryStreams()
+        self._altimeter_ok = False
+        self._t_s = 0.0
 
     # ------------------------------------------------------------------ sending
 
@@ -189,8 +215,50 @@ class VehicleProtocol:
 
     def send_altitude(self, t_s: float, clearance_m: float | None) -> None:
         """ALTITUDE at sim time ``t_s`` (:class:`link.contract.AltimeterReading`); ``clearance_m = None``
-        (off the map) goes out as -1: no measurement."""
-        self._both(AltimeterReading.at(t_s, clearance_m).encode(self.link.mav), stamp_ms=int(round(t_s * 1000)))
+        (off the map) goes out as -1: no measurement. To the GCS also DISTANCE_SENSOR, within its range."""
+        reading = AltimeterReading.at(t_s, clearance_m)
+        self._altimeter_ok = reading.clearance_m is not None
+        self._both(reading.encode(self.link.mav), stamp_ms=int(round(t_s * 1000)))
+        if self.gcs is not None:
+            message = distance_sensor_message(self.link.mav, reading)
+            if message is not None:
+                self.gcs.send(message)
+
+    def send_streams(self, t_s: float) -> None:
+        """The timed telemetry streams due at ``t_s`` (:mod:`sim.telemetry`), to the GCS output."""
+        self._t_s = t_s
+        if self.gcs is None:
+            return
+        for msgid in self.streams.due(int(round(t_s * 1e6))):
+            message = self._stream_message(msgid)
+            if message is not None:
+                self.gcs.send(message)
+
+    def _stream_message(self, msgid: int):
+        """The message of stream ``msgid`` now (None when there is nothing to say: no estimate yet)."""
+        mav = self.link.mav
+        if msgid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            present = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                       | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION | mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION)
+            health = present & ~(0 if self._altimeter_ok else mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION)
+            if self.crashed:
+                health = 0
+            drops = sum(getattr(e, "bad_packets", 0) for e in (self.link, self.gcs) if e is not None)
+            return mav.sys_status_encode(present, present, health, 0, 65535, -1, -1, 0, min(drops, 65535), 0, 0, 0, 0)
+        if msgid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            landed = (mavlink.MAV_LANDED_STATE_ON_GROUND if self.landed or self.crashed
+                      else mavlink.MAV_LANDED_STATE_LANDING if self.autopilot.mode == LAND
+                      else mavlink.MAV_LANDED_STATE_IN_AIR)
+            return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
+        if msgid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if not self.companion.estimates:
+                return None
+            t_est, mean, _ = self.companion.estimates[-1]
+            if self._t_s - t_est > ESTIMATE_STALE_S:
+                return None  # as PX4: no local position without a fresh estimate
+            return mav.local_position_ned_encode(uint_field(round(self._t_s * 1000), 32),
+                                                 *(float32_field(v) for v in mean[:6]))
+        return None
 
     def send_velocity(self, t_s: float, velocity_ned: np.ndarray, sigma_m_s: float) -> None:
         """VISION_SPEED_ESTIMATE at sim time ``t_s`` (:class:`link.contract.VelocityReading`)."""
@@ -313,9 +381,11 @@ class VehicleProtocol:
     def _command(self, from_gcs: bool, source: tuple[int, int], msg) -> None:
         """COMMAND_LONG / COMMAND_INT: exactly one COMMAND_ACK (to the sender), after any message it asked for.
 
-        ``REQUEST_MESSAGE`` (512) of AUTOPILOT_VERSION or HEARTBEAT, and the older
-        ``REQUEST_AUTOPILOT_CAPABILITIES`` (520): the message, then ACCEPTED; a REQUEST_MESSAGE of any other
-        message: DENIED; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
+        ``REQUEST_MESSAGE`` (512) of AUTOPILOT_VERSION, HEARTBEAT or a telemetry stream's message, and the
+        older ``REQUEST_AUTOPILOT_CAPABILITIES`` (520): the message, then ACCEPTED; a REQUEST_MESSAGE of
+        any other message (or of LOCAL_POSITION_NED without an estimate): DENIED;
+        ``SET_MESSAGE_INTERVAL`` (511): :meth:`sim.telemetry.TelemetryStreams.set_interval`;
+        ``GET_MESSAGE_INTERVAL`` (510): MESSAGE_INTERVAL, then ACCEPTED; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
         no PROTOCOL_VERSION message): UNSUPPORTED."""
         mav = self.link.mav
         command = int(msg.command)
@@ -324,12 +394,24 @@ class VehicleProtocol:
             wanted = float(msg.param1)
             replies = {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
                        mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat_message}
+            for stream in self.streams.defaults:
+                replies[stream] = lambda stream=stream: self._stream_message(stream)
             make = replies.get(int(wanted)) if math.isfinite(wanted) and wanted == int(wanted) else None
-            if make is None:
+            message = None if make is None else make()
+            if message is None:
                 result = mavlink.MAV_RESULT_DENIED
             else:
-                self._reply(from_gcs, make())
+                self._reply(from_gcs, message)
                 result = mavlink.MAV_RESULT_ACCEPTED
+        elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self.streams.set_interval(float(msg.param1), float(msg.param2))
+        elif command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            wanted = float(msg.param1)
+            if math.isfinite(wanted) and wanted == int(wanted) and 0 <= wanted < 2**16:
+                self._reply(from_gcs, mav.message_interval_encode(int(wanted), self.streams.interval_us(wanted)))
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_DENIED
         elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._reply(from_gcs, self._autopilot_version())
             result = mavlink.MAV_RESULT_ACCEPTED

@@ -146,3 +146,82 @@ def test_random_commands_get_exactly_one_ack_and_never_raise(vehicle):
             assert len(acks) == 1 and acks[0].command == command
         else:
             assert answers == []
+
+
+# ------------------------------------------------------------------------------------------ telemetry
+
+
+def fly_frames(vehicle, seconds, frame_s=0.1):
+    """Run the vehicle's streams over ``seconds`` of 100 ms frames; the GCS messages by type."""
+    vehicle.gcs.sent.clear()
+    for k in range(round(seconds / frame_s)):
+        vehicle.send_streams(k * frame_s)
+    counts = {}
+    for m in vehicle.gcs.sent:
+        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    return counts
+
+
+def test_streams_at_their_default_rates_and_set_message_interval_changes_them(vehicle):
+    counts = fly_frames(vehicle, 10.0)
+    assert counts == {"SYS_STATUS": 10, "EXTENDED_SYS_STATE": 10}  # no estimate yet: no LOCAL_POSITION_NED
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+                                        200_000))
+    assert [(m.get_type(), m.result) for m in answers] == [("COMMAND_ACK", mavlink.MAV_RESULT_ACCEPTED)]
+    assert fly_frames(vehicle, 10.0)["SYS_STATUS"] == 50
+    ask(vehicle, command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, -1))
+    assert "EXTENDED_SYS_STATE" not in fly_frames(vehicle, 10.0)
+    ask(vehicle, command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 0))
+    assert fly_frames(vehicle, 10.0)["SYS_STATUS"] == 10  # the default again
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE))
+    assert [m.get_type() for m in answers] == ["MESSAGE_INTERVAL", "COMMAND_ACK"] and answers[0].interval_us == -1
+    for bad in ([mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000], [mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5.0],
+                [mavlink.MAVLINK_MSG_ID_SYS_STATUS, np.nan]):
+        answers = ask(vehicle, command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, *bad))
+        assert [m.result for m in answers] == [mavlink.MAV_RESULT_DENIED]
+
+
+def test_local_position_is_the_companions_fresh_estimate(vehicle):
+    mean = np.array([1000.0, 2000.0, -600.0, 1.0, 2.0, 0.0])
+    vehicle.companion.estimates.append((0.0, mean, np.eye(6)))
+    vehicle.gcs.sent.clear()
+    vehicle.send_streams(1.0)
+    local = [parsed(m, (1, 1)) for m in vehicle.gcs.sent if m.get_type() == "LOCAL_POSITION_NED"]
+    assert len(local) == 1 and [local[0].x, local[0].y, local[0].z, local[0].vy] == pytest.approx([1000, 2000, -600, 2])
+    vehicle.gcs.sent.clear()
+    vehicle.send_streams(7.0)  # the estimate is 7 s old: stale
+    assert not [m for m in vehicle.gcs.sent if m.get_type() == "LOCAL_POSITION_NED"]
+
+
+def test_extended_sys_state_and_health_follow_the_flight(vehicle):
+    vehicle.send_altitude(0.1, None)  # off the map: the altimeter is unhealthy
+    vehicle.gcs.sent.clear()
+    vehicle.send_streams(0.0)
+    status = {m.get_type(): parsed(m, (1, 1)) for m in vehicle.gcs.sent}
+    assert status["EXTENDED_SYS_STATE"].landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+    laser = mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION
+    assert status["SYS_STATUS"].onboard_control_sensors_present & laser
+    assert not status["SYS_STATUS"].onboard_control_sensors_health & laser
+    vehicle.send_altitude(0.2, 300.0)
+    vehicle.landed = True
+    vehicle.gcs.sent.clear()
+    vehicle.send_streams(2.0)
+    status = {m.get_type(): parsed(m, (1, 1)) for m in vehicle.gcs.sent}
+    assert status["EXTENDED_SYS_STATE"].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+    assert status["SYS_STATUS"].onboard_control_sensors_health & laser
+
+
+@pytest.mark.parametrize("clearance, expected_cm", [(300.25, 30025), (655.0, 65500), (700.0, None), (None, None)])
+def test_distance_sensor_goes_to_the_gcs_within_its_range(vehicle, clearance, expected_cm):
+    vehicle.gcs.sent.clear()
+    vehicle.link.sent.clear()
+    vehicle.send_altitude(1.5, clearance)
+    sensors = [parsed(m, (1, 1)) for m in vehicle.gcs.sent if m.get_type() == "DISTANCE_SENSOR"]
+    assert not [m for m in vehicle.link.sent if m.get_type() == "DISTANCE_SENSOR"]
+    if expected_cm is None:
+        assert sensors == []
+    else:
+        (sensor,) = sensors
+        assert sensor.current_distance == expected_cm and sensor.time_boot_ms == 1500
+        assert sensor.orientation == mavlink.MAV_SENSOR_ROTATION_PITCH_270 and sensor.covariance == 255
+        assert sensor.type == mavlink.MAV_DISTANCE_SENSOR_RADAR and sensor.max_distance == 65535
