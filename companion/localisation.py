@@ -31,11 +31,11 @@ The dual policy also uses the verdict to decide between *seeking* information an
   times over (detour seed 6, 1100 s);
 - *return deadline*: a flight has an end (the mission's ``time_limit_s``: battery, airspace, a
   campaign's budget). The search stops, for good, once the time left is what the way back takes,
-  ``t ≥ T_limit - t_go - t_reserve`` (``t_reserve`` = ``target.return_reserve_s``, to settle in ``C``),
-  within the seek set (``t_go ≤ margin_within_s``: farther out the drift constraint already makes
-  progress, and a flight too short to reach the target keeps its dual behaviour): the vehicle then
-  flies to the target with the fix it has, and holds there until the time limit (arriving, still,
-  only if localised). Without it a vehicle that found no terrain good enough on
+  ``t ≥ T_limit - t_go - t_reserve`` (``t_reserve`` = ``target.return_reserve_s``, to settle in ``C``):
+  the vehicle then flies to the target with the fix it has, and holds there until the time limit
+  (arriving, still, only if localised). The deadline is armed only if it has not passed at the first
+  verdict: a flight too short to reach the target at all (a 90 s smoke test 6 km out) keeps its dual
+  behaviour instead of flying ``α`` from the start. Without it a vehicle that found no terrain good enough on
   a 2 km grid ended 1500 s flights seeking 6 km from the target (lake-ridge-west).
 """
 
@@ -108,6 +108,7 @@ class LocalisationGate:
         self.time_limit_s = float(time_limit_s)
         self.return_reserve_s = float(return_reserve_s)
         self.returning = False
+        self._deadline_armed: bool | None = None
         if not (np.isfinite(growth_m2_s) and growth_m2_s >= 0):
             raise ValueError(f"growth_m2_s: must be >= 0 (got {growth_m2_s})")
         self.growth_m2_s = float(growth_m2_s)
@@ -138,7 +139,9 @@ class LocalisationGate:
         """The verdict for a posterior of covariance ``cov`` whose mean is (or is not) in ``C``,
         ``time_to_go_s`` from the target, at flight time ``time_s``."""
         sigma2 = horizontal_two_sigma(cov)
-        if not self.returning and time_to_go_s <= self.margin_within_s and self.return_due(time_s, time_to_go_s):
+        if self._deadline_armed is None:  # armed only if the flight starts with time to spare
+            self._deadline_armed = not self.return_due(time_s, time_to_go_s)
+        if self._deadline_armed and not self.returning and self.return_due(time_s, time_to_go_s):
             self.returning = True
         localised = sigma2 <= self.two_sigma_m
         if sigma2 <= self.latch_bound_m(time_to_go_s):

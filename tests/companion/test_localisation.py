@@ -194,13 +194,13 @@ def test_the_return_deadline_stops_the_search_for_good_and_flies_alpha_to_the_ta
     assert v.in_target_set and not v.seeking and not v.arrived
     # Localised in C after the deadline still arrives.
     assert gate.update(cov_with_two_sigma(40.0), in_target_set=True, time_to_go_s=10.0, time_s=1310.0).arrived
-    # Outside the seek set (time to go over margin_within_s) the deadline waits: the drift makes progress.
-    seek = LocalisationGate(50.0, 100.0, margin_within_s=110.0, time_limit_s=1500.0, return_reserve_s=120.0)
-    assert seek.update(wide, False, 300.0, 1400.0).seeking
-    assert seek.update(wide, False, 100.0, 1400.0).returning
+    # A flight that starts past its deadline (too short to reach the target) never arms it: it keeps seeking.
+    short = LocalisationGate(50.0, 100.0, time_limit_s=90.0, return_reserve_s=120.0)
+    assert short.update(wide, False, 300.0, 0.0).seeking and short.update(wide, False, 10.0, 80.0).seeking
     far = cloud([6000.0, 5000.0, -1150.0, 3.0, 2.0, 0.0], WIDE)
-    late = LocalisationGate(50.0, 100.0, time_limit_s=100.0)
-    result = policy.step(far, late.update(far.cov, False, 400.0, 0.0))
+    late = LocalisationGate(50.0, 100.0, time_limit_s=500.0)
+    assert late.update(far.cov, False, 400.0, 0.0).seeking
+    result = policy.step(far, late.update(far.cov, False, 400.0, 100.0))
     assert result.mode == "returning" and result.success
     np.testing.assert_allclose(result.u_ned, policy.feedback.control(far.mean))
     with pytest.raises(ValueError, match="return_reserve_s"):
