@@ -1,7 +1,8 @@
 """The vehicle's autopilot logic: which acceleration is in force, and the failsafes.
 
 The plant (``sim.jsbsim_plant``) turns an acceleration ``u`` into force so that ``v' = u - c v``;
-this module decides ``u``. Modes (the HEARTBEAT ``custom_mode`` carries the code):
+this module decides ``u``. Modes (``truth.csv``'s ``autopilot_mode`` carries the code; the HEARTBEAT shows
+them as PX4's modes, ``sim.vehicle.PX4_MODE_OF``: Offboard, Hold for both failsafe holds, Land):
 
 - ``OFFBOARD`` (0): the latest accepted setpoint, clamped to ``||u|| <= U_max``
   (``clamp_norm(u) = u · min(1, U_max/||u||)``), while it is at most ``setpoint_timeout_s`` old;
