@@ -56,12 +56,15 @@ def test_mavsdk_reads_modes_arming_position_distance_and_health(tmp_path):
     settled = [s for s in samples if s["t"] >= samples[0]["t"] + 1.0]
     offboard = [s for s in settled if s["mode"] == "OFFBOARD"]
     assert len(offboard) >= 5 and all(s["armed"] for s in offboard)
-    # Position: the companion's estimate, near the prior mean (1000, 4000) m at the start; a sensible velocity.
-    first = offboard[0]
-    assert np.all(np.isfinite(first["position"])) and np.linalg.norm(np.subtract(first["position"][:2],
-                                                                                 [1000, 4000])) < 1500
+    # Position: the companion's estimate (LOCAL_POSITION_NED once its first ODOMETRY is in), near the prior
+    # mean (1000, 4000) m at the start; a sensible velocity.
+    located = [s for s in offboard if np.all(np.isfinite(s["position"]))]
+    assert len(located) >= 3, [s["position"] for s in offboard]
+    first = located[0]
+    assert np.linalg.norm(np.subtract(first["position"][:2], [1000, 4000])) < 1500
     assert np.all(np.abs(first["velocity"]) < 50)
     assert any(s["local_position_ok"] for s in offboard)
     # The radar altimeter as a downward distance sensor: about 300 m over the plateau at 600 m.
-    assert 200 < np.median([s["distance_m"] for s in offboard]) < 400
-    assert first["distance_pitch_deg"] == 270.0 and 655 < first["distance_max_m"] < 656
+    assert 200 < np.median([s["distance_m"] for s in offboard if np.isfinite(s["distance_m"])]) < 400
+    sensed = [s for s in offboard if np.isfinite(s["distance_m"]) and s["distance_m"] > 0]
+    assert sensed and sensed[0]["distance_pitch_deg"] == 270.0 and 655 < sensed[0]["distance_max_m"] < 656
