@@ -18,8 +18,8 @@ Every MAVLink timestamp is sim time since the start of the flight.
 from __future__ import annotations
 
 import logging
-from collections import Counter
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,9 +40,9 @@ from link.contract import (
 )
 from link.flight_modes import FLIGHT_MODES, heartbeat_base_mode
 from sim.autopilot import COMPANION_LOST, LAND, OFFBOARD, SETPOINT_LOSS, Autopilot
+from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 from sim.parameters import Parameter, ParameterTable
 from sim.telemetry import TelemetryStreams
-from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
 
