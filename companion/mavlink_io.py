@@ -153,6 +153,11 @@ class CompanionLink:
         Refuses non-finite values (caller's bug) with ValueError."""
         self._send(AccelerationSetpoint(stamp_ms, np.asarray(u_ned, dtype=float), self.vehicle_ids).encode(self.mav))
 
+    def send_command(self, command: int, *params: float) -> None:
+        """COMMAND_LONG to the vehicle (unused parameters 0)."""
+        values = list(params) + [0.0] * (7 - len(params))
+        self._send(self.mav.command_long_encode(self.vehicle_ids[0], self.vehicle_ids[1], command, 0, *values))
+
     def send_odometry(self, t_s: float, mean: np.ndarray, cov: np.ndarray) -> None:
         """ODOMETRY (:class:`link.contract.EstimateOdometry`): the filter's mean and covariance."""
         self._send(EstimateOdometry(t_s, mean, cov).encode(self.mav))

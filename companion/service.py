@@ -6,6 +6,11 @@ echoed as in force); when a measurement reaches a control tick (every ``Δ`` of 
 ask the policy for the next acceleration and publish the estimate; after every new measurement time,
 (re-)send the setpoint in force, stamped with that time, so the vehicle's lockstep sees its answer.
 
+Offboard control is taken the PX4 way and given up when a ground station takes the vehicle
+(:mod:`companion.offboard`): after its first setpoint the companion asks for Offboard
+(MAV_CMD_DO_SET_MODE), and while the vehicle's HEARTBEAT shows a mode a ground station chose it stands
+by: it estimates and publishes, streams ``α(x̂)`` as a keep-alive that is not flown, and runs no policy.
+
 Stale and duplicated measurements (timestamp not newer than the last one of their kind) are ignored.
 ``bottom_clearance < 0`` means "no measurement": the filter only predicts. The companion never sends
 a non-finite setpoint: a policy result that is not finite falls back to ``α(x̂)``, and if even that
@@ -30,11 +35,13 @@ from companion.filter_health import (FilterHealthMonitor, HealthSettings, altime
 from companion.localisation import LocalisationGate, flat_ground_growth_m2_s, time_to_go_s
 from companion.lyapunov import StabilisingFeedback
 from companion.mavlink_io import CompanionLink
+from companion.offboard import OffboardControl
 from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
 from companion.plant_model import PlantModel
 from companion.policy import FALLBACK_CAUSES, MODE_CODES, PolicyResult, make_policy
 from companion.restart import CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, widened_prior
-from link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading
+from link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading, mavlink
+from link.flight_modes import do_set_mode_params
 from missions import Mission, seed_streams
 
 __all__ = ["CompanionService", "ServiceStats", "build_filter", "build_feedback"]
@@ -129,6 +136,7 @@ class ServiceStats:
     fallbacks: int = 0
     policy_failures: int = 0
     setpoints_sent: int = 0
+    standby_steps: int = 0  # control ticks while a ground station flew the vehicle (companion.offboard)
     telemetry_losses: int = 0
     skipped_while_resuming: int = 0
     implausible_echoes: int = 0
@@ -163,6 +171,7 @@ class CompanionService:
         self.last_alt_us = -1
         self.last_vel_us = -1
         self._vehicle_texts = StatustextAssembler()
+        self.offboard = OffboardControl()
         self.last_meas_ms = -1
         self.last_sent_ms = -1
         self.next_control_ms = 0
@@ -296,7 +305,16 @@ class CompanionService:
             text = self._vehicle_texts.add(msg)
             if text is not None:
                 log.info("vehicle: %s", text)
+        elif kind == "HEARTBEAT":
+            self._say(self.offboard.on_heartbeat(msg.custom_mode, msg.system_status))
+        elif kind == "COMMAND_ACK":
+            self._say(self.offboard.on_ack(msg.command, msg.result), mavlink.MAV_SEVERITY_WARNING)
         return False
+
+    def _say(self, text: str | None, severity: int = mavlink.MAV_SEVERITY_NOTICE) -> None:
+        """An offboard-state sentence (:mod:`companion.offboard`), to the log and as STATUSTEXT."""
+        if text is not None:
+            self.link.send_statustext(text, severity)
 
     def _handle_altimeter(self, reading: AltimeterReading) -> bool:
         if not self._plausible(reading):
@@ -482,7 +500,10 @@ class CompanionService:
             self.link.send_setpoint(t_ms, self.u_cmd)
             self.stats.setpoints_sent += 1
             self.last_sent_ms = t_ms
-            self.u_in_force = self.u_cmd.copy()
+            if self.offboard.flying:  # in standby the vehicle flies its own mode (its echo says what)
+                self.u_in_force = self.u_cmd.copy()
+            if self.offboard.request_due(t_ms):
+                self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *do_set_mode_params("Offboard"))
 
     def _fallback_cause(self, result: PolicyResult, late: bool, u: np.ndarray) -> str | None:
         """Why this step must apply ``α(x̂)`` instead of the policy's control (None: it need not)."""
@@ -495,6 +516,9 @@ class CompanionService:
         return None
 
     def _control_step(self, t_ms: int) -> None:
+        if not self.offboard.flying:
+            self._standby_step(t_ms)
+            return
         posterior = self.posterior
         p = self.mission.plant
         to_go = time_to_go_s(float(np.linalg.norm(np.asarray(posterior.mean[:2]) - self.feedback.target[:2])),
@@ -556,6 +580,23 @@ class CompanionService:
             self._next_snapshot_ms = t_ms + self.snapshot_every_ms
         if in_target:
             self.write_snapshot(posterior)
+
+    def _standby_step(self, t_ms: int) -> None:
+        """A control tick while a ground station flies the vehicle: estimate, publish, keep the stream alive
+        with ``α(x̂)`` (not flown), but no policy (:mod:`companion.offboard`)."""
+        posterior = self.posterior
+        u = self.feedback.control(posterior.mean)
+        self.u_cmd = wire_setpoint(u if np.all(np.isfinite(u)) else np.zeros(3), self.mission.plant.u_max_m_s2)
+        self.stats.standby_steps += 1
+        self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
+        sigma_h = float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
+        for name, value in (("ess", posterior.ess), ("mode", MODE_CODES["standby"]), ("sigma_h_m", sigma_h),
+                            ("in_target", 0.0)):
+            self.link.send_named_float(t_ms, name, value)
+        self.write_checkpoint()
+        if t_ms >= self._next_snapshot_ms:
+            self.write_snapshot(posterior)
+            self._next_snapshot_ms = t_ms + self.snapshot_every_ms
 
     def write_snapshot(self, posterior: Posterior | None = None) -> None:
         """Save a weighted resample of the cloud (for plots) to ``log_dir/particles/t_XXXXXXXXX.npz`` (ms)."""

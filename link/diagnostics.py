@@ -12,8 +12,10 @@ __all__ = ["MODE_CODES", "FALLBACK_CAUSES", "mode_name", "fallback_cause_name"]
 #: ``mode``: 0 ``α(x̂)`` (the alpha policy), 1 inside the target set, 2 an MPC solution, 3 ``α(x̂)``
 #: after a failed, late or rejected solve, 4 ``α(x̂)`` because the filter is localised (fisher-drift's
 #: progress phase), 5 ``α(x̂)`` after the return deadline (fisher-drift stopped seeking to reach the target
-#: before the time limit, :mod:`companion.localisation`).
-MODE_CODES = {"alpha": 0.0, "inside_target": 1.0, "mpc": 2.0, "fallback": 3.0, "localised": 4.0, "returning": 5.0}
+#: before the time limit, :mod:`companion.localisation`), 6 standing by: the vehicle is in a mode a ground
+#: station chose (Hold, Return, Land), so the companion estimates but does not fly (:mod:`companion.offboard`).
+MODE_CODES = {"alpha": 0.0, "inside_target": 1.0, "mpc": 2.0, "fallback": 3.0, "localised": 4.0, "returning": 5.0,
+              "standby": 6.0}
 
 #: ``fb_cause``: why a step fell back to ``α(x̂)``.
 #:

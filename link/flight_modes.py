@@ -17,7 +17,7 @@ from __future__ import annotations
 from link.contract import mavlink
 
 __all__ = ["PX4_MAIN_MODES", "PX4_AUTO_SUB_MODES", "px4_custom_mode", "px4_main_and_sub", "FLIGHT_MODES",
-           "flight_mode_name", "heartbeat_base_mode"]
+           "flight_mode_name", "heartbeat_base_mode", "do_set_mode_params"]
 
 PX4_MAIN_MODES = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
 PX4_AUTO_SUB_MODES = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
@@ -59,3 +59,11 @@ def heartbeat_base_mode(armed: bool) -> int:
     flags = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
              | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
     return flags | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+
+
+def do_set_mode_params(name: str) -> tuple[float, float, float]:
+    """``(param1, param2, param3)`` of the MAV_CMD_DO_SET_MODE that asks a PX4 for the mode ``name`` (a key of
+    :data:`FLIGHT_MODES`): ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED``, the main mode, the sub mode (as MAVSDK and
+    pymavlink's ``set_mode_px4`` send it)."""
+    main, sub = px4_main_and_sub(FLIGHT_MODES[name])
+    return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)

@@ -18,8 +18,11 @@ by default). At the start of each frame, at sim time ``t``:
    to the state (see :mod:`sim.disturbance`).
 
 A companion that misses a lockstep deadline is flown around: the sim stops waiting until the
-companion answers again, and the failsafes do their work in sim time. In the ``LAND`` failsafe the
-flight ends when the vehicle is within ``TOUCHDOWN_M`` of the ground (``end_reason = "landed"``).
+companion answers again, and the failsafes do their work in sim time. In ``LAND`` (a failsafe's, a
+ground station's or RETURN's last leg) the vehicle is on the ground within ``TOUCHDOWN_M`` of it
+(``end_reason = "landed"``): it stays there, telemetry going on, until it is disarmed (a
+MAV_CMD_COMPONENT_ARM_DISARM, or ``COM_DISARM_LAND`` seconds after touchdown, 2 s by default, as PX4),
+and the flight ends then.
 
 With ``[link.faults]`` the vehicle's endpoint runs both directions through :mod:`sim.link_faults`
 on the fault clock: sim time in lockstep; in real time, the wall time since the start times the
@@ -151,6 +154,7 @@ class Flight:
                                        (lk.companion_system_id, lk.companion_component_id),
                                        (lk.vehicle_system_id, lk.vehicle_component_id),
                                        mission.plant.damping_c, gcs=self.gcs)
+        self.autopilot.set_home(self.start_state[:3])
 
     @property
     def port(self) -> int:
@@ -227,6 +231,7 @@ class Flight:
         self.link.faults_out, self.link.faults_in = self.faults_to_companion, self.faults_to_vehicle
         self.link.tap = self.tap
         t_ms = 0
+        landed_at_s = math.inf
         last_heartbeat_s = -1
         companion_running = True
         clock = time.perf_counter
@@ -253,15 +258,22 @@ class Flight:
             hat = height_above_terrain(state, self.terrain)
             prof["telemetry"] += clock() - mark
             mark = clock()
-            if self.autopilot.mode == LAND and math.isfinite(hat) and hat <= TOUCHDOWN_M:
+            if (not self.vehicle.landed and self.autopilot.mode == LAND and math.isfinite(hat)
+                    and hat <= TOUCHDOWN_M):
                 self.vehicle.landed = True
                 self.outcome.landed = True
                 self.outcome.end_reason = "landed"
+                landed_at_s = t
                 self.vehicle.send_statustext(t, f"LANDED at t={t:.1f} s", severity=2)
-                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.mode), hat])
                 self.vehicle.send_heartbeat()
+            if self.vehicle.landed and self.vehicle.armed:
+                disarm_after = self.vehicle.disarm_after_landing_s
+                if disarm_after >= 0 and t - landed_at_s >= disarm_after - 1e-9:
+                    self.vehicle.disarm(t, f"disarmed {disarm_after:g} s after landing (COM_DISARM_LAND)")
+            if self.vehicle.landed and not self.vehicle.armed:
+                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.mode), hat])
                 break
-            if math.isfinite(hat) and hat < 0.0:
+            if not self.vehicle.landed and math.isfinite(hat) and hat < 0.0:
                 self.vehicle.crashed = True
                 self.outcome.crashed = True
                 self.outcome.end_reason = "crash"
@@ -305,8 +317,13 @@ class Flight:
             if self.vehicle.companion.in_target:
                 self.outcome.reached_target = True
                 self.outcome.end_reason = "target_set"
-            # 4. autopilot decides; JSBSim integrates the frame
+            if self.vehicle.landed and not self.vehicle.armed:  # disarmed by a command just now
+                self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.mode), hat])
+                break
+            # 4. autopilot decides; JSBSim integrates the frame (not once on the ground)
             u, events = self.autopilot.command(t, state)
+            if self.vehicle.landed:
+                u = np.zeros(3)
             for event in events:
                 self.vehicle.send_statustext(t, event.text, severity=2 if event.kind == "failsafe" else 6)
                 self.vehicle.send_heartbeat()
@@ -323,9 +340,10 @@ class Flight:
                 break
             prof["autopilot_and_logs"] += clock() - mark
             mark = clock()
-            self.plant.step(u, frame_s)
-            xi_p, xi_v = draw_process_noise(rng_process, sigma_p_frame, sigma_v_frame)
-            self.plant.perturb(np.concatenate([xi_p, xi_v]))
+            if not self.vehicle.landed:
+                self.plant.step(u, frame_s)
+                xi_p, xi_v = draw_process_noise(rng_process, sigma_p_frame, sigma_v_frame)
+                self.plant.perturb(np.concatenate([xi_p, xi_v]))
             prof["jsbsim"] += clock() - mark
             mark = clock()
             u_prev_frame_start = t

@@ -38,8 +38,8 @@ from link.contract import (
     text_field,
     uint_field,
 )
-from link.flight_modes import FLIGHT_MODES, heartbeat_base_mode
-from sim.autopilot import COMPANION_LOST, LAND, OFFBOARD, SETPOINT_LOSS, Autopilot
+from link.flight_modes import FLIGHT_MODES, flight_mode_name, heartbeat_base_mode, px4_custom_mode
+from sim.autopilot import COMPANION_LOST, HOLD, LAND, OFFBOARD, RETURN, SETPOINT_LOSS, Autopilot
 from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 from sim.parameters import Parameter, ParameterTable
 from sim.telemetry import TelemetryStreams
@@ -98,8 +98,13 @@ class SetpointTap:
 
 
 #: The PX4 flight mode (:mod:`link.flight_modes`) the HEARTBEAT shows for each autopilot mode: the two
-#: failsafe holds are PX4's Hold (the STATUSTEXT says which), the landing is Land.
-PX4_MODE_OF = {OFFBOARD: "Offboard", SETPOINT_LOSS: "Hold", COMPANION_LOST: "Hold", LAND: "Land"}
+#: failsafe holds are PX4's Hold (the STATUSTEXT says which, and ``system_status`` is CRITICAL).
+PX4_MODE_OF = {OFFBOARD: "Offboard", SETPOINT_LOSS: "Hold", COMPANION_LOST: "Hold", LAND: "Land", HOLD: "Hold",
+               RETURN: "Return"}
+#: The autopilot mode a MAV_CMD_DO_SET_MODE (or SET_MODE) of a PX4 mode asks for.
+MODE_OF_PX4 = {"Offboard": OFFBOARD, "Hold": HOLD, "Return": RETURN, "Land": LAND}
+#: PX4's magic ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM: force (disarm in the air, i.e. kill the motors).
+FORCE_ARM_DISARM = 21196
 
 #: Unsigned requests the vehicle answers on the GCS output when signing is on (they change nothing):
 #: HEARTBEAT, TIMESYNC, PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST.
@@ -126,7 +131,7 @@ def distance_sensor_message(mav, reading: AltimeterReading):
 
 
 #: The parameters a ground station sees, in index order (:func:`vehicle_parameters`).
-VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "FS_HB_TIMEOUT", "FS_LAND_AFTER", "U_MAX", "DAMPING_C")
+VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "FS_HB_TIMEOUT", "FS_LAND_AFTER", "COM_DISARM_LAND", "U_MAX", "DAMPING_C")
 
 
 def _package_version() -> str:
@@ -138,7 +143,7 @@ def _package_version() -> str:
         return "0.0.0"
 
 
-def vehicle_parameters(autopilot: Autopilot, damping_c: float) -> ParameterTable:
+def vehicle_parameters(autopilot: Autopilot, damping_c: float, vehicle: "VehicleProtocol | None" = None) -> ParameterTable:
     """The parameter table of :mod:`sim.parameters`: the failsafe timings set the autopilot's own
     attributes, so a PARAM_SET takes effect at the next frame; ``U_MAX`` and ``DAMPING_C`` are read-only."""
     ap = autopilot
@@ -155,6 +160,8 @@ def vehicle_parameters(autopilot: Autopilot, damping_c: float) -> ParameterTable
                   0.5, 300.0),
         Parameter("FS_LAND_AFTER", lambda: ap.land_after_s if ap.land_on_companion_loss else -1.0, set_land_after,
                   0.0, 3600.0, also=(-1.0,)),
+        Parameter("COM_DISARM_LAND", lambda: vehicle.disarm_after_landing_s,
+                  lambda v: setattr(vehicle, "disarm_after_landing_s", v), 0.0, 3600.0, also=(-1.0,)),
         Parameter("U_MAX", lambda: ap.u_max),
         Parameter("DAMPING_C", lambda: float(damping_c)),
     ])
@@ -178,10 +185,13 @@ class VehicleProtocol:
         self.statustexts: list[tuple[float, str]] = []
         self.crashed = False
         self.landed = False
+        self.armed = True  # the flight starts in the air
+        #: PX4's COM_DISARM_LAND: disarm this long after touching down (-1: only when told); the flight ends then
+        self.disarm_after_landing_s = 2.0
         self._signature_reported: dict[tuple[str, str, str], int] = {}
         self._statustext_id = 0
         self._companion_texts = StatustextAssembler()
-        self.parameters = vehicle_parameters(autopilot, damping_c)
+        self.parameters = vehicle_parameters(autopilot, damping_c, self)
         self.streams = TelemetryStreams()
         self._altimeter_ok = False
         self._t_s = 0.0
@@ -195,7 +205,7 @@ class VehicleProtocol:
 
     def send_heartbeat(self) -> None:
         """HEARTBEAT as PX4 sends it (``MAV_AUTOPILOT_PX4``): ``custom_mode`` the PX4 mode of the autopilot's
-        (:data:`PX4_MODE_OF`), ``base_mode`` with the armed flag until landed or crashed; ``system_status``
+        (:data:`PX4_MODE_OF`), ``base_mode`` with the armed flag until disarmed (or crashed); ``system_status``
         ACTIVE, CRITICAL in a failsafe, EMERGENCY after a crash, STANDBY once landed."""
         self._both(self._heartbeat_message())
 
@@ -322,7 +332,9 @@ class VehicleProtocol:
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._handle_setpoint(t_s, msg, from_companion)
         elif kind == "ODOMETRY" and from_companion:
-            self.companion.estimates.append(odometry_to_arrays(msg))
+            estimate = odometry_to_arrays(msg)
+            self.companion.estimates.append(estimate)
+            self.autopilot.note_estimate(estimate[0], estimate[1][:3])
         elif kind == "NAMED_VALUE_FLOAT" and from_companion:
             diagnostic = Diagnostic.decode(msg)
             self.companion.diagnostics[diagnostic.name] = diagnostic.value
@@ -352,7 +364,11 @@ class VehicleProtocol:
             self._reply(from_gcs, mav.mission_count_encode(source[0], source[1], 0,
                                                            getattr(msg, "mission_type", 0)))
         elif kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_me(msg):
-            self._command(from_gcs, source, msg)
+            self._command(t_s, from_gcs, source, msg)
+        elif kind == "SET_MODE" and msg.target_system in (0, self.vehicle_ids[0]):
+            # The older message form of DO_SET_MODE; PX4 answers it with DO_SET_MODE's COMMAND_ACK.
+            result = self._set_mode(t_s, source, float(msg.base_mode), float(msg.custom_mode), None)
+            self._reply(from_gcs, mav.command_ack_encode(mavlink.MAV_CMD_DO_SET_MODE, result, 0, 0, *source))
 
     def _for_me(self, msg) -> bool:
         """Addressed to this vehicle (or broadcast)? Requests for other systems get no answer."""
@@ -378,14 +394,16 @@ class VehicleProtocol:
             self.send_statustext(t_s, f"param set: {result.problem}", mavlink.MAV_SEVERITY_WARNING, only_to_gcs=from_gcs)
         self._reply(from_gcs, self._param_value(result.index))
 
-    def _command(self, from_gcs: bool, source: tuple[int, int], msg) -> None:
+    def _command(self, t_s: float, from_gcs: bool, source: tuple[int, int], msg) -> None:
         """COMMAND_LONG / COMMAND_INT: exactly one COMMAND_ACK (to the sender), after any message it asked for.
 
         ``REQUEST_MESSAGE`` (512) of AUTOPILOT_VERSION, HEARTBEAT or a telemetry stream's message, and the
         older ``REQUEST_AUTOPILOT_CAPABILITIES`` (520): the message, then ACCEPTED; a REQUEST_MESSAGE of
         any other message (or of LOCAL_POSITION_NED without an estimate): DENIED;
         ``SET_MESSAGE_INTERVAL`` (511): :meth:`sim.telemetry.TelemetryStreams.set_interval`;
-        ``GET_MESSAGE_INTERVAL`` (510): MESSAGE_INTERVAL, then ACCEPTED; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
+        ``GET_MESSAGE_INTERVAL`` (510): MESSAGE_INTERVAL, then ACCEPTED; ``DO_SET_MODE`` (176), ``NAV_LAND``
+        (21), ``NAV_RETURN_TO_LAUNCH`` (20): :meth:`_set_mode`; ``COMPONENT_ARM_DISARM`` (400):
+        :meth:`_arm_disarm`; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
         no PROTOCOL_VERSION message): UNSUPPORTED."""
         mav = self.link.mav
         command = int(msg.command)
@@ -415,7 +433,83 @@ class VehicleProtocol:
         elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._reply(from_gcs, self._autopilot_version())
             result = mavlink.MAV_RESULT_ACCEPTED
+        elif command == mavlink.MAV_CMD_DO_SET_MODE:
+            result = self._set_mode(t_s, source, float(msg.param1), float(msg.param2), float(msg.param3))
+        elif command == mavlink.MAV_CMD_NAV_LAND:
+            result = self._request_mode(t_s, source, LAND)
+        elif command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = self._request_mode(t_s, source, RETURN)
+        elif command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = self._arm_disarm(t_s, source, float(msg.param1), float(msg.param2))
         self._reply(from_gcs, mav.command_ack_encode(command, result, 0, 0, source[0], source[1]))
+
+    def _set_mode(self, t_s: float, source: tuple[int, int], base_mode: float, main: float, sub: float | None) -> int:
+        """MAV_CMD_DO_SET_MODE (``param1`` base mode with ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED``, ``param2``
+        PX4's main mode, ``param3`` its sub mode) or SET_MODE (``sub`` None: ``custom_mode`` whole): the
+        MAV_RESULT. A PX4 mode this vehicle does not fly (Position, Manual, ...: it has no RC) is DENIED,
+        one it flies but cannot enter now (:meth:`sim.autopilot.Autopilot.request_mode`) TEMPORARILY_REJECTED."""
+        values = (base_mode, main) + (() if sub is None else (sub,))
+        if not all(math.isfinite(v) and v == int(v) and 0 <= v < 2**32 for v in values):
+            return mavlink.MAV_RESULT_DENIED
+        if not int(base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_DENIED  # PX4 flies custom modes only
+        if sub is None:
+            custom_mode = int(main)
+        elif main < 256 and sub < 256:
+            custom_mode = px4_custom_mode(int(main), int(sub))
+        else:
+            return mavlink.MAV_RESULT_DENIED
+        name = flight_mode_name(custom_mode)
+        if name not in MODE_OF_PX4:
+            self.send_statustext(t_s, f"mode change refused: {name} is not a mode this vehicle flies",
+                                 mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_DENIED
+        return self._request_mode(t_s, source, MODE_OF_PX4[name])
+
+    def _request_mode(self, t_s: float, source: tuple[int, int], mode: int) -> int:
+        """Ask the autopilot for ``mode``; announce the change (STATUSTEXT naming who asked, a HEARTBEAT at once)."""
+        name = PX4_MODE_OF[mode]
+        if self.landed or self.crashed:
+            self.send_statustext(t_s, f"mode change to {name} refused: {'landed' if self.landed else 'crashed'}",
+                                 mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        before = (self.autopilot.mode, self.autopilot.failsafe)
+        outcome = self.autopilot.request_mode(t_s, mode)
+        if not outcome.accepted:
+            self.send_statustext(t_s, f"mode change to {name} refused: {outcome.problem}", mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        if (self.autopilot.mode, self.autopilot.failsafe) != before:
+            who = "the companion" if source == self.companion_ids else f"{source[0]}/{source[1]}"
+            what = "link restored: offboard control resumed" if before[1] and mode == OFFBOARD else f"mode {name}"
+            self.send_statustext(t_s, f"{what} (asked by {who})", mavlink.MAV_SEVERITY_NOTICE)
+            self.send_heartbeat()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _arm_disarm(self, t_s: float, source: tuple[int, int], arm: float, force: float) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM: arming an armed vehicle is ACCEPTED (it changes nothing); disarming
+        on the ground is ACCEPTED (and ends the flight); disarming in the air is DENIED, forced or not
+        (PX4's forced disarm kills the motors: not simulated). Arming after the flight: DENIED."""
+        if arm == 1.0:
+            if self.armed:
+                return mavlink.MAV_RESULT_ACCEPTED
+            self.send_statustext(t_s, "arming refused: the flight is over", mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_DENIED
+        if arm != 0.0:
+            return mavlink.MAV_RESULT_DENIED
+        if not self.armed:
+            return mavlink.MAV_RESULT_ACCEPTED
+        if not self.landed:
+            forced = " (forced disarm, a motor kill, is not simulated)" if force == FORCE_ARM_DISARM else ""
+            self.send_statustext(t_s, f"disarming refused: not landed{forced}", mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_DENIED
+        self.disarm(t_s, f"disarmed by {source[0]}/{source[1]}")
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def disarm(self, t_s: float, why: str) -> None:
+        """Disarm (on the ground): say so, and send the HEARTBEAT that shows it."""
+        self.armed = False
+        self.send_statustext(t_s, why, mavlink.MAV_SEVERITY_NOTICE)
+        self.send_heartbeat()
 
     def _autopilot_version(self):
         """AUTOPILOT_VERSION: MAVLink 2, float parameters, COMMAND_INT; dualnav's version as the flight software's."""
@@ -430,7 +524,7 @@ class VehicleProtocol:
         failsafe = self.autopilot.failsafe
         status = (mavlink.MAV_STATE_EMERGENCY if self.crashed else mavlink.MAV_STATE_STANDBY if self.landed
                   else mavlink.MAV_STATE_CRITICAL if failsafe else mavlink.MAV_STATE_ACTIVE)
-        armed = not (self.crashed or self.landed)
+        armed = self.armed and not self.crashed
         return self.link.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
                                               heartbeat_base_mode(armed), FLIGHT_MODES[PX4_MODE_OF[self.autopilot.mode]],
                                               status)

@@ -171,9 +171,16 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
 
     assert all(m.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4 for m in heartbeats)
     assert {flight_mode_name(m.custom_mode) for m in in_failsafe} == {"Hold"}  # both holds are PX4's Hold
-    assert flight_mode_name(heartbeats[0].custom_mode) == "Offboard"
+    # The vehicle starts in Hold; the companion's first setpoint and its DO_SET_MODE make it Offboard at once.
+    modes = [flight_mode_name(m.custom_mode) for m in heartbeats]
+    assert modes[0] == "Hold" and modes[1] == "Offboard" and heartbeats[1]._timestamp == 0.0
+    acks = [m for m in messages if m.get_type() == "COMMAND_ACK" and m.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE]
+    assert [m.result for m in acks] == [mavutil.mavlink.MAV_RESULT_ACCEPTED]
     assert heartbeats[-1].custom_mode == FLIGHT_MODES["Land"]
-    assert not heartbeats[-1].base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # landed: disarmed
+    assert not heartbeats[-1].base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # disarmed after landing
+    landed_at = [m._timestamp for m in messages if m.get_type() == "STATUSTEXT" and m.text.startswith("LANDED")]
+    disarmed_at = [m._timestamp for m in messages if m.get_type() == "STATUSTEXT" and m.text.startswith("disarmed")]
+    assert disarmed_at[0] - landed_at[0] == pytest.approx(2.0)  # COM_DISARM_LAND
     assert heartbeats[-1].system_status == mavutil.mavlink.MAV_STATE_STANDBY
     rows = (out / "truth.csv").read_text().strip().splitlines()
     last = [float(v) for v in rows[-1].split(",")]

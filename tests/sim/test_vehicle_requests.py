@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from link.contract import StatustextAssembler, mavlink
-from sim.autopilot import Autopilot
+from link.flight_modes import FLIGHT_MODES, PX4_AUTO_SUB_MODES, PX4_MAIN_MODES, flight_mode_name
+from sim.autopilot import HOLD, LAND, OFFBOARD, RETURN, Autopilot
 from sim.vehicle import VEHICLE_PARAMS, VehicleProtocol
 
 GCS_IDS = (255, 190)
@@ -54,9 +55,9 @@ def encoder():
 def test_param_list_and_read_by_name_and_index(vehicle):
     values = ask(vehicle, encoder().param_request_list_encode(1, 1))
     assert [m.param_id for m in values] == list(VEHICLE_PARAMS)
-    assert [m.param_index for m in values] == list(range(5)) and all(m.param_count == 5 for m in values)
-    assert [m.param_value for m in values] == pytest.approx([1.0, 5.0, 60.0, 2.0, 0.1])
-    by_index = ask(vehicle, encoder().param_request_read_encode(1, 1, b"", 3))
+    assert [m.param_index for m in values] == list(range(6)) and all(m.param_count == 6 for m in values)
+    assert [m.param_value for m in values] == pytest.approx([1.0, 5.0, 60.0, 2.0, 2.0, 0.1])
+    by_index = ask(vehicle, encoder().param_request_read_encode(1, 1, b"", 4))
     assert len(by_index) == 1 and by_index[0].param_id == "U_MAX"
     by_name = ask(vehicle, encoder().param_request_read_encode(1, 1, b"FS_HB_TIMEOUT", -1))
     assert len(by_name) == 1 and by_name[0].param_value == pytest.approx(5.0)
@@ -137,7 +138,8 @@ def test_random_commands_get_exactly_one_ack_and_never_raise(vehicle):
     rng = np.random.default_rng(11)
     specials = [np.nan, np.inf, -np.inf, 3e38, -1.0, 0.0, 1e9]
     for _ in range(400):
-        command = int(rng.choice([int(rng.integers(0, 65536)), mavlink.MAV_CMD_REQUEST_MESSAGE, 400, 176, 21, 20]))
+        command = int(rng.choice([int(rng.integers(0, 65536)), mavlink.MAV_CMD_REQUEST_MESSAGE, 400, 176, 21, 20,
+                                   511, 510]))
         params = [float(rng.choice(specials)) if rng.random() < 0.3 else float(rng.normal(0, 1e3)) for _ in range(7)]
         target = (int(rng.choice([0, 1, 2])), int(rng.choice([0, 1, 5])))
         answers = ask(vehicle, command_long(command, *params, target=target))
@@ -146,6 +148,94 @@ def test_random_commands_get_exactly_one_ack_and_never_raise(vehicle):
             assert len(acks) == 1 and acks[0].command == command
         else:
             assert answers == []
+
+
+def set_mode(main, sub=0, target=(1, 1)):
+    """MAV_CMD_DO_SET_MODE as MAVSDK and pymavlink's ``set_mode_px4`` send it."""
+    return command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub,
+                        target=target)
+
+
+def from_companion(vehicle, t_s, msg):
+    vehicle.link.sent.clear()
+    vehicle.handle_link(t_s, 0.0, [parsed(msg, (1, 191))])
+    return [parsed(m, (1, 1)) for m in vehicle.link.sent]
+
+
+def companion_setpoint(stamp_ms, u=(0.5, 0.0, 0.0)):
+    return mavlink.MAVLink(None, srcSystem=1, srcComponent=191).set_position_target_local_ned_encode(
+        stamp_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 3135, 0, 0, 0, 0, 0, 0, *u, 0, 0)
+
+
+def acks(answers):
+    return [(m.command, m.result) for m in answers if m.get_type() == "COMMAND_ACK"]
+
+
+def heartbeat_mode(answers):
+    return [flight_mode_name(m.custom_mode) for m in answers if m.get_type() == "HEARTBEAT"]
+
+
+def test_offboard_is_entered_the_px4_way(vehicle):
+    """The vehicle starts in Hold; OFFBOARD is refused without a fresh setpoint stream and granted with one,
+    with one ACK, a STATUSTEXT naming who asked and a HEARTBEAT showing the mode at once."""
+    assert vehicle.autopilot.mode == HOLD
+    offboard = (PX4_MAIN_MODES["OFFBOARD"], 0)
+    answers = from_companion(vehicle, 1.0, set_mode(*offboard))
+    assert acks(answers) == [(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)]
+    assert vehicle.autopilot.mode == HOLD
+    from_companion(vehicle, 1.0, companion_setpoint(1000))
+    answers = from_companion(vehicle, 1.0, set_mode(*offboard))
+    assert acks(answers) == [(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_ACCEPTED)]
+    assert heartbeat_mode(answers) == ["Offboard"] and vehicle.autopilot.mode == OFFBOARD
+    assert values_and_texts(answers)[1] == ["mode Offboard (asked by the companion)"]
+
+
+@pytest.mark.parametrize("request_msg, mode", [
+    (set_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LOITER"]), HOLD),
+    (set_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LAND"]), LAND),
+    (command_long(mavlink.MAV_CMD_NAV_LAND), LAND),
+    (command_long(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH), RETURN),
+    (set_mode(PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["RTL"]), RETURN),
+    (encoder().set_mode_encode(1, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FLIGHT_MODES["Return"]), RETURN),
+])
+def test_a_ground_station_takes_control(vehicle, request_msg, mode):
+    from_companion(vehicle, 1.0, companion_setpoint(1000))
+    from_companion(vehicle, 1.0, set_mode(PX4_MAIN_MODES["OFFBOARD"]))
+    vehicle.autopilot.note_estimate(9.0, np.array([100.0, 200.0, -500.0]))
+    vehicle.autopilot.set_home(np.zeros(3))
+    answers = ask(vehicle, request_msg)  # at t = 10 s
+    command = getattr(request_msg, "command", mavlink.MAV_CMD_DO_SET_MODE)
+    assert acks(answers) == [(command, mavlink.MAV_RESULT_ACCEPTED)]
+    assert vehicle.autopilot.mode == mode and not vehicle.autopilot.failsafe
+    u, _ = vehicle.autopilot.command(1.1, np.array([100.0, 200.0, -500.0, 5.0, 0.0, 0.0]))
+    assert not np.allclose(u, [0.5, 0.0, 0.0])  # the companion's setpoint is no longer flown
+
+
+def test_modes_the_vehicle_cannot_fly_or_enter_are_refused(vehicle):
+    answers = ask(vehicle, set_mode(PX4_MAIN_MODES["POSCTL"]))
+    assert acks(answers) == [(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_DENIED)]
+    vehicle.autopilot.set_home(np.zeros(3))
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH))  # no estimate yet
+    assert acks(answers) == [(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)]
+    assert values_and_texts(answers)[1] == ["mode change to Return refused: no position estimate"]
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_DO_SET_MODE, 0, PX4_MAIN_MODES["OFFBOARD"]))  # no custom flag
+    assert acks(answers) == [(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_DENIED)]
+    assert vehicle.autopilot.mode == HOLD
+
+
+def test_arm_and_disarm(vehicle):
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    assert acks(ask(vehicle, command_long(arm, 1))) == [(arm, mavlink.MAV_RESULT_ACCEPTED)]  # armed already
+    answers = ask(vehicle, command_long(arm, 0))
+    assert acks(answers) == [(arm, mavlink.MAV_RESULT_DENIED)] and vehicle.armed  # not in the air
+    answers = ask(vehicle, command_long(arm, 0, 21196))
+    assert acks(answers) == [(arm, mavlink.MAV_RESULT_DENIED)] and vehicle.armed
+    vehicle.landed = True
+    answers = ask(vehicle, command_long(arm, 0))
+    assert acks(answers) == [(arm, mavlink.MAV_RESULT_ACCEPTED)] and not vehicle.armed
+    (heartbeat,) = [m for m in answers if m.get_type() == "HEARTBEAT"]
+    assert not heartbeat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert acks(ask(vehicle, command_long(arm, 1))) == [(arm, mavlink.MAV_RESULT_DENIED)]  # the flight is over
 
 
 # ------------------------------------------------------------------------------------------ telemetry
