@@ -1,8 +1,9 @@
 """The companion service: MAVLink in, particle filter, policy, MAVLink out.
 
-The loop, in prose: drain the socket; feed each new ALTITUDE and VISION_SPEED_ESTIMATE to the filter
-(predicting over the true interval between measurement timestamps with the acceleration the vehicle
-echoed as in force); when a measurement reaches a control tick (every ``Δ`` of measurement time),
+The loop, in prose: drain the socket; feed each new altimeter reading (ALTITUDE's ``bottom_clearance``,
+or a downward DISTANCE_SENSOR) and velocity reading (LOCAL_POSITION_NED's ``vx, vy, vz``, or
+VISION_SPEED_ESTIMATE) to the filter (predicting over the true interval between measurement timestamps
+with the acceleration the vehicle echoed as in force); when a measurement reaches a control tick (every ``Δ`` of measurement time),
 ask the policy for the next acceleration and publish the estimate; after every new measurement time,
 (re-)send the setpoint in force, stamped with that time, so the vehicle's lockstep sees its answer.
 
@@ -290,8 +291,14 @@ class CompanionService:
         kind = msg.get_type()
         if kind == "ALTITUDE":
             return self._handle_altimeter(AltimeterReading.decode(msg))
+        if kind == "LOCAL_POSITION_NED":
+            sigma = self.mission.sensors.velocity_sigma_m_s
+            return self._handle_velocity(VelocityReading.decode_local_position(msg, sigma))
         if kind == "VISION_SPEED_ESTIMATE":
             return self._handle_velocity(VelocityReading.decode(msg))
+        if kind == "DISTANCE_SENSOR":
+            reading = AltimeterReading.decode_distance_sensor(msg)
+            return False if reading is None else self._handle_altimeter(reading)
         if kind == "POSITION_TARGET_LOCAL_NED":
             u = AccelerationSetpoint.decode(msg).u_ned
             if np.all(np.isfinite(u)):
@@ -406,11 +413,11 @@ class CompanionService:
         measurement" (a negative or NaN clearance, a non-finite velocity) is handled by the caller."""
         if isinstance(reading, AltimeterReading):
             ok = reading.clearance_m is None or reading.clearance_m <= MAX_CLEARANCE_M
-            kind = "ALTITUDE"
+            kind = "altimeter reading"
         else:
             v = reading.velocity_ned
             ok = not np.all(np.isfinite(v)) or float(np.sqrt(v @ v)) <= MAX_SPEED_M_S
-            kind = "VISION_SPEED_ESTIMATE"
+            kind = "velocity reading"
         if reading.stamp_us // 1000 >= 2**32 - 1:
             ok = False
         if not ok:

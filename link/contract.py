@@ -15,8 +15,23 @@ ALTITUDE                      vehicle → companion  :class:`AltimeterReading`: 
                                                    ``altitude_terrain`` (NaN: none); the others are
                                                    NaN ("unknown": the SITL has no barometer, and
                                                    truth must not reach the companion)
-VISION_SPEED_ESTIMATE         vehicle → companion  :class:`VelocityReading`: NED velocity (m/s),
-                                                   covariance row-major 3 × 3
+LOCAL_POSITION_NED            vehicle → companion  :class:`VelocityReading`: ``vx, vy, vz`` the measured
+                                                   NED velocity (m/s) at ``time_boot_ms``; ``x, y, z``
+                                                   NaN, unknown (the vehicle's position estimate is
+                                                   the companion's own fix: not echoed back; the GCS
+                                                   output's LOCAL_POSITION_NED carries it). PX4 and
+                                                   ArduPilot both send this message; it has no
+                                                   covariance, so the companion takes the velocity σ
+                                                   from its mission (``[sensors]``)
+DISTANCE_SENSOR               vehicle → GCS        :meth:`AltimeterReading.encode_distance_sensor`: the
+                                                   altimeter as a downward radar in cm (0.2-655.35 m);
+                                                   the companion accepts it too, as a real PX4 or
+                                                   ArduPilot sends it (:meth:`AltimeterReading.
+                                                   decode_distance_sensor`), though ALTITUDE, with no
+                                                   range limit, is what this vehicle gives it
+VISION_SPEED_ESTIMATE         (accepted)           :class:`VelocityReading` with its covariance: the
+                                                   companion still accepts it (the earlier contract)
+COMMAND_LONG DO_SET_MODE      companion → vehicle  the Offboard request (:mod:`link.flight_modes`)
 SET_POSITION_TARGET_LOCAL_NED companion → vehicle  :class:`AccelerationSetpoint`: ``MAV_FRAME_LOCAL_NED``,
                                                    :data:`ACCEL_ONLY_TYPE_MASK`, ``afx, afy, afz``
                                                    (m/s²), ``time_boot_ms`` its stamp
@@ -50,6 +65,7 @@ from pymavlink.dialects.v20 import common as mavlink
 __all__ = [
     "mavlink",
     "ACCEL_ONLY_TYPE_MASK",
+    "DISTANCE_SENSOR_RANGE_CM",
     "STATUSTEXT_CHUNK",
     "float32_field",
     "uint_field",
@@ -110,6 +126,10 @@ def _usec(time_s: float) -> int:
     return uint_field(round(float(time_s) * 1e6), 64)
 
 
+#: DISTANCE_SENSOR's range (cm) for the altimeter: ``uint16`` centimetres stop at 655.35 m.
+DISTANCE_SENSOR_RANGE_CM = (20, 65535)
+
+
 @dataclass(frozen=True)
 class AltimeterReading:
     """The radar altimeter: height above the terrain ``clearance_m`` (None: no measurement), stamped
@@ -139,6 +159,30 @@ class AltimeterReading:
         value = float(msg.bottom_clearance)
         return cls(int(msg.time_usec), value if math.isfinite(value) and value >= 0 else None)
 
+    def encode_distance_sensor(self, mav):
+        """DISTANCE_SENSOR (downward radar, ``MAV_SENSOR_ROTATION_PITCH_270``, cm), or None outside its range
+        (:data:`DISTANCE_SENSOR_RANGE_CM`). ``covariance`` is 255, "unknown": a uint8 of cm² cannot carry a
+        2 m σ, which is why ALTITUDE stays the companion's reading."""
+        if self.clearance_m is None or not math.isfinite(self.clearance_m):
+            return None
+        distance_cm = round(self.clearance_m * 100.0)
+        low, high = DISTANCE_SENSOR_RANGE_CM
+        if not low <= distance_cm <= high:
+            return None
+        return mav.distance_sensor_encode(uint_field(self.stamp_us // 1000, 32), low, high, distance_cm,
+                                          mavlink.MAV_DISTANCE_SENSOR_RADAR, 0, mavlink.MAV_SENSOR_ROTATION_PITCH_270,
+                                          255)
+
+    @classmethod
+    def decode_distance_sensor(cls, msg) -> AltimeterReading | None:
+        """A downward DISTANCE_SENSOR as a reading (None: another orientation, not an altimeter); a distance
+        outside the sensor's own ``[min_distance, max_distance]`` is no measurement."""
+        if int(msg.orientation) != mavlink.MAV_SENSOR_ROTATION_PITCH_270:
+            return None
+        distance = int(msg.current_distance)
+        valid = int(msg.min_distance) <= distance <= int(msg.max_distance)
+        return cls(int(msg.time_boot_ms) * 1000, distance / 100.0 if valid else None)
+
 
 @dataclass(frozen=True)
 class VelocityReading:
@@ -165,8 +209,24 @@ class VelocityReading:
 
     @classmethod
     def decode(cls, msg) -> VelocityReading:
+        """VISION_SPEED_ESTIMATE (the earlier contract's velocity message)."""
         return cls(int(msg.usec), np.array([msg.x, msg.y, msg.z], dtype=float),
                    np.asarray(msg.covariance, dtype=float).reshape(3, 3))
+
+    def encode_local_position(self, mav, position_ned=None):
+        """LOCAL_POSITION_NED: this velocity in ``vx, vy, vz``, stamped in ms (the stamp must be whole ms),
+        ``position_ned`` (the vehicle's position estimate) in ``x, y, z``, NaN when there is none."""
+        if self.stamp_us % 1000:
+            raise ValueError(f"LOCAL_POSITION_NED is stamped in ms; {self.stamp_us} µs is not whole")
+        position = [float("nan")] * 3 if position_ned is None else [float32_field(v) for v in position_ned]
+        return mav.local_position_ned_encode(uint_field(self.stamp_us // 1000, 32), *position,
+                                             *map(float32_field, self.velocity_ned))
+
+    @classmethod
+    def decode_local_position(cls, msg, sigma_m_s: float) -> VelocityReading:
+        """LOCAL_POSITION_NED's velocity, with the covariance ``σ² I`` (the message has none)."""
+        return cls(int(msg.time_boot_ms) * 1000, np.array([msg.vx, msg.vy, msg.vz], dtype=float),
+                   float(sigma_m_s) ** 2 * np.eye(3))
 
 
 @dataclass(frozen=True)

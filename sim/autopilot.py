@@ -172,9 +172,11 @@ class Autopilot:
         if position.shape == (3,) and np.all(np.isfinite(position)) and math.isfinite(time_s):
             if self.estimate_time_s is None or time_s >= self.estimate_time_s:
                 self.estimate_time_s, self.estimate_position = float(time_s), position.copy()
+            if self.home is None:  # as PX4: home is where the position estimate first put the vehicle
+                self.home = position.copy()
 
     def set_home(self, position_ned: np.ndarray) -> None:
-        """The home point RETURN flies to (the vehicle's start)."""
+        """The home point RETURN flies to (by default the first position estimate, :meth:`note_estimate`)."""
         self.home = np.asarray(position_ned, dtype=float).copy()
 
     def _setpoint_fresh(self, time_s: float) -> bool:

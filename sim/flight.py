@@ -4,7 +4,7 @@ The loop advances in frames (the greatest common divisor of the sensor and contr
 by default). At the start of each frame, at sim time ``t``:
 
 1. echo the acceleration that was in force over the previous frame (POSITION_TARGET_LOCAL_NED),
-   then send the sensor readings due at ``t`` (ALTITUDE, VISION_SPEED_ESTIMATE), and the 1 Hz
+   then send the sensor readings due at ``t`` (ALTITUDE, LOCAL_POSITION_NED), and the 1 Hz
    HEARTBEAT;
 2. in lockstep, wait (up to ``link.lockstep_timeout_s`` of wall time) until the companion has
    answered the newest reading that reached it with a setpoint stamped at least as new, so results
@@ -52,6 +52,7 @@ from sim.sensors import altimeter_reading, height_above_terrain, velocity_readin
 from link.tlog import TlogWriter
 from link.signing import load_signing_key, setup_signing
 from sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
+from terrain.terrain_map import GeodeticOrigin
 
 __all__ = ["Flight", "FlightOutcome", "true_start_state", "DEFAULT_ORIGIN", "TRUTH_COLUMNS", "TOUCHDOWN_M"]
 
@@ -153,8 +154,8 @@ class Flight:
         self.vehicle = VehicleProtocol(self.link, self.autopilot,
                                        (lk.companion_system_id, lk.companion_component_id),
                                        (lk.vehicle_system_id, lk.vehicle_component_id),
-                                       mission.plant.damping_c, gcs=self.gcs)
-        self.autopilot.set_home(self.start_state[:3])
+                                       mission.plant.damping_c, gcs=self.gcs,
+                                       origin=GeodeticOrigin(*self._origin()))
 
     @property
     def port(self) -> int:
@@ -254,7 +255,7 @@ class Flight:
             if t_ms // 1000 != last_heartbeat_s:
                 last_heartbeat_s = t_ms // 1000
                 self.vehicle.send_heartbeat()
-            self.vehicle.send_streams(t)
+            self.vehicle.send_streams(t, state)
             hat = height_above_terrain(state, self.terrain)
             prof["telemetry"] += clock() - mark
             mark = clock()

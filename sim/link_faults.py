@@ -50,9 +50,9 @@ from missions import ChannelFaultSpec
 __all__ = ["FaultyChannel", "packet_class", "burst_schedule", "mavlink_msgid", "SIM_TIMED_MSGIDS",
            "ChannelDecision", "decide"]
 
-#: Message ids stamped with sim time: ALTITUDE, VISION_SPEED_ESTIMATE, SET_POSITION_TARGET_LOCAL_NED,
-#: POSITION_TARGET_LOCAL_NED, ODOMETRY, NAMED_VALUE_FLOAT.
-SIM_TIMED_MSGIDS = frozenset({141, 103, 84, 85, 331, 251})
+#: Message ids stamped with sim time: ALTITUDE, LOCAL_POSITION_NED, VISION_SPEED_ESTIMATE,
+#: SET_POSITION_TARGET_LOCAL_NED, POSITION_TARGET_LOCAL_NED, ODOMETRY, NAMED_VALUE_FLOAT.
+SIM_TIMED_MSGIDS = frozenset({141, 32, 103, 84, 85, 331, 251})
 _HEARTBEAT = 0
 PACKET_CLASSES = ("timed", "heartbeat", "other")
 

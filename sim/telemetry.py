@@ -6,9 +6,12 @@ off). ``SET_MESSAGE_INTERVAL`` (511) with ``param1`` = the message id and ``para
 ``GET_MESSAGE_INTERVAL`` (510) is answered with ``MESSAGE_INTERVAL``. Intervals are kept to whole
 frames: a stream is due at the first frame at least ``interval`` after its last send.
 
-Defaults (PX4's "normal" link profile, about): SYS_STATUS, EXTENDED_SYS_STATE 1 Hz; LOCAL_POSITION_NED
-(the position the vehicle's estimator has, fed by the companion's ODOMETRY) 1 Hz; DISTANCE_SENSOR goes
-out with every altimeter reading in its range (not a timed stream).
+Defaults: SYS_STATUS, EXTENDED_SYS_STATE 1 Hz; LOCAL_POSITION_NED and GLOBAL_POSITION_INT (the position
+the vehicle's estimator has, fed by the companion's ODOMETRY, with the measured velocity; none without a
+fresh fix) 1 Hz; ATTITUDE (the tilt that makes the acceleration in force) 5 Hz; HOME_POSITION 0.5 Hz;
+HIL_STATE_QUATERNION (the SITL's truth, for a ground station to draw next to the estimate) 1 Hz.
+DISTANCE_SENSOR goes out with every altimeter reading in its range (not a timed stream). All of these
+go to the GCS output only: the companion link carries the sensor readings and nothing of the truth.
 """
 
 from __future__ import annotations
@@ -24,6 +27,10 @@ DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 200_000,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 2_000_000,
+    mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: 1_000_000,
 }
 #: Shortest interval a stream may be set to (µs): one 100 ms frame of the sim would bound it anyway.
 MIN_INTERVAL_US = 10_000

@@ -1,15 +1,25 @@
-"""The vehicle's MAVLink behaviour (system 1, component 1), as the contract of DESIGN section 9 says.
+"""The vehicle's MAVLink behaviour (system 1, component 1): a PX4, as ground stations and companions see one.
 
-Sends: HEARTBEAT (1 Hz sim time; as PX4's, ``MAV_AUTOPILOT_PX4`` with its ``custom_mode`` encoding of
-Offboard, Hold and Land, :mod:`link.flight_modes`; ``system_status`` ACTIVE, CRITICAL in failsafe,
-EMERGENCY after a crash), ALTITUDE (``bottom_clearance``, -1 = no measurement), VISION_SPEED_ESTIMATE (NED velocity with
-covariance), POSITION_TARGET_LOCAL_NED (echo of the acceleration in force), STATUSTEXT (events),
-TIMESYNC answers, PARAM_VALUE / MISSION_COUNT / COMMAND_ACK answers so that a ground station
-finishes connecting.
+To the companion link and the GCS output: HEARTBEAT (1 Hz of sim time and at every mode change; as
+PX4's, ``MAV_AUTOPILOT_PX4`` with its ``custom_mode`` encoding of Hold, Offboard, Return and Land,
+:mod:`link.flight_modes`; ``base_mode`` armed until disarmed; ``system_status`` ACTIVE, CRITICAL in a
+failsafe, STANDBY on the ground, EMERGENCY after a crash), ALTITUDE (``bottom_clearance``, -1 = no
+measurement), POSITION_TARGET_LOCAL_NED (echo of the acceleration in force), STATUSTEXT (events, in
+MAVLink 2 chunks). To the companion: the velocity reading as LOCAL_POSITION_NED (position unknown).
+To the GCS output only: the timed streams of :mod:`sim.telemetry` (SYS_STATUS, EXTENDED_SYS_STATE,
+LOCAL_POSITION_NED and GLOBAL_POSITION_INT with the companion's fix, HOME_POSITION, ATTITUDE, and the
+SITL truth in HIL_STATE_QUATERNION), DISTANCE_SENSOR, and the companion's HEARTBEAT, ODOMETRY,
+NAMED_VALUE_FLOAT and STATUSTEXT forwarded.
 
-Accepts SET_POSITION_TARGET_LOCAL_NED only from the configured companion ids, addressed to this
-vehicle, in ``MAV_FRAME_LOCAL_NED`` with ``type_mask = 3135`` (acceleration only) and finite
-accelerations; anything else is rejected with a (rate-limited) STATUSTEXT and counted, and the
+Answers: TIMESYNC; the parameter protocol (:mod:`sim.parameters`); MISSION_REQUEST_LIST; COMMAND_LONG
+and COMMAND_INT with exactly one COMMAND_ACK (:meth:`VehicleProtocol._command`: modes, arming,
+REQUEST_MESSAGE, message intervals), SET_MODE.
+
+Modes (:mod:`sim.autopilot`): the vehicle starts in Hold; the companion gets Offboard by streaming
+setpoints and then asking (MAV_CMD_DO_SET_MODE); a ground station's Hold, Return or Land takes control
+away from it at once. SET_POSITION_TARGET_LOCAL_NED is accepted only from the configured companion ids,
+addressed to this vehicle, in ``MAV_FRAME_LOCAL_NED`` with ``type_mask = 3135`` (acceleration only) and
+finite accelerations; anything else is rejected with a (rate-limited) STATUSTEXT and counted, and the
 vehicle keeps flying on what it had.
 
 Every MAVLink timestamp is sim time since the start of the flight.
@@ -43,6 +53,7 @@ from sim.autopilot import COMPANION_LOST, HOLD, LAND, OFFBOARD, RETURN, SETPOINT
 from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 from sim.parameters import Parameter, ParameterTable
 from sim.telemetry import TelemetryStreams
+from terrain.terrain_map import GeodeticOrigin, local_to_geodetic
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
 
@@ -110,28 +121,38 @@ FORCE_ARM_DISARM = 21196
 #: HEARTBEAT, TIMESYNC, PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST.
 OBSERVER_MSGIDS = frozenset({0, 111, 20, 21, 43})
 
-#: LOCAL_POSITION_NED stops when the companion's newest estimate is older than this (s of sim time).
-ESTIMATE_STALE_S = 5.0
-#: DISTANCE_SENSOR's range (cm): ``uint16`` centimetres stop at 655.35 m.
-DISTANCE_SENSOR_MIN_CM, DISTANCE_SENSOR_MAX_CM = 20, 65535
-
-
-def distance_sensor_message(mav, reading: AltimeterReading):
-    """DISTANCE_SENSOR of an altimeter reading (downward radar, ``MAV_SENSOR_ROTATION_PITCH_270``), or None
-    outside its range. ``covariance`` is 255, "unknown": a uint8 of cm² cannot carry the altimeter's 2 m σ,
-    which is why ALTITUDE stays the companion's reading."""
-    if reading.clearance_m is None:
-        return None
-    distance_cm = round(reading.clearance_m * 100.0)
-    if not DISTANCE_SENSOR_MIN_CM <= distance_cm <= DISTANCE_SENSOR_MAX_CM:
-        return None
-    return mav.distance_sensor_encode(uint_field(reading.stamp_us // 1000, 32), DISTANCE_SENSOR_MIN_CM,
-                                      DISTANCE_SENSOR_MAX_CM, distance_cm, mavlink.MAV_DISTANCE_SENSOR_RADAR, 0,
-                                      mavlink.MAV_SENSOR_ROTATION_PITCH_270, 255)
-
-
 #: The parameters a ground station sees, in index order (:func:`vehicle_parameters`).
 VEHICLE_PARAMS = ("FS_SP_TIMEOUT", "FS_HB_TIMEOUT", "FS_LAND_AFTER", "COM_DISARM_LAND", "U_MAX", "DAMPING_C")
+
+
+GRAVITY_M_S2 = 9.80665
+
+
+def tilt_for_acceleration(u_ned: np.ndarray, g: float = GRAVITY_M_S2) -> tuple[float, float]:
+    """``(roll, pitch)`` (rad) a multirotor facing north holds to produce the acceleration ``u`` (NED): its
+    thrust is along ``f = u - g e_d``, so ``pitch = -atan2(f_n, -f_d)``, ``roll = atan2(f_e, sqrt(f_n² + f_d²))``.
+    (The SITL's JSBSim body does not rotate; ATTITUDE shows this, so a ground station's horizon moves.)"""
+    f = np.asarray(u_ned, dtype=float) - np.array([0.0, 0.0, g])
+    return float(np.arctan2(f[1], np.hypot(f[0], f[2]))), float(-np.arctan2(f[0], -f[2]))
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """``(w, x, y, z)`` of the ZYX Euler angles (MAVLink's attitude quaternion convention)."""
+    cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+def _int32(value: int) -> int:
+    return max(-2**31, min(2**31 - 1, int(value)))
+
+
+def _int16(value: int) -> int:
+    return max(-2**15, min(2**15 - 1, int(value)))
+
+
+def _uint16(value: int) -> int:
+    return max(0, min(2**16 - 1, int(value)))
 
 
 def _package_version() -> str:
@@ -173,9 +194,11 @@ class VehicleProtocol:
     """Handles the vehicle side of the link and of the optional GCS output."""
 
     def __init__(self, link: UdpEndpoint, autopilot: Autopilot, companion_ids: tuple[int, int],
-                 vehicle_ids: tuple[int, int], damping_c: float, gcs: UdpEndpoint | None = None):
+                 vehicle_ids: tuple[int, int], damping_c: float, gcs: UdpEndpoint | None = None,
+                 origin: GeodeticOrigin = GeodeticOrigin(45.0, 6.0, 0.0)):
         self.link = link
         self.gcs = gcs
+        self.origin = origin
         self.autopilot = autopilot
         self.companion_ids = companion_ids
         self.vehicle_ids = vehicle_ids
@@ -195,6 +218,9 @@ class VehicleProtocol:
         self.streams = TelemetryStreams()
         self._altimeter_ok = False
         self._t_s = 0.0
+        self._truth: np.ndarray | None = None
+        self._velocity: VelocityReading | None = None
+        self._u_in_force = np.zeros(3)
 
     # ------------------------------------------------------------------ sending
 
@@ -230,13 +256,15 @@ class VehicleProtocol:
         self._altimeter_ok = reading.clearance_m is not None
         self._both(reading.encode(self.link.mav), stamp_ms=int(round(t_s * 1000)))
         if self.gcs is not None:
-            message = distance_sensor_message(self.link.mav, reading)
+            message = reading.encode_distance_sensor(self.link.mav)
             if message is not None:
                 self.gcs.send(message)
 
-    def send_streams(self, t_s: float) -> None:
-        """The timed telemetry streams due at ``t_s`` (:mod:`sim.telemetry`), to the GCS output."""
+    def send_streams(self, t_s: float, truth: np.ndarray | None = None) -> None:
+        """The timed telemetry streams due at ``t_s`` (:mod:`sim.telemetry`), to the GCS output;
+        ``truth`` (6,): the SITL's true state, for HIL_STATE_QUATERNION (the GCS output only)."""
         self._t_s = t_s
+        self._truth = truth
         if self.gcs is None:
             return
         for msgid in self.streams.due(int(round(t_s * 1e6))):
@@ -261,22 +289,70 @@ class VehicleProtocol:
                       else mavlink.MAV_LANDED_STATE_IN_AIR)
             return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
         if msgid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            if not self.companion.estimates:
-                return None
-            t_est, mean, _ = self.companion.estimates[-1]
-            if self._t_s - t_est > ESTIMATE_STALE_S:
+            position, velocity = self._position_and_velocity()
+            if position is None:
                 return None  # as PX4: no local position without a fresh estimate
             return mav.local_position_ned_encode(uint_field(round(self._t_s * 1000), 32),
-                                                 *(float32_field(v) for v in mean[:6]))
+                                                 *(float32_field(v) for v in (*position, *velocity)))
+        if msgid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            position, velocity = self._position_and_velocity()
+            if position is None:
+                return None
+            lat, lon, alt_mm = self._geodetic(position)
+            home_d = self.autopilot.home[2] if self.autopilot.home is not None else 0.0
+            return mav.global_position_int_encode(uint_field(round(self._t_s * 1000), 32), lat, lon, alt_mm,
+                                                  _int32(round((home_d - position[2]) * 1000)),
+                                                  *(_int16(round(v * 100)) for v in velocity), 65535)
+        if msgid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            home = self.autopilot.home
+            if home is None:
+                return None
+            lat, lon, alt_mm = self._geodetic(home)
+            return mav.home_position_encode(lat, lon, alt_mm, *map(float32_field, home), [1.0, 0.0, 0.0, 0.0],
+                                            0.0, 0.0, 0.0, uint_field(round(self._t_s * 1e6), 64))
+        if msgid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            roll, pitch = tilt_for_acceleration(self._u_in_force)
+            return mav.attitude_encode(uint_field(round(self._t_s * 1000), 32), roll, pitch, 0.0, 0.0, 0.0, 0.0)
+        if msgid == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+            if self._truth is None:
+                return None
+            truth = np.asarray(self._truth, dtype=float)
+            lat, lon, alt_mm = self._geodetic(truth[:3])
+            roll, pitch = tilt_for_acceleration(self._u_in_force)
+            return mav.hil_state_quaternion_encode(
+                uint_field(round(self._t_s * 1e6), 64), list(euler_to_quaternion(roll, pitch, 0.0)), 0.0, 0.0, 0.0,
+                lat, lon, alt_mm, *(_int16(round(v * 100)) for v in truth[3:6]),
+                _uint16(round(np.linalg.norm(truth[3:6]) * 100)), _uint16(round(np.linalg.norm(truth[3:6]) * 100)),
+                0, 0, 0)
         return None
 
+    def _position_and_velocity(self):
+        """The vehicle's position estimate (the companion's fix, dead-reckoned with the velocity reading) and
+        the velocity reading, now; ``(None, None)`` without a fresh fix."""
+        if self._velocity is None:
+            return None, None
+        velocity = self._velocity.velocity_ned
+        position = self.autopilot.position_estimate(self._t_s, velocity)
+        return (None, None) if position is None else (position, velocity)
+
+    def _geodetic(self, position_ned) -> tuple[int, int, int]:
+        """``(lat·1e7, lon·1e7, altitude AMSL in mm)`` of a local NED point (the map's geodetic origin)."""
+        lat, lon = local_to_geodetic(position_ned[0], position_ned[1], self.origin)
+        return (_int32(round(float(lat) * 1e7)), _int32(round(float(lon) * 1e7)),
+                _int32(round((self.origin.alt_m - float(position_ned[2])) * 1000)))
+
     def send_velocity(self, t_s: float, velocity_ned: np.ndarray, sigma_m_s: float) -> None:
-        """VISION_SPEED_ESTIMATE at sim time ``t_s`` (:class:`link.contract.VelocityReading`)."""
-        self._both(VelocityReading.isotropic(t_s, velocity_ned, sigma_m_s).encode(self.link.mav),
-                   stamp_ms=int(round(t_s * 1000)))
+        """The velocity reading at sim time ``t_s`` to the companion, as LOCAL_POSITION_NED
+        (:meth:`link.contract.VelocityReading.encode_local_position`), its position fields unknown (NaN):
+        the vehicle's position estimate is the companion's own fix, and it is not echoed back. The GCS gets
+        LOCAL_POSITION_NED with that estimate as a timed stream."""
+        reading = VelocityReading.isotropic(t_s, velocity_ned, sigma_m_s)
+        self._velocity = reading
+        self.link.send(reading.encode_local_position(self.link.mav), int(round(t_s * 1000)))
 
     def send_setpoint_echo(self, t_s: float, u_ned: np.ndarray) -> None:
         """POSITION_TARGET_LOCAL_NED: the acceleration in force from ``t_s`` (the start of the last frame)."""
+        self._u_in_force = np.asarray(u_ned, dtype=float)
         self._both(AccelerationSetpoint(int(round(t_s * 1000)), np.asarray(u_ned, dtype=float)).encode_echo(self.link.mav))
 
     # ------------------------------------------------------------------ receiving

@@ -82,7 +82,7 @@ def test_tlog_holds_the_contract(jacksboro_flight):
     assert hb.type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER
     assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID
     assert len(kinds[(1, 1, "ALTITUDE")]) > 100
-    assert len(kinds[(1, 1, "VISION_SPEED_ESTIMATE")]) > 100
+    assert len(kinds[(1, 1, "LOCAL_POSITION_NED")]) > 100  # the velocity reading
     assert len(kinds[(1, 191, "ODOMETRY")]) > 10
     setpoints = kinds[(1, 191, "SET_POSITION_TARGET_LOCAL_NED")]
     assert setpoints and all(m.type_mask == 3135 for m in setpoints)

@@ -100,7 +100,7 @@ def test_the_checker_finds_a_disguised_leak_and_passes_sensor_readings():
     tol = tolerances(2.0, 0.1)
     readings = {
         "ALTITUDE.bottom_clearance": (t, truth["height_above_terrain_m"] + rng.normal(0, 2.0, t.size)),
-        "VISION_SPEED_ESTIMATE.x": (t, truth["vn_m_s"] + rng.normal(0, 0.1, t.size)),
+        "LOCAL_POSITION_NED.vx": (t, truth["vn_m_s"] + rng.normal(0, 0.1, t.size)),
         "HEARTBEAT.type": (t, np.full(t.size, 2.0)),
     }
     assert leaks(readings, truth, tol) == []
@@ -124,7 +124,7 @@ def test_no_field_the_companion_receives_follows_the_truth(flight):
     messages = received_from_vehicle(flight / "companion.tlog")
     series = field_series(messages)
     kinds = {key.split(".")[0] for key in series}
-    assert {"ALTITUDE", "VISION_SPEED_ESTIMATE", "POSITION_TARGET_LOCAL_NED"} <= kinds
+    assert {"ALTITUDE", "LOCAL_POSITION_NED", "POSITION_TARGET_LOCAL_NED", "HEARTBEAT", "COMMAND_ACK"} <= kinds
     truth = read_truth(flight / "truth.csv")
     sensors = load_mission(flight / "mission.toml").sensors
     assert leaks(series, truth, tolerances(sensors.altimeter_sigma_m, sensors.velocity_sigma_m_s)) == []

@@ -71,6 +71,41 @@ def test_velocity_round_trip():
     np.testing.assert_allclose(got.cov, 0.01 * np.eye(3), rtol=1e-6)
 
 
+def test_velocity_as_local_position_round_trip():
+    reading = VelocityReading.isotropic(12.3, [1.5, -2.25, 0.125], 0.1)
+    msg = over_the_wire(reading.encode_local_position(encoder()))
+    assert msg.get_type() == "LOCAL_POSITION_NED" and msg.time_boot_ms == 12300
+    assert all(math.isnan(v) for v in (msg.x, msg.y, msg.z))  # no position estimate: unknown
+    back = VelocityReading.decode_local_position(msg, 0.1)
+    assert back.stamp_us == reading.stamp_us
+    np.testing.assert_array_equal(back.velocity_ned, reading.velocity_ned)
+    np.testing.assert_allclose(back.cov, 0.01 * np.eye(3))
+    with_fix = over_the_wire(reading.encode_local_position(encoder(), [100.0, 200.0, -50.0]))
+    assert (with_fix.x, with_fix.y, with_fix.z) == (100.0, 200.0, -50.0)
+    with pytest.raises(ValueError, match="whole"):
+        VelocityReading(1500, np.zeros(3), np.eye(3)).encode_local_position(encoder())
+
+
+@pytest.mark.parametrize("clearance, expected", [(312.34, 312.34), (0.1, None), (700.0, None)])
+def test_distance_sensor_round_trip_within_its_range(clearance, expected):
+    message = AltimeterReading.at(4.2, clearance).encode_distance_sensor(encoder())
+    if expected is None:
+        assert message is None  # outside 0.2-655.35 m: not sent
+        return
+    back = AltimeterReading.decode_distance_sensor(over_the_wire(message))
+    assert back.stamp_us == 4_200_000 and back.clearance_m == pytest.approx(expected, abs=0.005)
+
+
+def test_a_distance_sensor_not_looking_down_or_out_of_its_range_is_no_altimeter_reading():
+    forward = encoder().distance_sensor_encode(1000, 20, 4000, 1500, mavlink.MAV_DISTANCE_SENSOR_LASER, 0,
+                                               mavlink.MAV_SENSOR_ROTATION_NONE, 255)
+    assert AltimeterReading.decode_distance_sensor(over_the_wire(forward)) is None
+    beyond = encoder().distance_sensor_encode(1000, 20, 4000, 4001, mavlink.MAV_DISTANCE_SENSOR_LASER, 0,
+                                              mavlink.MAV_SENSOR_ROTATION_PITCH_270, 255)
+    reading = AltimeterReading.decode_distance_sensor(over_the_wire(beyond))
+    assert reading.stamp_us == 1_000_000 and reading.clearance_m is None
+
+
 def test_setpoint_round_trip_and_echo():
     setpoint = AccelerationSetpoint(123456, np.array([0.5, -1.25, 0.01]), VEHICLE)
     msg = over_the_wire(setpoint.encode(encoder()), sender=COMPANION)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from link.contract import StatustextAssembler, mavlink
+from link.contract import EstimateOdometry, StatustextAssembler, mavlink
 from link.flight_modes import FLIGHT_MODES, PX4_AUTO_SUB_MODES, PX4_MAIN_MODES, flight_mode_name
 from sim.autopilot import HOLD, LAND, OFFBOARD, RETURN, Autopilot
 from sim.vehicle import VEHICLE_PARAMS, VehicleProtocol
@@ -254,7 +254,8 @@ def fly_frames(vehicle, seconds, frame_s=0.1):
 
 def test_streams_at_their_default_rates_and_set_message_interval_changes_them(vehicle):
     counts = fly_frames(vehicle, 10.0)
-    assert counts == {"SYS_STATUS": 10, "EXTENDED_SYS_STATE": 10}  # no estimate yet: no LOCAL_POSITION_NED
+    # No estimate yet: no LOCAL_POSITION_NED, GLOBAL_POSITION_INT or HOME_POSITION; no truth given: no HIL_STATE
+    assert counts == {"SYS_STATUS": 10, "EXTENDED_SYS_STATE": 10, "ATTITUDE": 50}
     answers = ask(vehicle, command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
                                         200_000))
     assert [(m.get_type(), m.result) for m in answers] == [("COMMAND_ACK", mavlink.MAV_RESULT_ACCEPTED)]
@@ -265,7 +266,7 @@ def test_streams_at_their_default_rates_and_set_message_interval_changes_them(ve
     assert fly_frames(vehicle, 10.0)["SYS_STATUS"] == 10  # the default again
     answers = ask(vehicle, command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE))
     assert [m.get_type() for m in answers] == ["MESSAGE_INTERVAL", "COMMAND_ACK"] and answers[0].interval_us == -1
-    for bad in ([mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000], [mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5.0],
+    for bad in ([mavlink.MAVLINK_MSG_ID_VFR_HUD, 100_000], [mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5.0],
                 [mavlink.MAVLINK_MSG_ID_SYS_STATUS, np.nan]):
         answers = ask(vehicle, command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, *bad))
         assert [m.result for m in answers] == [mavlink.MAV_RESULT_DENIED]
@@ -273,14 +274,43 @@ def test_streams_at_their_default_rates_and_set_message_interval_changes_them(ve
 
 def test_local_position_is_the_companions_fresh_estimate(vehicle):
     mean = np.array([1000.0, 2000.0, -600.0, 1.0, 2.0, 0.0])
-    vehicle.companion.estimates.append((0.0, mean, np.eye(6)))
+    vehicle.handle_link(0.0, 0.0, [parsed(EstimateOdometry(0.0, mean, np.eye(6)).encode(vehicle.link.mav), (1, 191))])
+    vehicle.send_velocity(1.0, np.array([1.0, 2.0, 0.0]), 0.1)
     vehicle.gcs.sent.clear()
     vehicle.send_streams(1.0)
     local = [parsed(m, (1, 1)) for m in vehicle.gcs.sent if m.get_type() == "LOCAL_POSITION_NED"]
-    assert len(local) == 1 and [local[0].x, local[0].y, local[0].z, local[0].vy] == pytest.approx([1000, 2000, -600, 2])
+    # The fix dead-reckoned 1 s with the velocity reading
+    assert len(local) == 1 and [local[0].x, local[0].y, local[0].z, local[0].vy] == pytest.approx([1001, 2002, -600, 2])
     vehicle.gcs.sent.clear()
     vehicle.send_streams(7.0)  # the estimate is 7 s old: stale
     assert not [m for m in vehicle.gcs.sent if m.get_type() == "LOCAL_POSITION_NED"]
+
+
+def test_global_and_home_position_from_the_map_origin_and_truth_only_to_the_gcs(vehicle):
+    from terrain.terrain_map import local_to_geodetic
+
+    mean = np.array([1000.0, 2000.0, -600.0, 0.0, 0.0, 0.0])
+    vehicle.handle_link(0.0, 0.0, [parsed(EstimateOdometry(0.0, mean, np.eye(6)).encode(vehicle.link.mav), (1, 191))])
+    vehicle.send_velocity(0.0, np.zeros(3), 0.1)
+    vehicle.send_setpoint_echo(0.0, np.array([2.0, 0.0, 0.0]))  # accelerating north
+    truth = np.array([1100.0, 1900.0, -610.0, 3.0, -4.0, 0.0])
+    vehicle.link.sent.clear()
+    vehicle.gcs.sent.clear()
+    vehicle.send_streams(0.0, truth)
+    got = {m.get_type(): parsed(m, (1, 1)) for m in vehicle.gcs.sent}
+    lat, lon = local_to_geodetic(1000.0, 2000.0, vehicle.origin)
+    position = got["GLOBAL_POSITION_INT"]
+    assert (position.lat, position.lon) == (round(float(lat) * 1e7), round(float(lon) * 1e7))
+    assert position.alt == 600_000 and position.relative_alt == 0  # home: the first estimate
+    home = got["HOME_POSITION"]
+    assert (home.latitude, home.longitude, home.x, home.y) == (position.lat, position.lon, 1000.0, 2000.0)
+    attitude = got["ATTITUDE"]
+    assert attitude.pitch == pytest.approx(-np.arctan2(2.0, 9.80665)) and attitude.roll == pytest.approx(0.0)
+    sim_state = got["HIL_STATE_QUATERNION"]
+    lat, lon = local_to_geodetic(1100.0, 1900.0, vehicle.origin)
+    assert (sim_state.lat, sim_state.lon, sim_state.alt) == (round(float(lat) * 1e7), round(float(lon) * 1e7), 610_000)
+    assert (sim_state.vx, sim_state.vy, sim_state.true_airspeed) == (300, -400, 500)
+    assert vehicle.link.sent == []  # none of it goes to the companion
 
 
 def test_extended_sys_state_and_health_follow_the_flight(vehicle):
