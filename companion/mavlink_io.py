@@ -158,6 +158,20 @@ class CompanionLink:
         values = list(params) + [0.0] * (7 - len(params))
         self._send(self.mav.command_long_encode(self.vehicle_ids[0], self.vehicle_ids[1], command, 0, *values))
 
+    def send_mission(self, kind: str, args: tuple) -> None:
+        """A mission-protocol message to the vehicle (:mod:`companion.mission_client`): ``mission_request_list``,
+        ``mission_request_int`` (``args = (seq,)``) or ``mission_ack`` (ACCEPTED)."""
+        target = self.vehicle_ids
+        if kind == "mission_request_list":
+            msg = self.mav.mission_request_list_encode(*target, mavlink.MAV_MISSION_TYPE_MISSION)
+        elif kind == "mission_request_int":
+            msg = self.mav.mission_request_int_encode(*target, int(args[0]), mavlink.MAV_MISSION_TYPE_MISSION)
+        elif kind == "mission_ack":
+            msg = self.mav.mission_ack_encode(*target, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION)
+        else:
+            raise ValueError(f"unknown mission message {kind!r}")
+        self._send(msg)
+
     def send_odometry(self, t_s: float, mean: np.ndarray, cov: np.ndarray) -> None:
         """ODOMETRY (:class:`link.contract.EstimateOdometry`): the filter's mean and covariance."""
         self._send(EstimateOdometry(t_s, mean, cov).encode(self.mav))

@@ -36,6 +36,7 @@ from companion.filter_health import (FilterHealthMonitor, HealthSettings, altime
 from companion.localisation import LocalisationGate, flat_ground_growth_m2_s, time_to_go_s
 from companion.lyapunov import StabilisingFeedback
 from companion.mavlink_io import CompanionLink
+from companion.mission_client import MissionDownload
 from companion.offboard import OffboardControl
 from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
 from companion.plant_model import PlantModel
@@ -161,8 +162,16 @@ class CompanionService:
         self.feedback = build_feedback(mission)
         self.terrain = terrain
         self.health = build_health_monitor(mission)
-        self.policy = make_policy(policy_name or mission.policy.name, mission, self.feedback, terrain)
+        self._policy_name = policy_name or mission.policy.name
+        self.policy = make_policy(self._policy_name, mission, self.feedback, terrain)
         self.localisation = build_localisation_gate(mission, getattr(self.policy, "seek_radius_m", float("inf")))
+        #: the vehicle's mission (companion.mission_client) and the leg flown: (copy version, item) or None
+        #: for the mission file's own target
+        self.vehicle_mission = MissionDownload()
+        self.origin = mission.geodetic_origin(terrain)
+        self.home_down_m: float | None = None
+        self.leg: tuple[int, int] | None = None
+        self.legs_flown = 0
         #: "wall": a solve over policy.solve_deadline_s is late and applies alpha; "iterations"
         #: (lockstep by default): only the solver's iteration limit, so load cannot change the flight.
         self.solve_budget = mission.policy.resolved_solve_budget(mission.sim.mode)
@@ -226,6 +235,7 @@ class CompanionService:
         self.link.send_heartbeat()
         self._last_heartbeat = time.monotonic()
         last_traffic = time.monotonic()
+        self._send_mission(self.vehicle_mission.start(last_traffic))
         while not self._stop:
             mark = time.perf_counter()
             self.link.wait(0.002 if self._control_due_since is not None else 0.2)
@@ -245,6 +255,7 @@ class CompanionService:
             if self._control_due_since is not None:
                 self._after_measurements()
             self.profile_s["handling"] += time.perf_counter() - drained
+            self._send_mission(self.vehicle_mission.tick(now))
             self._heartbeat(now)
             self._watch_telemetry(now)
             if idle_timeout_s is not None and now - last_traffic > idle_timeout_s:
@@ -314,9 +325,55 @@ class CompanionService:
                 log.info("vehicle: %s", text)
         elif kind == "HEARTBEAT":
             self._say(self.offboard.on_heartbeat(msg.custom_mode, msg.system_status))
+        elif kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_CURRENT"):
+            self._send_mission(self.vehicle_mission.handle(msg, time.monotonic()))
+        elif kind == "HOME_POSITION":
+            if np.isfinite(msg.z):
+                self.home_down_m = float(msg.z)
         elif kind == "COMMAND_ACK":
             self._say(self.offboard.on_ack(msg.command, msg.result), mavlink.MAV_SEVERITY_WARNING)
         return False
+
+    def _send_mission(self, messages: list) -> None:
+        for kind, args in messages:
+            self.link.send_mission(kind, args)
+
+    @property
+    def mission_ready(self) -> bool:
+        """The vehicle's mission is known (downloaded, with its current item if it has items), or the vehicle
+        was given up on: the companion may decide."""
+        copy = self.vehicle_mission
+        return copy.failed or (copy.items is not None and (not copy.items or copy.vehicle_current is not None))
+
+    def _follow_mission(self) -> None:
+        """Fly the vehicle's current mission item (a leg: its own target and target set, the policy rebuilt
+        for it), or the mission file's target when the vehicle has no mission item with a position."""
+        copy = self.vehicle_mission
+        items, current = copy.items or [], copy.vehicle_current
+        leg = None
+        if current is not None and 0 <= current < len(items) and items[current].has_position:
+            leg = (copy.version, current)
+        if leg == self.leg:
+            return
+        if leg is None:
+            target = np.asarray(self.mission.target.position_ned_m, dtype=float)
+            text = f"flying to the mission file's target ({target[0]:.0f}, {target[1]:.0f}, {target[2]:.0f}) m"
+        else:
+            item = items[current]
+            home_d = self.home_down_m if self.home_down_m is not None else (
+                float(self.posterior.mean[2]) if self.posterior is not None else 0.0)
+            target = item.ned(self.origin, home_d)
+            text = (f"mission leg: item {current} ({item.name}) at ({target[0]:.0f}, {target[1]:.0f}, "
+                    f"{target[2]:.0f}) m")
+        self.leg = leg
+        self.legs_flown += 1
+        if np.allclose(target, self.feedback.target):
+            return
+        leg_mission = self.mission.with_overrides(target__position_ned_m=tuple(float(v) for v in target))
+        self.feedback = build_feedback(leg_mission)
+        self.policy = make_policy(self._policy_name, leg_mission, self.feedback, self.terrain)
+        self.localisation = build_localisation_gate(leg_mission, getattr(self.policy, "seek_radius_m", float("inf")))
+        self.link.send_statustext(text, mavlink.MAV_SEVERITY_INFO)
 
     def _say(self, text: str | None, severity: int = mavlink.MAV_SEVERITY_NOTICE) -> None:
         """An offboard-state sentence (:mod:`companion.offboard`), to the log and as STATUSTEXT."""
@@ -494,6 +551,10 @@ class CompanionService:
         """
         t_ms = self.last_meas_ms
         if t_ms >= self.next_control_ms and self.posterior is not None:
+            if not self.mission_ready:  # decide on the vehicle's mission, never before it is known
+                if self._control_due_since is None:
+                    self._control_due_since = time.monotonic()
+                return
             if t_ms == self.next_control_ms and not self._readings_complete(t_ms):
                 now = time.monotonic()
                 if self._control_due_since is None:
@@ -523,6 +584,7 @@ class CompanionService:
         return None
 
     def _control_step(self, t_ms: int) -> None:
+        self._follow_mission()
         if not self.offboard.flying:
             self._standby_step(t_ms)
             return
@@ -577,6 +639,8 @@ class CompanionService:
                        ("late", float(self.stats.deadline_misses))]
         if cause is not None:
             diagnostics.append(("fb_cause", FALLBACK_CAUSES[cause]))
+        if self.leg is not None:  # the mission item flown; "in_target" is about it (sent first: the vehicle reads it so)
+            diagnostics.insert(0, ("leg", float(self.leg[1])))
         for name, value in diagnostics:
             self.link.send_named_float(t_ms, name, value)
         started = time.perf_counter()

@@ -41,6 +41,7 @@ __all__ = [
     "StartSpec",
     "PriorSpec",
     "TargetSpec",
+    "WaypointSpec",
     "PlantSpec",
     "SensorSpec",
     "FilterSpec",
@@ -151,6 +152,23 @@ class TargetSpec:
     relocalise_2sigma_m: float = 100.0
     return_margin: bool = True  # localised only with room for the way back over flat ground (companion.localisation)
     return_reserve_s: float = 120.0  # stop seeking at time_limit_s - time to go - this (companion.localisation)
+
+
+@dataclass(frozen=True)
+class WaypointSpec:
+    """``[[waypoints]]``: one item of the mission the vehicle starts with (it goes to the vehicle, which a
+    companion downloads over MAVLink, as a ground station's upload would). ``kind`` ``"waypoint"``
+    (``hold_s`` there once reached, ``acceptance_m`` its radius, 0: the target set's), ``"loiter"``
+    (``hold_s``), ``"land"`` or ``"return"`` (no position). Positions in the map's NED frame; on the link
+    they are latitude, longitude and altitude from the map's geodetic origin (:meth:`Mission.geodetic_origin`)."""
+
+    position_ned_m: tuple[float, float, float] | None = None
+    kind: str = "waypoint"
+    hold_s: float = 0.0
+    acceptance_m: float = 0.0
+
+
+WAYPOINT_KINDS = ("waypoint", "loiter", "land", "return")
 
 
 @dataclass(frozen=True)
@@ -327,7 +345,19 @@ class Mission:
     description: str = ""
     seed: int = 0
     time_limit_s: float = 900.0
+    waypoints: tuple = ()  # WaypointSpec, in order ([[waypoints]])
     source: str = "<memory>"  # where it was read from; not a TOML key
+
+    def geodetic_origin(self, terrain=None):
+        """The :class:`terrain.GeodeticOrigin` that MAVLink's latitudes and longitudes are taken from:
+        ``[sim] origin_lat_deg, origin_lon_deg`` if given, else the map's own origin, else 45° N 6° E at 0 m.
+        The vehicle and the companion both use it (the companion with the map it loaded)."""
+        from terrain import GeodeticOrigin
+
+        if self.sim.origin_lat_deg is not None:
+            return GeodeticOrigin(self.sim.origin_lat_deg, self.sim.origin_lon_deg, 0.0)
+        origin = getattr(terrain, "origin", None)
+        return origin if origin is not None else GeodeticOrigin(45.0, 6.0, 0.0)
 
     def with_overrides(self, **changes: Any) -> "Mission":
         """A copy with top-level fields or ``section__field`` entries replaced, validated again.
@@ -410,7 +440,7 @@ _SECTIONS: dict[str, type] = {
     "link": LinkSpec,
     "sim": SimSpec,
 }
-_TOP_LEVEL = {"name", "description", "seed", "time_limit_s"}
+_TOP_LEVEL = {"name", "description", "seed", "time_limit_s", "waypoints"}
 
 
 def _err(source: str, key: str, problem: str) -> MissionError:
@@ -548,6 +578,11 @@ def parse_mission(data: dict[str, Any], source: str = "<memory>") -> Mission:
         if key in data:
             top[key] = _coerce(source, key, data[key], annotation)
     top.setdefault("name", Path(source).stem if source != "<memory>" else "mission")
+    if "waypoints" in data:
+        if not isinstance(data["waypoints"], list):
+            raise _err(source, "waypoints", "must be an array of tables ([[waypoints]])")
+        top["waypoints"] = tuple(_section(source, f"waypoints[{i}]", WaypointSpec, table)
+                                 for i, table in enumerate(data["waypoints"]))
     mission = Mission(**top, **sections, source=source)
     _validate(mission, source)
     return mission
@@ -568,6 +603,13 @@ def _validate(m: Mission, source: str) -> None:
             if any(isinstance(v, float) and not math.isfinite(v) for v in values):
                 raise _err(source, f"{name}.{fld.name}", f"must be finite (got {value!r})")
     _check(math.isfinite(m.time_limit_s), source, "time_limit_s", f"must be finite (got {m.time_limit_s})")
+    for i, w in enumerate(m.waypoints):
+        key = f"waypoints[{i}]"
+        _check(w.kind in WAYPOINT_KINDS, source, f"{key}.kind", f"must be one of {', '.join(WAYPOINT_KINDS)} "
+               f"(got {w.kind!r})")
+        _check((w.position_ned_m is None) == (w.kind == "return"), source, f"{key}.position_ned_m",
+               "a return has no position" if w.kind == "return" else "must be given")
+        _check(w.hold_s >= 0 and w.acceptance_m >= 0, source, key, "hold_s and acceptance_m must be >= 0")
     _check((m.map.name is None) != (m.map.file is None), source, "map", "give exactly one of name or file")
     _check(m.map.file is None or m.map.file.strip() != "", source, "map.file", "must name a file, folder or pattern")
     _check(m.map.max_void_fraction is None or 0 <= m.map.max_void_fraction < 1, source, "map.max_void_fraction",
@@ -935,4 +977,10 @@ def dump_mission(mission: Mission) -> str:
             channel = getattr(faults, direction)
             for fld in dataclasses.fields(channel):
                 lines.append(f"{fld.name} = {_toml_value(getattr(channel, fld.name))}")
+    for waypoint in mission.waypoints:
+        lines += ["", "[[waypoints]]"]
+        for fld in dataclasses.fields(waypoint):
+            value = getattr(waypoint, fld.name)
+            if value is not None:
+                lines.append(f"{fld.name} = {_toml_value(value)}")
     return "\n".join(lines) + "\n"

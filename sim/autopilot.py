@@ -18,6 +18,10 @@ them as PX4's modes, ``sim.vehicle.PX4_MODE_OF``):
   ``u_ne = c v_ne + k_v (v* - v_ne)`` with ``v* = min(v_cruise, k_p ||p_home - p̂||) (p_home - p̂)/||·||``,
   ``u_d = c v_d + k_v (k_p (d* - d̂) - v_d)``, clamped; within ``acceptance_radius_m`` of home it lands.
   Refused without a fresh estimate; if the estimate goes stale on the way, it lands where it is;
+- ``MISSION`` (6, PX4's Mission): the autopilot flies the uploaded mission itself, on the same position
+  estimate and with the same controller as RETURN, to :attr:`Autopilot.mission_goal`, which the vehicle
+  sets item by item (:mod:`sim.vehicle`); no dual control here: the companion only estimates. Refused
+  without a fresh estimate; if the estimate goes stale it lands where it is;
 - ``LAND`` (3): hold the horizontal position and descend at ``v_land``,
   ``u_d = c v_land + k_d (v_land - v_d)`` (the first term holds the descent rate against the damping),
   clamped to ``U_max``; the flight ends when the vehicle is on the ground;
@@ -44,11 +48,11 @@ import numpy as np
 
 __all__ = ["clamp_norm", "brake_command", "hold_command", "land_command", "return_command", "Autopilot",
            "AutopilotEvent", "ModeRequest", "OFFBOARD", "SETPOINT_LOSS", "COMPANION_LOST", "LAND", "HOLD", "RETURN",
-           "MODE_NAMES", "FAILSAFE_MODES"]
+           "MISSION", "MODE_NAMES", "FAILSAFE_MODES"]
 
-OFFBOARD, SETPOINT_LOSS, COMPANION_LOST, LAND, HOLD, RETURN = 0, 1, 2, 3, 4, 5
+OFFBOARD, SETPOINT_LOSS, COMPANION_LOST, LAND, HOLD, RETURN, MISSION = 0, 1, 2, 3, 4, 5, 6
 MODE_NAMES = {OFFBOARD: "offboard", SETPOINT_LOSS: "setpoint-loss hold", COMPANION_LOST: "companion-lost hold",
-              LAND: "land", HOLD: "hold", RETURN: "return"}
+              LAND: "land", HOLD: "hold", RETURN: "return", MISSION: "mission"}
 #: The modes only a failsafe enters (LAND is also a mode a ground station selects).
 FAILSAFE_MODES = frozenset({SETPOINT_LOSS, COMPANION_LOST})
 
@@ -151,6 +155,8 @@ class Autopilot:
         self._lost_since_s: float | None = None
         self._hold_point: np.ndarray | None = None
         self._return_goal: np.ndarray | None = None
+        #: MISSION's goal (n, e, d), set by the vehicle from the current mission item (None: hold)
+        self.mission_goal: np.ndarray | None = None
 
     @property
     def failsafe(self) -> bool:
@@ -203,8 +209,8 @@ class Autopilot:
                 return ModeRequest(False, "no offboard setpoint stream")
             if self._failsafe and self._recoverable and not self.recovery:
                 return ModeRequest(False, "failsafe is final (link.failsafe_recovery is off)")
-        elif mode == RETURN:
-            if self.home is None:
+        elif mode in (RETURN, MISSION):
+            if mode == RETURN and self.home is None:
                 return ModeRequest(False, "no home position")
             if not self.estimate_fresh(time_s):
                 return ModeRequest(False, "no position estimate")
@@ -262,6 +268,14 @@ class Autopilot:
             u = self._return(time_s, position, velocity, events)
             if u is not None:
                 return u, events
+        if self.mode == MISSION:
+            estimate = self.position_estimate(time_s, velocity)
+            if estimate is None:
+                self._enter(time_s, LAND, "FAILSAFE: no position estimate in the mission, landing", events,
+                            recoverable=False)
+            elif self.mission_goal is not None:
+                return return_command(estimate, velocity, self.mission_goal, self.u_max, self.damping_c,
+                                      self.cruise_speed_m_s), events
         if self.mode == LAND:
             if self._hold_point is None:
                 self._hold_point = position.copy()

@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from link.contract import mavlink
+from link.mission_items import MissionItem
 from missions import Mission, seed_streams
 from sim.autopilot import LAND, Autopilot
 from sim.disturbance import draw_process_noise
@@ -54,18 +56,33 @@ from link.signing import load_signing_key, setup_signing
 from sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
 from terrain.terrain_map import GeodeticOrigin
 
-__all__ = ["Flight", "FlightOutcome", "true_start_state", "DEFAULT_ORIGIN", "TRUTH_COLUMNS", "TOUCHDOWN_M"]
+__all__ = ["Flight", "FlightOutcome", "true_start_state", "mission_items", "TRUTH_COLUMNS", "TOUCHDOWN_M"]
 
 #: Height above the terrain at which a landing vehicle is on the ground, m.
 TOUCHDOWN_M = 1.0
 
 log = logging.getLogger(__name__)
 
-#: Geodetic origin used for JSBSim when neither the map nor the mission gives one.
-DEFAULT_ORIGIN = (45.0, 6.0, 0.0)
 
 TRUTH_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
                  "un_m_s2", "ue_m_s2", "ud_m_s2", "autopilot_mode", "height_above_terrain_m")
+
+
+_WAYPOINT_COMMANDS = {"waypoint": mavlink.MAV_CMD_NAV_WAYPOINT, "loiter": mavlink.MAV_CMD_NAV_LOITER_TIME,
+                      "land": mavlink.MAV_CMD_NAV_LAND, "return": mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
+
+
+def mission_items(mission: Mission, origin: GeodeticOrigin) -> list[MissionItem]:
+    """The mission file's ``[[waypoints]]`` as the MAVLink mission items the vehicle starts with."""
+    items = []
+    for seq, waypoint in enumerate(mission.waypoints):
+        command = _WAYPOINT_COMMANDS[waypoint.kind]
+        if waypoint.position_ned_m is None:
+            items.append(MissionItem(seq, command, mavlink.MAV_FRAME_GLOBAL_INT, 0.0, 0.0, 0.0, 0.0, 0, 0, 0.0))
+        else:
+            items.append(MissionItem.at_ned(seq, command, waypoint.position_ned_m, origin, param1=waypoint.hold_s,
+                                            param2=waypoint.acceptance_m))
+    return items
 
 
 def true_start_state(mission: Mission, rng: np.random.Generator) -> np.ndarray:
@@ -156,6 +173,19 @@ class Flight:
                                        (lk.vehicle_system_id, lk.vehicle_component_id),
                                        mission.plant.damping_c, gcs=self.gcs,
                                        origin=GeodeticOrigin(*self._origin()))
+        self.vehicle.load_mission(mission_items(mission, self.vehicle.origin))
+
+    def mission_positions(self) -> np.ndarray:
+        """(W, 3): the NED points of the vehicle's mission items that have one, in order (W may be 0)."""
+        home = self.autopilot.home
+        home_d = float(home[2]) if home is not None else float(self.mission.prior.position_ned_m[2])
+        points = [item.ned(self.vehicle.origin, home_d) for item in self.vehicle.mission.items if item.has_position]
+        return np.array(points).reshape(-1, 3)
+
+    def final_target(self) -> np.ndarray:
+        """Where the flight is going: the last mission item with a position, else the mission file's target."""
+        points = self.mission_positions()
+        return points[-1] if len(points) else np.array(self.mission.target.position_ned_m, dtype=float)
 
     @property
     def port(self) -> int:
@@ -163,13 +193,9 @@ class Flight:
         return self.link.port
 
     def _origin(self) -> tuple[float, float, float]:
-        sim = self.mission.sim
-        if sim.origin_lat_deg is not None:
-            return (sim.origin_lat_deg, sim.origin_lon_deg, 0.0)
-        origin = getattr(self.terrain, "origin", None)
-        if origin is not None:
-            return (origin.lat_deg, origin.lon_deg, origin.alt_m)
-        return DEFAULT_ORIGIN
+        """The geodetic origin (lat, lon, alt) of the map's NED frame (:meth:`missions.Mission.geodetic_origin`)."""
+        origin = self.mission.geodetic_origin(self.terrain)
+        return (origin.lat_deg, origin.lon_deg, origin.alt_m)
 
     # ------------------------------------------------------------------ helpers
 
@@ -321,7 +347,9 @@ class Flight:
             if self.vehicle.landed and not self.vehicle.armed:  # disarmed by a command just now
                 self._write_truth([t, *map(float, state), *map(float, u), int(self.autopilot.mode), hat])
                 break
-            # 4. autopilot decides; JSBSim integrates the frame (not once on the ground)
+            # 4. the mission item in force, the autopilot decides; JSBSim integrates the frame (not on the ground)
+            self.vehicle.mission_tick(time.monotonic())
+            self.vehicle.fly_mission(t)
             u, events = self.autopilot.command(t, state)
             if self.vehicle.landed:
                 u = np.zeros(3)

@@ -61,8 +61,10 @@ def _window(terrain, points: list[np.ndarray], margin_m: float = 500.0):
 
 
 def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray, snapshots: list,
-                    target_ne, prior_ne=None, title: str = "", ax=None, legend_inside: bool = False) -> None:
-    """Truth and estimated paths, particle clouds at a few times, start and target over the terrain.
+                    target_ne, prior_ne=None, title: str = "", ax=None, legend_inside: bool = False,
+                    waypoints_ne=None) -> None:
+    """Truth and estimated paths, particle clouds at a few times, start and target over the terrain, and
+    the mission's waypoints (``waypoints_ne`` (W, 2), numbered from 0) when it has them.
 
     truth_ne (K, 2), estimate_ne (M, 2); snapshots: ``[(t_s, particles (n, 6)), ...]``.
     ``path=None`` with an ``ax`` draws into that axis (for side-by-side figures; ``legend_inside``
@@ -74,7 +76,8 @@ def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray
     chosen = pick_snapshots(snapshots)
     clouds = [p[:, :2] for _, p in chosen]
     target_ne = np.asarray(target_ne, dtype=float)[:2]
-    window = _window(terrain, [truth_ne, estimate_ne, target_ne[None, :], *clouds])
+    window = _window(terrain, [truth_ne, estimate_ne, target_ne[None, :], *clouds,
+                               *([] if waypoints_ne is None or not len(waypoints_ne) else [np.asarray(waypoints_ne)[:, :2]])])
     draw_terrain(ax, terrain, window)
     colours = plt.cm.plasma(np.linspace(0.1, 0.9, max(len(chosen), 1)))
     for (t, particles), colour in zip(chosen, colours):
@@ -89,6 +92,13 @@ def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray
     if prior_ne is not None:
         ax.plot(prior_ne[1], prior_ne[0], "s", color="orange", mec="k", ms=8, label="prior mean")
     ax.plot(target_ne[1], target_ne[0], "*", color="yellow", mec="k", ms=18, label="target")
+    if waypoints_ne is not None and len(waypoints_ne):
+        waypoints_ne = np.asarray(waypoints_ne, dtype=float)
+        ax.plot(waypoints_ne[:, 1], waypoints_ne[:, 0], "D:", color="cyan", mec="k", ms=8, lw=1.2,
+                label="mission items")
+        for k, (north, east) in enumerate(waypoints_ne):
+            ax.annotate(str(k), (east, north), textcoords="offset points", xytext=(6, 6), color="white", fontsize=9,
+                        path_effects=[patheffects.Stroke(linewidth=2, foreground="black"), patheffects.Normal()])
     ax.set_xlim(window[2], window[3])
     ax.set_ylim(window[0], window[1])
     ax.set_aspect("equal")

@@ -214,13 +214,12 @@ class _Progress:
         self.mission = mission
         self.every_s = every_s
         self.next_t = 0.0
-        self.target = np.array(mission.target.position_ned_m)
 
     def __call__(self, flight: Flight, t: float, state: np.ndarray) -> None:
         if t + 1e-9 < self.next_t:
             return
         self.next_t = t + self.every_s
-        distance = float(np.linalg.norm(state[:2] - self.target[:2]))
+        distance = float(np.linalg.norm(state[:2] - flight.final_target()[:2]))
         diag = flight.vehicle.companion.diagnostics
         estimates = flight.vehicle.companion.estimates
         err = float(np.linalg.norm(estimates[-1][1][:2] - state[:2])) if estimates else float("nan")
@@ -351,7 +350,7 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
                   companion: CompanionProcess | None = None) -> dict:
     """The ``summary.json`` fields (figures of merit named as in DESIGN section 10)."""
     truth, est_mean, series = _errors_of(flight)
-    target = np.array(mission.target.position_ned_m)
+    target = flight.final_target()
     final_state = flight.plant.state
     est = flight.vehicle.companion.estimates
     final_err = float(np.linalg.norm(est[-1][1][:2] - final_state[:2])) if est else None
@@ -398,6 +397,8 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
                            "p95": round(float(np.percentile(solve_ms, 95)), 3),
                            "max": round(float(np.max(solve_ms)), 3)} if solve_ms.size else None),
         "lockstep_timeouts": outcome.lockstep_timeouts,
+        "mission_items": len(flight.vehicle.mission),
+        "mission_items_reached": [{"t_s": round(t, 3), "seq": seq} for t, seq in flight.vehicle.items_reached],
         "companion_lost_s": outcome.companion_lost_s,
         "rejected_setpoints": dict(flight.vehicle.rejections),
         "signing": {"enabled": flight.signing_key is not None,
@@ -444,5 +445,6 @@ def write_plots(out_dir: Path, mission: Mission, terrain, flight: Flight) -> Non
     snapshots = read_particle_snapshots(out_dir / "particles")
     title = f"{mission.name}: policy {mission.policy.name}, seed {mission.seed}"
     plot_trajectory(out_dir / "trajectory.png", terrain, truth[:, 1:3], est_mean[:, :2], snapshots,
-                    mission.target.position_ned_m, prior_ne=np.array(mission.prior.position_ned_m[:2]), title=title)
+                    flight.final_target(), prior_ne=np.array(mission.prior.position_ned_m[:2]), title=title,
+                    waypoints_ne=flight.mission_positions()[:, :2])
     plot_errors(out_dir / "errors.png", series, title=title)

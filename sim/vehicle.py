@@ -49,7 +49,9 @@ from link.contract import (
     uint_field,
 )
 from link.flight_modes import FLIGHT_MODES, flight_mode_name, heartbeat_base_mode, px4_custom_mode
-from sim.autopilot import COMPANION_LOST, HOLD, LAND, OFFBOARD, RETURN, SETPOINT_LOSS, Autopilot
+from link.mission_items import MissionItem
+from sim.autopilot import COMPANION_LOST, HOLD, LAND, MISSION, OFFBOARD, RETURN, SETPOINT_LOSS, Autopilot
+from sim.mission_protocol import MissionStore
 from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 from sim.parameters import Parameter, ParameterTable
 from sim.telemetry import TelemetryStreams
@@ -71,8 +73,9 @@ class CompanionView:
     system_status: int | None = None
     texts: list = field(default_factory=list)  # (wall_s, text) of the companion's STATUSTEXTs
     last_setpoint_stamp_ms: int = -1
-    in_target: bool = False
+    in_target: bool = False  # arrived at the last target: the flight ends
     in_target_stamp_ms: int = -1
+    leg: int | None = None  # the mission item the companion flies (its "leg" diagnostic)
     estimates: list = field(default_factory=list)  # (t_s, mean (6,), cov (6,6))
     diagnostics: dict = field(default_factory=dict)  # latest NAMED_VALUE_FLOAT by name
     diagnostics_log: list = field(default_factory=list)  # (t_s, name, value)
@@ -111,9 +114,15 @@ class SetpointTap:
 #: The PX4 flight mode (:mod:`link.flight_modes`) the HEARTBEAT shows for each autopilot mode: the two
 #: failsafe holds are PX4's Hold (the STATUSTEXT says which, and ``system_status`` is CRITICAL).
 PX4_MODE_OF = {OFFBOARD: "Offboard", SETPOINT_LOSS: "Hold", COMPANION_LOST: "Hold", LAND: "Land", HOLD: "Hold",
-               RETURN: "Return"}
+               RETURN: "Return", MISSION: "Mission"}
 #: The autopilot mode a MAV_CMD_DO_SET_MODE (or SET_MODE) of a PX4 mode asks for.
-MODE_OF_PX4 = {"Offboard": OFFBOARD, "Hold": HOLD, "Return": RETURN, "Land": LAND}
+MODE_OF_PX4 = {"Offboard": OFFBOARD, "Hold": HOLD, "Return": RETURN, "Land": LAND, "Mission": MISSION}
+#: The mission-protocol messages (:mod:`sim.mission_protocol`).
+MISSION_MESSAGES = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
+                              "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
+                              "MISSION_ACK"})
+#: A mission item counts as reached within this height of it (m) and its acceptance radius horizontally.
+MISSION_VERTICAL_ACCEPTANCE_M = 10.0
 #: PX4's magic ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM: force (disarm in the air, i.e. kill the motors).
 FORCE_ARM_DISARM = 21196
 
@@ -204,6 +213,9 @@ class VehicleProtocol:
         self.vehicle_ids = vehicle_ids
         self.damping_c = damping_c
         self.companion = CompanionView()
+        self.mission = MissionStore(origin)
+        self.items_reached: list[tuple[float, int]] = []  # (t_s, seq) of every MISSION_ITEM_REACHED
+        self._item_reached_at: float | None = None
         self.rejections: Counter[str] = Counter()
         self.statustexts: list[tuple[float, str]] = []
         self.crashed = False
@@ -232,8 +244,136 @@ class VehicleProtocol:
     def send_heartbeat(self) -> None:
         """HEARTBEAT as PX4 sends it (``MAV_AUTOPILOT_PX4``): ``custom_mode`` the PX4 mode of the autopilot's
         (:data:`PX4_MODE_OF`), ``base_mode`` with the armed flag until disarmed (or crashed); ``system_status``
-        ACTIVE, CRITICAL in a failsafe, EMERGENCY after a crash, STANDBY once landed."""
+        ACTIVE, CRITICAL in a failsafe, EMERGENCY after a crash, STANDBY once landed. With a mission, also
+        MISSION_CURRENT (the item flown; the companion follows it)."""
         self._both(self._heartbeat_message())
+        if len(self.mission):
+            self._both(self.mission.mission_current(self.link.mav))
+            home = self._stream_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+            if home is not None:  # relative-altitude items are measured from it
+                self.link.send(home)
+
+    # ------------------------------------------------------------------ the mission
+
+    def load_mission(self, items: list[MissionItem]) -> None:
+        """The mission the flight starts with (the mission file's ``[[waypoints]]``)."""
+        self.mission.replace(items)
+
+    def _mission_reply(self, t_s: float, from_gcs: bool, reply) -> None:
+        for message in reply.messages:
+            self._reply(from_gcs, message)
+        for severity, text in reply.texts:
+            self.send_statustext(t_s, text, severity)
+        if reply.mission_changed or reply.current_changed:
+            self._item_reached_at = None
+            self._both(self.mission.mission_current(self.link.mav))
+            if reply.mission_changed and self.autopilot.mode == MISSION and not len(self.mission):
+                self._request_mode(t_s, self.vehicle_ids, HOLD)
+
+    def mission_tick(self, wall_s: float) -> None:
+        """Retransmit an unanswered item request of an upload in progress (wall time)."""
+        partner, reply = self.mission.tick(self.link.mav, wall_s)
+        if partner is None:
+            return
+        from_gcs = partner != self.companion_ids
+        self._mission_reply(self._t_s, from_gcs, reply)
+
+    def _reach_item(self, t_s: float, item: MissionItem) -> None:
+        """MISSION_ITEM_REACHED of ``item`` (to both outputs), announced."""
+        self.items_reached.append((t_s, item.seq))
+        self._both(self.link.mav.mission_item_reached_encode(item.seq))
+        self.send_statustext(t_s, f"mission: item {item.seq} ({item.name}) reached")
+
+    def _next_item(self, t_s: float) -> None:
+        self._item_reached_at = None
+        more = self.mission.advance()
+        self._both(self.mission.mission_current(self.link.mav))
+        if not more:
+            self.send_statustext(t_s, "mission complete")
+            if self.autopilot.mode == MISSION:
+                self._request_mode(t_s, self.vehicle_ids, HOLD)
+
+    def _fly_mission_offboard(self, t_s: float, item: MissionItem) -> None:
+        """In Offboard the companion flies the items (each a leg to its target set, :mod:`companion.service`)
+        and says when it arrives (:meth:`_companion_arrived`); the vehicle counts the hold time, then makes
+        the next item current. A return item hands over to Return, a land-here item to Land."""
+        if item.command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._reach_item(t_s, item)
+            self._next_item(t_s)
+            self._request_mode(t_s, self.vehicle_ids, RETURN)
+        elif not item.has_position:
+            self._reach_item(t_s, item)
+            self._request_mode(t_s, self.vehicle_ids, LAND)
+        elif self._item_reached_at is not None and item.command != mavlink.MAV_CMD_NAV_LAND:
+            if t_s - self._item_reached_at >= item.hold_time_s() - 1e-9:
+                last = item.seq == len(self.mission) - 1
+                self._next_item(t_s)
+                if last:
+                    self.companion.in_target = True
+                    self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, round(t_s * 1000))
+
+    def _companion_arrived(self, t_s: float, stamp_ms: int) -> None:
+        """The companion's ``in_target``: without a mission item to fly, the flight's end; in Offboard with
+        one, the item the companion flies (its ``leg``) is reached if it is the current one, and the flight
+        ends after the last."""
+        item = self.mission.current_item()
+        if item is None:
+            self.companion.in_target = True
+            self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, stamp_ms)
+            return
+        if self.autopilot.mode != OFFBOARD or self.companion.leg != item.seq or self._item_reached_at is not None:
+            return
+        self._item_reached_at = t_s
+        self._reach_item(t_s, item)
+        if item.command == mavlink.MAV_CMD_NAV_LAND:
+            self._request_mode(t_s, self.vehicle_ids, LAND)
+        elif item.seq == len(self.mission) - 1 and item.hold_time_s() == 0:
+            self._next_item(t_s)
+            self.companion.in_target = True
+            self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, stamp_ms)
+
+    def fly_mission(self, t_s: float) -> None:
+        """In MISSION mode, before the autopilot decides: give it the current item's goal, and when the
+        position estimate is there (its acceptance radius horizontally, :data:`MISSION_VERTICAL_ACCEPTANCE_M`
+        vertically) send MISSION_ITEM_REACHED, hold for the item's time, then make the next item current.
+        A NAV_LAND item lands there, NAV_RETURN_TO_LAUNCH returns home; after the last item the vehicle holds."""
+        item = self.mission.current_item()
+        if self.autopilot.mode == OFFBOARD and item is not None:
+            self._fly_mission_offboard(t_s, item)
+            return
+        if self.autopilot.mode != MISSION:
+            return
+        if item is None:
+            self.autopilot.mission_goal = None
+            return
+        if item.command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._reach_item(t_s, item)
+            self._request_mode(t_s, self.vehicle_ids, RETURN)
+            self._next_item(t_s)
+            return
+        if not item.has_position:  # NAV_LAND "here"
+            self._reach_item(t_s, item)
+            self._request_mode(t_s, self.vehicle_ids, LAND)
+            return
+        home_d = self.autopilot.home[2] if self.autopilot.home is not None else 0.0
+        goal = item.ned(self.origin, home_d)
+        self.autopilot.mission_goal = goal
+        if self._item_reached_at is None:
+            velocity = np.zeros(3) if self._velocity is None else self._velocity.velocity_ned
+            estimate = self.autopilot.position_estimate(t_s, velocity)
+            if estimate is None:
+                return
+            there = (np.hypot(*(estimate[:2] - goal[:2])) <= item.acceptance_radius_m(self.autopilot.acceptance_radius_m)
+                     and abs(estimate[2] - goal[2]) <= MISSION_VERTICAL_ACCEPTANCE_M)
+            if not there:
+                return
+            self._item_reached_at = t_s
+            self._reach_item(t_s, item)
+            if item.command == mavlink.MAV_CMD_NAV_LAND:
+                self._request_mode(t_s, self.vehicle_ids, LAND)
+                return
+        if t_s - self._item_reached_at >= item.hold_time_s() - 1e-9:
+            self._next_item(t_s)
 
     def send_statustext(self, t_s: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO,
                         only_to_gcs: bool = False) -> None:
@@ -415,9 +555,10 @@ class VehicleProtocol:
             diagnostic = Diagnostic.decode(msg)
             self.companion.diagnostics[diagnostic.name] = diagnostic.value
             self.companion.diagnostics_log.append((diagnostic.stamp_ms / 1000.0, diagnostic.name, diagnostic.value))
+            if diagnostic.name == "leg":
+                self.companion.leg = int(diagnostic.value) if math.isfinite(diagnostic.value) else None
             if diagnostic.name == "in_target" and diagnostic.value >= 0.5:
-                self.companion.in_target = True
-                self.companion.in_target_stamp_ms = max(self.companion.in_target_stamp_ms, diagnostic.stamp_ms)
+                self._companion_arrived(t_s, diagnostic.stamp_ms)
         elif kind == "STATUSTEXT" and from_companion:
             text = self._companion_texts.add(msg)
             if text is not None:
@@ -436,9 +577,9 @@ class VehicleProtocol:
                 self._reply(from_gcs, self._param_value(index))
         elif kind == "PARAM_SET" and self._for_me(msg):
             self._param_set(t_s, from_gcs, text_field(msg.param_id), float(msg.param_value))
-        elif kind == "MISSION_REQUEST_LIST":
-            self._reply(from_gcs, mav.mission_count_encode(source[0], source[1], 0,
-                                                           getattr(msg, "mission_type", 0)))
+        elif kind in MISSION_MESSAGES and self._for_me(msg):
+            reply = self.mission.handle(mav, msg, source, wall_s)
+            self._mission_reply(t_s, from_gcs, reply)
         elif kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_me(msg):
             self._command(t_s, from_gcs, source, msg)
         elif kind == "SET_MODE" and msg.target_system in (0, self.vehicle_ids[0]):
@@ -479,7 +620,8 @@ class VehicleProtocol:
         ``SET_MESSAGE_INTERVAL`` (511): :meth:`sim.telemetry.TelemetryStreams.set_interval`;
         ``GET_MESSAGE_INTERVAL`` (510): MESSAGE_INTERVAL, then ACCEPTED; ``DO_SET_MODE`` (176), ``NAV_LAND``
         (21), ``NAV_RETURN_TO_LAUNCH`` (20): :meth:`_set_mode`; ``COMPONENT_ARM_DISARM`` (400):
-        :meth:`_arm_disarm`; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
+        :meth:`_arm_disarm`; ``MISSION_START`` (300): Mission mode; ``DO_SET_MISSION_CURRENT`` (224): the
+        current item; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
         no PROTOCOL_VERSION message): UNSUPPORTED."""
         mav = self.link.mav
         command = int(msg.command)
@@ -517,6 +659,16 @@ class VehicleProtocol:
             result = self._request_mode(t_s, source, RETURN)
         elif command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._arm_disarm(t_s, source, float(msg.param1), float(msg.param2))
+        elif command == mavlink.MAV_CMD_MISSION_START:
+            result = self._request_mode(t_s, source, MISSION)
+        elif command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+            seq = float(msg.param1)
+            if math.isfinite(seq) and seq == int(seq) and self.mission.set_current(int(seq)):
+                self._item_reached_at = None
+                self._both(self.mission.mission_current(mav))
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_DENIED
         self._reply(from_gcs, mav.command_ack_encode(command, result, 0, 0, source[0], source[1]))
 
     def _set_mode(self, t_s: float, source: tuple[int, int], base_mode: float, main: float, sub: float | None) -> int:
@@ -549,13 +701,18 @@ class VehicleProtocol:
             self.send_statustext(t_s, f"mode change to {name} refused: {'landed' if self.landed else 'crashed'}",
                                  mavlink.MAV_SEVERITY_WARNING)
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode == MISSION and self.mission.current_item() is None:
+            self.send_statustext(t_s, "mode change to Mission refused: no mission (or it is complete)",
+                                 mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         before = (self.autopilot.mode, self.autopilot.failsafe)
         outcome = self.autopilot.request_mode(t_s, mode)
         if not outcome.accepted:
             self.send_statustext(t_s, f"mode change to {name} refused: {outcome.problem}", mavlink.MAV_SEVERITY_WARNING)
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         if (self.autopilot.mode, self.autopilot.failsafe) != before:
-            who = "the companion" if source == self.companion_ids else f"{source[0]}/{source[1]}"
+            who = ("the companion" if source == self.companion_ids else "the mission" if source == self.vehicle_ids
+                   else f"{source[0]}/{source[1]}")
             what = "link restored: offboard control resumed" if before[1] and mode == OFFBOARD else f"mode {name}"
             self.send_statustext(t_s, f"{what} (asked by {who})", mavlink.MAV_SEVERITY_NOTICE)
             self.send_heartbeat()

@@ -516,6 +516,12 @@ class CompanionRig:
         self.mission = mission
         self.service = CompanionService(mission, terrain, self.link, policy_name="alpha")
         self.service.readings_wait_s = readings_wait_s
+        # The vehicle has no mission (what the sim's vehicle answers to the companion's download).
+        vehicle_mav = mavlink.MAVLink(None, srcSystem=VEHICLE_IDS[0], srcComponent=VEHICLE_IDS[1])
+        self.service.vehicle_mission.start(0.0)
+        count = vehicle_mav.mission_count_encode(*COMPANION_IDS, 0, 0)
+        self.service.handle(mavlink.MAVLink(None).parse_buffer(count.pack(vehicle_mav))[0])
+        assert self.service.mission_ready
         self.link.send_heartbeat()  # the companion speaks first (udpout), so the vehicle learns its address
         _wait_readable(self.vehicle.fileno())
         hello, self.companion_addr = self.vehicle.recvfrom(65536)

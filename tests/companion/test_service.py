@@ -47,10 +47,53 @@ def velocity(t_s, v, cov=(0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01)):
     return decoded(VEHICLE, VEHICLE.vision_speed_estimate_encode(int(t_s * 1e6), *v, list(cov)))
 
 
+def with_empty_mission(service):
+    """The vehicle's answer to the companion's mission download: no items (the companion may then decide)."""
+    service.vehicle_mission.start(0.0)
+    service.handle(decoded(VEHICLE, VEHICLE.mission_count_encode(1, 191, 0, 0)))
+    assert service.mission_ready
+    return service
+
+
 @pytest.fixture
 def service():
     mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
-    return CompanionService(mission, load_map("jacksboro"), FakeLink())
+    return with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink()))
+
+
+def test_no_decision_before_the_vehicles_mission_is_known():
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
+    waiting = CompanionService(mission, load_map("jacksboro"), FakeLink())
+    waiting.vehicle_mission.start(0.0)
+    waiting.handle(altitude(0.0, 400.0))
+    waiting.handle(velocity(0.0, (0.0, 0.0, 0.0)))
+    waiting._after_measurements()
+    assert not [name for name, _ in waiting.link.sent if name == "send_setpoint"] and not waiting.mission_ready
+    waiting.handle(decoded(VEHICLE, VEHICLE.mission_count_encode(1, 191, 0, 0)))
+    waiting._after_measurements()
+    assert [name for name, _ in waiting.link.sent].count("send_setpoint") == 1
+
+
+def test_a_mission_item_becomes_the_target_and_the_leg_is_published():
+    from link.mission_items import MissionItem
+
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
+    service = CompanionService(mission, load_map("jacksboro"), FakeLink())
+    service.vehicle_mission.start(0.0)
+    item = MissionItem.at_ned(0, mavlink.MAV_CMD_NAV_WAYPOINT, (2500.0, 1500.0, -800.0), service.origin)
+    service.handle(decoded(VEHICLE, VEHICLE.mission_count_encode(1, 191, 1, 0)))
+    service.handle(decoded(VEHICLE, item.encode_int(VEHICLE, (1, 191))))
+    assert not service.mission_ready  # the item is in, the vehicle's current item not yet
+    service.handle(decoded(VEHICLE, VEHICLE.mission_current_encode(0, 1, 0, 0)))
+    assert service.mission_ready
+    service.handle(altitude(0.0, 400.0))
+    service.handle(velocity(0.0, (0.0, 0.0, 0.0)))
+    service._after_measurements()
+    np.testing.assert_allclose(service.feedback.target, [2500.0, 1500.0, -800.0], atol=0.05)
+    named = [args for name, args in service.link.sent if name == "send_named_float"]
+    assert [a[1:] for a in named[:1]] == [("leg", 0.0)]
+    assert any("mission leg: item 0" in args[0] for name, args in service.link.sent if name == "send_statustext")
+    assert ("send_mission", ("mission_ack", ())) in service.link.sent
 
 
 def test_new_readings_update_the_filter_and_answer(service):
@@ -158,7 +201,7 @@ def test_a_solve_over_its_deadline_applies_alpha_only_on_a_wall_clock_budget(bud
     from companion.policy import PolicyResult
 
     mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, policy__solve_budget=budget)
-    service = CompanionService(mission, load_map("jacksboro"), FakeLink())
+    service = with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink()))
 
     class Slow:
         name = "slow"
@@ -204,12 +247,12 @@ def test_a_lost_filter_is_reinitialised_and_reported(service):
 def test_checkpoint_then_resume_bridges_the_gap(tmp_path):
     mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
     terrain = load_map("jacksboro")
-    first = CompanionService(mission, terrain, FakeLink(), log_dir=tmp_path)
+    first = with_empty_mission(CompanionService(mission, terrain, FakeLink(), log_dir=tmp_path))
     for k in range(0, 21):
         _tick(first, k * 0.1, 400.0, v=(2.0, 0.0, 0.0))
     assert (tmp_path / "checkpoint.npz").exists()
     mean_before = first.posterior.mean.copy()
-    again = CompanionService(mission, terrain, FakeLink(), log_dir=tmp_path, resume=True)
+    again = with_empty_mission(CompanionService(mission, terrain, FakeLink(), log_dir=tmp_path, resume=True))
     assert again.handle(altitude(5.0, 400.0)) is False  # waits for a velocity reading
     assert again.stats.skipped_while_resuming == 1
     assert again.handle(velocity(5.0, (2.0, 0.0, 0.0))) is True
@@ -222,7 +265,7 @@ def test_checkpoint_then_resume_bridges_the_gap(tmp_path):
 
 def test_resume_without_a_checkpoint_widens_the_prior(tmp_path):
     mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
-    service = CompanionService(mission, load_map("jacksboro"), FakeLink(), log_dir=tmp_path, resume=True)
+    service = with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink(), log_dir=tmp_path, resume=True))
     assert service.handle(velocity(100.0, (1.0, 0.0, 0.0))) is True
     assert service.resumed_from == "widened prior"
     std = np.sqrt(np.diag(service.posterior.cov))
