@@ -25,7 +25,8 @@ from collections import Counter
 
 import numpy as np
 
-from link.contract import AccelerationSetpoint, Diagnostic, EstimateOdometry, mavlink, statustext_chunks
+from link.contract import (COMPANION_STATUSTEXT_IDS, AccelerationSetpoint, Diagnostic, EstimateOdometry, mavlink,
+                           next_statustext_id, statustext_chunks)
 from link.datagram import parse_datagram
 from link.signing import is_signed_packet, setup_signing, signature_failure
 from pymavlink import mavutil  # after link.contract, which switches pymavlink to MAVLink 2
@@ -183,7 +184,7 @@ class CompanionLink:
     def send_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """STATUSTEXT, in MAVLink 2 chunks when longer than 50 characters."""
         log.info("%s", text)
-        self._statustext_id = self._statustext_id % 65535 + 1
+        self._statustext_id = next_statustext_id(self._statustext_id, COMPANION_STATUSTEXT_IDS)
         for chunk, message_id, seq in statustext_chunks(text, self._statustext_id):
             self._send(self.mav.statustext_encode(severity, chunk, message_id, seq))
 

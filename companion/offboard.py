@@ -6,9 +6,10 @@ to another mode at any time (Hold, Return, Land); the companion must then stop f
 Offboard is given back. :class:`OffboardControl` is that state machine, fed with the vehicle's HEARTBEATs
 and the COMMAND_ACKs of its requests (no I/O here; :mod:`companion.service` sends what it says):
 
-- ``acquiring`` (from the start): the companion runs its policy and streams setpoints; after the first
-  setpoint, and again every ``retry_ms`` of measurement time while the vehicle is not in Offboard, it
-  asks for Offboard (:meth:`request_due`). A HEARTBEAT showing Offboard makes it ``in_control``.
+- ``acquiring`` (from the start): the companion runs its policy and streams setpoints; once the stream
+  has started (just before its second setpoint, so that the vehicle handles the request at a sim time set
+  by the setpoint it comes with), and again every ``retry_ms`` of measurement time while the vehicle is
+  not in Offboard, it asks for Offboard (:meth:`request_due`). A HEARTBEAT showing Offboard makes it ``in_control``.
 - ``in_control``: the vehicle flies the companion's setpoints. A HEARTBEAT in another mode with
   ``system_status`` CRITICAL is the vehicle's own failsafe (a setpoint or heartbeat loss), which the
   setpoints it keeps receiving may end, so nothing changes; in another mode with any other status, a

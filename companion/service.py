@@ -8,8 +8,8 @@ ask the policy for the next acceleration and publish the estimate; after every n
 (re-)send the setpoint in force, stamped with that time, so the vehicle's lockstep sees its answer.
 
 Offboard control is taken the PX4 way and given up when a ground station takes the vehicle
-(:mod:`companion.offboard`): after its first setpoint the companion asks for Offboard
-(MAV_CMD_DO_SET_MODE), and while the vehicle's HEARTBEAT shows a mode a ground station chose it stands
+(:mod:`companion.offboard`): once its setpoint stream has started the companion asks for Offboard
+(MAV_CMD_DO_SET_MODE, sent just before its second setpoint), and while the vehicle's HEARTBEAT shows a mode a ground station chose it stands
 by: it estimates and publishes, streams ``α(x̂)`` as a keep-alive that is not flown, and runs no policy.
 
 Stale and duplicated measurements (timestamp not newer than the last one of their kind) are ignored.
@@ -351,6 +351,8 @@ class CompanionService:
         copy = self.vehicle_mission
         items, current = copy.items or [], copy.vehicle_current
         leg = None
+        if current is not None and current >= len(items):  # the mission is complete: stay at its last point
+            current = max((item.seq for item in items if item.has_position), default=None)
         if current is not None and 0 <= current < len(items) and items[current].has_position:
             leg = (copy.version, current)
         if leg == self.leg:
@@ -565,13 +567,16 @@ class CompanionService:
             self._control_step(t_ms)
             self.next_control_ms = (t_ms // self.control_period_ms + 1) * self.control_period_ms
         if t_ms > self.last_sent_ms and self.posterior is not None:
+            # The Offboard request goes just before a setpoint, once a stream exists (PX4 refuses it before):
+            # the vehicle then handles it at the sim time of the frame that setpoint answers, whatever the
+            # machine's speed, so a lockstep flight stays reproducible.
+            if self.last_sent_ms >= 0 and self.offboard.request_due(t_ms):
+                self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *do_set_mode_params("Offboard"))
             self.link.send_setpoint(t_ms, self.u_cmd)
             self.stats.setpoints_sent += 1
             self.last_sent_ms = t_ms
             if self.offboard.flying:  # in standby the vehicle flies its own mode (its echo says what)
                 self.u_in_force = self.u_cmd.copy()
-            if self.offboard.request_due(t_ms):
-                self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, *do_set_mode_params("Offboard"))
 
     def _fallback_cause(self, result: PolicyResult, late: bool, u: np.ndarray) -> str | None:
         """Why this step must apply ``α(x̂)`` instead of the policy's control (None: it need not)."""

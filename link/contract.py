@@ -78,6 +78,9 @@ __all__ = [
     "EstimateOdometry",
     "Diagnostic",
     "statustext_chunks",
+    "next_statustext_id",
+    "VEHICLE_STATUSTEXT_IDS",
+    "COMPANION_STATUSTEXT_IDS",
     "StatustextAssembler",
 ]
 
@@ -329,6 +332,17 @@ class Diagnostic:
     @classmethod
     def decode(cls, msg) -> Diagnostic:
         return cls(int(msg.time_boot_ms), text_field(msg.name), float(msg.value))
+
+
+#: STATUSTEXT ``id`` ranges: the vehicle's and the companion's texts come from the same system, and some
+#: ground stations (MAVSDK) reassemble chunks by system and ``id`` alone, so the two never share an id.
+VEHICLE_STATUSTEXT_IDS, COMPANION_STATUSTEXT_IDS = (1, 32767), (32768, 65535)
+
+
+def next_statustext_id(previous: int, ids: tuple[int, int]) -> int:
+    """The id after ``previous`` in the range ``ids`` (inclusive), wrapping around."""
+    low, high = ids
+    return low if not low <= previous < high else previous + 1
 
 
 def statustext_chunks(text: str, message_id: int) -> list[tuple[bytes, int, int]]:

@@ -36,9 +36,10 @@ GLOBAL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_IN
 RELATIVE_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MissionItem:
-    """One mission item, as MISSION_ITEM_INT carries it (``lat_e7, lon_e7`` in 1e-7 degrees)."""
+    """One mission item, as MISSION_ITEM_INT carries it (``lat_e7, lon_e7`` in 1e-7 degrees). Two items are
+    equal when every field is, NaN (an unused parameter, as PX4's yaw "keep") equal to NaN."""
 
     seq: int
     command: int
@@ -51,6 +52,17 @@ class MissionItem:
     lon_e7: int
     alt_m: float
     autocontinue: int = 1
+
+    def _key(self) -> tuple:
+        return tuple(None if isinstance(v, float) and math.isnan(v) else v for v in (
+            self.seq, self.command, self.frame, self.param1, self.param2, self.param3, self.param4, self.lat_e7,
+            self.lon_e7, self.alt_m, self.autocontinue))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, MissionItem) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     @classmethod
     def decode(cls, msg) -> MissionItem:

@@ -40,10 +40,12 @@ from link.contract import (
     AltimeterReading,
     Diagnostic,
     EstimateOdometry,
+    VEHICLE_STATUSTEXT_IDS,
     StatustextAssembler,
     VelocityReading,
     float32_field,
     mavlink,
+    next_statustext_id,
     statustext_chunks,
     text_field,
     uint_field,
@@ -381,7 +383,7 @@ class VehicleProtocol:
         ``only_to_gcs``: an answer to the ground station, not sent to the companion."""
         self.statustexts.append((t_s, text))
         log.info("t=%7.1f s  %s", t_s, text)
-        self._statustext_id = self._statustext_id % 65535 + 1
+        self._statustext_id = next_statustext_id(self._statustext_id, VEHICLE_STATUSTEXT_IDS)
         for chunk, message_id, seq in statustext_chunks(text, self._statustext_id):
             message = self.link.mav.statustext_encode(severity, chunk, message_id, seq)
             if only_to_gcs and self.gcs is not None:
@@ -745,10 +747,12 @@ class VehicleProtocol:
         self.send_heartbeat()
 
     def _autopilot_version(self):
-        """AUTOPILOT_VERSION: MAVLink 2, float parameters, COMMAND_INT; dualnav's version as the flight software's."""
+        """AUTOPILOT_VERSION: MAVLink 2, float parameters, COMMAND_INT, missions as MISSION_ITEM_INT (and the
+        older MISSION_ITEM); dualnav's version as the flight software's."""
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT)
         major, minor, patch = (int(x) for x in (_package_version().split(".") + ["0", "0"])[:3])
         version = (major << 24) | (minor << 16) | (patch << 8) | 0xFF  # 0xFF: FIRMWARE_VERSION_TYPE_OFFICIAL
         return self.link.mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)

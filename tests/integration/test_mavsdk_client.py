@@ -1,4 +1,4 @@
-"""MAVSDK, a client nobody here wrote, watches a real flight from the vehicle's GCS output.
+"""MAVSDK, a client nobody here wrote, watches and flies a real flight from the vehicle's GCS output.
 
 The flight is a ``dualnav-sim fly`` subprocess in real time (the sim and the companion as separate
 processes over UDP on 127.0.0.1); MAVSDK (the ``mavsdk`` package, its native library, in a process of
@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 WATCHER = Path(__file__).with_name("mavsdk_watch.py")
+PILOT = Path(__file__).with_name("mavsdk_pilot.py")
 
 
 def free_udp_port() -> int:
@@ -49,9 +50,10 @@ def test_mavsdk_reads_modes_arming_position_distance_and_health(tmp_path):
     assert result["found"], "MAVSDK found no autopilot on the GCS output"
     samples = result["samples"]
     modes = [s["mode"] for s in samples]
-    # The order of PX4's modes: Offboard while the companion flies, Hold after it is killed, then Land.
+    # The order of PX4's modes: Offboard while the companion flies, Hold after it is killed, then Land (and
+    # Hold before the companion asked for Offboard, if MAVSDK was listening by then).
     seen = [m for i, m in enumerate(modes) if (i == 0 or m != modes[i - 1]) and m != "UNKNOWN"]
-    assert seen[:3] == ["OFFBOARD", "HOLD", "LAND"], seen
+    assert seen[-3:] == ["OFFBOARD", "HOLD", "LAND"] and seen[:-3] in ([], ["HOLD"]), seen
     # MAVSDK's state before its first messages is "disarmed, no position": look from a second on.
     settled = [s for s in samples if s["t"] >= samples[0]["t"] + 1.0]
     offboard = [s for s in settled if s["mode"] == "OFFBOARD"]
@@ -68,3 +70,41 @@ def test_mavsdk_reads_modes_arming_position_distance_and_health(tmp_path):
     assert 200 < np.median([s["distance_m"] for s in offboard if np.isfinite(s["distance_m"])]) < 400
     sensed = [s for s in offboard if np.isfinite(s["distance_m"]) and s["distance_m"] > 0]
     assert sensed and sensed[0]["distance_pitch_deg"] == 270.0 and 655 < sensed[0]["distance_max_m"] < 656
+
+
+def test_mavsdk_arms_holds_flies_a_mission_returns_and_disarms(tmp_path):
+    """MAVSDK's action, param and mission_raw plugins against a real flight (4x real time): the modes in
+    order, arm/disarm answered as PX4 would, a 3-waypoint mission uploaded, downloaded and flown with every
+    MISSION_ITEM_REACHED, Return taking control from the companion (which says it stands by), and a disarm
+    on the ground that ends the flight."""
+    port = free_udp_port()
+    out = tmp_path / "flight"
+    pilot = subprocess.Popen([sys.executable, str(PILOT), str(port), str(tmp_path / "pilot.json")],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    flight = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "4", "--time-limit", "500",
+         "--gcs", f"udpout:127.0.0.1:{port}", "--set", "link.land_speed_m_s=10.0", "--no-plots", "--out", str(out)],
+        capture_output=True, text=True, timeout=400)
+    try:
+        log, _ = pilot.communicate(timeout=60)
+    finally:
+        if pilot.poll() is None:
+            pilot.kill()
+    assert flight.returncode in (0, 1), flight.stderr[-3000:]
+    result = json.loads((tmp_path / "pilot.json").read_text())
+    assert pilot.returncode == 0, (result, log[-3000:])
+    steps = result["steps"]
+    assert {k: v for k, v in steps.items() if k != "disarm in the air"} == dict.fromkeys(
+        ["arm in the air", "hold", "upload mission", "download mission", "start mission", "set COM_DISARM_LAND",
+         "return to launch", "disarm on the ground"], "ok")
+    assert "COMMAND_DENIED" in steps["disarm in the air"]
+    modes = [m for m in result["modes"] if m != "UNKNOWN"]
+    assert modes[-5:] == ["OFFBOARD", "HOLD", "MISSION", "RETURN_TO_LAUNCH", "LAND"], modes
+    assert result["reached"] == [0, 1, 2]
+    assert [row[0] for row in result["downloaded"]] == [0, 1, 2]
+    assert result["armed_at_end"] is False
+    companion_texts = [text for component, text in result["texts"] if component == 191]
+    assert any("control taken away" in text for text in companion_texts)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "landed" and summary["failsafes"] == 0
+    assert [r["seq"] for r in summary["mission_items_reached"]] == [0, 1, 2]

@@ -171,9 +171,10 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
 
     assert all(m.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4 for m in heartbeats)
     assert {flight_mode_name(m.custom_mode) for m in in_failsafe} == {"Hold"}  # both holds are PX4's Hold
-    # The vehicle starts in Hold; the companion's first setpoint and its DO_SET_MODE make it Offboard at once.
+    # The vehicle starts in Hold; the companion's DO_SET_MODE, sent with its second setpoint, makes it Offboard
+    # one frame later.
     modes = [flight_mode_name(m.custom_mode) for m in heartbeats]
-    assert modes[0] == "Hold" and modes[1] == "Offboard" and heartbeats[1]._timestamp == 0.0
+    assert modes[0] == "Hold" and modes[1] == "Offboard" and heartbeats[1]._timestamp == pytest.approx(0.1)
     acks = [m for m in messages if m.get_type() == "COMMAND_ACK" and m.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE]
     assert [m.result for m in acks] == [mavutil.mavlink.MAV_RESULT_ACCEPTED]
     assert heartbeats[-1].custom_mode == FLIGHT_MODES["Land"]
