@@ -6,7 +6,9 @@ them as PX4's modes, ``sim.vehicle.PX4_MODE_OF``):
 
 - ``HOLD`` (4, PX4's Hold): the mode the vehicle starts in, and the one a ground station selects to
   take control: brake, ``u = -k_v v``, until ``||v|| < v_hold``, then hold the point reached,
-  ``u = -k_p (p - p_hold) - k_d v``, both clamped to ``U_max``;
+  ``u = -k_p (p - p_hold) - k_d v``, both clamped to ``U_max``; or, after a reposition
+  (:meth:`Autopilot.reposition`, MAV_CMD_DO_REPOSITION), fly to the given point on the position estimate
+  as RETURN does and hold there;
 - ``OFFBOARD`` (0): the latest accepted setpoint, clamped to ``||u|| <= U_max``
   (``clamp_norm(u) = u · min(1, U_max/||u||)``). Entered only the PX4 way (:meth:`Autopilot.request_mode`):
   the companion streams setpoints, then asks for OFFBOARD (MAV_CMD_DO_SET_MODE); without a setpoint at
@@ -157,6 +159,8 @@ class Autopilot:
         self._return_goal: np.ndarray | None = None
         #: MISSION's goal (n, e, d), set by the vehicle from the current mission item (None: hold)
         self.mission_goal: np.ndarray | None = None
+        #: HOLD's goal after a reposition (None: hold where the vehicle stopped)
+        self.hold_goal: np.ndarray | None = None
 
     @property
     def failsafe(self) -> bool:
@@ -220,7 +224,21 @@ class Autopilot:
             self._set_mode(mode)
         return ModeRequest(True)
 
+    def reposition(self, time_s: float, goal_ned: np.ndarray) -> ModeRequest:
+        """MAV_CMD_DO_REPOSITION: HOLD at ``goal_ned`` (n, e, d), flown to on the position estimate; refused
+        without a fresh estimate."""
+        goal = np.asarray(goal_ned, dtype=float)
+        if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+            return ModeRequest(False, "the position is not finite")
+        if not self.estimate_fresh(time_s):
+            return ModeRequest(False, "no position estimate")
+        self._set_mode(HOLD)
+        self._hold_point = None
+        self.hold_goal = goal.copy()
+        return ModeRequest(True)
+
     def _set_mode(self, mode: int) -> None:
+        self.hold_goal = None
         if mode != self.mode:
             self._hold_point = None
             self._return_goal = None
@@ -283,6 +301,12 @@ class Autopilot:
                                 self.damping_c), events
         if self.mode == OFFBOARD:
             return self.setpoint.copy(), events
+        if self.mode == HOLD and self.hold_goal is not None:
+            estimate = self.position_estimate(time_s, velocity)
+            if estimate is not None:
+                return return_command(estimate, velocity, self.hold_goal, self.u_max, self.damping_c,
+                                      self.cruise_speed_m_s), events
+            self.hold_goal = None  # the estimate went stale: hold where the vehicle is
         return self._brake_or_hold(state), events
 
     def _return(self, time_s: float, position: np.ndarray, velocity: np.ndarray, events: list) -> np.ndarray | None:

@@ -8,8 +8,8 @@ measurement), POSITION_TARGET_LOCAL_NED (echo of the acceleration in force), STA
 MAVLink 2 chunks). To the companion: the velocity reading as LOCAL_POSITION_NED (position unknown).
 To the GCS output only: the timed streams of :mod:`sim.telemetry` (SYS_STATUS, EXTENDED_SYS_STATE,
 LOCAL_POSITION_NED and GLOBAL_POSITION_INT with the companion's fix, HOME_POSITION, ATTITUDE, and the
-SITL truth in HIL_STATE_QUATERNION), DISTANCE_SENSOR, and the companion's HEARTBEAT, ODOMETRY,
-NAMED_VALUE_FLOAT and STATUSTEXT forwarded.
+SITL truth in HIL_STATE_QUATERNION), DISTANCE_SENSOR, and the companion's ODOMETRY, NAMED_VALUE_FLOAT and
+STATUSTEXT forwarded (not its HEARTBEAT: :meth:`VehicleProtocol.handle_link`).
 
 Answers: TIMESYNC; the parameter protocol (:mod:`sim.parameters`); MISSION_REQUEST_LIST; COMMAND_LONG
 and COMMAND_INT with exactly one COMMAND_ACK (:meth:`VehicleProtocol._command`: modes, arming,
@@ -57,7 +57,7 @@ from sim.mission_protocol import MissionStore
 from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
 from sim.parameters import Parameter, ParameterTable
 from sim.telemetry import TelemetryStreams
-from terrain.terrain_map import GeodeticOrigin, local_to_geodetic
+from terrain.terrain_map import GeodeticOrigin, geodetic_to_local, local_to_geodetic
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
 
@@ -421,6 +421,8 @@ class VehicleProtocol:
             present = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                        | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION | mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION)
             health = present & ~(0 if self._altimeter_ok else mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION)
+            # No geofence: never breached. (MAVProxy reads a GEOFENCE health bit of 0 as "fence breach".)
+            health |= mavlink.MAV_SYS_STATUS_GEOFENCE
             if self.crashed:
                 health = 0
             drops = sum(getattr(e, "bad_packets", 0) for e in (self.link, self.gcs) if e is not None)
@@ -504,7 +506,10 @@ class VehicleProtocol:
             self._handle(t_s, wall_s, msg, from_gcs=False)
             if self.gcs is not None and (msg.get_srcSystem(), msg.get_srcComponent()) == self.companion_ids:
                 kind = msg.get_type()
-                if kind in ("HEARTBEAT", "ODOMETRY", "NAMED_VALUE_FLOAT", "STATUSTEXT"):
+                # Not its HEARTBEAT (PX4's default: no forwarding): pymavlink-based ground stations (MAVProxy)
+                # take the last HEARTBEAT of system 1, whichever component sent it, as the autopilot's, and
+                # then neither name its modes as PX4's nor set them.
+                if kind in ("ODOMETRY", "NAMED_VALUE_FLOAT", "STATUSTEXT"):
                     self.gcs.forward(msg)
 
     def handle_gcs(self, t_s: float, wall_s: float, messages: list) -> None:
@@ -622,7 +627,7 @@ class VehicleProtocol:
         ``SET_MESSAGE_INTERVAL`` (511): :meth:`sim.telemetry.TelemetryStreams.set_interval`;
         ``GET_MESSAGE_INTERVAL`` (510): MESSAGE_INTERVAL, then ACCEPTED; ``DO_SET_MODE`` (176), ``NAV_LAND``
         (21), ``NAV_RETURN_TO_LAUNCH`` (20): :meth:`_set_mode`; ``COMPONENT_ARM_DISARM`` (400):
-        :meth:`_arm_disarm`; ``MISSION_START`` (300): Mission mode; ``DO_SET_MISSION_CURRENT`` (224): the
+        :meth:`_arm_disarm`; ``DO_REPOSITION`` (192): :meth:`_reposition`; ``MISSION_START`` (300): Mission mode; ``DO_SET_MISSION_CURRENT`` (224): the
         current item; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
         no PROTOCOL_VERSION message): UNSUPPORTED."""
         mav = self.link.mav
@@ -661,6 +666,8 @@ class VehicleProtocol:
             result = self._request_mode(t_s, source, RETURN)
         elif command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._arm_disarm(t_s, source, float(msg.param1), float(msg.param2))
+        elif command == mavlink.MAV_CMD_DO_REPOSITION:
+            result = self._reposition(t_s, source, msg)
         elif command == mavlink.MAV_CMD_MISSION_START:
             result = self._request_mode(t_s, source, MISSION)
         elif command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
@@ -718,6 +725,44 @@ class VehicleProtocol:
             what = "link restored: offboard control resumed" if before[1] and mode == OFFBOARD else f"mode {name}"
             self.send_statustext(t_s, f"{what} (asked by {who})", mavlink.MAV_SEVERITY_NOTICE)
             self.send_heartbeat()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _reposition(self, t_s: float, source: tuple[int, int], msg) -> int:
+        """MAV_CMD_DO_REPOSITION (``param5/x`` latitude, ``param6/y`` longitude, ``param7/z`` altitude; NaN keeps
+        the current one): Hold there (:meth:`sim.autopilot.Autopilot.reposition`). COMMAND_INT carries
+        latitude and longitude in 1e-7 degrees and its frame says the altitude's reference (above mean sea
+        level, or above home for the RELATIVE_ALT frames); COMMAND_LONG's altitude is above mean sea level."""
+        velocity = np.zeros(3) if self._velocity is None else self._velocity.velocity_ned
+        here = self.autopilot.position_estimate(t_s, velocity)
+        if here is None:
+            self.send_statustext(t_s, "reposition refused: no position estimate", mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        if msg.get_type() == "COMMAND_INT":
+            lat, lon, frame = msg.x / 1e7, msg.y / 1e7, int(msg.frame)
+        else:
+            lat, lon, frame = float(msg.param5), float(msg.param6), mavlink.MAV_FRAME_GLOBAL
+        alt = float(msg.z) if msg.get_type() == "COMMAND_INT" else float(msg.param7)
+        if msg.get_type() == "COMMAND_INT" and msg.x == 0 and msg.y == 0:
+            lat = lon = math.nan  # COMMAND_INT has no NaN: 0, 0 keeps the position
+        goal = here.copy()
+        if math.isfinite(lat) and math.isfinite(lon):
+            if not (-90 <= lat <= 90 and -180 <= lon <= 360):
+                return mavlink.MAV_RESULT_DENIED
+            north, east = geodetic_to_local(lat, lon, self.origin)
+            goal[:2] = float(north), float(east)
+        if math.isfinite(alt):
+            home_d = self.autopilot.home[2] if self.autopilot.home is not None else 0.0
+            relative = frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+            goal[2] = home_d - alt if relative else self.origin.alt_m - alt
+        if np.hypot(*(goal[:2] - here[:2])) > 100_000:
+            return mavlink.MAV_RESULT_DENIED
+        outcome = self.autopilot.reposition(t_s, goal)
+        if not outcome.accepted:
+            self.send_statustext(t_s, f"reposition refused: {outcome.problem}", mavlink.MAV_SEVERITY_WARNING)
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        self.send_statustext(t_s, f"reposition to ({goal[0]:.0f}, {goal[1]:.0f}, {goal[2]:.0f}) m, holding there "
+                             f"(asked by {source[0]}/{source[1]})", mavlink.MAV_SEVERITY_NOTICE)
+        self.send_heartbeat()
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _arm_disarm(self, t_s: float, source: tuple[int, int], arm: float, force: float) -> int:

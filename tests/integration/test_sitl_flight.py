@@ -228,7 +228,7 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
     try:
         deadline = time.monotonic() + 120
         asked = False
-        wanted = {"PARAM_VALUE", "MISSION_COUNT", "TIMESYNC", "STATUSTEXT"}
+        wanted = {"PARAM_VALUE", "MISSION_COUNT", "TIMESYNC", "STATUSTEXT", "NAMED_VALUE_FLOAT"}
         def vehicle_heard():
             return any((src, comp) == (1, 1) for src, comp, _ in seen.get("HEARTBEAT", []))
 
@@ -250,7 +250,10 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
         gcs.close()
     assert sim.returncode == 0, stderr[-3000:]
     sources = {(s, c) for s, c, _ in seen["HEARTBEAT"]}
-    assert (1, 1) in sources and (1, 191) in sources  # the companion's heartbeat is forwarded too
+    # The companion's heartbeat is not forwarded (as PX4 by default; pymavlink GCSs would take it for the
+    # autopilot's), what it says is
+    assert (1, 1) in sources and (1, 191) not in sources
+    assert any(c == 191 for _, c, _ in seen.get("STATUSTEXT", []) + seen.get("NAMED_VALUE_FLOAT", []))
     params = {m.param_id for _, _, m in seen["PARAM_VALUE"]}
     assert {"FS_SP_TIMEOUT", "U_MAX", "DAMPING_C"} <= params
     assert seen["MISSION_COUNT"][0][2].count == 0

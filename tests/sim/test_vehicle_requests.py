@@ -139,7 +139,7 @@ def test_random_commands_get_exactly_one_ack_and_never_raise(vehicle):
     specials = [np.nan, np.inf, -np.inf, 3e38, -1.0, 0.0, 1e9]
     for _ in range(400):
         command = int(rng.choice([int(rng.integers(0, 65536)), mavlink.MAV_CMD_REQUEST_MESSAGE, 400, 176, 21, 20,
-                                   511, 510]))
+                                   511, 510, 192, 300, 224]))
         params = [float(rng.choice(specials)) if rng.random() < 0.3 else float(rng.normal(0, 1e3)) for _ in range(7)]
         target = (int(rng.choice([0, 1, 2])), int(rng.choice([0, 1, 5])))
         answers = ask(vehicle, command_long(command, *params, target=target))
@@ -236,6 +236,26 @@ def test_arm_and_disarm(vehicle):
     (heartbeat,) = [m for m in answers if m.get_type() == "HEARTBEAT"]
     assert not heartbeat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     assert acks(ask(vehicle, command_long(arm, 1))) == [(arm, mavlink.MAV_RESULT_DENIED)]  # the flight is over
+
+
+def test_reposition_holds_at_the_point_given(vehicle):
+    from terrain.terrain_map import local_to_geodetic
+
+    reposition = mavlink.MAV_CMD_DO_REPOSITION
+    lat, lon = local_to_geodetic(1500.0, 2500.0, vehicle.origin)
+    command = encoder().command_int_encode(1, 1, mavlink.MAV_FRAME_GLOBAL_INT, reposition, 0, 0, -1, 1, 0, 0,
+                                           round(float(lat) * 1e7), round(float(lon) * 1e7), 450.0)
+    assert acks(ask(vehicle, command)) == [(reposition, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)]  # no estimate
+    vehicle.autopilot.note_estimate(9.5, np.array([1000.0, 2000.0, -500.0]))
+    vehicle.send_velocity(9.5, np.zeros(3), 0.1)
+    assert acks(ask(vehicle, command)) == [(reposition, mavlink.MAV_RESULT_ACCEPTED)]
+    assert vehicle.autopilot.mode == HOLD
+    np.testing.assert_allclose(vehicle.autopilot.hold_goal, [1500.0, 2500.0, -450.0], atol=0.02)
+    u, _ = vehicle.autopilot.command(10.0, np.array([1000.0, 2000.0, -500.0, 0.0, 0.0, 0.0]))
+    assert u[0] > 0 and u[1] > 0 and u[2] > 0  # towards it: north, east and down (450 m is 50 m lower)
+    keep = command_long(reposition, -1, 1, 0, 0, np.nan, np.nan, np.nan)  # NaN everywhere: hold here
+    assert acks(ask(vehicle, keep)) == [(reposition, mavlink.MAV_RESULT_ACCEPTED)]
+    np.testing.assert_allclose(vehicle.autopilot.hold_goal, [1000.0, 2000.0, -500.0], atol=1.0)
 
 
 # ------------------------------------------------------------------------------------------ telemetry
