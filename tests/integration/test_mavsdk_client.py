@@ -99,7 +99,9 @@ def test_mavsdk_arms_holds_flies_a_mission_returns_and_disarms(tmp_path):
          "return to launch", "disarm on the ground"], "ok")
     assert "COMMAND_DENIED" in steps["disarm in the air"]
     modes = [m for m in result["modes"] if m != "UNKNOWN"]
-    assert modes[-5:] == ["OFFBOARD", "HOLD", "MISSION", "RETURN_TO_LAUNCH", "LAND"], modes
+    # Hold after the mission's last item may be seen (MAVSDK samples at 10 Hz) before Return is asked for
+    expected = ["OFFBOARD", "HOLD", "MISSION", "RETURN_TO_LAUNCH", "LAND"]
+    assert modes[-5:] == expected or modes[-6:] == expected[:3] + ["HOLD"] + expected[3:], modes
     assert result["reached"] == [0, 1, 2]
     assert [row[0] for row in result["downloaded"]] == [0, 1, 2]
     assert result["armed_at_end"] is False

@@ -122,6 +122,12 @@ def test_request_message_answers_the_message_then_one_ack(vehicle):
     assert answers[0].autopilot == mavlink.MAV_AUTOPILOT_PX4
     answers = ask(vehicle, command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, 99999))
     assert [(m.get_type(), m.result) for m in answers] == [("COMMAND_ACK", mavlink.MAV_RESULT_DENIED)]
+    home = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, home))  # no home before an estimate
+    assert [(m.get_type(), m.result) for m in answers] == [("COMMAND_ACK", mavlink.MAV_RESULT_DENIED)]
+    vehicle.autopilot.note_estimate(9.0, np.array([100.0, 200.0, -300.0]))
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, home))
+    assert [m.get_type() for m in answers] == ["HOME_POSITION", "COMMAND_ACK"] and answers[0].z == -300.0
 
 
 def test_command_int_is_answered_like_command_long(vehicle):
