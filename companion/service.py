@@ -12,7 +12,9 @@ Offboard control is taken the PX4 way and given up when a ground station takes t
 (MAV_CMD_DO_SET_MODE, sent just before its second setpoint), and while the vehicle's HEARTBEAT shows a mode a ground station chose it stands
 by: it estimates and publishes, streams ``α(x̂)`` as a keep-alive that is not flown, and runs no policy.
 
-Stale and duplicated measurements (timestamp not newer than the last one of their kind) are ignored.
+Stale and duplicated measurements (timestamp not newer than the last one of their kind) are ignored, and a
+reading stamped far ahead of the stream's clock is held until the stream confirms the jump
+(:mod:`companion.stream_clock`), so one stray reading cannot make the genuine ones after it stale.
 ``bottom_clearance < 0`` means "no measurement": the filter only predicts. The companion never sends
 a non-finite setpoint: a policy result that is not finite falls back to ``α(x̂)``, and if even that
 is not finite (a broken estimate) it sends zero acceleration.
@@ -40,6 +42,7 @@ from companion.mission_client import MissionDownload
 from companion.offboard import OffboardControl
 from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
 from companion.plant_model import PlantModel
+from companion.stream_clock import StreamClock
 from companion.policy import FALLBACK_CAUSES, MODE_CODES, PolicyResult, make_policy
 from companion.restart import CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, widened_prior
 from link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading, mavlink
@@ -141,6 +144,7 @@ class ServiceStats:
     standby_steps: int = 0  # control ticks while a ground station flew the vehicle (companion.offboard)
     telemetry_losses: int = 0
     skipped_while_resuming: int = 0
+    held_readings: int = 0  # stamped ahead of the stream's clock and not confirmed (companion.stream_clock)
     implausible_echoes: int = 0
     filter_resets: int = 0
     deadline_misses: int = 0
@@ -182,6 +186,10 @@ class CompanionService:
         self.last_vel_us = -1
         self._vehicle_texts = StatustextAssembler()
         self.offboard = OffboardControl()
+        #: the vehicle's clock from the readings (companion.stream_clock); in real time the vehicle's sim time
+        #: runs at most twice the real-time factor
+        rate = None if mission.sim.mode == "lockstep" else 2.0 * mission.sim.realtime_factor
+        self.stream_clock = StreamClock(rate=rate)
         self.last_meas_ms = -1
         self.last_sent_ms = -1
         self.next_control_ms = 0
@@ -386,6 +394,9 @@ class CompanionService:
         if not self._plausible(reading):
             self.stats.rejected_readings += 1
             return False
+        if not self.stream_clock.admit(reading.stamp_us // 1000, time.monotonic()):
+            self.stats.held_readings += 1  # a jump ahead of the stream's clock, not (yet) confirmed
+            return False
         if self._resuming:
             self.stats.skipped_while_resuming += 1
             return False
@@ -413,6 +424,9 @@ class CompanionService:
     def _handle_velocity(self, reading: VelocityReading) -> bool:
         if not self._plausible(reading):
             self.stats.rejected_readings += 1
+            return False
+        if not self.stream_clock.admit(reading.stamp_us // 1000, time.monotonic()):
+            self.stats.held_readings += 1  # a jump ahead of the stream's clock, not (yet) confirmed
             return False
         if self._resuming and not self._resume(reading):
             self.stats.skipped_while_resuming += 1
@@ -700,8 +714,9 @@ class CompanionService:
             (self.log_dir / "companion_profile.json").write_text(json.dumps(profile, indent=2) + "\n")
         s = self.stats
         log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks "
-                 "(%d late), %d stale, %d no-measurement, %d refused, %d setpoints, %d filter resets, "
+                 "(%d late), %d stale, %d no-measurement, %d refused, %d held as clock jumps (%d confirmed), "
+                 "%d setpoints, %d filter resets, "
                  "%d telemetry losses, signing refused %s; fallback causes %s", s.altimeter_updates, s.velocity_updates,
                  s.control_steps, s.fallbacks, s.deadline_misses, s.stale_measurements, s.no_measurement, s.rejected_readings,
-                 s.setpoints_sent, s.filter_resets, s.telemetry_losses,
+                 s.held_readings, self.stream_clock.jumps, s.setpoints_sent, s.filter_resets, s.telemetry_losses,
                  dict(getattr(self.link, "signature_rejections", {})) or "nothing", s.fallback_causes or "none")

@@ -18,9 +18,11 @@ REQUEST_MESSAGE, message intervals), SET_MODE.
 Modes (:mod:`sim.autopilot`): the vehicle starts in Hold; the companion gets Offboard by streaming
 setpoints and then asking (MAV_CMD_DO_SET_MODE); a ground station's Hold, Return or Land takes control
 away from it at once. SET_POSITION_TARGET_LOCAL_NED is accepted only from the configured companion ids,
-addressed to this vehicle, in ``MAV_FRAME_LOCAL_NED`` with ``type_mask = 3135`` (acceleration only) and
-finite accelerations; anything else is rejected with a (rate-limited) STATUSTEXT and counted, and the
-vehicle keeps flying on what it had.
+addressed to this vehicle, in ``MAV_FRAME_LOCAL_NED`` with ``type_mask = 3135`` (acceleration only),
+finite accelerations, and a stamp anchored to the vehicle's clock (not after now plus
+:data:`SETPOINT_FUTURE_TOLERANCE_MS`, not before ``FS_SP_TIMEOUT`` ago, not before the setpoint in
+force); anything else is rejected with a (rate-limited) STATUSTEXT and counted, and the vehicle keeps
+flying on what it had.
 
 Every MAVLink timestamp is sim time since the start of the flight.
 """
@@ -123,6 +125,9 @@ MODE_OF_PX4 = {"Offboard": OFFBOARD, "Hold": HOLD, "Return": RETURN, "Land": LAN
 MISSION_MESSAGES = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
                               "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
                               "MISSION_ACK"})
+#: How far (ms) a setpoint's stamp may be ahead of the vehicle's clock (one 100 ms frame; it answers a
+#: reading the vehicle sent, so in the contract it never is).
+SETPOINT_FUTURE_TOLERANCE_MS = 100
 #: A mission item counts as reached within this height of it (m) and its acceptance radius horizontally.
 MISSION_VERTICAL_ACCEPTANCE_M = 10.0
 #: PX4's magic ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM: force (disarm in the air, i.e. kill the motors).
@@ -820,6 +825,16 @@ class VehicleProtocol:
             self._reject(t_s, refusal)
             return
         setpoint = AccelerationSetpoint.decode(msg)
+        # Anchored to the vehicle's clock: a setpoint answers a reading the vehicle sent, so it is never
+        # stamped after now, and one stamped before FS_SP_TIMEOUT ago would be stale on arrival. Neither
+        # may raise the bar (the newest stamp in force) for the setpoints after it.
+        now_ms = round(t_s * 1000)
+        if setpoint.stamp_ms > now_ms + SETPOINT_FUTURE_TOLERANCE_MS:
+            self._reject(t_s, "stamped ahead of the vehicle's clock")
+            return
+        if now_ms - setpoint.stamp_ms > round(self.autopilot.setpoint_timeout_s * 1000):
+            self._reject(t_s, "stamped longer ago than FS_SP_TIMEOUT")
+            return
         if setpoint.stamp_ms < self.companion.last_setpoint_stamp_ms:
             self._reject(t_s, "older than the setpoint in force")
             return

@@ -363,13 +363,16 @@ def vehicle_rig():
         yield VehicleRig(stack)
 
 
-def _setpoint_acceptable(msg, last_stamp_ms: int) -> bool:
-    """The acceptance rule of ``sim.vehicle`` (its docstring and DESIGN section 9)."""
+def _setpoint_acceptable(msg, last_stamp_ms: int, now_ms: int) -> bool:
+    """The acceptance rule of ``sim.vehicle`` (its docstring): ids, addressee, frame, mask, finite values, and
+    a stamp anchored to the vehicle's clock (at most 100 ms ahead, at most FS_SP_TIMEOUT = 1 s old, not
+    older than the newest accepted)."""
     u = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
     return ((msg.get_srcSystem(), msg.get_srcComponent()) == COMPANION_IDS
             and msg.target_system in (0, VEHICLE_IDS[0]) and msg.target_component in (0, VEHICLE_IDS[1])
             and msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and msg.type_mask == ACCEL_ONLY_TYPE_MASK
-            and bool(np.all(np.isfinite(u))) and msg.time_boot_ms >= last_stamp_ms)
+            and bool(np.all(np.isfinite(u))) and msg.time_boot_ms <= now_ms + 100
+            and now_ms - msg.time_boot_ms <= 1000 and msg.time_boot_ms >= last_stamp_ms)
 
 
 def _assert_admissible(u) -> None:
@@ -397,11 +400,12 @@ def test_vehicle_receive_path_survives_fuzz(batches):
                 assert (rig.endpoint.peer == rig.sender.getsockname()) if heard_companion \
                     else rig.endpoint.peer is None
                 messages += got
+            t_s += batch.dt_s
             for msg in messages:
-                if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and _setpoint_acceptable(msg, last_stamp_ms):
+                if (msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+                        and _setpoint_acceptable(msg, last_stamp_ms, round(t_s * 1000))):
                     expected_accepts += 1
                     last_stamp_ms = max(last_stamp_ms, msg.time_boot_ms)
-            t_s += batch.dt_s
             rig.vehicle.handle_link(t_s, time.monotonic(), messages)
             u, _ = rig.autopilot.command(t_s, batch.state)
             _assert_admissible(u)
@@ -492,6 +496,26 @@ def test_vehicle_counts_rejected_setpoints_and_keeps_the_one_in_force():
         handle(0.3, _setpoint(companion, stamp_ms=400, accel=(3e38, -3e38, 3e38)))
         _assert_admissible(rig.autopilot.command(0.3, np.zeros(6))[0])
         assert np.linalg.norm(rig.autopilot.setpoint) == pytest.approx(U_MAX)
+
+
+def test_a_far_future_or_stale_setpoint_is_refused_and_raises_no_bar():
+    """A setpoint stamped 0xFFFFFFFF ms (a hostile or broken sender with the companion's ids) is refused as
+    ahead of the vehicle's clock, and the genuine setpoints after it are still flown; a setpoint answering a
+    reading older than FS_SP_TIMEOUT (a companion's backlog after a stall) is refused as stale."""
+    companion = _mav(COMPANION_IDS)
+    with vehicle_rig() as rig:
+        def handle(t_s, data):
+            rig.vehicle.handle_link(t_s, time.monotonic(), rig.deliver(data))
+
+        handle(10.0, _setpoint(companion, stamp_ms=10_000, accel=(0.5, 0.0, 0.0)))
+        handle(10.1, _setpoint(companion, stamp_ms=0xFFFFFFFF, accel=(-2.0, 0.0, 0.0)))
+        handle(10.2, _setpoint(companion, stamp_ms=10_200, accel=(0.25, 0.0, 0.0)))
+        np.testing.assert_allclose(rig.autopilot.setpoint, [0.25, 0.0, 0.0])
+        handle(12.0, _setpoint(companion, stamp_ms=10_900, accel=(1.0, 0.0, 0.0)))  # answers a reading 1.1 s old
+        np.testing.assert_allclose(rig.autopilot.setpoint, [0.25, 0.0, 0.0])
+        assert rig.vehicle.rejections == {"stamped ahead of the vehicle's clock": 1,
+                                          "stamped longer ago than FS_SP_TIMEOUT": 1}
+        assert rig.vehicle.companion.last_setpoint_stamp_ms == 10_200
 
 
 # ---------------------------------------------------------------------------------------- companion
