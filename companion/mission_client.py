@@ -9,7 +9,8 @@ A request unanswered for ``retry_s`` of wall time is sent again; after ``retries
 given up (:attr:`MissionDownload.failed`: the vehicle keeps no missions, or cannot be reached), and the
 companion flies the mission file's target. The copy is refreshed whenever the vehicle's MISSION_CURRENT
 shows a plan it does not match (another item count, or its current item going back, which is what a new
-upload does: it makes item 0 current), and every ``refresh_s`` otherwise (MAVLink 2's ``mission_id``,
+upload does: it makes item 0 current; until the new copy is in, :attr:`MissionDownload.stale` says not to
+follow the old one), and every ``refresh_s`` otherwise (MAVLink 2's ``mission_id``,
 which would say so at once, is not in pymavlink's ``common`` yet).
 """
 
@@ -30,6 +31,7 @@ class MissionDownload:
         self.items: list[MissionItem] | None = None  # None until a download completed
         self.version = 0  # bumped each time a completed download differs from the copy
         self.failed = False
+        self.stale = False  # MISSION_CURRENT showed a plan other than the copy; a download is under way
         self.vehicle_current: int | None = None
         self._count: int | None = None
         self._received: list[MissionItem] = []
@@ -63,7 +65,10 @@ class MissionDownload:
             self.vehicle_current = int(msg.seq)
             mismatch = self.items is not None and (int(msg.total) != len(self.items) or int(msg.seq) < self._seen_seq)
             self._seen_seq = int(msg.seq)
-            return self.start(wall_s) if mismatch else []
+            if mismatch:
+                self.stale = True  # the vehicle's plan is not the copy: do not follow the copy until refreshed
+                return self.start(wall_s)
+            return []
         if not self._busy or int(getattr(msg, "mission_type", 0)) != 0:
             return []
         if kind == "MISSION_COUNT" and self._count is None:
@@ -80,6 +85,7 @@ class MissionDownload:
 
     def _finish(self, wall_s: float) -> list:
         self._busy = False
+        self.stale = False
         self._done_wall_s = wall_s
         self.failed = False
         if self.items != self._received:

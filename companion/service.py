@@ -126,6 +126,9 @@ def _is_covariance(cov: np.ndarray) -> bool:
 MAX_CLEARANCE_M = 100_000.0
 #: Largest speed taken as a velocity measurement, m/s.
 MAX_SPEED_M_S = 1000.0
+#: Sim seconds per wall second a lockstep sim can run at most while it flies on without the companion
+#: (measured well under 50 here); bounds how far ahead a reading may be after a silence (companion.stream_clock).
+LOCKSTEP_MAX_RATE = 100.0
 
 
 @dataclass
@@ -186,9 +189,10 @@ class CompanionService:
         self.last_vel_us = -1
         self._vehicle_texts = StatustextAssembler()
         self.offboard = OffboardControl()
-        #: the vehicle's clock from the readings (companion.stream_clock); in real time the vehicle's sim time
-        #: runs at most twice the real-time factor
-        rate = None if mission.sim.mode == "lockstep" else 2.0 * mission.sim.realtime_factor
+        #: the vehicle's clock from the readings (companion.stream_clock): in real time the vehicle's sim time
+        #: runs at most twice the real-time factor; in lockstep at most LOCKSTEP_MAX_RATE times the wall clock
+        #: (when the sim flies on without the companion, after a lockstep timeout)
+        rate = LOCKSTEP_MAX_RATE if mission.sim.mode == "lockstep" else 2.0 * mission.sim.realtime_factor
         self.stream_clock = StreamClock(rate=rate)
         self.last_meas_ms = -1
         self.last_sent_ms = -1
@@ -357,6 +361,8 @@ class CompanionService:
         """Fly the vehicle's current mission item (a leg: its own target and target set, the policy rebuilt
         for it), or the mission file's target when the vehicle has no mission item with a position."""
         copy = self.vehicle_mission
+        if copy.stale:  # the vehicle has a new plan and it is being downloaded: keep the leg flown until it is in
+            return
         items, current = copy.items or [], copy.vehicle_current
         leg = None
         if current is not None and current >= len(items):  # the mission is complete: stay at its last point

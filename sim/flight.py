@@ -148,7 +148,7 @@ class Flight:
             self.link = UdpEndpoint(f"udpin:127.0.0.1:{port}", lk.vehicle_system_id, lk.vehicle_component_id,
                                     clock=lambda: self.t_s, tlog=self.tlog, name="companion link",
                                     peer_ids={(lk.companion_system_id, lk.companion_component_id)},
-                                    fault_clock=self.fault_clock)
+                                    fault_clock=self.fault_clock, learn_peer=False)
             opened.callback(self.link.close)
             self.gcs = None
             if gcs_url:
@@ -208,7 +208,7 @@ class Flight:
 
     def answered_stamp_ms(self) -> int:
         """The newest setpoint stamp the companion has sent (before the fault layer, if any)."""
-        stamp = self.vehicle.companion.last_setpoint_stamp_ms
+        stamp = max(self.vehicle.companion.last_setpoint_stamp_ms, self.vehicle.companion.answered_stamp_ms)
         return stamp if self.tap is None else max(stamp, self.tap.stamp_ms)
 
     def poll(self, timeout_s: float = 0.0) -> None:
@@ -314,6 +314,7 @@ class Flight:
             running = alive()
             if companion_running and not running:
                 companion_running = False
+                self.vehicle.release_companion_endpoint()  # its process ended: the next one may bind at once
                 self.outcome.companion_lost_s = t
                 self.vehicle.send_statustext(t, "companion process has exited", severity=2)
             elif running and not companion_running:

@@ -28,8 +28,9 @@ Each packet submitted at time ``t`` meets, in this order:
 
 Determinism: every packet consumes exactly seven uniforms, and packets are drawn from separate
 streams by class (see :func:`packet_class`): messages stamped with sim time (sensor readings,
-setpoints, estimates, diagnostics), heartbeats, and the rest; the bursts from a stream of their own. The companion sends heartbeats and
-status texts on its own wall clock as well, so their number differs from run to run; separate
+setpoints, estimates, diagnostics), heartbeats, the mission protocol, and the rest; the bursts from a
+stream of their own. The companion sends heartbeats, status texts and mission downloads on its own wall clock as
+well, so their number differs from run to run; separate
 streams, and first-in first-out order kept per class, keep that from shifting the fate or the
 timing of the stamped messages, and a lockstep flight with faults is reproducible. (So jitter can
 let a heartbeat overtake a setpoint, but never one setpoint another.)
@@ -53,15 +54,23 @@ __all__ = ["FaultyChannel", "packet_class", "burst_schedule", "mavlink_msgid", "
 #: Message ids stamped with sim time: ALTITUDE, LOCAL_POSITION_NED, VISION_SPEED_ESTIMATE,
 #: SET_POSITION_TARGET_LOCAL_NED, POSITION_TARGET_LOCAL_NED, ODOMETRY, NAMED_VALUE_FLOAT.
 SIM_TIMED_MSGIDS = frozenset({141, 32, 103, 84, 85, 331, 251})
+#: The mission protocol's ids: MISSION_ITEM, _REQUEST, _SET_CURRENT, _CURRENT, _REQUEST_LIST, _COUNT,
+#: _CLEAR_ALL, _ITEM_REACHED, _ACK, _REQUEST_INT, _ITEM_INT.
+MISSION_MSGIDS = frozenset({39, 40, 41, 42, 43, 44, 45, 46, 47, 51, 73})
 _HEARTBEAT = 0
-PACKET_CLASSES = ("timed", "heartbeat", "other")
+#: The stream classes, in the order of their random streams (``mission`` was added last, so the others keep theirs).
+PACKET_CLASSES = ("timed", "heartbeat", "other", "mission")
 
 
 def packet_class(packet: bytes) -> str:
-    """``"timed"`` (stamped with sim time), ``"heartbeat"`` or ``"other"``: which random stream it draws from."""
+    """``"timed"`` (stamped with sim time), ``"heartbeat"``, ``"mission"`` (the companion refreshes its copy of
+    the mission on its wall clock, so how many of these go by differs from run to run) or ``"other"``: which
+    random stream it draws from."""
     msgid = mavlink_msgid(packet)
     if msgid in SIM_TIMED_MSGIDS:
         return "timed"
+    if msgid in MISSION_MSGIDS:
+        return "mission"
     return "heartbeat" if msgid == _HEARTBEAT else "other"
 
 
@@ -120,7 +129,9 @@ class FaultyChannel:
     def __init__(self, spec: ChannelFaultSpec, rng: np.random.Generator, name: str = "channel"):
         self.spec = spec
         self.name = name
-        *class_rngs, self._burst_rng = rng.spawn(len(PACKET_CLASSES) + 1)
+        # timed, heartbeat, other, the bursts, then mission (spawned later: the first four keep their streams)
+        *class_rngs, self._burst_rng = rng.spawn(4)
+        class_rngs += rng.spawn(1)
         self._rngs = dict(zip(PACKET_CLASSES, class_rngs))
         self._bursts: list[tuple[float, float]] = []
         self._burst_index = 0

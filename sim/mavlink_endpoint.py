@@ -59,17 +59,20 @@ class UdpEndpoint:
     """One MAVLink 2 UDP endpoint.
 
     ``clock()`` gives the sim time used to stamp ``tlog`` records; ``tlog`` may be None (no log).
-    A bound endpoint adopts as its peer only the sender of a datagram that decodes to a valid
-    message from one of ``peer_ids`` (None: any valid message), so stray traffic cannot take the
-    link over.
+    A bound endpoint adopts as its peer the sender of a datagram that decodes to a valid message from one
+    of ``peer_ids`` (None: any valid message); with ``learn_peer=False`` it adopts none itself and sends
+    to the address its owner gives :meth:`bind` (the vehicle binds the companion's endpoint only on a
+    setpoint or heartbeat it accepted, :mod:`sim.vehicle`). Every decoded message carries its sender's
+    address in ``msg.source_addr``.
     Counters: ``sent`` and ``received`` (by message type), ``bad_packets``, ``send_errors``.
     """
 
     def __init__(self, url: str, system_id: int, component_id: int, clock: Callable[[], float],
                  tlog=None, name: str = "link", peer_ids: set[tuple[int, int]] | None = None,
                  faults_out=None, faults_in=None, fault_clock: Callable[[], float] | None = None,
-                 tap: Callable[[bytes], None] | None = None):
+                 tap: Callable[[bytes], None] | None = None, learn_peer: bool = True):
         kind, host, port = parse_udp_url(url)
+        self.learn_peer = learn_peer
         self.name = name
         self.kind = kind
         self.peer_ids = peer_ids
@@ -191,11 +194,19 @@ class UdpEndpoint:
 
     def _accept(self, data: bytes, addr) -> list:
         decoded = self._decode(data)
-        if self.kind == "udpin" and self.peer != addr and any(self._is_peer(m) for m in decoded):
+        for msg in decoded:
+            msg.source_addr = addr
+        if (self.learn_peer and self.kind == "udpin" and self.peer != addr
+                and any(self._is_peer(m) for m in decoded)):
+            self.bind(addr)
+        return decoded
+
+    def bind(self, addr: tuple[str, int]) -> None:
+        """Send to ``addr`` from now on (a bound endpoint's peer)."""
+        if self.peer != addr:
             if self.peer is not None:
                 log.info("%s: peer changed from %s:%d to %s:%d", self.name, *self.peer, *addr)
             self.peer = addr
-        return decoded
 
     def _is_peer(self, msg) -> bool:
         """May a datagram carrying ``msg`` make its sender our peer? (Only valid messages from ``peer_ids``.)"""

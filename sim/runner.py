@@ -401,6 +401,8 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "mission_items_reached": [{"t_s": round(t, 3), "seq": seq} for t, seq in flight.vehicle.items_reached],
         "companion_lost_s": outcome.companion_lost_s,
         "rejected_setpoints": dict(flight.vehicle.rejections),
+        # messages with the companion's ids from a second endpoint while the bound one was alive, by type
+        "second_endpoint_refused": dict(sorted(flight.vehicle.foreign_endpoint.items())),
         "signing": {"enabled": flight.signing_key is not None,
                     "rejected": {f"{reason} {kind}": n for (reason, kind), n
                                  in sorted(flight.link.signature_rejections.items())},

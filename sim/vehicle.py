@@ -77,6 +77,7 @@ class CompanionView:
     system_status: int | None = None
     texts: list = field(default_factory=list)  # (wall_s, text) of the companion's STATUSTEXTs
     last_setpoint_stamp_ms: int = -1
+    answered_stamp_ms: int = -1  # newest stamp of a setpoint from the companion, flown or too old to fly
     in_target: bool = False  # arrived at the last target: the flight ends
     in_target_stamp_ms: int = -1
     leg: int | None = None  # the mission item the companion flies (its "leg" diagnostic)
@@ -224,6 +225,10 @@ class VehicleProtocol:
         self.items_reached: list[tuple[float, int]] = []  # (t_s, seq) of every MISSION_ITEM_REACHED
         self._item_reached_at: float | None = None
         self.rejections: Counter[str] = Counter()
+        #: messages with the companion's ids from a second endpoint while the bound one was alive, by type
+        self.foreign_endpoint: Counter[str] = Counter()
+        self.companion_endpoint: tuple[str, int] | None = None  # the bound companion's address
+        self._companion_seen_s: float | None = None  # sim time of its last accepted setpoint or heartbeat
         self.statustexts: list[tuple[float, str]] = []
         self.crashed = False
         self.landed = False
@@ -544,13 +549,55 @@ class VehicleProtocol:
         if count in (1, 10, 100) or count % 1000 == 0:
             self.send_statustext(t_s, f"rejected setpoint: {reason} (x{count})", mavlink.MAV_SEVERITY_WARNING)
 
+    def _endpoint_refusal(self, t_s: float, msg) -> str | None:
+        """Why a message with the companion's ids must be ignored (None: it comes from the bound companion
+        endpoint, or none is bound, or the bound one has been silent for FS_HB_TIMEOUT or its process has
+        ended): a second endpoint never takes the link over while the first is alive, and only an accepted
+        setpoint or heartbeat binds one (:meth:`_bind`)."""
+        addr = getattr(msg, "source_addr", None)
+        bound = self.companion_endpoint
+        if addr is None or bound is None or addr == bound:
+            return None
+        alive = (self._companion_seen_s is not None
+                 and t_s - self._companion_seen_s <= self.autopilot.heartbeat_timeout_s + 1e-9)
+        if not alive:
+            return None
+        return f"a second companion endpoint {addr[0]}:{addr[1]} (bound: {bound[0]}:{bound[1]})"
+
+    def _bind(self, t_s: float, msg) -> None:
+        """An accepted setpoint or heartbeat: its sender is (or stays) the companion endpoint."""
+        addr = getattr(msg, "source_addr", None)
+        self._companion_seen_s = t_s
+        if addr is None or addr == self.companion_endpoint:
+            return
+        if self.companion_endpoint is not None:
+            self.send_statustext(t_s, f"companion endpoint now {addr[0]}:{addr[1]} (was {self.companion_endpoint[0]}:"
+                                 f"{self.companion_endpoint[1]})", mavlink.MAV_SEVERITY_NOTICE)
+        self.companion_endpoint = addr
+        bind = getattr(self.link, "bind", None)
+        if bind is not None:
+            bind(addr)
+
+    def release_companion_endpoint(self) -> None:
+        """The bound companion's process is known to have ended: the next one may bind at once."""
+        self._companion_seen_s = None
+
     def _handle(self, t_s: float, wall_s: float, msg, from_gcs: bool) -> None:
         kind = msg.get_type()
         source = (msg.get_srcSystem(), msg.get_srcComponent())
         from_companion = source == self.companion_ids and not from_gcs
         mav = self.link.mav
+        if from_companion:
+            refusal = self._endpoint_refusal(t_s, msg)
+            if refusal is not None:
+                self.foreign_endpoint[kind] += 1
+                total = sum(self.foreign_endpoint.values())
+                if total in (1, 10, 100) or total % 1000 == 0:
+                    self.send_statustext(t_s, f"refused {kind} from {refusal} (x{total})", mavlink.MAV_SEVERITY_WARNING)
+                return
         if kind == "HEARTBEAT":
             if from_companion:
+                self._bind(t_s, msg)
                 self.companion.heartbeat_wall_s = wall_s
                 self.companion.heartbeat_count += 1
                 self.companion.system_status = msg.system_status
@@ -832,6 +879,8 @@ class VehicleProtocol:
         if setpoint.stamp_ms > now_ms + SETPOINT_FUTURE_TOLERANCE_MS:
             self._reject(t_s, "stamped ahead of the vehicle's clock")
             return
+        # The companion has answered up to here even if too late to fly (lockstep re-engages on it).
+        self.companion.answered_stamp_ms = max(self.companion.answered_stamp_ms, setpoint.stamp_ms)
         if now_ms - setpoint.stamp_ms > round(self.autopilot.setpoint_timeout_s * 1000):
             self._reject(t_s, "stamped longer ago than FS_SP_TIMEOUT")
             return
@@ -840,3 +889,4 @@ class VehicleProtocol:
             return
         self.autopilot.accept_setpoint(t_s, setpoint.u_ned)
         self.companion.last_setpoint_stamp_ms = max(self.companion.last_setpoint_stamp_ms, setpoint.stamp_ms)
+        self._bind(t_s, msg)

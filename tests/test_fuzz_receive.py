@@ -330,7 +330,7 @@ class VehicleRig:
 
     def __init__(self, stack: contextlib.ExitStack):
         self.endpoint = UdpEndpoint("udpin:127.0.0.1:0", *VEHICLE_IDS, clock=lambda: 0.0, name="fuzzed link",
-                                    peer_ids={COMPANION_IDS})
+                                    peer_ids={COMPANION_IDS}, learn_peer=False)  # as sim.flight: the vehicle binds
         stack.callback(self.endpoint.close)
         self.gcs_capture = _udp_socket()
         stack.callback(self.gcs_capture.close)
@@ -396,9 +396,6 @@ def test_vehicle_receive_path_survives_fuzz(batches):
                     assert msg.get_type() != "BAD_DATA" and not msg.get_type().startswith("UNKNOWN_")
                 if data and not got:
                     assert rig.endpoint.bad_packets > bad_before, f"undecodable datagram not counted: {data!r}"
-                heard_companion |= any((m.get_srcSystem(), m.get_srcComponent()) == COMPANION_IDS for m in got)
-                assert (rig.endpoint.peer == rig.sender.getsockname()) if heard_companion \
-                    else rig.endpoint.peer is None
                 messages += got
             t_s += batch.dt_s
             for msg in messages:
@@ -406,7 +403,12 @@ def test_vehicle_receive_path_survives_fuzz(batches):
                         and _setpoint_acceptable(msg, last_stamp_ms, round(t_s * 1000))):
                     expected_accepts += 1
                     last_stamp_ms = max(last_stamp_ms, msg.time_boot_ms)
+            heard_companion |= expected_accepts > 0 or any(
+                m.get_type() == "HEARTBEAT" and (m.get_srcSystem(), m.get_srcComponent()) == COMPANION_IDS
+                for m in messages)
             rig.vehicle.handle_link(t_s, time.monotonic(), messages)
+            # Only an accepted setpoint or a companion heartbeat binds the endpoint (sim.vehicle)
+            assert (rig.endpoint.peer == rig.sender.getsockname()) if heard_companion else rig.endpoint.peer is None
             u, _ = rig.autopilot.command(t_s, batch.state)
             _assert_admissible(u)
             if rig.autopilot.setpoint is not None:
@@ -516,6 +518,36 @@ def test_a_far_future_or_stale_setpoint_is_refused_and_raises_no_bar():
         assert rig.vehicle.rejections == {"stamped ahead of the vehicle's clock": 1,
                                           "stamped longer ago than FS_SP_TIMEOUT": 1}
         assert rig.vehicle.companion.last_setpoint_stamp_ms == 10_200
+
+
+def test_a_second_companion_endpoint_never_takes_the_link_while_the_first_is_alive():
+    """Only an accepted heartbeat or setpoint binds the companion endpoint; the same ids from another socket are
+    refused (whatever they carry: heartbeat, setpoint, an arrival diagnostic), counted and reported, until
+    the bound one has been silent for FS_HB_TIMEOUT; a rejected setpoint never binds."""
+    companion = _mav(COMPANION_IDS)
+    with vehicle_rig() as rig, contextlib.closing(_udp_socket()) as intruder:
+        def handle(t_s, data, sock=None):
+            (sock or rig.sender).sendto(data, ("127.0.0.1", rig.endpoint.port))
+            _wait_readable(rig.endpoint.fileno())
+            rig.vehicle.handle_link(t_s, time.monotonic(), rig.endpoint.poll())
+
+        heartbeat = bytes(companion.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                     mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE).pack(companion))
+        handle(0.0, _setpoint(companion, stamp_ms=5_000), sock=intruder)  # rejected (ahead of the clock): no bind
+        assert rig.endpoint.peer is None
+        handle(0.0, heartbeat)
+        assert rig.endpoint.peer == rig.sender.getsockname()
+        handle(0.1, _setpoint(companion, stamp_ms=100, accel=(0.5, 0.0, 0.0)))
+        arrived = bytes(companion.named_value_float_encode(200, b"in_target", 1.0).pack(companion))
+        for data in (heartbeat, _setpoint(companion, stamp_ms=200, accel=(-1.0, 0.0, 0.0)), arrived):
+            handle(0.2, data, sock=intruder)
+        assert rig.endpoint.peer == rig.sender.getsockname()
+        np.testing.assert_allclose(rig.autopilot.setpoint, [0.5, 0.0, 0.0])
+        assert not rig.vehicle.companion.in_target and rig.vehicle.companion.heartbeat_count == 1
+        assert dict(rig.vehicle.foreign_endpoint) == {"HEARTBEAT": 1, "SET_POSITION_TARGET_LOCAL_NED": 1,
+                                                      "NAMED_VALUE_FLOAT": 1}
+        handle(5.2, heartbeat, sock=intruder)  # the bound one silent for 5.1 s > FS_HB_TIMEOUT: it may bind
+        assert rig.endpoint.peer == intruder.getsockname() and rig.vehicle.companion.heartbeat_count == 2
 
 
 # ---------------------------------------------------------------------------------------- companion

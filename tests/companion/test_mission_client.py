@@ -40,12 +40,13 @@ def test_a_new_plan_on_the_vehicle_is_fetched_again():
     copy.start(0.0)
     copy.handle(wire(VEHICLE.mission_count_encode(1, 191, 0, 0)), 0.1)
     assert copy.items == [] and copy.version == 1
-    # MISSION_CURRENT showing three items: not the copy
+    # MISSION_CURRENT showing three items: not the copy, which is stale until the new one is in
     assert copy.handle(wire(VEHICLE.mission_current_encode(0, 3, 0, 0)), 1.0) == [("mission_request_list", ())]
+    assert copy.stale
     plan = items(1)
     copy.handle(wire(VEHICLE.mission_count_encode(1, 191, 1, 0)), 1.1)
     copy.handle(wire(plan[0].encode_int(VEHICLE, (1, 191))), 1.2)
-    assert copy.items == plan and copy.version == 2
+    assert copy.items == plan and copy.version == 2 and not copy.stale
     assert copy.handle(wire(VEHICLE.mission_current_encode(0, 1, 0, 0)), 2.0) == []
     assert copy.tick(5.0) == [] and copy.tick(11.2) == [("mission_request_list", ())]  # the periodic check
     copy.handle(wire(VEHICLE.mission_count_encode(1, 191, 1, 0)), 11.3)

@@ -83,7 +83,9 @@ def test_mavsdk_arms_holds_flies_a_mission_returns_and_disarms(tmp_path):
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     flight = subprocess.run(
         [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "4", "--time-limit", "500",
-         "--gcs", f"udpout:127.0.0.1:{port}", "--set", "link.land_speed_m_s=10.0", "--no-plots", "--out", str(out)],
+         "--gcs", f"udpout:127.0.0.1:{port}", "--set", "link.land_speed_m_s=10.0",
+         # at 4x real time a 0.25 s stall of the companion is 1 s of sim time: this test is not about failsafes
+         "--set", "link.setpoint_timeout_s=3.0", "--no-plots", "--out", str(out)],
         capture_output=True, text=True, timeout=400)
     try:
         log, _ = pilot.communicate(timeout=60)

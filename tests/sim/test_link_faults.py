@@ -28,6 +28,10 @@ def _packets(kind: str, n: int) -> list[bytes]:
     for k in range(n):
         if kind == "timed":
             mav.send(mav.set_position_target_local_ned_encode(k, 1, 1, 1, 3135, *[0.0] * 6, 0.1, 0.0, 0.0, 0.0, 0.0))
+        elif kind == "mission":
+            mav.send(mav.mission_request_list_encode(1, 1, 0))
+        elif kind == "other":
+            mav.send(mav.command_long_encode(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))
         else:
             mav.send(mav.heartbeat_encode(18, 8, 0, 0, 4))
     return mav.file.packets
@@ -164,6 +168,24 @@ def test_same_seed_same_fates_and_classes_do_not_disturb_each_other():
 
     assert fates(0) == fates(0)
     assert fates(0) == fates(7) == fates(3)  # heartbeats draw from their own stream
+
+
+def test_mission_packets_draw_from_their_own_stream():
+    """The companion's mission downloads run on its wall clock: however many go by, the fates of the other
+    non-timed packets (its Offboard request, its texts) stay the same."""
+    spec = ChannelFaultSpec(loss_pct=30.0, jitter_ms=20.0, latency_ms=30.0)
+    others, missions = _packets("other", 300), _packets("mission", 300)
+    assert packet_class(others[0]) == "other" and packet_class(missions[0]) == "mission"
+
+    def fates(interleave_every):
+        ch = FaultyChannel(spec, np.random.default_rng(7))
+        for k, p in enumerate(others):
+            ch.submit(k * 0.01, p, meta=k)
+            if interleave_every and k % interleave_every == 0:
+                ch.submit(k * 0.01, missions[k], meta=None)
+        return [m for _, m, _ in ch.due(np.inf) if m is not None]
+
+    assert fates(0) == fates(5) == fates(2)
 
 
 def test_decide_is_pure_and_follows_the_order_of_the_steps():
