@@ -142,9 +142,9 @@ class CompanionLink:
 
     # ------------------------------------------------------------------ senders
 
-    def send_heartbeat(self) -> None:
-        self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                mavlink.MAV_STATE_ACTIVE)
+    def send_heartbeat(self, state: int = mavlink.MAV_STATE_ACTIVE) -> None:
+        """HEARTBEAT of an onboard controller; ``state`` MAV_STATE_BOOT while it is still starting up."""
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state)
 
     def _send(self, msg) -> None:
         self.mav.send(msg)

@@ -40,6 +40,7 @@ class MissionDownload:
         self._tries = 0
         self._done_wall_s: float | None = None
         self._seen_seq = -1
+        self._current_in_download: int | None = None
 
     @property
     def known(self) -> bool:
@@ -50,7 +51,7 @@ class MissionDownload:
         """Begin a download now (unless one is under way)."""
         if self._busy:
             return []
-        self._busy, self._count, self._received = True, None, []
+        self._busy, self._count, self._received, self._current_in_download = True, None, [], None
         self._asked_wall_s, self._tries = wall_s, 1
         return [("mission_request_list", ())]
 
@@ -78,6 +79,8 @@ class MissionDownload:
             return self._request_next(wall_s)
         if kind == "MISSION_ITEM_INT" and self._count is not None and int(msg.seq) == len(self._received):
             self._received.append(MissionItem.decode(msg))
+            if int(msg.current):  # the vehicle marks its current item: no need to wait for MISSION_CURRENT
+                self._current_in_download = int(msg.seq)
             if len(self._received) == self._count:
                 return self._finish(wall_s)
             return self._request_next(wall_s)
@@ -86,6 +89,8 @@ class MissionDownload:
     def _finish(self, wall_s: float) -> list:
         self._busy = False
         self.stale = False
+        if self._current_in_download is not None:
+            self.vehicle_current = self._current_in_download
         self._done_wall_s = wall_s
         self.failed = False
         if self.items != self._received:

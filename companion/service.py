@@ -244,10 +244,10 @@ class CompanionService:
 
     def run(self, idle_timeout_s: float | None = None) -> None:
         """Serve until :meth:`stop` (or ``idle_timeout_s`` of wall time without vehicle traffic)."""
+        self.download_mission()
         self.link.send_heartbeat()
         self._last_heartbeat = time.monotonic()
         last_traffic = time.monotonic()
-        self._send_mission(self.vehicle_mission.start(last_traffic))
         while not self._stop:
             mark = time.perf_counter()
             self.link.wait(0.002 if self._control_due_since is not None else 0.2)
@@ -274,6 +274,31 @@ class CompanionService:
                 log.info("no traffic from the vehicle for %.0f s: stopping", idle_timeout_s)
                 break
         self.finish()
+
+    def download_mission(self) -> None:
+        """Before saying it is ready: the vehicle's mission, heart-beating MAV_STATE_BOOT meanwhile (the sim
+        starts the flight on the first other heartbeat). Done before the first reading, the download cannot
+        race the readings, so a lockstep flight is reproducible, with a faulty link too (whose delays run on
+        sim time, which does not run before the flight starts). Gives up after the download's retries: the
+        vehicle may keep no missions."""
+        copy = self.vehicle_mission
+        self._send_mission(copy.start(time.monotonic()))
+        last_beat = 0.0
+        while not copy.known and not self._stop:
+            now = time.monotonic()
+            if now - last_beat >= 1.0:
+                self.link.send_heartbeat(mavlink.MAV_STATE_BOOT)
+                last_beat = now
+            self.link.wait(0.05)
+            for msg in self.link.drain():
+                if self.link.from_vehicle(msg) and msg.get_type() in ("MISSION_COUNT", "MISSION_ITEM_INT",
+                                                                       "MISSION_CURRENT", "HOME_POSITION"):
+                    self.handle(msg)
+            self._send_mission(copy.tick(time.monotonic()))
+        if copy.failed:
+            log.warning("the vehicle's mission could not be downloaded: flying the mission file's target")
+        else:
+            log.info("the vehicle's mission: %d items", len(copy.items))
 
     def _heartbeat(self, now: float) -> None:
         """One HEARTBEAT per second of measurement time, and one per wall second while no measurement

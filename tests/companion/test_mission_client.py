@@ -52,3 +52,13 @@ def test_a_new_plan_on_the_vehicle_is_fetched_again():
     copy.handle(wire(VEHICLE.mission_count_encode(1, 191, 1, 0)), 11.3)
     copy.handle(wire(plan[0].encode_int(VEHICLE, (1, 191))), 11.4)
     assert copy.version == 2  # the same plan: nothing changed
+
+
+def test_the_current_item_comes_with_the_download():
+    copy = MissionDownload()
+    copy.start(0.0)
+    plan = items(3)
+    copy.handle(wire(VEHICLE.mission_count_encode(1, 191, 3, 0)), 0.1)
+    for item in plan:
+        copy.handle(wire(item.encode_int(VEHICLE, (1, 191), current=item.seq == 1)), 0.2)
+    assert copy.items == plan and copy.vehicle_current == 1
