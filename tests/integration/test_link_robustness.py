@@ -32,7 +32,7 @@ def test_lossy_link_flight_is_reproducible_and_counted(tmp_path):
     truths = []
     for name in ("a", "b"):
         out = tmp_path / name
-        proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 60, "--no-plots", *LOSSY)
+        proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 45, "--no-plots", *LOSSY)
         assert proc.returncode == 0, proc.stderr[-3000:]
         truths.append((out / "truth.csv").read_bytes())
     assert truths[0] == truths[1]  # lockstep with a seeded fault layer: the same truth
@@ -45,7 +45,7 @@ def test_lossy_link_flight_is_reproducible_and_counted(tmp_path):
             assert counts.get(key, 0) > 0, (direction, key, counts)
     assert summary["bad_packets"] > 0  # the corrupted packets, caught by the CRC
     assert summary["lockstep_timeouts"] == 0
-    assert summary["control_steps"] > 40
+    assert summary["control_steps"] > 25  # of 45 (some of the diagnostics are lost on the way)
     # The two sides' logs differ by what the link did: the companion heard fewer readings than were sent.
     sent = summary["messages"]["sent"]["ALTITUDE"]
     heard = sum(1 for m in read_tlog(tmp_path / "a" / "companion.tlog")

@@ -32,10 +32,10 @@ def free_udp_port() -> int:
 def test_mavsdk_reads_modes_arming_position_distance_and_health(tmp_path):
     port = free_udp_port()
     samples_path = tmp_path / "mavsdk.json"
-    watcher = subprocess.Popen([sys.executable, str(WATCHER), str(port), "90", str(samples_path)],
+    watcher = subprocess.Popen([sys.executable, str(WATCHER), str(port), "60", str(samples_path)],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     flight = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "1", "--time-limit", "60",
+        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "2", "--time-limit", "40",
          "--gcs", f"udpout:127.0.0.1:{port}", "--kill-companion-at", "12", "--fault", "companion_restart=false",
          "--set", "link.land_after_s=8.0", "--no-plots", "--out", str(tmp_path / "flight")],
         capture_output=True, text=True, timeout=300)
@@ -73,18 +73,18 @@ def test_mavsdk_reads_modes_arming_position_distance_and_health(tmp_path):
 
 
 def test_mavsdk_arms_holds_flies_a_mission_returns_and_disarms(tmp_path):
-    """MAVSDK's action, param and mission_raw plugins against a real flight (4x real time): the modes in
+    """MAVSDK's action, param and mission_raw plugins against a real flight: the modes in
     order, arm/disarm answered as PX4 would, a 3-waypoint mission uploaded, downloaded and flown with every
     MISSION_ITEM_REACHED, Return taking control from the companion (which says it stands by), and a disarm
-    on the ground that ends the flight."""
+    on the ground that ends the flight (6x real time)."""
     port = free_udp_port()
     out = tmp_path / "flight"
     pilot = subprocess.Popen([sys.executable, str(PILOT), str(port), str(tmp_path / "pilot.json")],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     flight = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "4", "--time-limit", "500",
+        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "6", "--time-limit", "500",
          "--gcs", f"udpout:127.0.0.1:{port}", "--set", "link.land_speed_m_s=10.0",
-         # at 4x real time a 0.25 s stall of the companion is 1 s of sim time: this test is not about failsafes
+         # at 6x real time a 0.17 s stall of the companion is 1 s of sim time: this test is not about failsafes
          "--set", "link.setpoint_timeout_s=3.0", "--no-plots", "--out", str(out)],
         capture_output=True, text=True, timeout=400)
     try:

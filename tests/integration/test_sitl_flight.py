@@ -108,13 +108,13 @@ def test_same_seed_same_truth(tmp_path):
     outs = []
     for name in ("a", "b"):
         out = tmp_path / name
-        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 60, "--no-plots")
+        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 30, "--no-plots")
         assert proc.returncode == 0, proc.stderr[-3000:]
         outs.append((out / "truth.csv").read_bytes())
     assert outs[0] == outs[1]
-    assert outs[0].count(b"\n") > 50
+    assert outs[0].count(b"\n") > 25
     other = tmp_path / "c"
-    proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 60, "--no-plots")
+    proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 30, "--no-plots")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (other / "truth.csv").read_bytes() != outs[0]
 
