@@ -367,12 +367,11 @@ class VehicleProtocol:
             self._reach_item(t_s, item)
             self._request_mode(t_s, self.vehicle_ids, LAND)
             return
-        home_d = self.autopilot.home[2] if self.autopilot.home is not None else 0.0
+        home_d = self._home_down_m()
         goal = item.ned(self.origin, home_d)
         self.autopilot.mission_goal = goal
         if self._item_reached_at is None:
-            velocity = np.zeros(3) if self._velocity is None else self._velocity.velocity_ned
-            estimate = self.autopilot.position_estimate(t_s, velocity)
+            estimate = self._estimate_at(t_s)
             if estimate is None:
                 return
             there = (np.hypot(*(estimate[:2] - goal[:2])) <= item.acceptance_radius_m(self.autopilot.acceptance_radius_m)
@@ -453,7 +452,7 @@ class VehicleProtocol:
             if position is None:
                 return None
             lat, lon, alt_mm = self._geodetic(position)
-            home_d = self.autopilot.home[2] if self.autopilot.home is not None else 0.0
+            home_d = self._home_down_m()
             return mav.global_position_int_encode(uint_field(round(self._t_s * 1000), 32), lat, lon, alt_mm,
                                                   _int32(round((home_d - position[2]) * 1000)),
                                                   *(_int16(round(v * 100)) for v in velocity), 65535)
@@ -479,6 +478,15 @@ class VehicleProtocol:
                 _uint16(round(np.linalg.norm(truth[3:6]) * 100)), _uint16(round(np.linalg.norm(truth[3:6]) * 100)),
                 0, 0, 0)
         return None
+
+    def _home_down_m(self) -> float:
+        """Home's down coordinate (relative altitudes are measured from it); 0 before home is set."""
+        return float(self.autopilot.home[2]) if self.autopilot.home is not None else 0.0
+
+    def _estimate_at(self, t_s: float) -> np.ndarray | None:
+        """The position estimate at ``t_s``, dead-reckoned with the newest velocity reading (none: at rest)."""
+        velocity = np.zeros(3) if self._velocity is None else self._velocity.velocity_ned
+        return self.autopilot.position_estimate(t_s, velocity)
 
     def _position_and_velocity(self):
         """The vehicle's position estimate (the companion's fix, dead-reckoned with the velocity reading) and
@@ -784,8 +792,7 @@ class VehicleProtocol:
         the current one): Hold there (:meth:`sim.autopilot.Autopilot.reposition`). COMMAND_INT carries
         latitude and longitude in 1e-7 degrees and its frame says the altitude's reference (above mean sea
         level, or above home for the RELATIVE_ALT frames); COMMAND_LONG's altitude is above mean sea level."""
-        velocity = np.zeros(3) if self._velocity is None else self._velocity.velocity_ned
-        here = self.autopilot.position_estimate(t_s, velocity)
+        here = self._estimate_at(t_s)
         if here is None:
             self.send_statustext(t_s, "reposition refused: no position estimate", mavlink.MAV_SEVERITY_WARNING)
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -803,7 +810,7 @@ class VehicleProtocol:
             north, east = geodetic_to_local(lat, lon, self.origin)
             goal[:2] = float(north), float(east)
         if math.isfinite(alt):
-            home_d = self.autopilot.home[2] if self.autopilot.home is not None else 0.0
+            home_d = self._home_down_m()
             relative = frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
             goal[2] = home_d - alt if relative else self.origin.alt_m - alt
         if np.hypot(*(goal[:2] - here[:2])) > 100_000:
