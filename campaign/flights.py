@@ -106,16 +106,21 @@ def campaign_shape(out_dir: Path) -> tuple[int, list[str]]:
     return max(runs) + 1, policies
 
 
+#: ``end_reason`` of a ``summary.json`` whose flight did not end (sim.runner): fly it again.
+INCOMPLETE_END_REASONS = ("running", "interrupted", "error")
+
 _ORDER = ("lq", "fisher-distance", "fisher-drift", "alpha")
 
 
 def is_complete(task: FlightTask) -> bool:
-    """The flight folder has a readable ``summary.json`` for this seed and policy."""
+    """The flight folder has a readable ``summary.json`` for this seed and policy, of a flight that ended
+    (not one still ``running``, killed, ``interrupted`` or in ``error``)."""
     try:
         summary = json.loads((task.out_dir / "summary.json").read_text())
     except (OSError, ValueError):
         return False
-    return summary.get("seed") == task.seed and summary.get("policy") == task.policy
+    return (summary.get("seed") == task.seed and summary.get("policy") == task.policy
+            and summary.get("end_reason") not in INCOMPLETE_END_REASONS)
 
 
 def check_campaign_folder(out_dir: Path, mission: Mission) -> None:

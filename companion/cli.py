@@ -52,15 +52,18 @@ def main(argv: list[str] | None = None) -> int:
         handlers.append(logging.FileHandler(args.log_dir / "companion.log", mode="a" if args.resume else "w"))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=handlers,
                         format="%(asctime)s companion %(levelname)s %(message)s")
+    logging.raiseExceptions = False  # a log line that cannot be written (full disk) is lost, not a traceback
     # Heavy imports after argument parsing so that --help is fast.
     from companion.mavlink_io import CompanionLink
     from companion.service import CompanionService
     from companion.startup import StartupAnnouncer
+    from link.log_files import WriteFailures
     from link.signing import key_fingerprint, load_signing_key
     from link.tlog import TlogWriter
     from terrain import TerrainError, load_map
 
     tlog = None
+    write_failures = WriteFailures(log)
     try:
         mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy,
                                                                   policy__solve_budget=args.solve_budget)
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         key = None if key_path is None else load_signing_key(key_path)
         lk = mission.link
         if args.log_dir is not None:
-            tlog = TlogWriter(args.log_dir / "companion.tlog", append=args.resume)
+            tlog = TlogWriter(args.log_dir / "companion.tlog", append=args.resume, failures=write_failures)
         link = CompanionLink(args.connect, lk.companion_system_id, lk.companion_component_id,
                              vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id), tlog=tlog)
         if key is not None:
@@ -82,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
             rows, cols = terrain.elevation_m.shape
             policy = args.policy or mission.policy.name
             announce.say(f"building {policy} for a {rows}x{cols} map")
-            service = CompanionService(mission, terrain, link, log_dir=args.log_dir, resume=args.resume)
+            service = CompanionService(mission, terrain, link, log_dir=args.log_dir, resume=args.resume,
+                                       write_failures=write_failures)
     except (MissionError, TerrainError, ConnectionError, ValueError, OSError) as exc:
         log.error("%s", exc)
         if tlog is not None:

@@ -47,6 +47,7 @@ from companion.policy import FALLBACK_CAUSES, MODE_CODES, PolicyResult, make_pol
 from companion.restart import CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, widened_prior
 from link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading, mavlink
 from link.flight_modes import do_set_mode_params
+from link.log_files import WriteFailures
 from missions import Mission, seed_streams
 
 __all__ = ["CompanionService", "ServiceStats", "build_filter", "build_feedback"]
@@ -160,7 +161,7 @@ class CompanionService:
 
     def __init__(self, mission: Mission, terrain, link: CompanionLink, policy_name: str | None = None,
                  log_dir: str | Path | None = None, snapshot_every_s: float = 30.0, snapshot_size: int = 1000,
-                 resume: bool = False):
+                 resume: bool = False, write_failures: WriteFailures | None = None):
         self.mission = mission
         self.link = link
         rng = seed_streams(mission.seed)["companion"]
@@ -201,6 +202,9 @@ class CompanionService:
         self.posterior: Posterior | None = None
         self.stats = ServiceStats()
         self.log_dir = Path(log_dir) if log_dir else None
+        #: failed writes of snapshots, checkpoints, the tlog and the profile: warnings, published as the
+        #: ``log_fail`` diagnostic, never a reason to stop (link.log_files)
+        self.write_failures = write_failures if write_failures is not None else WriteFailures(log)
         self.snapshot_every_ms = round(snapshot_every_s * 1000)
         self.snapshot_size = snapshot_size
         self._snap_rng = np.random.default_rng(0)  # subsampling for plots only; never touches the filter
@@ -219,7 +223,7 @@ class CompanionService:
         self._alt_period_ms = round(1000 / mission.sensors.altimeter_rate_hz)
         self._vel_period_ms = round(1000 / mission.sensors.velocity_rate_hz)
         if self.log_dir is not None:
-            (self.log_dir / "particles").mkdir(parents=True, exist_ok=True)
+            self.write_failures.attempt("particles/", (self.log_dir / "particles").mkdir, parents=True, exist_ok=True)
         self._identity = {"mission": mission.name, "seed": int(mission.seed), "policy": self.policy.name,
                           "n_particles": int(mission.filter.n_particles)}
         self._resuming = bool(resume)
@@ -568,7 +572,8 @@ class CompanionService:
         """The filter state to ``log_dir/checkpoint.npz`` (atomic), for a restart after a crash."""
         if self.log_dir is None:
             return
-        save_checkpoint(self.log_dir, self.filter.state_dict(), self._identity)
+        self.write_failures.attempt("checkpoint.npz", save_checkpoint, self.log_dir, self.filter.state_dict(),
+                                    self._identity)
 
     def _predict(self, t_s: float) -> None:
         if t_s > self.filter.time_s:
@@ -689,6 +694,8 @@ class CompanionService:
                        ("late", float(self.stats.deadline_misses))]
         if cause is not None:
             diagnostics.append(("fb_cause", FALLBACK_CAUSES[cause]))
+        if self.write_failures.total:
+            diagnostics.append(("log_fail", float(self.write_failures.total)))
         if self.leg is not None:  # the mission item flown; "in_target" is about it (sent first: the vehicle reads it so)
             diagnostics.insert(0, ("leg", float(self.leg[1])))
         for name, value in diagnostics:
@@ -728,8 +735,8 @@ class CompanionService:
         n = min(self.snapshot_size, len(particles))
         idx = self._snap_rng.choice(len(particles), size=n, replace=True, p=weights / weights.sum())
         path = self.log_dir / "particles" / f"t_{int(round(posterior.time_s * 1000)):09d}.npz"
-        np.savez_compressed(path, time_s=posterior.time_s, particles=particles[idx], mean=posterior.mean,
-                            cov=posterior.cov)
+        self.write_failures.attempt("particles/", np.savez_compressed, path, time_s=posterior.time_s,
+                                    particles=particles[idx], mean=posterior.mean, cov=posterior.cov)
 
     def finish(self) -> None:
         """Final snapshot, counters to the log, the profile to ``companion_profile.json``."""
@@ -742,7 +749,8 @@ class CompanionService:
             profile["filter_and_messages"] = round(self.profile_s["handling"] - self.profile_s["policy"]
                                                    - self.profile_s["checkpoint"], 3)
             profile["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-            (self.log_dir / "companion_profile.json").write_text(json.dumps(profile, indent=2) + "\n")
+            self.write_failures.attempt("companion_profile.json", (self.log_dir / "companion_profile.json").write_text,
+                                        json.dumps(profile, indent=2) + "\n")
         s = self.stats
         log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks "
                  "(%d late), %d stale, %d no-measurement, %d refused, %d held as clock jumps (%d confirmed), "

@@ -13,42 +13,73 @@ time. The file is flushed often so that a crash or a kill loses at most the last
 
 from __future__ import annotations
 
+import logging
+import os
 import struct
 import time
 from pathlib import Path
 
+from link.log_files import WriteFailures, write_whole
+
 __all__ = ["TlogWriter"]
+
+log = logging.getLogger(__name__)
 
 
 class TlogWriter:
-    """Append-only ``.tlog`` writer; flushes every ``flush_every_s`` of wall time and on close."""
+    """Append-only ``.tlog`` writer; writes out every ``flush_every_s`` of wall time and on close.
 
-    def __init__(self, path: str | Path, flush_every_s: float = 0.5, append: bool = False):
+    Records wait in memory until then and go out in one ``os.write``. A failed write (full disk,
+    read-only folder) drops those records, is counted in ``failures`` (``dropped_records`` says how
+    many records were lost) and never raises: a log is never flight-critical
+    (:mod:`link.log_files`). Opening the file may raise ``OSError``.
+    """
+
+    def __init__(self, path: str | Path, flush_every_s: float = 0.5, append: bool = False,
+                 failures: WriteFailures | None = None):
         self.path = Path(path)
-        self._file = open(self.path, "ab" if append else "wb")
+        self.failures = failures if failures is not None else WriteFailures(log)
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if append else os.O_TRUNC)
+        self._fd: int | None = os.open(self.path, flags, 0o644)
+        self._pending = bytearray()
+        self._pending_records = 0
         self._flush_every_s = flush_every_s
         self._last_flush = time.monotonic()
         self.records = 0
+        self.dropped_records = 0
 
     def write(self, t_s: float, packet: bytes) -> None:
         """Append one packet stamped with ``t_s`` (seconds: since the flight started, or since the epoch)."""
-        if self._file.closed:
+        if self._fd is None:
             return
-        self._file.write(struct.pack(">Q", max(0, int(round(t_s * 1e6)))) + bytes(packet))
+        self._pending += struct.pack(">Q", max(0, int(round(t_s * 1e6)))) + bytes(packet)
+        self._pending_records += 1
         self.records += 1
         now = time.monotonic()
         if now - self._last_flush >= self._flush_every_s:
-            self._file.flush()
+            self.flush()
             self._last_flush = now
 
     def flush(self) -> None:
-        if not self._file.closed:
-            self._file.flush()
+        """Write out the records held in memory (on failure: counted, dropped)."""
+        if self._fd is None or not self._pending:
+            return
+        try:
+            write_whole(self._fd, bytes(self._pending))
+        except OSError as exc:
+            self.dropped_records += self._pending_records
+            self.failures.record(self.path.name, exc)
+        self._pending.clear()
+        self._pending_records = 0
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._file.flush()
-            self._file.close()
+        if self._fd is not None:
+            self.flush()
+            try:
+                os.close(self._fd)
+            except OSError as exc:
+                self.failures.record(self.path.name, exc)
+            self._fd = None
 
     def __enter__(self) -> "TlogWriter":
         return self

@@ -7,7 +7,9 @@
     dualnav-sim campaign --runs 30 --jobs 2  # Monte Carlo campaign of lq, fisher-distance, fisher-drift
 
 User errors (a bad mission, a missing map, a busy port, a companion that never connects) print one
-line and exit with status 2; the logs written so far stay in the output folder.
+line and exit with status 2; the logs written so far stay in the output folder. A flight whose
+companion died during it exits with status 1 after its companion's last error line; SIGTERM and
+SIGINT end a flight with ``"end_reason": "interrupted"`` in its summary and status 130.
 """
 
 from __future__ import annotations
@@ -120,6 +122,16 @@ def _fly(args) -> int:
     keys = ("end_reason", "reached_target", "crashed", "sim_time_s", "wall_time_s", "realtime_factor",
             "final_horizontal_error_m", "horizontal_rmse_m", "final_miss_distance_m", "failsafes")
     log.info("flight done -> %s\n%s", out, json.dumps({k: summary[k] for k in keys}, indent=2))
+    failed = summary["log_write_failures"]
+    if failed["sim"] or failed["companion"]:
+        log.warning("log writes failed during the flight (it flew on): %s",
+                    ", ".join([f"{name} {n}" for name, n in failed["sim"].items()]
+                              + ([f"companion {failed['companion']}"] if failed["companion"] else [])))
+    died = summary.get("companion_died")
+    if died:
+        log.error("the companion exited with status %s at t=%.1f s%s", died["exit_code"], died["t_s"],
+                  f": {died['last_error']}" if died["last_error"] else "")
+        return 1
     return 0
 
 
@@ -127,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    logging.raiseExceptions = False  # a log line that cannot be written is lost, not a traceback
     if args.command == "missions":
         for name in builtin_missions():
             m = load_mission(name)

@@ -32,7 +32,6 @@ real-time factor, so that delays are timed between frames too.
 from __future__ import annotations
 
 import contextlib
-import csv
 import logging
 import math
 import select
@@ -51,12 +50,14 @@ from sim.jsbsim_plant import JSBSimPlant
 from sim.link_faults import FaultyChannel
 from sim.mavlink_endpoint import UdpEndpoint
 from sim.sensors import altimeter_reading, height_above_terrain, velocity_reading
+from link.log_files import RowLog, WriteFailures
 from link.tlog import TlogWriter
 from link.signing import load_signing_key, setup_signing
 from sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
 from terrain.terrain_map import GeodeticOrigin
 
-__all__ = ["Flight", "FlightOutcome", "true_start_state", "mission_items", "TRUTH_COLUMNS", "TOUCHDOWN_M"]
+__all__ = ["Flight", "FlightOutcome", "true_start_state", "mission_items", "TRUTH_COLUMNS", "ESTIMATE_COLUMNS",
+           "TOUCHDOWN_M"]
 
 #: Height above the terrain at which a landing vehicle is on the ground, m.
 TOUCHDOWN_M = 1.0
@@ -66,6 +67,22 @@ log = logging.getLogger(__name__)
 
 TRUTH_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
                  "un_m_s2", "ue_m_s2", "ud_m_s2", "autopilot_mode", "height_above_terrain_m")
+
+#: ``estimates.csv``: the companion's published estimate (ODOMETRY) and the covariance entries shown.
+ESTIMATE_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
+                    "var_nn_m2", "cov_ne_m2", "var_ee_m2", "var_dd_m2")
+
+
+def truth_row_text(row) -> str:
+    """One ``truth.csv`` line: floats with 6 decimals, integers (the autopilot mode) as they are."""
+    return ",".join(f"{v:.6f}" if isinstance(v, float) else str(v) for v in row)
+
+
+def estimate_row_text(t_s: float, mean, cov) -> str:
+    """One ``estimates.csv`` line (:data:`ESTIMATE_COLUMNS`): time with 3 decimals, the rest ``%.6g``."""
+    cov = np.asarray(cov, dtype=float).reshape(6, 6)
+    row = [t_s, *np.asarray(mean, dtype=float)[:6], cov[0, 0], cov[0, 1], cov[1, 1], cov[2, 2]]
+    return ",".join(f"{v:.6g}" if i else f"{v:.3f}" for i, v in enumerate(row))
 
 
 _WAYPOINT_COMMANDS = {"waypoint": mavlink.MAV_CMD_NAV_WAYPOINT, "loiter": mavlink.MAV_CMD_NAV_LOITER_TIME,
@@ -142,9 +159,11 @@ class Flight:
         self.plant = JSBSimPlant(*self._origin(), self.start_state, mission.plant.damping_c,
                                  dt_s=mission.sim.jsbsim_dt_s)
         self.outcome = FlightOutcome()
+        #: failed log writes by file: warnings, never a reason to stop flying (link.log_files)
+        self.write_failures = WriteFailures(log)
         # Files and sockets last, and all closed again if any of them cannot be opened.
         with contextlib.ExitStack() as opened:
-            self.tlog = opened.enter_context(TlogWriter(self.out_dir / "flight.tlog"))
+            self.tlog = opened.enter_context(TlogWriter(self.out_dir / "flight.tlog", failures=self.write_failures))
             self.link = UdpEndpoint(f"udpin:127.0.0.1:{port}", lk.vehicle_system_id, lk.vehicle_component_id,
                                     clock=lambda: self.t_s, tlog=self.tlog, name="companion link",
                                     peer_ids={(lk.companion_system_id, lk.companion_component_id)},
@@ -164,10 +183,15 @@ class Flight:
                 if self.gcs is not None:
                     setup_signing(self.gcs.mav, self.signing_key, link_id=1, sign_outgoing=False,
                                   allow_unsigned_callback=lambda mav, msgid: msgid in OBSERVER_MSGIDS)
-            self._truth_file = opened.enter_context(open(self.out_dir / "truth.csv", "w", newline=""))
+            # Written row by row as they come, so that a killed sim keeps them (link.log_files.RowLog).
+            self._truth_log = opened.enter_context(RowLog(self.out_dir / "truth.csv", self.write_failures,
+                                                          ",".join(TRUTH_COLUMNS)))
+            self._estimates_log = opened.enter_context(RowLog(self.out_dir / "estimates.csv", self.write_failures,
+                                                              ",".join(ESTIMATE_COLUMNS)))
+            self._diagnostics_log = opened.enter_context(RowLog(self.out_dir / "diagnostics.csv",
+                                                                self.write_failures, "t_s,name,value"))
             opened.pop_all()
-        self._truth_csv = csv.writer(self._truth_file)
-        self._truth_csv.writerow(TRUTH_COLUMNS)
+        self._estimates_logged = self._diagnostics_logged = 0
         self.vehicle = VehicleProtocol(self.link, self.autopilot,
                                        (lk.companion_system_id, lk.companion_component_id),
                                        (lk.vehicle_system_id, lk.vehicle_component_id),
@@ -229,7 +253,19 @@ class Flight:
 
     def _write_truth(self, row) -> None:
         self.outcome.truth.append(row)
-        self._truth_csv.writerow([f"{v:.6f}" if isinstance(v, float) else v for v in row])
+        self._truth_log.write_line(truth_row_text(row))
+
+    def log_companion_series(self) -> None:
+        """Append what the companion published since the last call to ``estimates.csv`` and
+        ``diagnostics.csv`` (``t_s,name,value``): what the vehicle received, in a form a campaign or a
+        notebook reads without a tlog parser."""
+        companion = self.vehicle.companion
+        for t, mean, cov in companion.estimates[self._estimates_logged:]:
+            self._estimates_log.write_line(estimate_row_text(t, mean, cov))
+        self._estimates_logged = len(companion.estimates)
+        for t, name, value in companion.diagnostics_log[self._diagnostics_logged:]:
+            self._diagnostics_log.write_line(f"{t:.3f},{name},{value:.6g}")
+        self._diagnostics_logged = len(companion.diagnostics_log)
 
     # ------------------------------------------------------------------ the loop
 
@@ -340,6 +376,7 @@ class Flight:
             mark = clock()
             # 3. traffic and end conditions
             self.poll(0.0)
+            self.log_companion_series()
             prof["mavlink_in"] += clock() - mark
             mark = clock()
             if self.vehicle.companion.in_target:
@@ -386,12 +423,14 @@ class Flight:
         self.outcome.sim_time_s = self.t_s
         self.outcome.wall_time_s = time.monotonic() - wall_start
         self.poll(0.0)
+        self.log_companion_series()
         return self.outcome
 
     def close(self) -> None:
-        """Flush and close every log; close the sockets."""
-        self._truth_file.flush()
-        self._truth_file.close()
+        """Write out and close every log; close the sockets."""
+        self.log_companion_series()
+        for row_log in (self._truth_log, self._estimates_log, self._diagnostics_log):
+            row_log.close()
         self.tlog.close()
         self.link.close()
         if self.gcs is not None:

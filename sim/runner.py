@@ -12,14 +12,26 @@ companion, and writes into the output folder:
 - ``summary.json``; ``trajectory.png``; ``errors.png``;
 - ``companion.log``, ``companion.stderr`` and ``particles/`` from the companion.
 
-Logs are flushed and closed whatever happens (a failed companion, Ctrl-C, a crash of the loop).
+No log is flight-critical (:mod:`link.log_files`): the CSVs are written row by row as the flight goes
+(a SIGKILL keeps every row but the one being written), a write that fails (full disk, read-only
+folder) is a warning counted in ``summary.json`` ``log_write_failures``, and the flight goes on.
+``summary.json`` is written at the start with ``"end_reason": "running"`` into space held for the
+final one, so a full disk cannot cost it and a killed sim leaves one that says it never finished;
+SIGTERM or SIGINT (Ctrl-C) stop the companion and write the summary with ``"end_reason":
+"interrupted"``. It is strict JSON: a figure that is not a finite number is ``null``, its reason in
+``nulls``. A companion that dies on its own (not a scheduled fault) is in ``companion_died``, with the
+last error line it wrote, and ``dualnav-sim fly`` exits with status 1.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import math
+import signal
 import subprocess
+import threading
 import sys
 import time
 from collections import Counter
@@ -28,13 +40,17 @@ from pathlib import Path
 import numpy as np
 
 from link.diagnostics import MODE_CODES, fallback_cause_name
+from link.log_files import reserve_file, rewrite_reserved
 from missions import Mission, dump_mission
 from sim.flight import Flight
 from sim.flight_report import estimation_errors, read_particle_snapshots
 from sim.plots import plot_errors, plot_trajectory
 
 __all__ = ["fly", "FlightError", "write_plots", "last_error_line", "die_with_parent", "CompanionProcess",
-           "wait_until_ready"]
+           "wait_until_ready", "strict_json", "SUMMARY_RESERVE_BYTES"]
+
+#: Disk space held for ``summary.json`` from the start of a flight (a summary is a few kB).
+SUMMARY_RESERVE_BYTES = 256 * 1024
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +116,9 @@ class CompanionProcess:
         self.killed_at_s: list[float] = []
         self.restarted_at_s: list[float] = []
         self.port: int | None = None
+        self._killed: set[int] = set()  # pids this runner killed on schedule
+        #: a companion that exited on its own during the flight: t_s, exit_code, last_error
+        self.died: dict | None = None
 
     def start(self, port: int, resume: bool = False) -> None:
         self.port = port
@@ -115,11 +134,25 @@ class CompanionProcess:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
+    def note_death(self, t_s: float) -> None:
+        """Record (once) a companion that exited by itself, with the last error line it wrote."""
+        if self.died is not None or self.proc is None or self.proc.poll() is None or self.proc.pid in self._killed:
+            return
+        if self.stderr_file is not None:
+            self.stderr_file.flush()
+        reason = (last_error_line(self.out_dir / "companion.stderr", fallback_to_last_line=True)
+                  or last_error_line(self.out_dir / "companion.log"))
+        self.died = {"t_s": round(t_s, 3), "exit_code": self.proc.returncode, "last_error": reason}
+        log.error("t=%.1f s: the companion exited with status %s%s", t_s, self.proc.returncode,
+                  f": {reason}" if reason else "")
+
     def on_frame(self, flight: Flight, t_s: float) -> None:
-        """Kill and restart on schedule (called by the flight loop at every frame)."""
+        """Kill and restart on schedule, note a death (called by the flight loop at every frame)."""
+        self.note_death(t_s)
         if self.kills and t_s >= self.kills[0] - 1e-9:
             self.kills.pop(0)
             if self.alive():
+                self._killed.add(self.proc.pid)
                 self.proc.kill()
                 self.proc.wait(10)
                 self.killed_at_s.append(t_s)
@@ -228,68 +261,129 @@ class _Progress:
                  diag.get("ess", float("nan")))
 
 
+@contextlib.contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM ignored while the logs are closed and the summary written (main thread only:
+    elsewhere signals are not ours to handle)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = None,
         external_companion: bool = False, port: int | None = None, plots: bool = True) -> dict:
-    """Fly one mission; return the summary (also written to ``out_dir/summary.json``)."""
+    """Fly one mission; return the summary (also written to ``out_dir/summary.json``).
+
+    Raises :class:`FlightError` if the flight could not be flown (``summary.json`` then says
+    ``"end_reason": "error"`` and why) and ``KeyboardInterrupt`` after writing the summary of an
+    interrupted one (``"end_reason": "interrupted"``)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mission_path = out_dir / "mission.toml"
     mission_path.write_text(dump_mission(mission))
+    summary_path = out_dir / "summary.json"
+    identity = {"mission": mission.name, "policy": mission.policy.name, "seed": mission.seed}
+    reserve_file(summary_path, json.dumps({**identity, "end_reason": "running"}), SUMMARY_RESERVE_BYTES)
     port = mission.link.port if port is None else port
-    flight = Flight(mission, terrain, out_dir, port=port, gcs_url=gcs_url)
-    companion = None
-    outcome = None
-    companion_exit = None
     try:
-        if external_companion:
-            log.info("waiting for a companion on udp 127.0.0.1:%d (mission file for it: %s)", flight.port,
-                     mission_path)
-            alive = lambda: True  # noqa: E731
-            on_frame = None
-        else:
-            companion = CompanionProcess(mission, mission_path, out_dir)
-            companion.start(flight.port)
-            alive, on_frame = companion.alive, companion.on_frame
-        not_ready = wait_until_ready(flight, mission.link.connect_timeout_s, alive)
-        if not_ready is not None:
-            if companion is not None and not companion.alive():
-                companion.stderr_file.flush()
-                reason = last_error_line(out_dir / "companion.stderr")
-                raise FlightError(f"the companion exited with status {companion.proc.returncode} before connecting"
-                                  + (f": {reason}" if reason else f" (see {out_dir / 'companion.stderr'})"))
-            raise FlightError(not_ready)
-        log.info("companion connected; flying %s (%s, policy %s, seed %d)", mission.name, mission.sim.mode,
-                 mission.policy.name, mission.seed)
-        outcome = flight.run(alive=alive, progress=_Progress(mission), on_frame=on_frame)
-    finally:
+        flight = Flight(mission, terrain, out_dir, port=port, gcs_url=gcs_url)
+    except BaseException as exc:
+        _write_summary(summary_path, {**identity, "end_reason": "error", "error": str(exc)})
+        raise
+    companion = None
+    companion_exit = None
+    interrupted = False
+    try:
+        try:
+            if external_companion:
+                log.info("waiting for a companion on udp 127.0.0.1:%d (mission file for it: %s)", flight.port,
+                         mission_path)
+                alive = lambda: True  # noqa: E731
+                on_frame = None
+            else:
+                companion = CompanionProcess(mission, mission_path, out_dir)
+                companion.start(flight.port)
+                alive, on_frame = companion.alive, companion.on_frame
+            not_ready = wait_until_ready(flight, mission.link.connect_timeout_s, alive)
+            if not_ready is not None:
+                if companion is not None and not companion.alive():
+                    companion.stderr_file.flush()
+                    reason = last_error_line(out_dir / "companion.stderr")
+                    raise FlightError(f"the companion exited with status {companion.proc.returncode} before "
+                                      "connecting" + (f": {reason}" if reason else
+                                                      f" (see {out_dir / 'companion.stderr'})"))
+                raise FlightError(not_ready)
+            log.info("companion connected; flying %s (%s, policy %s, seed %d)", mission.name, mission.sim.mode,
+                     mission.policy.name, mission.seed)
+            flight.run(alive=alive, progress=_Progress(mission), on_frame=on_frame)
+        except KeyboardInterrupt:
+            interrupted = True
+            outcome = flight.outcome
+            outcome.end_reason = "interrupted"
+            outcome.sim_time_s = flight.t_s
+            if flight._wall_start is not None:
+                outcome.wall_time_s = time.monotonic() - flight._wall_start
+            log.warning("interrupted at t=%.1f s: stopping the companion, writing the logs", flight.t_s)
+    except BaseException as exc:
+        with _signals_held():
+            flight.close()
+            if companion is not None:
+                companion.stop()
+            _write_summary(summary_path, {**identity, "end_reason": "error", "error": str(exc)})
+        raise
+    with _signals_held():
+        if companion is not None:
+            companion.note_death(flight.t_s)
         flight.close()
         if companion is not None:
             companion_exit = companion.stop()
-    write_companion_series(out_dir, flight)
-    summary = build_summary(mission, flight, outcome, companion_exit, companion)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if plots:
-        write_plots(out_dir, mission, terrain, flight)
+        if plots and not interrupted:
+            flight.write_failures.attempt("plots", write_plots, out_dir, mission, terrain, flight)
+        summary = build_summary(mission, flight, flight.outcome, companion_exit, companion)
+        _write_summary(summary_path, summary)
+    if interrupted:
+        raise KeyboardInterrupt
     return summary
 
 
-ESTIMATE_COLUMNS = ("t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
-                    "var_nn_m2", "cov_ne_m2", "var_ee_m2", "var_dd_m2")
+def _write_summary(path: Path, summary: dict) -> None:
+    """Strict JSON into the space :func:`fly` reserved (raises :class:`FlightError` if it cannot)."""
+    try:
+        rewrite_reserved(path, json.dumps(strict_json(summary), indent=2, allow_nan=False) + "\n")
+    except OSError as exc:
+        raise FlightError(f"cannot write {path} ({exc.strerror or exc})") from None
 
 
-def write_companion_series(out_dir: Path, flight: Flight) -> None:
-    """``estimates.csv`` (:data:`ESTIMATE_COLUMNS`) and ``diagnostics.csv`` (``t_s,name,value``): what the
-    vehicle received from the companion, in a form a campaign or a notebook reads without a tlog parser."""
-    with open(out_dir / "estimates.csv", "w", newline="") as f:
-        f.write(",".join(ESTIMATE_COLUMNS) + "\n")
-        for t, mean, cov in flight.vehicle.companion.estimates:
-            cov = np.asarray(cov, dtype=float).reshape(6, 6)
-            row = [t, *np.asarray(mean, dtype=float)[:6], cov[0, 0], cov[0, 1], cov[1, 1], cov[2, 2]]
-            f.write(",".join(f"{v:.6g}" if i else f"{v:.3f}" for i, v in enumerate(row)) + "\n")
-    with open(out_dir / "diagnostics.csv", "w", newline="") as f:
-        f.write("t_s,name,value\n")
-        for t, name, value in flight.vehicle.companion.diagnostics_log:
-            f.write(f"{t:.3f},{name},{value:.6g}\n")
+#: Why a summary figure can be null, where something more specific than "not finite" is known.
+_NULL_REASONS = {"min_height_above_terrain_m": "the vehicle was never over the map (no terrain height under it)"}
+
+
+def strict_json(summary: dict) -> dict:
+    """A copy of ``summary`` whose floats are all finite: each NaN or infinity becomes ``None`` and its
+    dotted path goes into ``summary["nulls"]`` with the reason, so that the file is strict JSON
+    (RFC 8259 has no NaN) and a reader learns why a figure is missing."""
+    nulls: dict[str, str] = {}
+
+    def clean(value, path: str):
+        if isinstance(value, float) and not math.isfinite(value):
+            nulls[path] = _NULL_REASONS.get(path, f"not a finite number ({value!r})")
+            return None
+        if isinstance(value, dict):
+            return {k: clean(v, f"{path}.{k}" if path else str(k)) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [clean(v, f"{path}[{i}]") for i, v in enumerate(value)]
+        return value
+
+    cleaned = clean(summary, "")
+    if nulls:
+        cleaned["nulls"] = {**cleaned.get("nulls", {}), **nulls}
+    return cleaned
 
 
 def _errors_of(flight: Flight):
@@ -416,6 +510,10 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "companion_killed_at_s": [] if companion is None else companion.killed_at_s,
         "companion_restarted_at_s": [] if companion is None else companion.restarted_at_s,
         "companion_exit_code": companion_exit,
+        "companion_died": None if companion is None else companion.died,
+        # failed writes by file (sim) and in all (companion): warnings, the flight flew on (link.log_files)
+        "log_write_failures": {"sim": dict(sorted(flight.write_failures.counts.items())),
+                               "companion": counter_total(v for _, name, v in diag_log if name == "log_fail")},
         "messages": {"sent": dict(sorted(flight.link.sent.items())),
                      "received": dict(sorted(flight.link.received.items()))},
         "events": [{"t_s": round(t, 3), "text": text} for t, text in flight.vehicle.statustexts],
