@@ -28,13 +28,14 @@ then re-initialises its filter in one of two ways (it logs which):
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bridge_gap", "widened_prior", "save_checkpoint", "load_checkpoint", "CheckpointError",
+__all__ = ["bridge_gap", "widened_prior", "save_npz_atomically", "save_checkpoint", "load_checkpoint", "CheckpointError",
            "CHECKPOINT_NAME"]
 
 log = logging.getLogger(__name__)
@@ -77,17 +78,28 @@ def widened_prior(prior_mean: np.ndarray, prior_std: np.ndarray, elapsed_s: floa
     return mean, std
 
 
+def save_npz_atomically(path: str | Path, compressed: bool = False, **arrays) -> Path:
+    """``np.savez`` to ``path`` through a temporary file renamed over it, so that a reader (or a restart)
+    meets the old file or the new one, never half of one; on failure (a full disk) the temporary file
+    is removed and the ``OSError`` raised."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            (np.savez_compressed if compressed else np.savez)(f, **arrays)
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    return path
+
+
 def save_checkpoint(directory: str | Path, filter_state: dict, identity: dict) -> Path:
-    """Write ``checkpoint.npz`` atomically (temporary file, then rename); returns its path."""
-    directory = Path(directory)
-    path = directory / CHECKPOINT_NAME
-    tmp = directory / (CHECKPOINT_NAME + ".tmp")
+    """Write ``checkpoint.npz`` atomically (:func:`save_npz_atomically`); returns its path."""
     arrays = {f"filter_{k}": np.asarray(v) for k, v in filter_state.items()}
     arrays.update({f"id_{k}": np.asarray(v) for k, v in identity.items()})
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
-    return path
+    return save_npz_atomically(Path(directory) / CHECKPOINT_NAME, **arrays)
 
 
 def load_checkpoint(directory: str | Path, identity: dict) -> dict:

@@ -44,7 +44,8 @@ from companion.particle_filter import ParticleFilter, ParticleFilterError, Poste
 from companion.plant_model import PlantModel
 from companion.stream_clock import StreamClock
 from companion.policy import FALLBACK_CAUSES, MODE_CODES, PolicyResult, make_policy
-from companion.restart import CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, widened_prior
+from companion.restart import (CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, save_npz_atomically,
+                               widened_prior)
 from link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading, mavlink
 from link.flight_modes import do_set_mode_params
 from link.log_files import WriteFailures
@@ -735,8 +736,9 @@ class CompanionService:
         n = min(self.snapshot_size, len(particles))
         idx = self._snap_rng.choice(len(particles), size=n, replace=True, p=weights / weights.sum())
         path = self.log_dir / "particles" / f"t_{int(round(posterior.time_s * 1000)):09d}.npz"
-        self.write_failures.attempt("particles/", np.savez_compressed, path, time_s=posterior.time_s,
-                                    particles=particles[idx], mean=posterior.mean, cov=posterior.cov)
+        self.write_failures.attempt("particles/", save_npz_atomically, path, compressed=True,
+                                    time_s=posterior.time_s, particles=particles[idx], mean=posterior.mean,
+                                    cov=posterior.cov)
 
     def finish(self) -> None:
         """Final snapshot, counters to the log, the profile to ``companion_profile.json``."""

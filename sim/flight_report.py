@@ -14,11 +14,15 @@ Only what an outsider could read is used: the ``.tlog`` and ``truth.csv``.
 from __future__ import annotations
 
 import csv
+import logging
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 __all__ = ["ErrorSeries", "estimation_errors", "read_truth_csv", "read_estimates_from_tlog",
            "read_particle_snapshots", "tlog_message_counts"]
@@ -112,11 +116,15 @@ def tlog_message_counts(path: str | os.PathLike) -> dict[str, dict[str, int]]:
 
 
 def read_particle_snapshots(folder: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
-    """The companion's particle snapshots ``(t_s, particles (n, 6))``, in time order."""
+    """The companion's particle snapshots ``(t_s, particles (n, 6))``, in time order; a snapshot that
+    cannot be read (cut short by a full disk or a kill) is left out with a warning."""
     folder = Path(folder)
     out = []
     for path in sorted(folder.glob("t_*.npz")):
-        with np.load(path) as data:
-            out.append((float(data["time_s"]), np.array(data["particles"])))
+        try:
+            with np.load(path) as data:
+                out.append((float(data["time_s"]), np.array(data["particles"])))
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+            log.warning("%s: unreadable particle snapshot left out (%s)", path, exc)
     out.sort(key=lambda item: item[0])
     return out
