@@ -14,7 +14,9 @@ key is in use.
 
 Signing setup on a pymavlink ``MAVLink`` object (:func:`setup_signing`) follows pymavlink's own
 ``mavfile.setup_signing``: the timestamp starts at the wall-clock time since 2015-01-01 in units of
-10 µs, as the MAVLink signing specification requires, and grows by one per signed packet.
+10 µs, as the MAVLink signing specification requires, and grows by one per signed packet. Across
+processes (``state=``, :mod:`link.signing_state`): it starts at ``max(stored + 1, now)``, catches up
+with the wall clock about every second, and the streams an earlier process accepted are remembered.
 """
 
 from __future__ import annotations
@@ -77,8 +79,13 @@ def signing_timestamp_now() -> int:
     return int(max(time.time() - _EPOCH_2015, 0.0) * 100_000)
 
 
-def setup_signing(mav, key: bytes, link_id: int = 0, sign_outgoing: bool = True, allow_unsigned_callback=None) -> None:
+def setup_signing(mav, key: bytes, link_id: int = 0, sign_outgoing: bool = True, allow_unsigned_callback=None,
+                  state=None) -> None:
     """Configure a pymavlink ``MAVLink`` object to sign what it sends and check what it receives.
+
+    With ``state`` (a :class:`link.signing_state.SigningStateFile`), the timestamp starts at
+    ``max(stored + 1, now)`` and the streams' last timestamps of earlier processes are loaded, so that
+    their recorded packets are replays; without it, at the wall clock with no memory of streams.
 
     The check is :func:`check_signature`, not pymavlink's own ``MAVLink.check_signature``: pymavlink
     (2.4.50) records a packet's timestamp as the newest of its stream *before* it compares the
@@ -95,6 +102,8 @@ def setup_signing(mav, key: bytes, link_id: int = 0, sign_outgoing: bool = True,
     mav.signing.timestamp = signing_timestamp_now()
     mav.check_signature = lambda msgbuf, src_system, src_component: check_signature(
         mav.signing, msgbuf, src_system, src_component)
+    if state is not None:
+        state.attach(mav)
 
 
 #: A new stream's first timestamp may be at most this far behind ours (pymavlink's and the MAVLink
