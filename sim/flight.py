@@ -53,6 +53,7 @@ from sim.mavlink_endpoint import UdpEndpoint
 from sim.sensors import altimeter_reading, height_above_terrain, velocity_reading
 from link.tlog import TlogWriter
 from link.signing import load_signing_key, setup_signing
+from link.signing_state import SigningStateFile
 from sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
 from terrain.terrain_map import GeodeticOrigin
 
@@ -130,6 +131,8 @@ class Flight:
             ("telemetry", "lockstep_wait", "mavlink_in", "autopilot_and_logs", "jsbsim", "realtime_wait"), 0.0)
         key_path = mission.resolve_signing_key_path()
         self.signing_key = None if key_path is None else load_signing_key(key_path)
+        # Timestamps and streams of earlier flights with this key (link.signing_state), read now only.
+        self.signing_state = None if key_path is None else SigningStateFile(key_path)
         self.faults_to_companion = self.faults_to_vehicle = self.tap = None
         if lk.faults.active:
             rng_to_companion, rng_to_vehicle = self.streams["link"].spawn(2)
@@ -160,10 +163,11 @@ class Flight:
                 # out unsigned (an observer without the key can watch); of what comes back, only
                 # unsigned requests that change nothing are answered (OBSERVER_MSGIDS), and a wrongly
                 # signed packet is refused even of those types (sim.mavlink_endpoint.parse_datagram).
-                setup_signing(self.link.mav, self.signing_key, link_id=0)
+                setup_signing(self.link.mav, self.signing_key, link_id=0, state=self.signing_state)
                 if self.gcs is not None:
                     setup_signing(self.gcs.mav, self.signing_key, link_id=1, sign_outgoing=False,
-                                  allow_unsigned_callback=lambda mav, msgid: msgid in OBSERVER_MSGIDS)
+                                  allow_unsigned_callback=lambda mav, msgid: msgid in OBSERVER_MSGIDS,
+                                  state=self.signing_state)
             self._truth_file = opened.enter_context(open(self.out_dir / "truth.csv", "w", newline=""))
             opened.pop_all()
         self._truth_csv = csv.writer(self._truth_file)
@@ -226,6 +230,7 @@ class Flight:
             self.vehicle.handle_gcs(self.t_s, wall, self.gcs.poll())
         if self.signing_key is not None:
             self.vehicle.report_signature_rejections(self.t_s)
+            self.signing_state.tick()
 
     def _write_truth(self, row) -> None:
         self.outcome.truth.append(row)
@@ -389,10 +394,12 @@ class Flight:
         return self.outcome
 
     def close(self) -> None:
-        """Flush and close every log; close the sockets."""
+        """Flush and close every log; close the sockets; save the signing state."""
         self._truth_file.flush()
         self._truth_file.close()
         self.tlog.close()
         self.link.close()
         if self.gcs is not None:
             self.gcs.close()
+        if self.signing_state is not None:
+            self.signing_state.close()

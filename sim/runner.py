@@ -404,6 +404,7 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         # messages with the companion's ids from a second endpoint while the bound one was alive, by type
         "second_endpoint_refused": dict(sorted(flight.vehicle.foreign_endpoint.items())),
         "signing": {"enabled": flight.signing_key is not None,
+                    "state_file_problems": 0 if flight.signing_state is None else flight.signing_state.problems,
                     "rejected": {f"{reason} {kind}": n for (reason, kind), n
                                  in sorted(flight.link.signature_rejections.items())},
                     "rejected_on_gcs": ({} if flight.gcs is None else
