@@ -57,10 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     from companion.service import CompanionService
     from companion.startup import StartupAnnouncer
     from link.signing import key_fingerprint, load_signing_key
+    from link.signing_state import SigningStateFile
     from link.tlog import TlogWriter
     from terrain import TerrainError, load_map
 
-    tlog = None
+    tlog = link = None
     try:
         mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy,
                                                                   policy__solve_budget=args.solve_budget)
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         link = CompanionLink(args.connect, lk.companion_system_id, lk.companion_component_id,
                              vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id), tlog=tlog)
         if key is not None:
-            link.enable_signing(key)
+            link.enable_signing(key, state=SigningStateFile(key_path))
             log.info("MAVLink 2 signing on (key id %s)", key_fingerprint(key))
         # The map and the solver can take seconds on a full-size DEM: heart-beat (MAV_STATE_BOOT) meanwhile and
         # say what is being done, so that the vehicle tells a slow start from a dead link.
@@ -85,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             service = CompanionService(mission, terrain, link, log_dir=args.log_dir, resume=args.resume)
     except (MissionError, TerrainError, ConnectionError, ValueError, OSError) as exc:
         log.error("%s", exc)
+        if link is not None:
+            link.close()  # also saves the signing state: the heartbeats it sent while starting up count
         if tlog is not None:
             tlog.close()
         return 2

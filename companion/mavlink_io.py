@@ -10,7 +10,10 @@ numpy arrays in SI units and NED.
 
 Signing (:meth:`CompanionLink.enable_signing`): everything sent is signed, nothing unsigned or
 wrongly signed is accepted (no unsigned-message callback is installed), and each refusal is counted
-by reason (``unsigned``, ``bad signature``, ``replayed``) in ``signature_rejections``.
+by reason (``unsigned``, ``bad signature``, ``replayed``) in ``signature_rejections``. With a
+:class:`link.signing_state.SigningStateFile` the timestamps outlive the process (saved about every
+second from :meth:`CompanionLink.drain` and at :meth:`CompanionLink.close`), so a recording of an
+earlier flight is refused as a replay.
 
 ``tlog``: if given, every packet sent and every message received is written to it (what this side
 actually saw, which with a faulty link differs from the vehicle's ``flight.tlog``), stamped with the
@@ -64,12 +67,15 @@ class CompanionLink:
         self.bad_packets = 0
         self.signature_rejections: Counter[str] = Counter()
         self.tlog = tlog
+        self.signing_state = None
         if tlog is not None:
             self.mav.file = _LoggedWriter(self.conn, tlog)
 
-    def enable_signing(self, key: bytes, link_id: int = 0) -> None:
-        """Sign what is sent; accept only messages correctly signed with ``key`` (replays refused)."""
-        setup_signing(self.mav, key, link_id=link_id, sign_outgoing=True, allow_unsigned_callback=None)
+    def enable_signing(self, key: bytes, link_id: int = 0, state=None) -> None:
+        """Sign what is sent; accept only messages correctly signed with ``key`` (replays refused, also of
+        earlier processes if ``state``, a :class:`link.signing_state.SigningStateFile`, is given)."""
+        setup_signing(self.mav, key, link_id=link_id, sign_outgoing=True, allow_unsigned_callback=None, state=state)
+        self.signing_state = state
 
     def wait(self, timeout_s: float) -> None:
         """Block until traffic arrives or ``timeout_s`` passes."""
@@ -80,6 +86,8 @@ class CompanionLink:
 
     def drain(self) -> list:
         """Every message that is waiting, in arrival order (bad packets are counted and dropped)."""
+        if self.signing_state is not None:
+            self.signing_state.tick()
         if isinstance(self.conn, mavutil.mavudp):
             return self._drain_datagrams()
         messages = []
@@ -189,6 +197,8 @@ class CompanionLink:
             self._send(self.mav.statustext_encode(severity, chunk, message_id, seq))
 
     def close(self) -> None:
+        if self.signing_state is not None:
+            self.signing_state.close()
         try:
             self.conn.close()
         except OSError:
