@@ -249,8 +249,9 @@ class SigningStateFile:
                 try:
                     theirs = read_state_file(self.path)
                 except SigningStateError as exc:
-                    self._problem("corrupt", f"signing state {self.path}: corrupt ({exc}); rewriting it from "
-                                             "this process's timestamps")
+                    # the same kind as a failed read at start: one warning for one corrupt file
+                    self._problem("read", f"signing state {self.path}: corrupt ({exc}); rewriting it from "
+                                          "this process's timestamps")
                     theirs = SigningState()
                 merged = SigningState(merge_newest(theirs.sent, ours.sent), merge_newest(theirs.received, ours.received))
                 self._replace(format_state(merged))

@@ -169,8 +169,8 @@ def test_a_corrupt_state_file_is_one_warning_and_the_wall_clock(key_file, conten
         assert before <= mav.signing.timestamp <= signing_timestamp_now()
         assert state.save() and state.problems == 2  # the read, then the corrupt file found when saving
     warnings = [r.getMessage() for r in caplog.records]
-    assert len(warnings) == 2 and "cannot be read" in warnings[0] and "corrupt" in warnings[1]
-    assert all("\n" not in w for w in warnings)
+    assert len(warnings) == 1 and "cannot be read" in warnings[0] and "starting from the wall clock" in warnings[0]
+    assert "\n" not in warnings[0]
     assert parse_state(state_path_for(key_file).read_text()).sent  # rewritten, usable again
 
 
