@@ -204,9 +204,9 @@ class SigningStateFile:
 
     # ------------------------------------------------------------------ the connections
 
-    def attach(self, mav) -> None:
+    def attach(self, mav, persist: bool = True) -> None:
         """Start ``mav``'s timestamp at ``max(stored + 1, now)`` and load every stream's last timestamp
-        (rules 1 and 2); from now on its timestamps are saved with the others."""
+        (rules 1 and 2); from now on its timestamps are saved with the others (unless not ``persist``)."""
         stream = self._own_stream(mav)
         floors = replay_floors(self.loaded)
         now = max(mav.signing.timestamp, self._wall_timestamp())
@@ -214,7 +214,13 @@ class SigningStateFile:
         for received, timestamp in floors.items():
             if timestamp > mav.signing.stream_timestamps.get(received, -1):
                 mav.signing.stream_timestamps[received] = timestamp
-        self._mavs.append(mav)
+        if persist:
+            self._mavs.append(mav)
+
+    def load_only(self) -> "_LoadOnly":
+        """For ``setup_signing(state=...)`` of a connection that only watches (``sim.vehicle.SetpointTap``):
+        it refuses what the others refuse, and nothing of it is ever saved."""
+        return _LoadOnly(self)
 
     @staticmethod
     def _own_stream(mav) -> Stream:
@@ -301,6 +307,16 @@ class SigningStateFile:
         if kind not in self._warned:
             self._warned.add(kind)
             log.warning("%s (further such problems are counted, not logged)", message)
+
+
+class _LoadOnly:
+    """:meth:`SigningStateFile.load_only`."""
+
+    def __init__(self, state: SigningStateFile):
+        self._state = state
+
+    def attach(self, mav) -> None:
+        self._state.attach(mav, persist=False)
 
 
 def _reason(exc: Exception) -> str:

@@ -140,7 +140,8 @@ class Flight:
             self.faults_to_vehicle = FaultyChannel(lk.faults.to_vehicle, rng_to_vehicle, "to vehicle")
             self.tap = SetpointTap((lk.companion_system_id, lk.companion_component_id),
                                    None if self.signing_key is None else
-                                   lambda mav: setup_signing(mav, self.signing_key, sign_outgoing=False))
+                                   lambda mav: setup_signing(mav, self.signing_key, sign_outgoing=False,
+                                                             state=self.signing_state.load_only()))
         self.start_state = true_start_state(mission, self.streams["truth_start"])
         self.plant = JSBSimPlant(*self._origin(), self.start_state, mission.plant.damping_c,
                                  dt_s=mission.sim.jsbsim_dt_s)

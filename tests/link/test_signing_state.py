@@ -221,3 +221,21 @@ def test_a_busy_lock_skips_the_save_without_blocking_the_flight(key_file):
         assert state.save() is False and state.problems == 1
         assert time.monotonic() - started < 0.5
     assert state.save() is True
+
+
+def test_a_watching_connection_refuses_old_replays_and_persists_nothing(key_file):
+    """sim.vehicle.SetpointTap reads the companion's stamps: it must refuse what the vehicle refuses, save nothing."""
+    companion, companion_state = _mav(COMPANION, key_file)
+    recorded = _heartbeat(companion)
+    companion_state.close()
+    saved = state_path_for(key_file).read_text()
+    state = SigningStateFile(key_file, save_every_s=0.0)
+    tap = mavlink.MAVLink(None, *VEHICLE)
+    tap.robust_parsing = True
+    setup_signing(tap, KEY, sign_outgoing=False, state=state.load_only())
+    assert [r for r, _ in parse_datagram(tap, recorded).signature_rejections] == ["replayed"]
+    newer, _ = _mav(COMPANION, key_file)
+    assert len(parse_datagram(tap, _heartbeat(newer)).messages) == 1
+    state.tick()
+    state.close()
+    assert state_path_for(key_file).read_text() == saved  # what the tap accepted was not written
