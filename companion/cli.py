@@ -59,10 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     from companion.startup import StartupAnnouncer
     from link.log_files import WriteFailures
     from link.signing import key_fingerprint, load_signing_key
+    from link.signing_state import SigningStateFile
     from link.tlog import TlogWriter
     from terrain import TerrainError, load_map
 
-    tlog = None
+    tlog = link = None
     write_failures = WriteFailures(log)
     try:
         mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy,
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         link = CompanionLink(args.connect, lk.companion_system_id, lk.companion_component_id,
                              vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id), tlog=tlog)
         if key is not None:
-            link.enable_signing(key)
+            link.enable_signing(key, state=SigningStateFile(key_path))
             log.info("MAVLink 2 signing on (key id %s)", key_fingerprint(key))
         # The map and the solver can take seconds on a full-size DEM: heart-beat (MAV_STATE_BOOT) meanwhile and
         # say what is being done, so that the vehicle tells a slow start from a dead link.
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
                                        write_failures=write_failures)
     except (MissionError, TerrainError, ConnectionError, ValueError, OSError) as exc:
         log.error("%s", exc)
+        if link is not None:
+            link.close()  # also saves the signing state: the heartbeats it sent while starting up count
         if tlog is not None:
             tlog.close()
         return 2

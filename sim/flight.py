@@ -53,6 +53,7 @@ from sim.sensors import altimeter_reading, height_above_terrain, velocity_readin
 from link.log_files import RowLog, WriteFailures
 from link.tlog import TlogWriter
 from link.signing import load_signing_key, setup_signing
+from link.signing_state import SigningStateFile
 from sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
 from terrain.terrain_map import GeodeticOrigin
 
@@ -147,6 +148,8 @@ class Flight:
             ("telemetry", "lockstep_wait", "mavlink_in", "autopilot_and_logs", "jsbsim", "realtime_wait"), 0.0)
         key_path = mission.resolve_signing_key_path()
         self.signing_key = None if key_path is None else load_signing_key(key_path)
+        # Timestamps and streams of earlier flights with this key (link.signing_state), read now only.
+        self.signing_state = None if key_path is None else SigningStateFile(key_path)
         self.faults_to_companion = self.faults_to_vehicle = self.tap = None
         if lk.faults.active:
             rng_to_companion, rng_to_vehicle = self.streams["link"].spawn(2)
@@ -154,7 +157,8 @@ class Flight:
             self.faults_to_vehicle = FaultyChannel(lk.faults.to_vehicle, rng_to_vehicle, "to vehicle")
             self.tap = SetpointTap((lk.companion_system_id, lk.companion_component_id),
                                    None if self.signing_key is None else
-                                   lambda mav: setup_signing(mav, self.signing_key, sign_outgoing=False))
+                                   lambda mav: setup_signing(mav, self.signing_key, sign_outgoing=False,
+                                                             state=self.signing_state.load_only()))
         self.start_state = true_start_state(mission, self.streams["truth_start"])
         self.plant = JSBSimPlant(*self._origin(), self.start_state, mission.plant.damping_c,
                                  dt_s=mission.sim.jsbsim_dt_s)
@@ -179,10 +183,11 @@ class Flight:
                 # out unsigned (an observer without the key can watch); of what comes back, only
                 # unsigned requests that change nothing are answered (OBSERVER_MSGIDS), and a wrongly
                 # signed packet is refused even of those types (sim.mavlink_endpoint.parse_datagram).
-                setup_signing(self.link.mav, self.signing_key, link_id=0)
+                setup_signing(self.link.mav, self.signing_key, link_id=0, state=self.signing_state)
                 if self.gcs is not None:
                     setup_signing(self.gcs.mav, self.signing_key, link_id=1, sign_outgoing=False,
-                                  allow_unsigned_callback=lambda mav, msgid: msgid in OBSERVER_MSGIDS)
+                                  allow_unsigned_callback=lambda mav, msgid: msgid in OBSERVER_MSGIDS,
+                                  state=self.signing_state)
             # Written row by row as they come, so that a killed sim keeps them (link.log_files.RowLog).
             self._truth_log = opened.enter_context(RowLog(self.out_dir / "truth.csv", self.write_failures,
                                                           ",".join(TRUTH_COLUMNS)))
@@ -250,6 +255,7 @@ class Flight:
             self.vehicle.handle_gcs(self.t_s, wall, self.gcs.poll())
         if self.signing_key is not None:
             self.vehicle.report_signature_rejections(self.t_s)
+            self.signing_state.tick()
 
     def _write_truth(self, row) -> None:
         self.outcome.truth.append(row)
@@ -427,7 +433,7 @@ class Flight:
         return self.outcome
 
     def close(self) -> None:
-        """Write out and close every log; close the sockets."""
+        """Write out and close every log; close the sockets; save the signing state."""
         self.log_companion_series()
         for row_log in (self._truth_log, self._estimates_log, self._diagnostics_log):
             row_log.close()
@@ -435,3 +441,5 @@ class Flight:
         self.link.close()
         if self.gcs is not None:
             self.gcs.close()
+        if self.signing_state is not None:
+            self.signing_state.close()
