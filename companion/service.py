@@ -686,7 +686,11 @@ class CompanionService:
                        ("localised", 1.0 if localisation.localised else 0.0),
                        ("returning", 1.0 if localisation.returning else 0.0),
                        ("in_target", 1.0 if in_target else 0.0), ("pf_resets", float(self.stats.filter_resets)),
-                       ("late", float(self.stats.deadline_misses))]
+                       ("late", float(self.stats.deadline_misses)),
+                       # readings refused, held as clock jumps, stale; undecodable packets (summary.json)
+                       ("refused", float(self.stats.rejected_readings)), ("held", float(self.stats.held_readings)),
+                       ("stale", float(self.stats.stale_measurements)),
+                       ("bad_pkts", float(getattr(self.link, "bad_packets", 0)))]
         if cause is not None:
             diagnostics.append(("fb_cause", FALLBACK_CAUSES[cause]))
         if self.leg is not None:  # the mission item flown; "in_target" is about it (sent first: the vehicle reads it so)

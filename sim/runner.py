@@ -336,6 +336,11 @@ def end_detail(mission: Mission, outcome, diag_log) -> str:
     return f"time limit: estimate never reached the target set (2σ {two_sigma})"
 
 
+#: ``summary.json`` ``companion_counts``: the companion's counters and the diagnostics that carry them
+COMPANION_COUNTS = {"rejected_readings": "refused", "held_readings": "held", "stale_measurements": "stale",
+                    "bad_packets": "bad_pkts"}
+
+
 def counter_total(values) -> int:
     """Total of a counter published over time that restarts from 0 when its process restarts:
     the sum of its increases, a drop counting as a fresh start."""
@@ -403,6 +408,11 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "rejected_setpoints": dict(flight.vehicle.rejections),
         # messages with the companion's ids from a second endpoint while the bound one was alive, by type
         "second_endpoint_refused": dict(sorted(flight.vehicle.foreign_endpoint.items())),
+        "second_endpoint_refused_by_sender": {sender: dict(sorted(kinds.items())) for sender, kinds
+                                              in sorted(flight.vehicle.foreign_senders.items())},
+        # the companion's own counters, from its diagnostics (CompanionService._control_step)
+        "companion_counts": {key: counter_total(v for _, name, v in diag_log if name == diagnostic)
+                             for key, diagnostic in COMPANION_COUNTS.items()},
         "signing": {"enabled": flight.signing_key is not None,
                     "rejected": {f"{reason} {kind}": n for (reason, kind), n
                                  in sorted(flight.link.signature_rejections.items())},

@@ -227,6 +227,8 @@ class VehicleProtocol:
         self.rejections: Counter[str] = Counter()
         #: messages with the companion's ids from a second endpoint while the bound one was alive, by type
         self.foreign_endpoint: Counter[str] = Counter()
+        #: the same, by sender ("address:port") and type: who the stray or hostile sender is
+        self.foreign_senders: dict[str, Counter[str]] = {}
         self.companion_endpoint: tuple[str, int] | None = None  # the bound companion's address
         self._companion_seen_s: float | None = None  # sim time of its last accepted setpoint or heartbeat
         self.statustexts: list[tuple[float, str]] = []
@@ -599,6 +601,8 @@ class VehicleProtocol:
             refusal = self._endpoint_refusal(t_s, msg)
             if refusal is not None:
                 self.foreign_endpoint[kind] += 1
+                addr = msg.source_addr
+                self.foreign_senders.setdefault(f"{addr[0]}:{addr[1]}", Counter())[kind] += 1
                 total = sum(self.foreign_endpoint.values())
                 if total in (1, 10, 100) or total % 1000 == 0:
                     self.send_statustext(t_s, f"refused {kind} from {refusal} (x{total})", mavlink.MAV_SEVERITY_WARNING)
