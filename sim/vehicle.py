@@ -231,6 +231,7 @@ class VehicleProtocol:
         self.foreign_senders: dict[str, Counter[str]] = {}
         self.companion_endpoint: tuple[str, int] | None = None  # the bound companion's address
         self._companion_seen_s: float | None = None  # sim time of its last accepted setpoint or heartbeat
+        self._companion_seen_wall_s = 0.0  # ... and its wall time (the sim clock stands still before the flight)
         self.statustexts: list[tuple[float, str]] = []
         self.crashed = False
         self.landed = False
@@ -559,25 +560,29 @@ class VehicleProtocol:
         if count in (1, 10, 100) or count % 1000 == 0:
             self.send_statustext(t_s, f"rejected setpoint: {reason} (x{count})", mavlink.MAV_SEVERITY_WARNING)
 
-    def _endpoint_refusal(self, t_s: float, msg) -> str | None:
+    def _endpoint_refusal(self, t_s: float, wall_s: float, msg) -> str | None:
         """Why a message with the companion's ids must be ignored (None: it comes from the bound companion
         endpoint, or none is bound, or the bound one has been silent for FS_HB_TIMEOUT or its process has
         ended): a second endpoint never takes the link over while the first is alive, and only an accepted
-        setpoint or heartbeat binds one (:meth:`_bind`)."""
+        setpoint or heartbeat binds one (:meth:`_bind`). Silence is timed in sim time and in wall time, the
+        longer of the two: before the flight starts the sim clock stands still (a packet bound then would
+        otherwise stay alive for ever and lock the genuine companion out), and so it does in a lockstep wait."""
         addr = getattr(msg, "source_addr", None)
         bound = self.companion_endpoint
         if addr is None or bound is None or addr == bound:
             return None
         alive = (self._companion_seen_s is not None
-                 and t_s - self._companion_seen_s <= self.autopilot.heartbeat_timeout_s + 1e-9)
+                 and max(t_s - self._companion_seen_s, wall_s - self._companion_seen_wall_s)
+                 <= self.autopilot.heartbeat_timeout_s + 1e-9)
         if not alive:
             return None
         return f"a second companion endpoint {addr[0]}:{addr[1]} (bound: {bound[0]}:{bound[1]})"
 
-    def _bind(self, t_s: float, msg) -> None:
+    def _bind(self, t_s: float, wall_s: float, msg) -> None:
         """An accepted setpoint or heartbeat: its sender is (or stays) the companion endpoint."""
         addr = getattr(msg, "source_addr", None)
         self._companion_seen_s = t_s
+        self._companion_seen_wall_s = wall_s
         if addr is None or addr == self.companion_endpoint:
             return
         if self.companion_endpoint is not None:
@@ -598,7 +603,7 @@ class VehicleProtocol:
         from_companion = source == self.companion_ids and not from_gcs
         mav = self.link.mav
         if from_companion:
-            refusal = self._endpoint_refusal(t_s, msg)
+            refusal = self._endpoint_refusal(t_s, wall_s, msg)
             if refusal is not None:
                 self.foreign_endpoint[kind] += 1
                 addr = msg.source_addr
@@ -609,7 +614,7 @@ class VehicleProtocol:
                 return
         if kind == "HEARTBEAT":
             if from_companion:
-                self._bind(t_s, msg)
+                self._bind(t_s, wall_s, msg)
                 self.companion.heartbeat_wall_s = wall_s
                 self.companion.heartbeat_count += 1
                 self.companion.system_status = msg.system_status
@@ -617,7 +622,7 @@ class VehicleProtocol:
                     self.companion.ready_count += 1
                 self.autopilot.note_heartbeat(t_s)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
-            self._handle_setpoint(t_s, msg, from_companion)
+            self._handle_setpoint(t_s, wall_s, msg, from_companion)
         elif kind == "ODOMETRY" and from_companion:
             estimate = odometry_to_arrays(msg)
             self.companion.estimates.append(estimate)
@@ -874,7 +879,7 @@ class VehicleProtocol:
                                               heartbeat_base_mode(armed), FLIGHT_MODES[PX4_MODE_OF[self.autopilot.mode]],
                                               status)
 
-    def _handle_setpoint(self, t_s: float, msg, from_companion: bool) -> None:
+    def _handle_setpoint(self, t_s: float, wall_s: float, msg, from_companion: bool) -> None:
         if not from_companion:
             self._reject(t_s, f"from {msg.get_srcSystem()}/{msg.get_srcComponent()}, not the companion")
             return
@@ -900,4 +905,4 @@ class VehicleProtocol:
             return
         self.autopilot.accept_setpoint(t_s, setpoint.u_ned)
         self.companion.last_setpoint_stamp_ms = max(self.companion.last_setpoint_stamp_ms, setpoint.stamp_ms)
-        self._bind(t_s, msg)
+        self._bind(t_s, wall_s, msg)

@@ -550,6 +550,27 @@ def test_a_second_companion_endpoint_never_takes_the_link_while_the_first_is_ali
         assert rig.endpoint.peer == intruder.getsockname() and rig.vehicle.companion.heartbeat_count == 2
 
 
+def test_an_endpoint_bound_before_the_flight_expires_in_wall_time():
+    """Before the flight starts the sim clock stands still (t = 0): one heartbeat from an intruder, bound
+    then, used to stay "alive" for ever and lock the genuine companion out (the flight never started).
+    Silence is timed in wall time too: after FS_HB_TIMEOUT of it the genuine companion binds."""
+    companion = _mav(COMPANION_IDS)
+    heartbeat = bytes(companion.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                                 0, 0, mavlink.MAV_STATE_ACTIVE).pack(companion))
+    with vehicle_rig() as rig, contextlib.closing(_udp_socket()) as intruder:
+        def handle(wall_s, sock):
+            sock.sendto(heartbeat, ("127.0.0.1", rig.endpoint.port))
+            _wait_readable(rig.endpoint.fileno())
+            rig.vehicle.handle_link(0.0, wall_s, rig.endpoint.poll())
+
+        handle(100.0, intruder)
+        assert rig.endpoint.peer == intruder.getsockname()
+        handle(104.9, rig.sender)  # the intruder silent for 4.9 s of wall time: still refused
+        assert rig.endpoint.peer == intruder.getsockname() and dict(rig.vehicle.foreign_endpoint) == {"HEARTBEAT": 1}
+        handle(105.1, rig.sender)  # 5.1 s > FS_HB_TIMEOUT, though the sim clock has not moved
+        assert rig.endpoint.peer == rig.sender.getsockname() and rig.vehicle.companion.heartbeat_count == 2
+
+
 # ---------------------------------------------------------------------------------------- companion
 
 

@@ -86,6 +86,16 @@ class SimProcess:
         return json.loads((self.out / "summary.json").read_text())
 
 
+def _wait_udp_port(pid: int, timeout_s: float = 30) -> int:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return udp_port_of(pid)
+        except LookupError:
+            assert time.monotonic() < deadline, f"process {pid} opened no UDP socket"
+            time.sleep(0.05)
+
+
 def _first_wall_s(tlog: Path) -> float:
     return min(m._timestamp for m in read_tlog(tlog))
 
@@ -116,7 +126,7 @@ def attacked(tmp_path_factory):
         mid.rejectable_setpoints(round(t_mid * 1000))
         mid.heartbeat()
         # One ALTITUDE to the companion's own (ephemeral) port, with the vehicle's ids.
-        altitude = senders["altitude"] = HostileSender(udp_port_of(companion_pid), 1, 1, max_packets=1)
+        altitude = senders["altitude"] = HostileSender(_wait_udp_port(companion_pid), 1, 1, max_packets=1)
         altitude.altitude(2**32 - 2, 500.0)
         altitude_at_s = clock.now_s()
         # A stray second companion: valid setpoints at 20 Hz (wall) stamped with the vehicle's clock (its tlog,
@@ -265,3 +275,32 @@ def _diagnostics(out: Path) -> list:
         t, name, value = line.split(",")
         rows.append((float(t), name, float(value)))
     return rows
+
+
+def test_one_packet_before_the_companion_locks_it_out_only_for_fs_hb_timeout(tmp_path):
+    """Found while writing these: one valid setpoint (or a BOOT heartbeat) with the companion's ids before
+    the genuine companion's first packet binds its sender (first come, by design: authenticating is the
+    signed link's job), and because the sim clock stands still until the flight starts, that endpoint
+    used to stay "alive" for ever: the genuine companion was refused and the flight never started (no
+    companion heartbeat within link.connect_timeout_s, exit 2). Now silence is timed in wall time too:
+    the genuine companion binds after FS_HB_TIMEOUT (5 s) and flies the whole flight."""
+    out = tmp_path / "early"
+    port = free_udp_port()
+    sim = SimProcess(out, port, "--time-limit", 20, *LIGHT_FILTER)
+    companion_pid = sim.wait_companion_started()
+    early = HostileSender(port, max_packets=1)
+    try:
+        early.setpoint(0)  # valid, stamped at the vehicle's clock (0): accepted, and it binds
+        sent_wall = time.time()
+        genuine = f"127.0.0.1:{_wait_udp_port(companion_pid)}"
+        summary = sim.finish()
+    finally:
+        early.close()
+    assert sent_wall < _first_wall_s(out / "companion.tlog")
+    ready_s = [float(m.group(1)) for line in sim.lines if (m := re.search(r"companion ready after ([\d.]+) s", line))]
+    assert len(ready_s) == 1 and 5.0 <= ready_s[0] < 15.0, ready_s
+    changes = [e["text"] for e in summary["events"] if e["text"].startswith("companion endpoint now")]
+    assert changes == [f"companion endpoint now {genuine} (was {early.address})"]
+    assert list(summary["second_endpoint_refused_by_sender"]) == [genuine]  # the genuine one, while locked out
+    assert summary["rejected_setpoints"] == {}
+    assert summary["end_reason"] == "time_limit" and summary["failsafes"] == 0 and summary["control_steps"] == 21
