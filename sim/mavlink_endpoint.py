@@ -25,6 +25,7 @@ import socket
 from collections import Counter
 from typing import Callable
 
+from link.connection_url import parse_connection_url
 from link.contract import mavlink
 from link.datagram import Datagram, parse_datagram, reset_parser
 
@@ -33,16 +34,11 @@ __all__ = ["mavlink", "UdpEndpoint", "parse_udp_url", "parse_datagram", "reset_p
 log = logging.getLogger(__name__)
 
 
-def parse_udp_url(url: str) -> tuple[str, str, int]:
-    """``"udpin:127.0.0.1:14600"`` -> ``("udpin", "127.0.0.1", 14600)``; raises ValueError naming the URL."""
-    try:
-        kind, host, port = url.split(":")
-        port_number = int(port)
-    except ValueError:
-        raise ValueError(f"{url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT") from None
-    if kind not in ("udpin", "udpout") or not 0 <= port_number <= 65535:
-        raise ValueError(f"{url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
-    return kind, host, port_number
+def parse_udp_url(url: str, option: str = "UDP URL") -> tuple[str, str, int]:
+    """``"udpin:127.0.0.1:14600"`` -> ``("udpin", "127.0.0.1", 14600)`` (``udpin`` port 0: any free port);
+    raises :class:`link.connection_url.ConnectionUrlError` (a ValueError) naming ``option`` and the URL."""
+    parsed = parse_connection_url(url, option, schemes=("udpin", "udpout"), allow_any_port=True)
+    return parsed.scheme, parsed.host, parsed.port
 
 
 class _DatagramSink:

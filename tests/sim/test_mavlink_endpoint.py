@@ -65,7 +65,15 @@ def test_corrupt_crc_is_counted_not_delivered(endpoint):
     assert endpoint.bad_packets == 1
 
 
-@pytest.mark.parametrize("url", ["udp:1.2.3.4", "tcp:127.0.0.1:5", "udpin:127.0.0.1:99999", "udpout:x"])
-def test_bad_urls_are_refused(url):
-    with pytest.raises(ValueError, match="expected udpin"):
+@pytest.mark.parametrize("url, problem", [("udp:1.2.3.4", "expected udpin:HOST:PORT or udpout:HOST:PORT"),
+                                          ("tcp:127.0.0.1:5", "expected udpin:HOST:PORT or udpout:HOST:PORT"),
+                                          ("udpin:127.0.0.1:99999", "port 99999 is not in 0..65535"),
+                                          ("udpout:127.0.0.1:0", "port 0 is not in 1..65535"),
+                                          ("udpout:x", "expected udpout:HOST:PORT")])
+def test_bad_urls_are_refused(url, problem):
+    with pytest.raises(ValueError, match=problem):
         parse_udp_url(url)
+
+
+def test_a_listening_url_may_ask_for_any_free_port():
+    assert parse_udp_url("udpin:127.0.0.1:0") == ("udpin", "127.0.0.1", 0)
