@@ -94,6 +94,8 @@ def load_checkpoint(directory: str | Path, identity: dict) -> dict:
     """The filter state saved by :func:`save_checkpoint`, checked against ``identity`` (mission name,
     seed, number of particles...); raises :class:`CheckpointError` naming the problem."""
     path = Path(directory) / CHECKPOINT_NAME
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a directory, not a checkpoint file")
     if not path.exists():
         raise CheckpointError(f"{path}: no checkpoint")
     try:

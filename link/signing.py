@@ -52,6 +52,8 @@ def load_signing_key(path: str | Path) -> bytes:
     cannot be read or holds an empty passphrase.
     """
     path = Path(path)
+    if path.is_dir():
+        raise SigningKeyError(f"{path}: is a directory, not a signing key file")
     try:
         data = path.read_bytes()
     except OSError as exc:

@@ -118,6 +118,9 @@ def build_map(path: Path, label: str, build, /, *args, **kwargs) -> TerrainMap:
 
 
 def require_file(path: Path) -> None:
+    """Raise :class:`TerrainError` unless ``path`` is a file ("no such map file", "is a directory, not a map file")."""
+    if path.is_dir():
+        raise TerrainError(f"{path}: is a directory, not a map file")
     if not path.is_file():
         raise TerrainError(f"{path}: no such map file")
 

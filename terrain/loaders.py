@@ -204,6 +204,9 @@ def resolve_map_files(spec: str | os.PathLike) -> list[Path]:
 def srtm_tiles_in(folder: Path) -> list[Path]:
     """The ``.hgt`` and ``.hgt.zip`` files in ``folder`` (not its sub-folders), sorted; none is an error."""
     tiles = sorted(entry for entry in folder.iterdir() if entry.is_file() and is_srtm_file(entry))
+    if not tiles and folder.suffix:  # named like a file (m.npz, n45e006.hgt, dem.tif): meant as one
+        raise TerrainError(f"{folder}: is a directory, not a map file (and holds no .hgt tiles or ArcInfo grid, "
+                           f"{ARCINFO_GRID_HEADER})")
     if not tiles:
         raise TerrainError(
             f"{folder}: a folder with no .hgt tiles and no ArcInfo grid ({ARCINFO_GRID_HEADER}); name a map file"

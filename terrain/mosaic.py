@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from terrain.grids import MAX_VOID_FRACTION, build_map, fill_voids, geodetic_grid_to_map
+from terrain.grids import MAX_VOID_FRACTION, build_map, fill_voids, geodetic_grid_to_map, require_file
 from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
 
 logger = logging.getLogger(__name__)
@@ -119,8 +119,7 @@ def srtm_tile_corner(path: str | os.PathLike) -> tuple[int, int]:
 
 def _tile_bytes(path: Path) -> bytes:
     """The raw bytes of a ``.hgt`` file, or of the single ``.hgt`` inside a ``.hgt.zip``."""
-    if not path.is_file():
-        raise TerrainError(f"{path}: no such map file")
+    require_file(path)
     if not path.name.lower().endswith(".zip"):
         try:
             return path.read_bytes()

@@ -107,3 +107,9 @@ def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_stream():
     assert [m.get_type() for m in plain.parse_buffer(_heartbeat(genuine2))] == ["HEARTBEAT"]
     plain.parse_buffer(_heartbeat(forger2))
     assert [m.get_type() for m in plain.parse_buffer(_heartbeat(genuine2))] == ["BAD_DATA"]
+
+
+def test_a_key_file_that_is_a_directory_says_so(tmp_path):
+    (tmp_path / "keys").mkdir()
+    with pytest.raises(SigningKeyError, match=r"keys: is a directory, not a signing key file$"):
+        load_signing_key(tmp_path / "keys")

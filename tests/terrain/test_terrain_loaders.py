@@ -331,6 +331,20 @@ def test_missing_file(tmp_path, name):
     assert_names_file(info, path)
 
 
+@pytest.mark.parametrize("name", ["map.npz", "map.asc", "N45E006.hgt", "dem.tif"])
+def test_a_map_file_that_is_a_directory_says_so(tmp_path, name):
+    path = tmp_path / name
+    path.mkdir()
+    with pytest.raises(TerrainError, match="is a directory, not a map file") as info:
+        load_map(path)
+    assert_names_file(info, path)
+    if name.endswith((".npz", ".asc")):
+        from terrain.loaders import load_esri_ascii, load_npz
+
+        with pytest.raises(TerrainError, match="is a directory, not a map file"):
+            (load_npz if name.endswith(".npz") else load_esri_ascii)(path)
+
+
 def test_unknown_builtin_name_lists_the_builtins():
     with pytest.raises(TerrainError, match="detuor: no such map file, and not a built-in map .*detour, jacksboro"):
         load_map("detuor")
