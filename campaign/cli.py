@@ -69,6 +69,9 @@ def run(args) -> int:
     from campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
     from campaign.report import build_report, markdown_table
     from missions import MissionError, load_mission, with_settings
+    from missions.filter_memory import available_memory_bytes, check_filter_memory
+    from missions.output_folder import prepare_output_folder
+    from missions.preflight import check_flight_plan
     from terrain import TerrainError, load_map
 
     try:
@@ -83,6 +86,11 @@ def run(args) -> int:
         args.policies = DEFAULT_POLICIES if args.policies is None else args.policies
         policies = parse_policies(args.policies)
         terrain = load_map(mission.resolve_map_path())
+        if not args.report_only:  # every flight would fail the same checks in its own dualnav-sim fly
+            check_flight_plan(mission.for_campaign_run(mission.seed, policies[0]), terrain)
+            if args.scheduler is None:
+                check_filter_memory(mission.filter, available_memory_bytes(), mission.source)
+            prepare_output_folder(out)
         if args.scheduler is not None:
             try:
                 import distributed  # noqa: F401

@@ -20,12 +20,16 @@ from missions.schema import POLICY_NAMES, SOLVE_BUDGETS
 
 log = logging.getLogger("companion")
 
+LOG_FORMAT = "%(asctime)s companion %(levelname)s %(message)s"
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dualnav-companion", description=__doc__.split("\n\n")[0])
     parser.add_argument("--mission", required=True, help="mission TOML file or built-in name (detour, jacksboro)")
     parser.add_argument("--connect", required=True,
-                        help="MAVLink URL of the vehicle, e.g. udpout:127.0.0.1:14600 (pymavlink syntax)")
+                        help="MAVLink URL of the vehicle (pymavlink syntax): udpout:HOST:PORT, udpin:HOST:PORT, "
+                             "tcp:HOST:PORT, tcpin:HOST:PORT, or a serial device /dev/ttyUSB0[,BAUD] "
+                             "(default 115200 baud)")
     parser.add_argument("--seed", type=int, help="override the mission seed")
     parser.add_argument("--policy", choices=POLICY_NAMES, help="override the mission policy")
     parser.add_argument("--solve-budget", choices=SOLVE_BUDGETS,
@@ -46,12 +50,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
-    if args.log_dir is not None:
-        args.log_dir.mkdir(parents=True, exist_ok=True)
-        handlers.append(logging.FileHandler(args.log_dir / "companion.log", mode="a" if args.resume else "w"))
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=handlers,
-                        format="%(asctime)s companion %(levelname)s %(message)s")
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr, format=LOG_FORMAT)
+    from link.connection_url import check_reachable, parse_connection_url
+    from missions.filter_memory import available_memory_bytes, check_filter_memory
+    from missions.output_folder import prepare_output_folder
+
+    try:  # what can be checked before the heavy imports and before anything is allocated or opened
+        connect = parse_connection_url(args.connect, "--connect")
+        if args.log_dir is not None:
+            prepare_output_folder(args.log_dir, "--log-dir")
+            logging.getLogger().addHandler(_log_file_handler(args.log_dir / "companion.log", append=args.resume))
+        mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy,
+                                                                  policy__solve_budget=args.solve_budget)
+        check_filter_memory(mission.filter, available_memory_bytes(), mission.source)
+        check_reachable(connect, "--connect")
+    except (MissionError, ValueError, OSError) as exc:
+        log.error("%s", exc)
+        return 2
     # Heavy imports after argument parsing so that --help is fast.
     from companion.mavlink_io import CompanionLink
     from companion.service import CompanionService
@@ -62,15 +77,14 @@ def main(argv: list[str] | None = None) -> int:
 
     tlog = None
     try:
-        mission = load_mission(args.mission).with_overrides(seed=args.seed, policy__name=args.policy,
-                                                                  policy__solve_budget=args.solve_budget)
         key_path = args.signing_key_file or mission.resolve_signing_key_path()
         key = None if key_path is None else load_signing_key(key_path)
         lk = mission.link
         if args.log_dir is not None:
             tlog = TlogWriter(args.log_dir / "companion.tlog", append=args.resume)
-        link = CompanionLink(args.connect, lk.companion_system_id, lk.companion_component_id,
-                             vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id), tlog=tlog)
+        link = CompanionLink(connect.pymavlink_device, lk.companion_system_id, lk.companion_component_id,
+                             vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id), tlog=tlog,
+                             baud=connect.baud)
         if key is not None:
             link.enable_signing(key)
             log.info("MAVLink 2 signing on (key id %s)", key_fingerprint(key))
@@ -99,6 +113,13 @@ def main(argv: list[str] | None = None) -> int:
         if tlog is not None:
             tlog.close()
     return 0
+
+
+def _log_file_handler(path: Path, append: bool) -> logging.Handler:
+    """The ``companion.log`` handler, with the stderr handler's format."""
+    handler = logging.FileHandler(path, mode="a" if append else "w")
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    return handler
 
 
 if __name__ == "__main__":

@@ -52,10 +52,13 @@ class CompanionLink:
     """A MAVLink 2 connection with typed senders and a non-blocking drain."""
 
     def __init__(self, url: str, system_id: int = 1, component_id: int = 191,
-                 vehicle_ids: tuple[int, int] = (1, 1), tlog=None):
+                 vehicle_ids: tuple[int, int] = (1, 1), tlog=None, baud: int = 115200):
+        """``url``: what ``mavutil.mavlink_connection`` takes (:attr:`link.connection_url.ConnectionUrl.pymavlink_device`);
+        ``baud``: the baud rate of a serial device."""
         try:
-            self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
-                                                   dialect="common", autoreconnect=True)
+            self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=system_id,
+                                                   source_component=component_id, dialect="common",
+                                                   autoreconnect=True)
         except Exception as exc:  # pymavlink raises assorted types for bad URLs and busy ports
             raise ConnectionError(f"cannot open MAVLink connection {url!r}: {exc}") from None
         self.mav = self.conn.mav

@@ -40,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--gcs", metavar="URL", help="GCS output, e.g. udpout:127.0.0.1:14550 (MAVProxy, QGC)")
     fly.add_argument("--external-companion", action="store_true",
                      help="do not spawn the companion; wait for one to connect (use --port)")
-    fly.add_argument("--port", type=int, help="UDP port on 127.0.0.1 for the companion (default: any free)")
+    fly.add_argument("--port", type=int, help="UDP port on 127.0.0.1 for the companion, 0..65535 (default: the "
+                                              "mission's link.port; 0: any free)")
     fly.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     fly.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
                      help="set any mission key (a TOML value), e.g. --set policy.horizon=8 --set "
@@ -88,6 +89,17 @@ def fault_settings(args) -> list[str]:
     return settings + list(args.fault)
 
 
+def check_link_options(args) -> None:
+    """``--port`` in 0..65535 (0: any free port) and a ``--gcs`` URL that is well formed and resolves;
+    raises :class:`link.connection_url.ConnectionUrlError` (one line naming the option)."""
+    from link.connection_url import check_port, check_reachable, parse_connection_url
+
+    if args.port is not None:
+        check_port(args.port, f"--port {args.port}", allow_any=True)
+    if args.gcs is not None:
+        check_reachable(parse_connection_url(args.gcs, "--gcs", schemes=("udpout", "udpin")), "--gcs")
+
+
 def _terminate_like_interrupt(signum, frame):  # noqa: ARG001
     raise KeyboardInterrupt
 
@@ -96,6 +108,9 @@ def _fly(args) -> int:
     import signal
 
     signal.signal(signal.SIGTERM, _terminate_like_interrupt)  # stop the companion, flush the logs
+    from missions.filter_memory import available_memory_bytes, check_filter_memory
+    from missions.output_folder import prepare_output_folder
+    from missions.preflight import check_flight_plan
     from sim.runner import FlightError, fly
     from terrain import TerrainError, load_map
 
@@ -107,8 +122,13 @@ def _fly(args) -> int:
         mission = with_fault_settings(with_settings(mission, args.settings), fault_settings(args))
         if args.signing_key_file:
             mission = mission.with_overrides(link__signing_key_file=str(Path(args.signing_key_file).resolve()))
-        out = args.out or Path("flights") / f"{mission.name}-{mission.policy.name}-s{mission.seed}"
+        check_link_options(args)
+        out = prepare_output_folder(
+            args.out or Path("flights") / f"{mission.name}-{mission.policy.name}-s{mission.seed}")
         terrain = load_map(mission.resolve_map_path())
+        check_flight_plan(mission, terrain)
+        if not args.external_companion:  # the companion spawned here allocates its filter on this machine
+            check_filter_memory(mission.filter, available_memory_bytes(), mission.source)
         summary = fly(mission, out, terrain, gcs_url=args.gcs, external_companion=args.external_companion,
                       port=args.port, plots=not args.no_plots)
     except (MissionError, TerrainError, FlightError, OSError, ValueError) as exc:
