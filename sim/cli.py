@@ -7,7 +7,10 @@
     dualnav-sim campaign --runs 30 --jobs 2  # Monte Carlo campaign of lq, fisher-distance, fisher-drift
 
 User errors (a bad mission, a missing map, a busy port, a companion that never connects) print one
-line and exit with status 2; the logs written so far stay in the output folder.
+line and exit with status 2; the logs written so far stay in the output folder. Before anything flies:
+the flight plan against the map (:mod:`missions.preflight`), the filter's memory
+(:mod:`missions.filter_memory`, unless the companion is external), ``--port`` and ``--gcs``
+(:mod:`link.connection_url`) and the output folder (:mod:`missions.output_folder`).
 """
 
 from __future__ import annotations
