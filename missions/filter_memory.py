@@ -11,7 +11,10 @@ Measured (``benchmarks/bench_filter_memory.py``: the detour mission's filter bui
 times at 10 Hz over relief, so that it resamples and regularises, peak RSS growth per process,
 2026-12-22 on this 2-core machine): 2.9 MiB at N = 20 000, 71.7 MiB at 200 000, 702.1 MiB at
 2 000 000; the slope is 400.8 B/particle from 20 000 to 200 000 and 367.2 B/particle from 200 000
-to 2 000 000. :data:`FILTER_BYTES_PER_PARTICLE` is the larger slope, rounded up: 400 B.
+to 2 000 000. :data:`FILTER_BYTES_PER_PARTICLE` is the larger slope, rounded up: 400 B. Cross-check on
+the whole companion in a flight (``dualnav-sim fly detour --policy alpha --time-limit 5`` with
+``n_particles = n_particles_acquisition = N``, its checkpoints and snapshots included; ``peak_rss_mb``
+of ``summary.json``): 94.7 MiB at N = 1000, 423.0 MiB at 1 000 000, so 345 B/particle.
 
 The filter starts with ``max(filter.n_particles, filter.n_particles_acquisition)`` particles (the
 acquisition phase) and is cut down to ``filter.n_particles`` later, so the larger count is the peak.
