@@ -6,7 +6,8 @@ are in place), then the peak resident set is reset (``/proc/self/clear_refs``, L
 filter (``companion.service.build_filter`` on the built-in ``detour`` mission, ``n_particles`` =
 ``n_particles_acquisition`` = N) is built and cycled 60 times at 10 Hz as the companion does
 (``update_altitude`` then ``update_velocity`` at the same time stamp, the prior and the truth over the
-steepest relief of the map, so that it resamples and regularises on most cycles), with the newest posterior kept alive as the service keeps it.
+steepest relief of the map, so that it resamples and regularises), with the newest posterior kept alive as
+the service keeps it.
 The figure is ``VmHWM`` (peak RSS) after the cycles minus the RSS at the reset; bytes per particle
 is the slope between two counts, ``(peak(N2) - peak(N1)) / (N2 - N1)``.
 

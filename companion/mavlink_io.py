@@ -53,8 +53,8 @@ class CompanionLink:
 
     def __init__(self, url: str, system_id: int = 1, component_id: int = 191,
                  vehicle_ids: tuple[int, int] = (1, 1), tlog=None, baud: int = 115200):
-        """``url``: what ``mavutil.mavlink_connection`` takes (:attr:`link.connection_url.ConnectionUrl.pymavlink_device`);
-        ``baud``: the baud rate of a serial device."""
+        """``url``: what ``mavutil.mavlink_connection`` takes
+        (:attr:`link.connection_url.ConnectionUrl.pymavlink_device`); ``baud``: the baud rate of a serial device."""
         try:
             self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=system_id,
                                                    source_component=component_id, dialect="common",

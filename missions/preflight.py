@@ -71,6 +71,7 @@ def check_flight_plan(mission: Mission, terrain, clearance_m: float = START_CLEA
     height = -float(start[2]) - ground
     if not math.isfinite(height) or height < clearance_m:
         where = "below" if height < 0 else "above"
+        highest_down = -ground - clearance_m
         raise MissionError(f"{mission.source}: {key} = {_format_position(start)} is {abs(height):.1f} m {where} "
-                           f"the terrain (elevation {ground:.1f} m there, so down must be <= {-ground - clearance_m:g}); "
+                           f"the terrain (elevation {ground:.1f} m there, so down must be <= {highest_down:g}); "
                            f"the start must be at least {clearance_m:g} m above it")
