@@ -1,4 +1,4 @@
-"""Issue 12, "one packet must never ground the vehicle": the attacks that once did, against real
+"""One packet must never ground the vehicle: the attacks that once did, against real
 processes (``python -m sim.cli fly`` spawning the real companion, real JSBSim, UDP on 127.0.0.1) and a
 hostile sender of our own (:mod:`hostile_sender`, bounded in packets and time).
 
