@@ -18,7 +18,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from test_sitl_flight import free_udp_port, read_tlog, run_sim  # noqa: E402
+from test_sitl_flight import free_udp_port, mission_file, read_tlog, run_sim  # noqa: E402
 
 LOSSY = ["--loss", 20, "--latency", 100, "--jitter", 50, "--fault", "duplicate_pct=5", "--fault", "reorder_pct=5",
          "--fault", "corrupt_pct=2", "--fault", "burst_loss_pct=3"]
@@ -201,20 +201,8 @@ def test_bad_fault_options_are_one_line_and_exit_2(tmp_path, option, expected):
     assert proc.returncode == 2 and expected in proc.stderr and "Traceback" not in proc.stderr
 
 
-def _mission_file(tmp_path: Path, **replacements) -> Path:
-    from missions import dump_mission, load_mission
-
-    text = dump_mission(load_mission("jacksboro"))
-    for old, new in replacements.items():
-        assert old in text
-        text = text.replace(old, new)
-    path = tmp_path / "m.toml"
-    path.write_text(text)
-    return path
-
-
 def test_a_companion_that_never_connects_is_one_line_and_the_logs_are_readable(tmp_path):
-    mission = _mission_file(tmp_path, **{"connect_timeout_s = 60.0": "connect_timeout_s = 2.0"})
+    mission = mission_file(tmp_path, "jacksboro", **{"connect_timeout_s = 60.0": "connect_timeout_s = 2.0"})
     out = tmp_path / "lonely"
     proc = run_sim("fly", mission, "--out", out, "--external-companion", "--no-plots")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
@@ -227,7 +215,7 @@ def test_a_companion_that_never_connects_is_one_line_and_the_logs_are_readable(t
 def test_a_corrupt_map_file_is_one_line(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"this is not a map")
-    mission = _mission_file(tmp_path, **{'name = "jacksboro"\n\n[start]': f'file = "{bad}"\n\n[start]'})
+    mission = mission_file(tmp_path, "jacksboro", **{'name = "jacksboro"\n\n[start]': f'file = "{bad}"\n\n[start]'})
     proc = run_sim("fly", mission, "--out", tmp_path / "x", "--no-plots")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "ERROR" in line]

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from test_sitl_flight import free_udp_port, run_sim
+from test_sitl_flight import free_udp_port, mission_file, run_sim
 
 
 def run_companion(*args, timeout=60) -> subprocess.CompletedProcess:
@@ -24,18 +24,6 @@ def assert_one_line_exit_2(proc: subprocess.CompletedProcess, expected: str) -> 
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     assert len(errors) == 1 and expected in errors[0], proc.stderr[-3000:]
     return errors[0]
-
-
-def mission_file(tmp_path, **replacements):
-    from missions import dump_mission, load_mission
-
-    text = dump_mission(load_mission("detour"))
-    for old, new in replacements.items():
-        assert old in text, old
-        text = text.replace(old, new)
-    path = tmp_path / "m.toml"
-    path.write_text(text)
-    return path
 
 
 BILLION = {"n_particles = 5000": "n_particles = 1000000000"}

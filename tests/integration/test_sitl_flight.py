@@ -25,6 +25,22 @@ from pymavlink import mavutil  # noqa: E402
 FLY_TIMEOUT_S = 600
 
 
+def mission_file(tmp_path: Path, base: str = "detour", map_file=None, **replacements) -> Path:
+    """Built-in mission ``base`` as ``tmp_path/mission.toml``, on ``map_file`` if given, with text
+    ``replacements`` (each must occur)."""
+    from missions import dump_mission, load_mission
+
+    text = dump_mission(load_mission(base))
+    if map_file is not None:
+        replacements[f'name = "{base}"\n\n[start]'] = f'file = "{map_file}"\n\n[start]'
+    for old, new in replacements.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / "mission.toml"
+    path.write_text(text)
+    return path
+
+
 def run_sim(*args, timeout=FLY_TIMEOUT_S) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sim.cli", *map(str, args)], capture_output=True, text=True,
                           timeout=timeout)

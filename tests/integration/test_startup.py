@@ -13,22 +13,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from test_sitl_flight import free_udp_port, run_sim  # noqa: E402
-
-
-def detour_mission_on(tmp_path, map_file=None, **replacements):
-    """The detour mission as a file, on ``map_file`` if given, with text ``replacements``."""
-    from missions import dump_mission, load_mission
-
-    text = dump_mission(load_mission("detour"))
-    if map_file is not None:
-        replacements['name = "detour"\n\n[start]'] = f'file = "{map_file}"\n\n[start]'
-    for old, new in replacements.items():
-        assert old in text, old
-        text = text.replace(old, new)
-    path = tmp_path / "mission.toml"
-    path.write_text(text)
-    return path
+from test_sitl_flight import free_udp_port, mission_file, run_sim  # noqa: E402
 
 
 @pytest.mark.parametrize("size, spacing, rss_limit_mb", [
@@ -41,7 +26,7 @@ def test_a_full_size_map_starts_within_the_connect_timeout_and_flies(tmp_path, s
     map_file = tmp_path / f"synthetic-{size}.npz"
     synthetic_map(np.random.default_rng(size), size_m=(size - 1) * spacing, spacing_m=spacing,
                   correlation_length_m=400.0).save_npz(map_file)
-    mission = detour_mission_on(tmp_path, map_file, **{"connect_timeout_s = 60.0": "connect_timeout_s = 30.0"})
+    mission = mission_file(tmp_path, map_file=map_file, **{"connect_timeout_s = 60.0": "connect_timeout_s = 30.0"})
     out = tmp_path / "flight"
     proc = run_sim("fly", mission, "--policy", "fisher-drift", "--time-limit", "8", "--out", out, "--no-plots")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -65,7 +50,7 @@ def fake_booting_companion(port: int, stop: threading.Event, text: str) -> None:
 
 
 def test_a_companion_still_building_at_the_timeout_is_named_with_what_it_said(tmp_path):
-    mission = detour_mission_on(tmp_path, **{"connect_timeout_s = 60.0": "connect_timeout_s = 3.0"})
+    mission = mission_file(tmp_path, **{"connect_timeout_s = 60.0": "connect_timeout_s = 3.0"})
     port = free_udp_port()
     stop = threading.Event()
     companion = threading.Thread(target=fake_booting_companion,
