@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from hostile_sender import HostileSender, TlogClock, udp_port_of
-from test_sitl_flight import free_udp_port, read_tlog
+from test_sitl_flight import LIGHT_FILTER, free_udp_port, read_tlog
 
 AHEAD = "stamped ahead of the vehicle's clock"
 STALE = "stamped longer ago than FS_SP_TIMEOUT"
@@ -36,8 +36,6 @@ SETPOINT = "SET_POSITION_TARGET_LOCAL_NED"
 STRAY_U = (1.2, -1.2, 0.0)  # the stray's acceleration: never flown
 ATTACKED_TIME_LIMIT_S = 45
 STOPPED_TIME_LIMIT_S = 30
-#: 5000 particles while acquiring instead of 50000: the filter is not what these flights test (about 15x faster)
-LIGHT_FILTER = ("--set", "filter.n_particles_acquisition=5000")
 
 
 class SimProcess:

@@ -18,7 +18,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from test_sitl_flight import free_udp_port, mission_file, read_tlog, run_sim  # noqa: E402
+from test_sitl_flight import LIGHT_FILTER, free_udp_port, mission_file, read_tlog, run_sim  # noqa: E402
 
 LOSSY = ["--loss", 20, "--latency", 100, "--jitter", 50, "--fault", "duplicate_pct=5", "--fault", "reorder_pct=5",
          "--fault", "corrupt_pct=2", "--fault", "burst_loss_pct=3"]
@@ -32,7 +32,7 @@ def test_lossy_link_flight_is_reproducible_and_counted(tmp_path):
     truths = []
     for name in ("a", "b"):
         out = tmp_path / name
-        proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 45, "--no-plots", *LOSSY)
+        proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 45, "--no-plots", *LOSSY, *LIGHT_FILTER)
         assert proc.returncode == 0, proc.stderr[-3000:]
         truths.append((out / "truth.csv").read_bytes())
     assert truths[0] == truths[1]  # lockstep with a seeded fault layer: the same truth
@@ -55,7 +55,8 @@ def test_lossy_link_flight_is_reproducible_and_counted(tmp_path):
 
 def test_outage_brakes_within_1_1_s_and_recovers(tmp_path):
     out = tmp_path / "outage"
-    proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 70, "--no-plots", "--outage", "30:5")
+    proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 70, "--no-plots", "--outage", "30:5",
+                   *LIGHT_FILTER)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = _summary(out)
     assert summary["failsafes"] == 1 and summary["end_reason"] == "time_limit"
@@ -125,7 +126,7 @@ def test_signed_link_refuses_unsigned_wrong_key_and_replayed_setpoints(tmp_path)
     gcs.settimeout(0.2)
     out = tmp_path / "signed"
     sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out), "--port", str(port),
-                            "--time-limit", "150", "--no-plots", "--signing-key-file", str(key_file),
+                            "--time-limit", "150", "--no-plots", "--signing-key-file", str(key_file), *LIGHT_FILTER,
                             "--gcs", f"udpout:127.0.0.1:{gcs.getsockname()[1]}"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -173,7 +174,8 @@ def test_signed_link_refuses_unsigned_wrong_key_and_replayed_setpoints(tmp_path)
 
 def test_companion_killed_and_restarted_resumes_from_its_checkpoint(tmp_path):
     out = tmp_path / "restart"
-    proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 120, "--no-plots", "--kill-companion-at", 40)
+    proc = run_sim("fly", "jacksboro", "--out", out, "--time-limit", 120, "--no-plots", "--kill-companion-at", 40,
+                   *LIGHT_FILTER)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = _summary(out)
     assert summary["companion_killed_at_s"] == [40.0] and summary["companion_restarted_at_s"] == [43.0]

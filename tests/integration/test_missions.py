@@ -42,7 +42,7 @@ def test_a_new_mission_mid_flight_is_obeyed(tmp_path):
     """A mission file with two waypoints; after the first is reached a ground station uploads a one-item mission
     elsewhere: the companion flies that (its leg switches), the vehicle reports it reached and the flight ends
     there, the old second waypoint never flown."""
-    base = load_mission("jacksboro")
+    base = load_mission("jacksboro").with_overrides(filter__n_particles_acquisition=5000)  # the light filter
     text = dump_mission(base) + "".join(
         f"\n[[waypoints]]\nposition_ned_m = [{n}, {e}, -1150.0]\n" for n, e in ((7000.0, 6000.0), (9500.0, 8000.0)))
     path = tmp_path / "two-legs.toml"

@@ -24,6 +24,10 @@ from pymavlink import mavutil  # noqa: E402
 
 FLY_TIMEOUT_S = 600
 
+#: jacksboro's filter with 5000 particles while acquiring instead of 50000 (about 15x faster): for the
+#: flights that test the link, the autopilot or the processes, not the filter
+LIGHT_FILTER = ("--set", "filter.n_particles_acquisition=5000")
+
 
 def mission_file(tmp_path: Path, base: str = "detour", map_file=None, **replacements) -> Path:
     """Built-in mission ``base`` as ``tmp_path/mission.toml``, on ``map_file`` if given, with text
@@ -124,13 +128,13 @@ def test_same_seed_same_truth(tmp_path):
     outs = []
     for name in ("a", "b"):
         out = tmp_path / name
-        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 30, "--no-plots")
+        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 30, "--no-plots", *LIGHT_FILTER)
         assert proc.returncode == 0, proc.stderr[-3000:]
         outs.append((out / "truth.csv").read_bytes())
     assert outs[0] == outs[1]
     assert outs[0].count(b"\n") > 25
     other = tmp_path / "c"
-    proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 30, "--no-plots")
+    proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 30, "--no-plots", *LIGHT_FILTER)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (other / "truth.csv").read_bytes() != outs[0]
 
@@ -141,7 +145,8 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
     port = free_udp_port()
     out = tmp_path / "killed"
     sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out),
-                            "--external-companion", "--port", str(port), "--time-limit", "1200", "--no-plots"],
+                            "--external-companion", "--port", str(port), "--time-limit", "1200", "--no-plots",
+                            *LIGHT_FILTER],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
@@ -238,7 +243,7 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
                                      dialect="common")
     sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(tmp_path / "g"),
-                            "--gcs", f"udpout:127.0.0.1:{port}", "--time-limit", "120", "--no-plots"],
+                            "--gcs", f"udpout:127.0.0.1:{port}", "--time-limit", "120", "--no-plots", *LIGHT_FILTER],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     seen: dict = {}
     try:
@@ -293,7 +298,7 @@ def test_busy_port_is_one_line_and_exit_2(tmp_path):
 @pytest.mark.parametrize("policy", ["lq", "fisher-drift", "fisher-distance"])
 def test_mpc_policies_fly_in_the_loop(tmp_path, policy):
     out = tmp_path / policy
-    proc = run_sim("fly", "jacksboro", "--policy", policy, "--out", out, "--time-limit", 40, "--no-plots")
+    proc = run_sim("fly", "jacksboro", "--policy", policy, "--out", out, "--time-limit", 40, "--no-plots", *LIGHT_FILTER)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["policy"] == policy and summary["crashed"] is False
