@@ -152,7 +152,7 @@ def _fly(args) -> int:
                               + ([f"companion {failed['companion']}"] if failed["companion"] else [])))
     died = summary.get("companion_died")
     if died:
-        log.error("the companion exited with status %s at t=%.1f s%s", died["exit_code"], died["t_s"],
+        log.error("the companion exited with status %s at t=%.1f s%s", died["status"], died["t_s"],
                   f": {died['last_error']}" if died["last_error"] else "")
         return 1
     return 0

@@ -135,16 +135,17 @@ class CompanionProcess:
         return self.proc is not None and self.proc.poll() is None
 
     def note_death(self, t_s: float) -> None:
-        """Record (once) a companion that exited by itself, with the last error line it wrote."""
+        """Record (once) a companion that exited by itself: its status (and signal), and the last error it
+        wrote (its last ERROR log line, else the last line of a traceback)."""
         if self.died is not None or self.proc is None or self.proc.poll() is None or self.proc.pid in self._killed:
             return
         if self.stderr_file is not None:
             self.stderr_file.flush()
-        reason = (last_error_line(self.out_dir / "companion.stderr", fallback_to_last_line=True)
-                  or last_error_line(self.out_dir / "companion.log"))
-        self.died = {"t_s": round(t_s, 3), "exit_code": self.proc.returncode, "last_error": reason}
-        log.error("t=%.1f s: the companion exited with status %s%s", t_s, self.proc.returncode,
-                  f": {reason}" if reason else "")
+        code = self.proc.returncode
+        reason = companion_error(self.out_dir / "companion.stderr")
+        status = f"{code}" + (f" ({signal.Signals(-code).name})" if code < 0 and -code in _SIGNALS else "")
+        self.died = {"t_s": round(t_s, 3), "exit_code": code, "status": status, "last_error": reason}
+        log.error("t=%.1f s: the companion exited with status %s%s", t_s, status, f": {reason}" if reason else "")
 
     def on_frame(self, flight: Flight, t_s: float) -> None:
         """Kill and restart on schedule, note a death (called by the flight loop at every frame)."""
@@ -225,6 +226,19 @@ def last_error_line(path: Path, fallback_to_last_line: bool = False) -> str:
     if errors:
         return errors[-1]
     return lines[-1] if fallback_to_last_line and lines else ""
+
+
+_SIGNALS = {int(sig) for sig in signal.Signals}
+
+
+def companion_error(stderr_path: Path) -> str:
+    """The companion's last error from its stderr: the last ERROR log line's message, else the last line
+    if it is not a log line (the exception line that ends a traceback), else ''."""
+    reason = last_error_line(stderr_path)
+    if reason:
+        return reason
+    last = last_error_line(stderr_path, fallback_to_last_line=True)
+    return "" if " companion " in last else last.strip()
 
 
 def _stop(proc: subprocess.Popen | None) -> int | None:

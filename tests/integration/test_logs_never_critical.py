@@ -230,7 +230,8 @@ def test_a_companion_that_dies_mid_flight_makes_the_sim_exit_1_saying_so(tmp_pat
     stderr = err.read_text()
     assert code == 1, stderr[-3000:]
     assert "Traceback" not in stderr
-    assert re.search(r"ERROR the companion exited with status -9 at t=\d+\.\d s", stderr.splitlines()[-1])
+    assert re.search(r"ERROR the companion exited with status -9 \(SIGKILL\) at t=\d+\.\d s$", stderr.splitlines()[-1])
     s = _summary(out)
     assert s["companion_died"]["exit_code"] == -9 and 5.0 <= s["companion_died"]["t_s"] < 30.0
+    assert s["companion_died"]["last_error"] == ""  # killed: it wrote no error, and no info line passes for one
     assert s["end_reason"] == "time_limit" and s["failsafes"] >= 1  # the vehicle held on its own
