@@ -24,8 +24,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ErrorSeries", "estimation_errors", "read_truth_csv", "read_estimates_from_tlog",
-           "read_particle_snapshots", "tlog_message_counts"]
+__all__ = ["ErrorSeries", "estimation_errors", "read_truth_csv", "read_particle_snapshots"]
 
 
 @dataclass(frozen=True)
@@ -71,48 +70,6 @@ def read_truth_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
         rows = [list(map(float, row)) for row in reader if row]
     data = np.array(rows, dtype=float).reshape(-1, len(header))
     return {name: data[:, i] for i, name in enumerate(header)}
-
-
-def _tlog(path):
-    import link.contract  # noqa: F401  (MAVLink 2, before pymavlink)
-    from pymavlink import mavutil
-
-    return mavutil.mavlink_connection(str(path), dialect="common")
-
-
-def read_estimates_from_tlog(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every ODOMETRY in a ``.tlog``: ``(t_s (M,), mean (M, 6), cov (M, 6, 6))``."""
-    from link.contract import EstimateOdometry
-
-    conn = _tlog(path)
-    times, means, covs = [], [], []
-    while True:
-        msg = conn.recv_match(type="ODOMETRY")
-        if msg is None:
-            break
-        estimate = EstimateOdometry.decode(msg)
-        times.append(estimate.time_s)
-        means.append(estimate.mean)
-        covs.append(estimate.cov)
-    conn.close()
-    return np.array(times), np.array(means).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
-
-
-def tlog_message_counts(path: str | os.PathLike) -> dict[str, dict[str, int]]:
-    """Message counts in a ``.tlog`` by ``"sys/comp"`` source and type."""
-    conn = _tlog(path)
-    counts: dict[str, dict[str, int]] = {}
-    while True:
-        msg = conn.recv_msg()
-        if msg is None:
-            break
-        if msg.get_type() == "BAD_DATA":
-            continue
-        src = f"{msg.get_srcSystem()}/{msg.get_srcComponent()}"
-        counts.setdefault(src, {})
-        counts[src][msg.get_type()] = counts[src].get(msg.get_type(), 0) + 1
-    conn.close()
-    return counts
 
 
 def read_particle_snapshots(folder: str | os.PathLike) -> list[tuple[float, np.ndarray]]:

@@ -1,6 +1,15 @@
-"""Shared pytest setup: ``--runslow`` enables tests marked ``slow`` (campaigns, long flights)."""
+"""Shared pytest setup.
+
+- Every test under ``tests/integration`` is marked ``integration`` (real processes, real sockets):
+  ``python -m pytest -m "not integration"`` runs the unit tests alone.
+- ``--runslow`` enables tests marked ``slow`` (campaigns, long flights).
+"""
+
+from pathlib import Path
 
 import pytest
+
+INTEGRATION = Path(__file__).parent / "integration"
 
 
 def pytest_addoption(parser):
@@ -8,6 +17,9 @@ def pytest_addoption(parser):
 
 
 def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if INTEGRATION in Path(item.fspath).parents:
+            item.add_marker(pytest.mark.integration)
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow")
