@@ -24,7 +24,6 @@ import json
 import subprocess
 import sys
 
-
 #: Prior mean (and truth) over the steepest relief of the detour map (slope 0.8), so that the filter resamples
 #: and regularises on most cycles as it does while localising; over the plateau it never resamples.
 RELIEF_NED_M = (5270.0, 5980.0, -600.0)

@@ -95,7 +95,8 @@ def print_table(f: dict) -> None:
         if key in comp:
             print(f"  {key:<26}{comp[key]:>9.2f}{100 * comp[key] / max(total, 1e-9):>7.1f}%")
     print()
-    print(f"peak resident memory: sim {f['peak_rss_mb']['sim']:.0f} MB, companion {f['peak_rss_mb']['companion']:.0f} MB")
+    print(f"peak resident memory: sim {f['peak_rss_mb']['sim']:.0f} MB, "
+          f"companion {f['peak_rss_mb']['companion']:.0f} MB")
 
 
 def main(argv=None) -> int:

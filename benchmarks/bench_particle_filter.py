@@ -87,10 +87,10 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from cpu_pinning import pin_to_cpu  # noqa: E402
 
 from companion.particle_filter import ParticleFilter  # noqa: E402
 from companion.plant_model import PlantModel  # noqa: E402
-from cpu_pinning import pin_to_cpu  # noqa: E402
 from terrain import load_map  # noqa: E402
 
 logger = logging.getLogger("bench_particle_filter")
@@ -119,7 +119,8 @@ def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
                         help=f"timed steps per particle count (default: 100; max(10, steps // 5) from N = {LARGE_N})")
     parser.add_argument("--warmup", type=int, default=5, help="untimed steps before timing (default: 5, at least 1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the filters and the sensor noise")
-    parser.add_argument("--cpu", type=int, help="CPU to pin to (default: the allowed CPU least busy over the first second)")
+    parser.add_argument("--cpu", type=int,
+                        help="CPU to pin to (default: the allowed CPU least busy over the first second)")
     parser.add_argument("--no-particles", action="store_true", help="skip the particles library's filter")
     parser.add_argument("--no-as-flown", action="store_true", help="skip the as-flown configuration")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures to this JSON file")
@@ -217,7 +218,8 @@ class OurFilter:
 
     def __init__(self, terrain, model: PlantModel, flight: dict, n_particles: int, seed: int, as_flown: bool):
         self.label = "ours-as-flown" if as_flown else "ours-bootstrap"
-        self.terrain, self.flight, self.n_particles, self.seed, self.as_flown = terrain, flight, n_particles, seed, as_flown
+        self.terrain, self.flight, self.n_particles = terrain, flight, n_particles
+        self.seed, self.as_flown = seed, as_flown
         rng = np.random.default_rng(seed)
         if as_flown:
             self.pf = ParticleFilter(model, terrain, n_particles, flight["truth"][0], PRIOR_STD, rng,
@@ -422,12 +424,14 @@ def _targets(rows: list[dict], ratios: list[dict]) -> str:
         row = next((r for r in rows if r["filter"] == label and r["n_particles"] == TARGET_N), None)
         if row is not None:
             verdict = "met" if row["median_ms"] <= TARGET_MS else "NOT met"
-            lines.append(f"  {label} N={TARGET_N}: {row['median_ms']:.2f} ms median (target <= {TARGET_MS:g} ms): {verdict}")
+            lines.append(f"  {label} N={TARGET_N}: {row['median_ms']:.2f} ms median "
+                         f"(target <= {TARGET_MS:g} ms): {verdict}")
     for r in ratios:
         if r["speed_up_bare"] is not None:
             verdict = "met" if r["speed_up_bare"] >= TARGET_SPEED_UP else "NOT met"
             lines.append(f"  N={r['n_particles']}: {r['speed_up_bare']:.1f}x faster than particles (bare), "
-                         f"{_fmt(r['speed_up_moments'], '.1f')}x (+moments) (target >= {TARGET_SPEED_UP:g}x): {verdict}")
+                         f"{_fmt(r['speed_up_moments'], '.1f')}x (+moments) "
+                         f"(target >= {TARGET_SPEED_UP:g}x): {verdict}")
     if len(lines) == 1:
         lines.append(f"  (not evaluated: they need N = {TARGET_N} and the particles comparison)")
     return "\n".join(lines)

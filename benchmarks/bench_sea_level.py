@@ -139,8 +139,8 @@ def main() -> None:
     north, east = rng.uniform(n0, n1, TIMING_POINTS), rng.uniform(e0, e1, TIMING_POINTS)
     print(f"\nevaluation on {TIMING_POINTS} random points of jacksboro, median of {TIMING_REPEATS} (ms)")
     for label, terrain in (("no sea level", jacksboro), ("sea level at q0.2", flooded)):
-        value_ms = median_time(lambda: terrain.elevation(north, east))
-        gradient_ms = median_time(lambda: terrain.elevation_and_gradient(north, east))
+        value_ms = median_time(lambda t=terrain: t.elevation(north, east))
+        gradient_ms = median_time(lambda t=terrain: t.elevation_and_gradient(north, east))
         print(f"{label:<20} elevation {value_ms:7.1f}   elevation_and_gradient {gradient_ms:7.1f}")
 
 

@@ -118,7 +118,8 @@ def fly(mission: Path, policy: str, out: Path, time_limit_s: float, one_thread: 
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = ["| map | policy | first setpoint (s) | companion ready (s) | peak RSS companion (MB) | peak RSS sim (MB) |",
+    lines = ["| map | policy | first setpoint (s) | companion ready (s) | peak RSS companion (MB) "
+             "| peak RSS sim (MB) |",
              "|---|---|---|---|---|---|"]
     for row in rows:
         if row.get("exit"):

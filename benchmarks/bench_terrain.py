@@ -49,9 +49,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
+from cpu_pinning import pin_to_cpu  # noqa: E402
 from scipy.interpolate import NdBSpline, RectBivariateSpline  # noqa: E402
 
-from cpu_pinning import pin_to_cpu  # noqa: E402
 from terrain import load_map  # noqa: E402
 
 logger = logging.getLogger("bench_terrain")
@@ -64,7 +64,8 @@ def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--points", type=int, default=1_000_000, help="points per map (default: 1000000)")
     parser.add_argument("--repeats", type=int, default=7, help="timed repeats per call (default: 7)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the points")
-    parser.add_argument("--cpu", type=int, help="CPU to pin to (default: the allowed CPU least busy over the first second)")
+    parser.add_argument("--cpu", type=int,
+                        help="CPU to pin to (default: the allowed CPU least busy over the first second)")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures to this JSON file")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     arguments = parser.parse_args(argv)
@@ -185,7 +186,8 @@ def format_tables(rows: list[dict], setup: str, loads: tuple) -> str:
     for row in rows:
         out.append(f"{row['map']}: grid {row['grid'][0]} x {row['grid'][1]}, spacing {row['spacing_m'][0]:.2f} x "
                    f"{row['spacing_m'][1]:.2f} m, relief {row['relief_m']:.1f} m, max slope "
-                   f"{row['max_slope_m_per_m']:.3f} m/m; max |h(node) - grid value| {row['max_grid_node_error_m']:.2e} m; "
+                   f"{row['max_slope_m_per_m']:.3f} m/m; max |h(node) - grid value| "
+                   f"{row['max_grid_node_error_m']:.2e} m; "
                    f"elevation == elevation_and_gradient value: {row['elevation_calls_agree']}; "
                    f"NaN {row['nan_count']}")
     return "\n".join(out) + "\n"

@@ -34,7 +34,8 @@ def plot_rmse(path, series: dict, policies: list[str], title: str = "") -> None:
             continue
         ax.plot(grid, entry["rmse"], color=colour, lw=1.8, label=f"{policy} RMSE ({runs} runs)")
         if entry.get("pcrb_runs") is not None:
-            ax.plot(grid, entry["pcrb_runs"], color=colour, lw=1.1, ls="--", label=f"{policy} PCRB over the runs' trajectories")
+            ax.plot(grid, entry["pcrb_runs"], color=colour, lw=1.1, ls="--",
+                    label=f"{policy} PCRB over the runs' trajectories")
         if entry["pcrb"] is not None:
             ax.plot(grid, entry["pcrb"], color=colour, lw=0.9, ls=":", label=f"{policy} PCRB of the mean trajectory")
         ax_n.step(grid, entry["in_flight"], where="post", color=colour, lw=1.4, label=policy)

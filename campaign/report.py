@@ -32,7 +32,8 @@ from missions import Mission
 from sim.flight_report import read_truth_csv
 
 __all__ = ["FlightRecord", "read_flight", "carry_forward", "rmse_over_runs", "quantiles", "mean_trajectory",
-           "pcrb_of_trajectory", "held_trajectory", "errors_on_grid", "policy_figures", "build_report", "markdown_table", "RMSE_TIMES_S"]
+           "pcrb_of_trajectory", "held_trajectory", "errors_on_grid", "policy_figures", "build_report",
+           "markdown_table", "RMSE_TIMES_S"]
 
 #: Times (s) at which ``campaign.json`` reports the horizontal RMSE.
 RMSE_TIMES_S = (30, 60, 120, 300, 600, 900)
@@ -189,7 +190,8 @@ def policy_figures(records: list[FlightRecord], failed: list[dict], runs: int, g
         "fallback_causes": dict(sorted(sum((Counter(s.get("fallback_causes") or {}) for s in summaries),
                                            Counter()).items())),
         "solver_failures": sum(s.get("solver_failures", 0) for s in summaries),
-        "solve_time_ms": ({"median": round(float(np.median(solve)), 3), "p95": round(float(np.percentile(solve, 95)), 3),
+        "solve_time_ms": ({"median": round(float(np.median(solve)), 3),
+                           "p95": round(float(np.percentile(solve, 95)), 3),
                            "max": round(float(np.max(solve)), 3)} if solve.size else None),
         "failsafes": sum(s.get("failsafes", 0) for s in summaries),
         "wall_time_s": quantiles([s["wall_time_s"] for s in summaries]),
@@ -248,16 +250,19 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
                  "pcrb": None, "pcrb_runs": None}
         if recs:
             entry["pcrb"] = _bound_or_none(mean_trajectory(recs, grid), mission, terrain)
-            entry["pcrb_runs"] = _bound_or_none(np.array([held_trajectory(rec, grid) for rec in recs]), mission, terrain)
+            entry["pcrb_runs"] = _bound_or_none(np.array([held_trajectory(rec, grid) for rec in recs]),
+                                                mission, terrain)
         report["per_policy"][policy]["pcrb_m_at_s"] = {
-            name: _at_times(entry[key], grid) for name, key in (("mean_trajectory", "pcrb"), ("over_the_runs", "pcrb_runs"))}
+            name: _at_times(entry[key], grid)
+            for name, key in (("mean_trajectory", "pcrb"), ("over_the_runs", "pcrb_runs"))}
         series[policy] = entry
         for rec in recs:
             s = rec.summary
             report["flights"].append({k: s.get(k) for k in (
                 "policy", "seed", "end_reason", "reached_target", "localised_at_end", "crashed", "sim_time_s",
                 "wall_time_s", "time_to_target_s", "time_to_localised_s", "final_horizontal_error_m",
-                "final_filter_2sigma_m", "final_miss_distance_m", "fallbacks", "control_steps")} | {"run": rec.task.run})
+                "final_filter_2sigma_m", "final_miss_distance_m", "fallbacks",
+                "control_steps")} | {"run": rec.task.run})
     return report, series
 
 

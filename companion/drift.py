@@ -133,7 +133,7 @@ class DriftConstraint:
     def from_parameters(cls, target, damping_c: float, period_s: float, u_max: float, radius_m: float,
                         kappa_s: float | None, theta: float, lam: float, sigma_p: float, sigma_v: float,
                         n_drift_samples: int, rng: np.random.Generator,
-                        n_moment_samples: int = 200_000) -> "DriftConstraint":
+                        n_moment_samples: int = 200_000) -> DriftConstraint:
         """Validate the settings, estimate ``M(θ)`` and ``λ_min``, draw ``ξ̃``; raises
         :class:`DriftConstraintError` (a ``ValueError``) naming the mission key to change."""
         if not (math.isfinite(theta) and theta > 0):

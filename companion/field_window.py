@@ -227,7 +227,8 @@ class InformationWindow:
         """CasADi ``E[m]`` (5, S) at rows ``north``, ``east`` (1, S) from the field's NLP parameters (MX)."""
         total = 0
         for slot, coefficients in enumerate((coefficients_a, coefficients_b)):
-            origin_n, origin_e, inverse_spacing, weight = (slot_parameters[slot * SLOT_PARAMETERS + i] for i in range(4))
+            origin_n, origin_e, inverse_spacing, weight = (slot_parameters[slot * SLOT_PARAMETERS + i]
+                                                           for i in range(4))
             total += weight * casadi_window_spline((north - origin_n) * inverse_spacing,
                                                    (east - origin_e) * inverse_spacing, coefficients, self.n_cells)
         return total

@@ -46,7 +46,6 @@ import casadi
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-
 __all__ = ["FieldLevels", "field_levels", "smoothed_moments", "moment_measurement_information",
            "casadi_moment_measurement_information", "terrain_moments", "blur_interpolation"]
 

@@ -81,7 +81,7 @@ class StabilisingFeedback:
 
     @classmethod
     def from_parameters(cls, target, damping_c: float, period_s: float, u_max: float, radius_m: float,
-                        kappa_s: float | None = None) -> "StabilisingFeedback":
+                        kappa_s: float | None = None) -> StabilisingFeedback:
         """Check admissibility (``r <= b_z U_max``, ``0 < κ < b_z/d_u``) and build."""
         b_z = period_s / damping_c
         if not 0 < radius_m <= b_z * u_max * (1 + 1e-12):

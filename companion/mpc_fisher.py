@@ -286,7 +286,8 @@ class FisherDriftMpc:
         # with the smoothing b = information_blur x the cloud's horizontal std per axis (0: exact moments).
         self.information_blur = float(information_blur)
         if information_average not in INFORMATION_AVERAGES:
-            raise ValueError(f"information_average: must be one of {INFORMATION_AVERAGES} (got {information_average!r})")
+            raise ValueError(f"information_average: must be one of {INFORMATION_AVERAGES} "
+                             f"(got {information_average!r})")
         self.information_average = information_average
         self._field = information_field if information_field is not None else self._window(terrain)
         self._parameters = None  # the NLP's parameter vector (casadi.DM), built at the first step
@@ -396,8 +397,8 @@ class FisherDriftMpc:
             function = casadi.Function("information_window", rows + parameters,
                                        [window.casadi_moments(*rows, *parameters)], {"never_inline": True})
             if wrapped:
-                return lambda north, east: casadi.horzcat(*[function(north[:, l], east[:, l], *field)
-                                                            for l in range(S)])
+                return lambda north, east: casadi.horzcat(*[function(north[:, j], east[:, j], *field)
+                                                            for j in range(S)])
             return lambda north, east: function(north, east, *field)
         return lambda north, east: window.casadi_moments(north, east, *field)
 
@@ -639,7 +640,8 @@ class FisherDriftMpc:
         params = self._field_parameters(posterior, np.concatenate([
             x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
             [scale, self.fisher_weight_at(posterior.time_s), distance, jh[0, 0], jh[0, 1], jh[1, 1],
-             jp[0, 0], jp[0, 1], jp[0, 2], jp[1, 1], jp[1, 2], jp[2, 2], float(np.trace(horizontal)), *self.guide(x_hat, localisation)]]),
+             jp[0, 0], jp[0, 1], jp[0, 2], jp[1, 1], jp[1, 2], jp[2, 2], float(np.trace(horizontal)),
+             *self.guide(x_hat, localisation)]]),
             blur_floor_m=self.relocalise_blur_m(localisation))
         guess = self._warm if self._warm is not None else np.tile(alpha, T)
         ubg = self._ubg

@@ -404,7 +404,8 @@ class ParticleFilter:
             known = ", ".join(RESAMPLING_SCHEMES)
             raise ParticleFilterError(f"resampling: unknown scheme {resampling!r} (known: {known})")
 
-        if n_acquisition is not None and (isinstance(n_acquisition, bool) or not isinstance(n_acquisition, numbers.Integral)
+        if n_acquisition is not None and (isinstance(n_acquisition, bool)
+                                          or not isinstance(n_acquisition, numbers.Integral)
                                           or n_acquisition < n_particles):
             raise ParticleFilterError(f"n_acquisition: expected an integer >= n_particles (got {n_acquisition!r})")
         self.model = model

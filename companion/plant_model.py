@@ -171,7 +171,7 @@ class PlantModel:
                 raise PlantModelError(f"PlantModel.{name}: must be a finite number {rule} (got {value!r})")
 
     @classmethod
-    def from_spec(cls, spec) -> "PlantModel":
+    def from_spec(cls, spec) -> PlantModel:
         """From a mission's ``[plant]`` section (``missions.schema.PlantSpec`` or anything with its fields)."""
         return cls(damping_c=spec.damping_c, control_period_s=spec.control_period_s, u_max=spec.u_max_m_s2,
                    sigma_p=spec.sigma_p_m, sigma_v=spec.sigma_v_m_s)

@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bridge_gap", "widened_prior", "save_npz_atomically", "save_checkpoint", "load_checkpoint", "CheckpointError",
-           "CHECKPOINT_NAME"]
+__all__ = ["bridge_gap", "widened_prior", "save_npz_atomically", "save_checkpoint", "load_checkpoint",
+           "CheckpointError", "CHECKPOINT_NAME"]
 
 log = logging.getLogger(__name__)
 

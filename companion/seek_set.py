@@ -2,10 +2,10 @@ r"""Where the dual policy may look for a fix near the target: the localising ter
 
 While the filter is not localised, ``fisher-drift`` releases its drift constraint inside the *seek set*
 ``{|p̂ - p*| ≤ R_seek}`` around the target (:meth:`companion.mpc_fisher.FisherDriftMpc.drift_active`) and
-keeps its plan inside it (the policy also grows the set while its plan sits on the edge). A fixed radius fails in two ways, both measured: where the relief that can
-localise the filter lies beyond the radius, the vehicle rides the set's edge over flat ground, and
-where the relief is inside but farther than the blur of the plan's field, the plan cannot see it.
-This module sizes both from the map, once per flight, on a lattice around the target.
+keeps its plan inside it (the policy also grows the set while its plan sits on the edge). A fixed radius fails in two
+ways, both measured: where the relief that can localise the filter lies beyond the radius, the vehicle rides the set's
+edge over flat ground, and where the relief is inside but farther than the blur of the plan's field, the plan cannot see
+it. This module sizes both from the map, once per flight, on a lattice around the target.
 
 **Localising terrain.** With ``C_b(n, e)`` the covariance of the slopes smoothed by ``b`` (the field's
 finest level, :func:`companion.information_field.smoothed_moments`), the 2 × 2 matrix
@@ -16,7 +16,9 @@ unknown too, and the horizontal block of the inverse of ``[[E ∇h∇hᵀ, E ∇
 one MPC horizon, ``n = f_alt T Δ_stage`` (:func:`companion.policy` ``_seek_set``). A node *localises*
 when that alone meets the arrival bound ``2 sqrt(tr J⁻¹) ≤ L``:
 
-.. math::  \operatorname{tr} C_b^{-1} = \frac{C_{nn} + C_{ee}}{C_{nn} C_{ee} - C_{ne}^2} \;\le\; \frac{n L^2}{4 σ_{alt}^2}.
+.. math::
+
+   \operatorname{tr} C_b^{-1} = \frac{C_{nn} + C_{ee}}{C_{nn} C_{ee} - C_{ne}^2} \;\le\; \frac{n L^2}{4 σ_{alt}^2}.
 
 (Measured on lake-ridge-west at 2 km cells, where area means make the relief a smooth ramp: the
 second moments called a slope 1.8 km from the target localising, and the vehicle circled over it for
@@ -29,7 +31,8 @@ only where the search is allowed, not a promise of a fix.)
 
 **Seek radius.** ``R_seek = max(R_0, d_loc + 3 b)``, ``d_loc`` the distance from the target to the nearest
 localising node within ``R_max`` (``policy.seek_radius_m`` and ``policy.seek_radius_max_m``): the set holds
-localising terrain at least one blur deep beyond the guide's erosion (below). None within ``R_max``: ``R_seek = R_0``, with a warning.
+localising terrain at least one blur deep beyond the guide's erosion (below). None within ``R_max``: ``R_seek = R_0``,
+with a warning.
 
 **Guide.** While the filter seeks inside the seek set, the plan's field is blurred by the cloud's
 own spread, so over flat ground it is flat and shows no way to the relief. A field blurred wider

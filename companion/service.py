@@ -3,14 +3,15 @@
 The loop, in prose: drain the socket; feed each new altimeter reading (ALTITUDE's ``bottom_clearance``,
 or a downward DISTANCE_SENSOR) and velocity reading (LOCAL_POSITION_NED's ``vx, vy, vz``, or
 VISION_SPEED_ESTIMATE) to the filter (predicting over the true interval between measurement timestamps
-with the acceleration the vehicle echoed as in force); when a measurement reaches a control tick (every ``Δ`` of measurement time),
-ask the policy for the next acceleration and publish the estimate; after every new measurement time,
+with the acceleration the vehicle echoed as in force); when a measurement reaches a control tick (every ``Δ`` of
+measurement time), ask the policy for the next acceleration and publish the estimate; after every new measurement time,
 (re-)send the setpoint in force, stamped with that time, so the vehicle's lockstep sees its answer.
 
 Offboard control is taken the PX4 way and given up when a ground station takes the vehicle
 (:mod:`companion.offboard`): once its setpoint stream has started the companion asks for Offboard
-(MAV_CMD_DO_SET_MODE, sent just before its second setpoint), and while the vehicle's HEARTBEAT shows a mode a ground station chose it stands
-by: it estimates and publishes, streams ``α(x̂)`` as a keep-alive that is not flown, and runs no policy.
+(MAV_CMD_DO_SET_MODE, sent just before its second setpoint), and while the vehicle's HEARTBEAT shows a mode a ground
+station chose it stands by: it estimates and publishes, streams ``α(x̂)`` as a keep-alive that is not flown, and runs no
+policy.
 
 Stale and duplicated measurements (timestamp not newer than the last one of their kind) are ignored, and a
 reading stamped far ahead of the stream's clock is held until the stream confirms the jump
@@ -26,7 +27,6 @@ settings, never ``[start]``.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -685,7 +685,8 @@ class CompanionService:
         in_target = localisation.arrived
         self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
         sigma_h = float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
-        diagnostics = [("ess", posterior.ess), ("mode", MODE_CODES[mode]), ("s_m", float(self.feedback.s(posterior.mean))),
+        diagnostics = [("ess", posterior.ess), ("mode", MODE_CODES[mode]),
+                       ("s_m", float(self.feedback.s(posterior.mean))),
                        ("sigma_h_m", sigma_h), ("solve_ms", result.solve_time_s * 1000.0),
                        ("iters", float(result.iterations)), ("solver_ok", 1.0 if result.success else 0.0),
                        ("in_c", 1.0 if localisation.in_target_set else 0.0),
@@ -701,7 +702,8 @@ class CompanionService:
             diagnostics.append(("fb_cause", FALLBACK_CAUSES[cause]))
         if self.write_failures.total:
             diagnostics.append(("log_fail", float(self.write_failures.total)))
-        if self.leg is not None:  # the mission item flown; "in_target" is about it (sent first: the vehicle reads it so)
+        # the mission item flown; "in_target" is about it (sent first: the vehicle reads it so)
+        if self.leg is not None:
             diagnostics.insert(0, ("leg", float(self.leg[1])))
         for name, value in diagnostics:
             self.link.send_named_float(t_ms, name, value)
@@ -762,6 +764,7 @@ class CompanionService:
                  "(%d late), %d stale, %d no-measurement, %d refused, %d held as clock jumps (%d confirmed), "
                  "%d setpoints, %d filter resets, "
                  "%d telemetry losses, signing refused %s; fallback causes %s", s.altimeter_updates, s.velocity_updates,
-                 s.control_steps, s.fallbacks, s.deadline_misses, s.stale_measurements, s.no_measurement, s.rejected_readings,
-                 s.held_readings, self.stream_clock.jumps, s.setpoints_sent, s.filter_resets, s.telemetry_losses,
-                 dict(getattr(self.link, "signature_rejections", {})) or "nothing", s.fallback_causes or "none")
+                 s.control_steps, s.fallbacks, s.deadline_misses, s.stale_measurements, s.no_measurement,
+                 s.rejected_readings, s.held_readings, self.stream_clock.jumps, s.setpoints_sent, s.filter_resets,
+                 s.telemetry_losses, dict(getattr(self.link, "signature_rejections", {})) or "nothing",
+                 s.fallback_causes or "none")

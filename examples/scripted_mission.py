@@ -57,9 +57,9 @@ def main(argv=None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix="dualnav-scripted-"))
     port = free_udp_port()
     with GroundStation(f"udpin:127.0.0.1:{port}") as gcs:
-        sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--gcs", f"udpout:127.0.0.1:{port}",
-                                "--no-plots", "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                               text=True)
+        sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro",
+                                "--gcs", f"udpout:127.0.0.1:{port}", "--no-plots", "--out", str(out)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             gcs.wait_vehicle()
             gcs.wait_mode("Offboard")

@@ -119,7 +119,7 @@ class RowLog:
                 self.failures.record(self.name, exc)
             self._fd = None
 
-    def __enter__(self) -> "RowLog":
+    def __enter__(self) -> RowLog:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -99,7 +99,8 @@ class MissionItem:
                                                                                                     self.frame)
         return mav.mission_item_encode(target[0], target[1], self.seq, frame, self.command, int(current),
                                        self.autocontinue, self.param1, self.param2, self.param3, self.param4,
-                                       self.lat_e7 / 1e7, self.lon_e7 / 1e7, self.alt_m, mavlink.MAV_MISSION_TYPE_MISSION)
+                                       self.lat_e7 / 1e7, self.lon_e7 / 1e7, self.alt_m,
+                                       mavlink.MAV_MISSION_TYPE_MISSION)
 
     @property
     def name(self) -> str:
@@ -138,7 +139,8 @@ def item_problem(item: MissionItem, origin: GeodeticOrigin, extent_m: float = 1e
     if not item.has_position:
         return None
     if item.frame not in GLOBAL_FRAMES | RELATIVE_FRAMES:
-        return mavlink.MAV_MISSION_UNSUPPORTED_FRAME, f"item {item.seq}: frame {item.frame} (use GLOBAL or RELATIVE_ALT)"
+        return (mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
+                f"item {item.seq}: frame {item.frame} (use GLOBAL or RELATIVE_ALT)")
     if not (-900_000_000 <= item.lat_e7 <= 900_000_000):
         return mavlink.MAV_MISSION_INVALID_PARAM5_X, f"item {item.seq}: latitude {item.lat_e7 / 1e7} out of range"
     if not (-1_800_000_000 <= item.lon_e7 <= 1_800_000_000):

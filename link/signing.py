@@ -26,8 +26,8 @@ import string
 import time
 from pathlib import Path
 
-__all__ = ["SigningKeyError", "load_signing_key", "key_from_passphrase", "key_fingerprint", "setup_signing", "signing_timestamp_now",
-           "signature_failure", "is_signed_packet", "check_signature"]
+__all__ = ["SigningKeyError", "load_signing_key", "key_from_passphrase", "key_fingerprint", "setup_signing",
+           "signing_timestamp_now", "signature_failure", "is_signed_packet", "check_signature"]
 
 KEY_BYTES = 32
 

@@ -123,7 +123,8 @@ def merge_newest(*tables: dict[Stream, int]) -> dict[Stream, int]:
 
 
 def start_timestamp(stored: int | None, now: int) -> int:
-    """A sender's first timestamp: ``max(stored + 1, now)`` (never a timestamp already recorded, never behind the clock)."""
+    """A sender's first timestamp: ``max(stored + 1, now)`` (never a timestamp already recorded, never behind the
+    clock)."""
     return now if stored is None else min(max(stored + 1, now), MAX_TIMESTAMP)
 
 
@@ -217,7 +218,7 @@ class SigningStateFile:
         if persist:
             self._mavs.append(mav)
 
-    def load_only(self) -> "_LoadOnly":
+    def load_only(self) -> _LoadOnly:
         """For ``setup_signing(state=...)`` of a connection that only watches (``sim.vehicle.SetpointTap``):
         it refuses what the others refuse, and nothing of it is ever saved."""
         return _LoadOnly(self)
@@ -259,7 +260,8 @@ class SigningStateFile:
                     self._problem("read", f"signing state {self.path}: corrupt ({exc}); rewriting it from "
                                           "this process's timestamps")
                     theirs = SigningState()
-                merged = SigningState(merge_newest(theirs.sent, ours.sent), merge_newest(theirs.received, ours.received))
+                merged = SigningState(merge_newest(theirs.sent, ours.sent),
+                                      merge_newest(theirs.received, ours.received))
                 self._replace(format_state(merged))
         except (OSError, TimeoutError) as exc:
             self._problem("write", f"signing state {self.path}: cannot be saved ({_reason(exc)}); flying on, "

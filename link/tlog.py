@@ -81,7 +81,7 @@ class TlogWriter:
                 self.failures.record(self.path.name, exc)
             self._fd = None
 
-    def __enter__(self) -> "TlogWriter":
+    def __enter__(self) -> TlogWriter:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -242,7 +242,8 @@ class PolicySpec:
     fisher_weight: float = 1.0
     fisher_decay_s: float = 300.0
     information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
-    information_average: str = "criterion"  # or "criterion-horizontal", "information" (the paper): companion/mpc_fisher.py
+    # or "criterion-horizontal", "information" (the paper): companion/mpc_fisher.py
+    information_average: str = "criterion"
     solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
     solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
     seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while |p̂ - p*| <= this
@@ -359,7 +360,7 @@ class Mission:
         origin = getattr(terrain, "origin", None)
         return origin if origin is not None else GeodeticOrigin(45.0, 6.0, 0.0)
 
-    def with_overrides(self, **changes: Any) -> "Mission":
+    def with_overrides(self, **changes: Any) -> Mission:
         """A copy with top-level fields or ``section__field`` entries replaced, validated again.
 
         ``mission.with_overrides(seed=3, policy__name="alpha", sim__mode="realtime")``; a value of
@@ -381,7 +382,7 @@ class Mission:
         _validate(new, self.source)
         return new
 
-    def for_campaign_run(self, seed: int, policy: str) -> "Mission":
+    def for_campaign_run(self, seed: int, policy: str) -> Mission:
         """The mission of one campaign flight: this seed and policy, the true start drawn from the prior
         (the sim's ``truth_start`` stream of ``seed``, so every policy of run ``seed`` starts at the same
         true state), and a map file path made absolute so the mission can be written anywhere."""
@@ -629,7 +630,8 @@ def _validate(m: Mission, source: str) -> None:
                "must be given (or set sample_from_prior = true)")
     _check(0 <= m.seed < 2**63, source, "seed", f"must be a non-negative integer (got {m.seed})")
     _check(m.time_limit_s > 0, source, "time_limit_s", f"must be > 0 (got {m.time_limit_s})")
-    for key, value in (("prior.position_std_m", m.prior.position_std_m), ("prior.velocity_std_m_s", m.prior.velocity_std_m_s)):
+    for key, value in (("prior.position_std_m", m.prior.position_std_m),
+                       ("prior.velocity_std_m_s", m.prior.velocity_std_m_s)):
         _check(all(v > 0 for v in value), source, key, f"must be > 0 (got {list(value)})")
     p = m.plant
     _check(p.control_period_s > 0, source, "plant.control_period_s", f"must be > 0 (got {p.control_period_s})")
@@ -643,7 +645,8 @@ def _validate(m: Mission, source: str) -> None:
     dt_ms = round(m.sim.jsbsim_dt_s * 1000)
     _check(m.sim.jsbsim_dt_s > 0 and abs(dt_ms - m.sim.jsbsim_dt_s * 1000) < 1e-9 and dt_ms >= 1, source,
            "sim.jsbsim_dt_s", f"must be a positive whole number of milliseconds (got {m.sim.jsbsim_dt_s})")
-    for key, rate in (("sensors.altimeter_rate_hz", s.altimeter_rate_hz), ("sensors.velocity_rate_hz", s.velocity_rate_hz)):
+    for key, rate in (("sensors.altimeter_rate_hz", s.altimeter_rate_hz),
+                      ("sensors.velocity_rate_hz", s.velocity_rate_hz)):
         _check(rate > 0, source, key, f"must be > 0 (got {rate})")
         period_ms = 1000.0 / rate
         _check(abs(period_ms - round(period_ms)) < 1e-6 and round(period_ms) % dt_ms == 0, source, key,
@@ -651,7 +654,8 @@ def _validate(m: Mission, source: str) -> None:
     ctrl_ms = p.control_period_s * 1000
     _check(abs(ctrl_ms - round(ctrl_ms)) < 1e-6 and round(ctrl_ms) % dt_ms == 0, source, "plant.control_period_s",
            f"must be a whole multiple of sim.jsbsim_dt_s ({dt_ms} ms)")
-    for key, rate in (("sensors.altimeter_rate_hz", s.altimeter_rate_hz), ("sensors.velocity_rate_hz", s.velocity_rate_hz)):
+    for key, rate in (("sensors.altimeter_rate_hz", s.altimeter_rate_hz),
+                      ("sensors.velocity_rate_hz", s.velocity_rate_hz)):
         # Every control tick needs a reading of each sensor: the companion decides on them, and in
         # lockstep the vehicle waits for that decision.
         _check(round(ctrl_ms) % round(1000.0 / rate) == 0, source, key,
@@ -787,7 +791,7 @@ def _plain(value: Any) -> Any:
     return [_plain(v) for v in value] if isinstance(value, (tuple, list)) else value
 
 
-def with_settings(mission: "Mission", settings: list[str], source: str = "command line") -> "Mission":
+def with_settings(mission: Mission, settings: list[str], source: str = "command line") -> Mission:
     """The mission with any keys set from ``"SECTION.KEY=VALUE"`` strings (a TOML value), e.g.
     ``policy.horizon=8``, ``target.localised_2sigma_m=30``, ``time_limit_s=600``. The result is
     validated as a mission file is (a bad key or value raises :class:`MissionError` naming it);
@@ -821,7 +825,7 @@ def with_settings(mission: "Mission", settings: list[str], source: str = "comman
     return parse_mission(data, source=mission.source)
 
 
-def with_fault_settings(mission: "Mission", settings: list[str], source: str = "command line") -> "Mission":
+def with_fault_settings(mission: Mission, settings: list[str], source: str = "command line") -> Mission:
     """The mission with ``[link.faults]`` settings applied, each ``"KEY=VALUE"`` with a TOML value:
     ``loss_pct=20`` (both directions), ``to_vehicle.latency_ms=100`` (one direction),
     ``outages=[[60, 5]]``, ``companion_kill_at_s=[120]``. A bad setting raises :class:`MissionError`

@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import socket
 from collections import Counter
-from typing import Callable
+from collections.abc import Callable
 
 from link.connection_url import parse_connection_url
 from link.contract import mavlink
@@ -44,7 +44,7 @@ def parse_udp_url(url: str, option: str = "UDP URL") -> tuple[str, str, int]:
 class _DatagramSink:
     """File-like target for ``MAVLink.send``: one ``write`` is one packet."""
 
-    def __init__(self, endpoint: "UdpEndpoint"):
+    def __init__(self, endpoint: UdpEndpoint):
         self._endpoint = endpoint
 
     def write(self, packet: bytes) -> None:

@@ -21,8 +21,8 @@ Values are ``MAV_PARAM_TYPE_REAL32``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 __all__ = ["Parameter", "ParameterTable", "SetResult"]
 

@@ -77,7 +77,8 @@ def plot_trajectory(path, terrain, truth_ne: np.ndarray, estimate_ne: np.ndarray
     clouds = [p[:, :2] for _, p in chosen]
     target_ne = np.asarray(target_ne, dtype=float)[:2]
     window = _window(terrain, [truth_ne, estimate_ne, target_ne[None, :], *clouds,
-                               *([] if waypoints_ne is None or not len(waypoints_ne) else [np.asarray(waypoints_ne)[:, :2]])])
+                               *([] if waypoints_ne is None or not len(waypoints_ne)
+                                 else [np.asarray(waypoints_ne)[:, :2]])])
     draw_terrain(ax, terrain, window)
     colours = plt.cm.plasma(np.linspace(0.1, 0.9, max(len(chosen), 1)))
     for (t, particles), colour in zip(chosen, colours):

@@ -61,7 +61,8 @@ from sim.parameters import Parameter, ParameterTable
 from sim.telemetry import TelemetryStreams
 from terrain.terrain_map import GeodeticOrigin, geodetic_to_local, local_to_geodetic
 
-__all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK", "VEHICLE_PARAMS"]
+__all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK",
+           "VEHICLE_PARAMS"]
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +132,8 @@ MISSION_MESSAGES = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM
 SETPOINT_FUTURE_TOLERANCE_MS = 100
 #: A mission item counts as reached within this height of it (m) and its acceptance radius horizontally.
 MISSION_VERTICAL_ACCEPTANCE_M = 10.0
+#: The geodetic origin of the NED frame when the flight gives none (unit tests).
+DEFAULT_ORIGIN = GeodeticOrigin(45.0, 6.0, 0.0)
 #: PX4's magic ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM: force (disarm in the air, i.e. kill the motors).
 FORCE_ARM_DISARM = 21196
 
@@ -181,7 +184,8 @@ def _package_version() -> str:
         return "0.0.0"
 
 
-def vehicle_parameters(autopilot: Autopilot, damping_c: float, vehicle: "VehicleProtocol | None" = None) -> ParameterTable:
+def vehicle_parameters(autopilot: Autopilot, damping_c: float,
+                       vehicle: VehicleProtocol | None = None) -> ParameterTable:
     """The parameter table of :mod:`sim.parameters`: the failsafe timings set the autopilot's own
     attributes, so a PARAM_SET takes effect at the next frame; ``U_MAX`` and ``DAMPING_C`` are read-only."""
     ap = autopilot
@@ -212,7 +216,7 @@ class VehicleProtocol:
 
     def __init__(self, link: UdpEndpoint, autopilot: Autopilot, companion_ids: tuple[int, int],
                  vehicle_ids: tuple[int, int], damping_c: float, gcs: UdpEndpoint | None = None,
-                 origin: GeodeticOrigin = GeodeticOrigin(45.0, 6.0, 0.0)):
+                 origin: GeodeticOrigin = DEFAULT_ORIGIN):
         self.link = link
         self.gcs = gcs
         self.origin = origin
@@ -377,7 +381,8 @@ class VehicleProtocol:
             estimate = self._estimate_at(t_s)
             if estimate is None:
                 return
-            there = (np.hypot(*(estimate[:2] - goal[:2])) <= item.acceptance_radius_m(self.autopilot.acceptance_radius_m)
+            there = (np.hypot(*(estimate[:2] - goal[:2]))
+                     <= item.acceptance_radius_m(self.autopilot.acceptance_radius_m)
                      and abs(estimate[2] - goal[2]) <= MISSION_VERTICAL_ACCEPTANCE_M)
             if not there:
                 return
@@ -518,7 +523,8 @@ class VehicleProtocol:
     def send_setpoint_echo(self, t_s: float, u_ned: np.ndarray) -> None:
         """POSITION_TARGET_LOCAL_NED: the acceleration in force from ``t_s`` (the start of the last frame)."""
         self._u_in_force = np.asarray(u_ned, dtype=float)
-        self._both(AccelerationSetpoint(int(round(t_s * 1000)), np.asarray(u_ned, dtype=float)).encode_echo(self.link.mav))
+        self._both(AccelerationSetpoint(int(round(t_s * 1000)),
+                                        np.asarray(u_ned, dtype=float)).encode_echo(self.link.mav))
 
     # ------------------------------------------------------------------ receiving
 
@@ -679,12 +685,14 @@ class VehicleProtocol:
         """Exactly one answer (:mod:`sim.parameters`): PARAM_VALUE, or a STATUSTEXT for an unknown name."""
         result = self.parameters.set(name, value)
         if result.index is None:
-            self.send_statustext(t_s, f"param set: {result.problem}", mavlink.MAV_SEVERITY_WARNING, only_to_gcs=from_gcs)
+            self.send_statustext(t_s, f"param set: {result.problem}", mavlink.MAV_SEVERITY_WARNING,
+                                 only_to_gcs=from_gcs)
             return
         if result.accepted:
             self.send_statustext(t_s, f"param {name} set to {result.value:g}", only_to_gcs=from_gcs)
         else:
-            self.send_statustext(t_s, f"param set: {result.problem}", mavlink.MAV_SEVERITY_WARNING, only_to_gcs=from_gcs)
+            self.send_statustext(t_s, f"param set: {result.problem}", mavlink.MAV_SEVERITY_WARNING,
+                                 only_to_gcs=from_gcs)
         self._reply(from_gcs, self._param_value(result.index))
 
     def _command(self, t_s: float, from_gcs: bool, source: tuple[int, int], msg) -> None:
@@ -696,9 +704,9 @@ class VehicleProtocol:
         ``SET_MESSAGE_INTERVAL`` (511): :meth:`sim.telemetry.TelemetryStreams.set_interval`;
         ``GET_MESSAGE_INTERVAL`` (510): MESSAGE_INTERVAL, then ACCEPTED; ``DO_SET_MODE`` (176), ``NAV_LAND``
         (21), ``NAV_RETURN_TO_LAUNCH`` (20): :meth:`_set_mode`; ``COMPONENT_ARM_DISARM`` (400):
-        :meth:`_arm_disarm`; ``DO_REPOSITION`` (192): :meth:`_reposition`; ``MISSION_START`` (300): Mission mode; ``DO_SET_MISSION_CURRENT`` (224): the
-        current item; any other command (``REQUEST_PROTOCOL_VERSION`` too: pymavlink's ``common`` has
-        no PROTOCOL_VERSION message): UNSUPPORTED."""
+        :meth:`_arm_disarm`; ``DO_REPOSITION`` (192): :meth:`_reposition`; ``MISSION_START`` (300): Mission mode;
+        ``DO_SET_MISSION_CURRENT`` (224): the current item; any other command (``REQUEST_PROTOCOL_VERSION`` too:
+        pymavlink's ``common`` has no PROTOCOL_VERSION message): UNSUPPORTED."""
         mav = self.link.mav
         command = int(msg.command)
         result = mavlink.MAV_RESULT_UNSUPPORTED
@@ -876,8 +884,8 @@ class VehicleProtocol:
                   else mavlink.MAV_STATE_CRITICAL if failsafe else mavlink.MAV_STATE_ACTIVE)
         armed = self.armed and not self.crashed
         return self.link.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
-                                              heartbeat_base_mode(armed), FLIGHT_MODES[PX4_MODE_OF[self.autopilot.mode]],
-                                              status)
+                                              heartbeat_base_mode(armed),
+                                              FLIGHT_MODES[PX4_MODE_OF[self.autopilot.mode]], status)
 
     def _handle_setpoint(self, t_s: float, wall_s: float, msg, from_companion: bool) -> None:
         if not from_companion:

@@ -532,7 +532,8 @@ def test_a_second_companion_endpoint_never_takes_the_link_while_the_first_is_ali
             rig.vehicle.handle_link(t_s, time.monotonic(), rig.endpoint.poll())
 
         heartbeat = bytes(companion.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                                     mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE).pack(companion))
+                                                     mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                     mavlink.MAV_STATE_ACTIVE).pack(companion))
         handle(0.0, _setpoint(companion, stamp_ms=5_000), sock=intruder)  # rejected (ahead of the clock): no bind
         assert rig.endpoint.peer is None
         handle(0.0, heartbeat)

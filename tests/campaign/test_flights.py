@@ -116,7 +116,8 @@ def test_sigterm_stops_the_campaign_and_its_flights(tmp_path):
         "    return [sys.executable, '-c', 'import time, pathlib; pathlib.Path(%r).write_text(\"x\"); time.sleep(120)'"
         " % str(task.out_dir / 'started')]\n"
         "try:\n"
-        f"    flights.run_campaign(load_mission('detour'), {str(tmp_path)!r}, 2, ['alpha'], jobs=2, command_for=command)\n"
+        f"    flights.run_campaign(load_mission('detour'), {str(tmp_path)!r}, 2, ['alpha'], jobs=2, "
+        "command_for=command)\n"
         "except KeyboardInterrupt:\n"
         "    sys.exit(130)\n"
     )

@@ -65,7 +65,8 @@ def test_markdown_table_has_a_row_per_policy_and_dashes_for_missing_values():
              "horizontal_rmse_m_at_s": {"60": 300.0, "300": 20.5, "600": None},
              "fallbacks": 3, "fallback_fraction": 0.0015, "solve_time_ms": None, "final_error_under_50_m": 2,
              "time_to_localised_s": {"median": 88.0, "p90": 90.0}, "fallback_causes": {"iteration_limit": 3}}
-    table = markdown_table({"per_policy": {"lq": entry, "fisher-drift": dict(entry, solve_time_ms={"median": 30.0, "p95": 90.0})}})
+    table = markdown_table({"per_policy": {"lq": entry,
+                                           "fisher-drift": dict(entry, solve_time_ms={"median": 30.0, "p95": 90.0})}})
     lines = table.strip().splitlines()
     assert len(lines) == 4
     assert "RMSE at 600 s" not in lines[0]  # no policy has a value there

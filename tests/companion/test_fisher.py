@@ -209,7 +209,8 @@ def test_pcrb_on_a_real_map_is_finite_positive_and_falls(model):
     start = np.array([n0 + 0.3 * (n1 - n0), e0 + 0.3 * (e1 - e0), -1500.0])
     positions = start + np.outer(np.arange(steps), velocity)
     states = np.hstack([positions, np.tile(velocity, (steps, 1))])
-    bound = pcrb_along_trajectory(states, terrain, transition, process_cov, measurement_cov, initial_information(prior_cov))
+    bound = pcrb_along_trajectory(states, terrain, transition, process_cov, measurement_cov,
+                                  initial_information(prior_cov))
     assert bound.shape == (steps,)
     assert np.all(np.isfinite(bound)) and np.all(bound > 0.0)
     assert bound[0] == pytest.approx(300.0 * np.sqrt(2.0), rel=1e-9)

@@ -243,7 +243,8 @@ def test_first_readings_at_the_prior_time_match_kalman():
     expected_mean = expected_cov @ (prior_precision @ PRIOR_MEAN[3:] + np.linalg.solve(VELOCITY_COV, vel0))
     tolerance = 4 * np.sqrt(np.diag(expected_cov) / 20_000)
     assert np.all(np.abs(first_velocity.mean[3:] - expected_mean) < tolerance)
-    np.testing.assert_allclose(first_velocity.cov[3:, 3:], expected_cov, rtol=0.05, atol=1.5e-3)  # 4 sigma of a sample covariance
+    # 4 sigma of a sample covariance
+    np.testing.assert_allclose(first_velocity.cov[3:, 3:], expected_cov, rtol=0.05, atol=1.5e-3)
     first_altitude = pf.update_altitude(t0, alt0, u0)
     assert first_altitude.ess > 0.3 * 20_000  # only the horizontal spread (7 m of terrain) costs weight
     for time_s, control, altimeter, velocity in measurements[1:]:

@@ -86,8 +86,8 @@ def test_without_localising_terrain_the_base_radius_stays_and_the_distance_is_in
 
 @pytest.fixture(scope="module")
 def seeker(fisher_drift_factory):
-    from tests.companion.conftest import FISHER_TARGET
     from terrain import load_map
+    from tests.companion.conftest import FISHER_TARGET
 
     seek = SeekSet.around(load_map("jacksboro"), FISHER_TARGET[:2], 1500.0, 6000.0, 100.0,
                           localising_trace_bound(2.0, 400, 50.0))
@@ -189,7 +189,8 @@ def test_the_guide_leads_a_plan_over_flat_ground_towards_localising_terrain(guid
 @pytest.mark.parametrize("held", [True, False])
 def test_a_plan_pulled_beyond_the_seek_set_stops_at_its_edge(held, monkeypatch):
     """A guide 1 km beyond the edge of a 1.5 km seek set, the vehicle 1.4 km east of the target: held in
-    the set, the plan's mean path ends within half a stage of the edge (the constraint's margin); without the constraint the same plan flies past it."""
+    the set, the plan's mean path ends within half a stage of the edge (the constraint's margin); without the constraint
+    the same plan flies past it."""
     policy, target = hills_policy(6000.0, 1500.0, seek_set=False)
     monkeypatch.setattr(policy, "guide", lambda *args: (5000.0, 7500.0, 1.0, 0.0))
     if not held:
@@ -217,12 +218,12 @@ def test_a_plan_pinned_to_the_edge_grows_the_seek_set_up_to_its_cap(monkeypatch)
     monkeypatch.setattr(policy, "guide", lambda *args: (5000.0, 7500.0, 1.0, 0.0))
     posterior = cloud(np.concatenate([target + [0.0, 1400.0, 0.0], [0.0, 2.0, 0.0]]), [60.0, 60.0, 1.0, 0.1, 0.1, 0.1])
     v = relocalising_verdict(posterior, policy)
-    for step in range(SEEK_PINNED_STEPS - 1):
+    for _ in range(SEEK_PINNED_STEPS - 1):
         policy.step(posterior, v)
     assert policy.seek_radius_now_m == 1500.0
     policy.step(posterior, v)
     assert policy.seek_radius_now_m == 1700.0  # 1500 + 0.5 x 8 x 100 = 1900, capped
-    for step in range(SEEK_PINNED_STEPS):
+    for _ in range(SEEK_PINNED_STEPS):
         policy.step(posterior, v)
     assert policy.seek_radius_now_m == 1700.0
 

@@ -265,7 +265,8 @@ def test_checkpoint_then_resume_bridges_the_gap(tmp_path):
 
 def test_resume_without_a_checkpoint_widens_the_prior(tmp_path):
     mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
-    service = with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink(), log_dir=tmp_path, resume=True))
+    service = with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink(), log_dir=tmp_path,
+                                                  resume=True))
     assert service.handle(velocity(100.0, (1.0, 0.0, 0.0))) is True
     assert service.resumed_from == "widened prior"
     std = np.sqrt(np.diag(service.posterior.cov))

@@ -46,7 +46,7 @@ class HostileSender:
         self.port = int(port)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
-        self.address = "%s:%d" % self.sock.getsockname()  # as summary.json names a sender
+        self.address = "{}:{}".format(*self.sock.getsockname())  # as summary.json names a sender
         self.sock.setblocking(False)
         self._sink = _Sink()
         self.mav = mavlink.MAVLink(self._sink, system_id, component_id)

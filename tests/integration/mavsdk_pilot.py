@@ -102,7 +102,8 @@ def main() -> None:
     items = []
     for seq in range(3):
         lat = here.latitude_deg + 250.0 * (seq + 1) / metres_per_degree
-        items.append(MissionItem(seq=seq, frame=6, command=16, current=int(seq == 0), autocontinue=1,  # GLOBAL_RELATIVE_ALT_INT
+        items.append(MissionItem(seq=seq, frame=6,  # GLOBAL_RELATIVE_ALT_INT
+                                 command=16, current=int(seq == 0), autocontinue=1,
                                  param1=0.0, param2=25.0, param3=0.0, param4=float("nan"),
                                  x=round(lat * 1e7), y=round(here.longitude_deg * 1e7),
                                  z=float(telemetry.position().relative_altitude_m), mission_type=0))

@@ -14,7 +14,6 @@ stamped with measurement times up to 3 s old. Each test checks one attack on the
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import signal
@@ -26,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from hostile_sender import HostileSender, TlogClock, udp_port_of
 from test_sitl_flight import LIGHT_FILTER, free_udp_port, read_tlog
 
@@ -193,7 +191,8 @@ def test_a_stray_second_companion_is_refused_and_never_flown(attacked):
     assert stray.sent == {SETPOINT: 30, "HEARTBEAT": 3}
     assert summary["second_endpoint_refused_by_sender"][stray.address] == dict(stray.sent)
     senders = attacked["senders"]
-    total = sum((senders[name].sent for name in ("mid_far_future", "mid_rejectable", "stray")), start=type(stray.sent)())
+    total = sum((senders[name].sent for name in ("mid_far_future", "mid_rejectable", "stray")),
+                start=type(stray.sent)())
     assert summary["second_endpoint_refused"] == dict(total)
     assert attacked["heard"]["stray"] == 0
     _genuine_control(summary, ATTACKED_TIME_LIMIT_S)

@@ -17,7 +17,6 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
-
 from test_sitl_flight import LIGHT_FILTER, free_udp_port, mission_file, read_tlog, run_sim  # noqa: E402
 
 LOSSY = ["--loss", 20, "--latency", 100, "--jitter", 50, "--fault", "duplicate_pct=5", "--fault", "reorder_pct=5",
@@ -141,7 +140,7 @@ def test_signed_link_refuses_unsigned_wrong_key_and_replayed_setpoints(tmp_path)
         for _ in range(20):
             try:
                 watched += observer.parse_buffer(gcs.recv(65536)) or []
-            except socket.timeout:
+            except TimeoutError:
                 pass
         _, stderr = sim.communicate(timeout=300)
     finally:

@@ -82,8 +82,8 @@ def test_mavsdk_arms_holds_flies_a_mission_returns_and_disarms(tmp_path):
     pilot = subprocess.Popen([sys.executable, str(PILOT), str(port), str(tmp_path / "pilot.json")],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     flight = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "6", "--time-limit", "500",
-         "--gcs", f"udpout:127.0.0.1:{port}", "--set", "link.land_speed_m_s=10.0",
+        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "6",
+         "--time-limit", "500", "--gcs", f"udpout:127.0.0.1:{port}", "--set", "link.land_speed_m_s=10.0",
          # at 6x real time a 0.17 s stall of the companion is 1 s of sim time: this test is not about failsafes
          "--set", "link.setpoint_timeout_s=3.0", "--no-plots", "--out", str(out)],
         capture_output=True, text=True, timeout=400)

@@ -29,7 +29,8 @@ def free_udp_port() -> int:
 
 def test_the_scripted_mission_example_runs(tmp_path):
     """``examples/scripted_mission.py`` as a user runs it: three MISSION_ITEM_REACHED, the flight ends at the last."""
-    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "scripted_mission.py"), "--out", str(tmp_path / "f")],
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "scripted_mission.py"),
+                           "--out", str(tmp_path / "f")],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((tmp_path / "f" / "summary.json").read_text())

@@ -298,7 +298,8 @@ def test_busy_port_is_one_line_and_exit_2(tmp_path):
 @pytest.mark.parametrize("policy", ["lq", "fisher-drift", "fisher-distance"])
 def test_mpc_policies_fly_in_the_loop(tmp_path, policy):
     out = tmp_path / policy
-    proc = run_sim("fly", "jacksboro", "--policy", policy, "--out", out, "--time-limit", 40, "--no-plots", *LIGHT_FILTER)
+    proc = run_sim("fly", "jacksboro", "--policy", policy, "--out", out, "--time-limit", 40, "--no-plots",
+                   *LIGHT_FILTER)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["policy"] == policy and summary["crashed"] is False

@@ -12,7 +12,6 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
-
 from test_sitl_flight import free_udp_port, mission_file, run_sim  # noqa: E402
 
 

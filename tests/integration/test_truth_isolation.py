@@ -6,8 +6,9 @@ A field ``f`` *follows* a truth column ``c`` when ``std(f - c)`` or ``std(f + c)
 are no disguise) is under ``min(τ_c, std(c) / 2)``: ``τ_c`` is half the sensor's noise where a sensor
 measures the column (the altimeter's ``σ`` for the height above the terrain and for the height, which
 it reads over flat ground; the velocity sensor's for the velocity), and 10 m for the horizontal
-position, which no sensor measures (the prior's spread is 300 m); the ``std(c) / 2`` keeps a constant field from "following" a column that hardly
-moves. The sensor readings themselves differ from the truth by their noise, so they pass.
+position, which no sensor measures (the prior's spread is 300 m); the ``std(c) / 2`` keeps a constant field from
+"following" a column that hardly moves. The sensor readings themselves differ from the truth by their noise, so they
+pass.
 """
 
 from __future__ import annotations

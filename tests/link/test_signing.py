@@ -9,8 +9,14 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from link.datagram import parse_datagram
-from link.signing import (SigningKeyError, key_fingerprint, key_from_passphrase, load_signing_key, setup_signing,
-                          signature_failure)
+from link.signing import (
+    SigningKeyError,
+    key_fingerprint,
+    key_from_passphrase,
+    load_signing_key,
+    setup_signing,
+    signature_failure,
+)
 
 
 class _Sink:

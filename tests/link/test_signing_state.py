@@ -12,8 +12,17 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from link.datagram import parse_datagram
 from link.signing import setup_signing, signing_timestamp_now
-from link.signing_state import (SigningState, SigningStateError, SigningStateFile, format_state, merge_newest,
-                                parse_state, replay_floors, start_timestamp, state_path_for)
+from link.signing_state import (
+    SigningState,
+    SigningStateError,
+    SigningStateFile,
+    format_state,
+    merge_newest,
+    parse_state,
+    replay_floors,
+    start_timestamp,
+    state_path_for,
+)
 
 KEY = b"k" * 32
 COMPANION, VEHICLE = (1, 191), (1, 1)

@@ -7,7 +7,6 @@ import jsbsim
 import numpy as np
 import pytest
 
-from sim.disturbance import draw_process_noise
 from sim.jsbsim_plant import JSBSIM_ROOT, JSBSimPlant, PlantError, _silence_jsbsim
 
 C = 0.1  # damping (1/s), DESIGN section 10

@@ -109,7 +109,8 @@ def test_an_item_the_vehicle_does_not_fly_refuses_the_upload_and_keeps_the_old_m
     log = upload(vehicle, [waypoints(POINTS)[0], takeoff, waypoints(POINTS)[2]])
     acks = [m.type for m in log if m.get_type() == "MISSION_ACK"]
     assert acks == [mavlink.MAV_MISSION_UNSUPPORTED]
-    assert texts(log) == [f"mission refused: item 1: command {mavlink.MAV_CMD_NAV_TAKEOFF} is not one this vehicle flies"]
+    assert texts(log) == [f"mission refused: item 1: command {mavlink.MAV_CMD_NAV_TAKEOFF} "
+                          "is not one this vehicle flies"]
     assert len(vehicle.mission) == 2 and vehicle.mission.generation == generation
 
 
@@ -138,8 +139,8 @@ def test_mission_mode_flies_the_items_on_the_estimate_and_holds_after_the_last(v
     """Mission mode is refused without a mission, then flies the three items on the companion's (biased) fix:
     MISSION_ITEM_REACHED for each in order, MISSION_CURRENT following, then Hold."""
     ap = vehicle.autopilot
-    answers = ask(vehicle, gcs().command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, *do_set_mode_params("Mission"),
-                                                     0, 0, 0, 0))
+    answers = ask(vehicle, gcs().command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                                     *do_set_mode_params("Mission"), 0, 0, 0, 0))
     assert [m.result for m in answers if m.get_type() == "COMMAND_ACK"] == [mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
     upload(vehicle, waypoints(POINTS, param2=15.0))
     x = np.array([0.0, 0.0, -500.0, 0.0, 0.0, 0.0])
@@ -153,8 +154,8 @@ def test_mission_mode_flies_the_items_on_the_estimate_and_holds_after_the_last(v
             vehicle.handle_link(t, 0.0, [parsed(estimate, (1, 191))])
         vehicle.send_velocity(t, x[3:].copy(), 0.1)
         if k == 5:
-            answers = ask(vehicle, gcs().command_long_encode(1, 1, mavlink.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0),
-                          t_s=t)
+            answers = ask(vehicle, gcs().command_long_encode(1, 1, mavlink.MAV_CMD_MISSION_START,
+                                                             0, 0, 0, 0, 0, 0, 0, 0), t_s=t)
             assert [m.result for m in answers if m.get_type() == "COMMAND_ACK"] == [mavlink.MAV_RESULT_ACCEPTED]
             assert ap.mode == MISSION
         vehicle.gcs.sent.clear()

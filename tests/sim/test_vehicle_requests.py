@@ -290,7 +290,8 @@ def test_streams_at_their_default_rates_and_set_message_interval_changes_them(ve
     assert "EXTENDED_SYS_STATE" not in fly_frames(vehicle, 10.0)
     ask(vehicle, command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 0))
     assert fly_frames(vehicle, 10.0)["SYS_STATUS"] == 10  # the default again
-    answers = ask(vehicle, command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE))
+    answers = ask(vehicle, command_long(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
+                                        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE))
     assert [m.get_type() for m in answers] == ["MESSAGE_INTERVAL", "COMMAND_ACK"] and answers[0].interval_us == -1
     for bad in ([mavlink.MAVLINK_MSG_ID_VFR_HUD, 100_000], [mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5.0],
                 [mavlink.MAVLINK_MSG_ID_SYS_STATUS, np.nan]):

@@ -267,7 +267,8 @@ CORRUPT_FILES = {
         "a.asc", _asc(["ncols 3"] + GOOD_ASC_HEADER[1:], "\n".join(["1 2 3"] * 4)), "grid too small"
     ),
     "asc mostly nodata": (
-        "a.asc", _asc(GOOD_ASC_HEADER + ["nodata_value -1"], "\n".join(["-1 -1 -1 4"] * 4)), "75.0 % of the cells are void"
+        "a.asc", _asc(GOOD_ASC_HEADER + ["nodata_value -1"], "\n".join(["-1 -1 -1 4"] * 4)),
+        "75.0 % of the cells are void"
     ),
     "npz not a zip": ("m.npz", b"this is not a zip archive", "not a readable .npz archive"),
     "truncated tif": ("m.tif", b"II*\x00", "not a raster GDAL can read"),
@@ -295,7 +296,8 @@ def test_corrupt_files_raise_terrain_error_naming_the_file(tmp_path, case):
         ({"elevation_m": np.ones((4, 4)), "north_m": np.arange(4.0)}, "missing key(s) east_m"),
         ({"elevation": np.ones((4, 4)), "dx": 0.1, "dy": 0.1, "xmin": 0.0}, "missing key(s) xmax, ymin, ymax"),
         ({"something": np.ones(3)}, "missing key(s) elevation_m, north_m, east_m"),
-        ({"elevation_m": np.full((4, 4), np.inf), "north_m": AXIS4, "east_m": AXIS4}, "non-finite values in elevation_m"),
+        ({"elevation_m": np.full((4, 4), np.inf), "north_m": AXIS4, "east_m": AXIS4},
+         "non-finite values in elevation_m"),
         ({"elevation_m": np.ones((3, 4)), "north_m": np.arange(3.0), "east_m": np.arange(4.0)}, "grid too small"),
         ({"elevation_m": np.ones((4, 4)), "north_m": np.arange(5.0), "east_m": np.arange(4.0)}, "expected (5, 4)"),
         ({"elevation_m": np.full((4, 4), "a"), "north_m": AXIS4, "east_m": AXIS4}, "must be real numbers"),
