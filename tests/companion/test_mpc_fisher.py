@@ -204,3 +204,47 @@ def test_the_same_surface_on_a_50_m_and_a_1_km_grid_gives_the_same_plan(average,
     (a, field_a), (b, field_b) = results
     assert np.abs(field_a - field_b).max() <= 0.01 * np.abs(field_a).max()  # the two fields: the spline's error
     assert np.linalg.norm(a.u_ned - b.u_ned) <= tolerance * 2.0, (a.u_ned, b.u_ned)
+
+
+def rough_to_the_east(north, east):
+    """Flat ground at 300 m west of ``east = 4500`` and hills of ±40 m (700 m wavelength) east of it, joined by
+    a logistic step 60 m wide (the map stays smooth)."""
+    weight = 1.0 / (1.0 + np.exp(-(east - 4500.0) / 60.0))
+    return 300.0 + weight * 40.0 * np.sin(2 * np.pi * north / 700.0) * np.sin(2 * np.pi * east / 700.0)
+
+
+def test_fisher_drift_steers_towards_the_informative_side_and_mirrors_with_the_map():
+    """The dual effect as a known answer: the target is due north over flat ground, the cloud (σ = 300 m)
+    straddles the edge of a rough patch 500 m to one side. α(x̂) flies straight north; fisher-drift, which
+    maximises the Fisher information subject to the drift constraint, must add a sideways component towards
+    the rough side, of the opposite sign on the mirrored map (the cloud mirrored too, so the same scenarios),
+    and none on a flat map. Measured: +0.212, -0.215 and -0.008 m/s² east, with about 1.2 m/s² north."""
+    from terrain import TerrainMap
+
+    axis = np.arange(0.0, 20000.0 + 25.0, 50.0)
+    north, east = np.meshgrid(axis, axis, indexing="ij")
+    maps = {"east": rough_to_the_east(north, east), "west": rough_to_the_east(north, 8000.0 - east),
+            "flat": np.full_like(north, 300.0)}
+    target = np.array([16000.0, 4000.0, -700.0])
+    mean = np.array([3000.0, 4000.0, -700.0, 0.0, 0.0, 0.0])
+    cloud = mean + np.array([300.0, 300.0, 10.0, 0.3, 0.3, 0.1]) * np.random.default_rng(5).standard_normal((2000, 6))
+    mirrored = cloud.copy()
+    mirrored[:, 1] = 8000.0 - mirrored[:, 1]
+    mirrored[:, 4] *= -1.0
+    u = {}
+    for side, elevation in maps.items():
+        feedback = StabilisingFeedback.from_parameters(target, 0.1, 1.0, 2.0, 20.0)
+        drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
+                                                np.random.default_rng(1))
+        policy = FisherDriftMpc(feedback, drift, TerrainMap(axis, axis, elevation, name=side), PlantModel(), 2.0,
+                                0.1, np.random.default_rng(2), horizon=8, n_scenarios=10)
+        posterior = Posterior.from_particles(0.0, mirrored if side == "west" else cloud)
+        result = policy.step(posterior)
+        assert result.success and result.mode == "mpc", (side, result.status)
+        assert drift.satisfied(posterior.mean, result.u_ned)
+        assert abs(feedback.control(posterior.mean)[1]) < 0.01  # α: straight north (the cloud mean is 2 m off)
+        u[side] = result.u_ned
+    assert u["east"][1] > 0.1 and u["west"][1] < -0.1  # towards the hills: over 5 % of U_max sideways
+    assert abs(u["east"][1] + u["west"][1]) < 0.02  # the mirror image
+    assert abs(u["flat"][1]) < 0.03  # nothing to seek on flat ground
+    assert all(v[0] > 0.5 for v in u.values())  # and still on the way north
