@@ -68,4 +68,9 @@ def test_what_fits_passes_and_unknown_memory_is_not_checked():
 
 def test_the_default_missions_fit_in_a_gigabyte():
     for name in ("detour", "jacksboro"):
-        check_filter_memory(load_mission(name).filter, 1 * GIB)
+        spec = load_mission(name).filter
+        needed = filter_memory_bytes(peak_particle_count(spec)[1])
+        assert 0 < needed < 1 * GIB, name
+        assert check_filter_memory(spec, 1 * GIB) is None
+        with pytest.raises(MissionError, match="needs about"):  # and the check does bite just below the need
+            check_filter_memory(spec, needed - 1)

@@ -27,9 +27,15 @@ def mission(start=(5000.0, 5000.0, -1000.0), target=(6000.0, 6000.0, -1000.0), w
 
 
 def test_a_plan_on_the_map_above_the_terrain_passes(slope):
-    check_flight_plan(mission(waypoints=[WaypointSpec((1000.0, 9000.0, -1500.0)), WaypointSpec(kind="return")]),
-                      slope)
-    check_flight_plan(mission(start=(0.0, 10000.0, -1200.0 - START_CLEARANCE_M)), slope)  # the corner, 10 m up
+    plan = mission(waypoints=[WaypointSpec((1000.0, 9000.0, -1500.0)), WaypointSpec(kind="return")])
+    assert check_flight_plan(plan, slope) is None
+    # what was checked: the start, the waypoint with a position (not the return), the target
+    assert [key for key, _ in flight_plan_positions(plan)] == ["start.position_ned_m", "waypoints[0].position_ned_m",
+                                                               "target.position_ned_m"]
+    corner = mission(start=(0.0, 10000.0, -1100.0 - START_CLEARANCE_M))  # the corner (ground 1100 m), 10 m up
+    assert check_flight_plan(corner, slope) is None
+    with pytest.raises(MissionError, match="9.9 m above the terrain"):  # 10 cm lower: refused
+        check_flight_plan(mission(start=(0.0, 10000.0, -1100.0 - START_CLEARANCE_M + 0.1)), slope)
 
 
 def test_every_built_in_mission_passes():
@@ -38,7 +44,9 @@ def test_every_built_in_mission_passes():
 
     for name in builtin_missions():
         m = load_mission(name)
-        check_flight_plan(m, load_map(m.resolve_map_path()))
+        terrain = load_map(m.resolve_map_path())
+        assert check_flight_plan(m, terrain) is None, name
+        assert all(is_on_map(p[0], p[1], terrain.extent) for _, p in flight_plan_positions(m)), name
 
 
 def test_a_start_below_the_terrain_names_the_height(slope):

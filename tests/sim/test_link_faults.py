@@ -152,6 +152,17 @@ def test_outage_drops_everything_in_its_window():
     assert ch.counts["dropped_outage"] == 50 and len(delivered) == 250
 
 
+def _fates_with_others_interleaved(spec, seed, packets, interleaved, every):
+    """Which of ``packets`` (sent 10 ms apart) get through a seeded channel, in delivery order, when every
+    ``every``-th one is followed by a packet of ``interleaved`` (0: none)."""
+    ch = FaultyChannel(spec, np.random.default_rng(seed))
+    for k, p in enumerate(packets):
+        ch.submit(k * 0.01, p, meta=k)
+        if every and k % every == 0:
+            ch.submit(k * 0.01, interleaved[k], meta=None)
+    return [m for _, m, _ in ch.due(np.inf) if m is not None]
+
+
 def test_same_seed_same_fates_and_classes_do_not_disturb_each_other():
     spec = ChannelFaultSpec(loss_pct=30.0, burst_loss_pct=5.0, jitter_ms=20.0, latency_ms=30.0)
     timed = _packets("timed", 500)
@@ -159,12 +170,7 @@ def test_same_seed_same_fates_and_classes_do_not_disturb_each_other():
     assert packet_class(timed[0]) == "timed" and packet_class(beats[0]) == "heartbeat"
 
     def fates(interleave_every):
-        ch = FaultyChannel(spec, np.random.default_rng(42))
-        for k, p in enumerate(timed):
-            ch.submit(k * 0.01, p, meta=k)
-            if interleave_every and k % interleave_every == 0:
-                ch.submit(k * 0.01, beats[k], meta=None)
-        return [m for _, m, _ in ch.due(np.inf) if m is not None]
+        return _fates_with_others_interleaved(spec, 42, timed, beats, interleave_every)
 
     assert fates(0) == fates(0)
     assert fates(0) == fates(7) == fates(3)  # heartbeats draw from their own stream
@@ -178,12 +184,7 @@ def test_mission_packets_draw_from_their_own_stream():
     assert packet_class(others[0]) == "other" and packet_class(missions[0]) == "mission"
 
     def fates(interleave_every):
-        ch = FaultyChannel(spec, np.random.default_rng(7))
-        for k, p in enumerate(others):
-            ch.submit(k * 0.01, p, meta=k)
-            if interleave_every and k % interleave_every == 0:
-                ch.submit(k * 0.01, missions[k], meta=None)
-        return [m for _, m, _ in ch.due(np.inf) if m is not None]
+        return _fates_with_others_interleaved(spec, 7, others, missions, interleave_every)
 
     assert fates(0) == fates(5) == fates(2)
 
