@@ -229,9 +229,8 @@ class VehicleProtocol:
         self.items_reached: list[tuple[float, int]] = []  # (t_s, seq) of every MISSION_ITEM_REACHED
         self._item_reached_at: float | None = None
         self.rejections: Counter[str] = Counter()
-        #: messages with the companion's ids from a second endpoint while the bound one was alive, by type
-        self.foreign_endpoint: Counter[str] = Counter()
-        #: the same, by sender ("address:port") and type: who the stray or hostile sender is
+        #: messages with the companion's ids from a second endpoint while the bound one was alive, by sender
+        #: ("address:port") and type: who the stray or hostile sender is (:attr:`foreign_endpoint` sums them)
         self.foreign_senders: dict[str, Counter[str]] = {}
         self.companion_endpoint: tuple[str, int] | None = None  # the bound companion's address
         self._companion_seen_s: float | None = None  # sim time of its last accepted setpoint or heartbeat
@@ -599,6 +598,11 @@ class VehicleProtocol:
         if bind is not None:
             bind(addr)
 
+    @property
+    def foreign_endpoint(self) -> Counter[str]:
+        """Messages with the companion's ids refused from second endpoints, by type (all senders)."""
+        return sum(self.foreign_senders.values(), Counter())
+
     def release_companion_endpoint(self) -> None:
         """The bound companion's process is known to have ended: the next one may bind at once."""
         self._companion_seen_s = None
@@ -611,10 +615,9 @@ class VehicleProtocol:
         if from_companion:
             refusal = self._endpoint_refusal(t_s, wall_s, msg)
             if refusal is not None:
-                self.foreign_endpoint[kind] += 1
                 addr = msg.source_addr
                 self.foreign_senders.setdefault(f"{addr[0]}:{addr[1]}", Counter())[kind] += 1
-                total = sum(self.foreign_endpoint.values())
+                total = sum(sum(kinds.values()) for kinds in self.foreign_senders.values())
                 if total in (1, 10, 100) or total % 1000 == 0:
                     self.send_statustext(t_s, f"refused {kind} from {refusal} (x{total})", mavlink.MAV_SEVERITY_WARNING)
                 return
