@@ -345,18 +345,18 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
                 outcome.wall_time_s = time.monotonic() - flight._wall_start
             log.warning("interrupted at t=%.1f s: stopping the companion, writing the logs", flight.t_s)
     except BaseException as exc:
-        with _signals_held():
-            flight.close()
-            if companion is not None:
-                companion.stop()
-            _write_summary(summary_path, {**identity, "end_reason": "error", "error": str(exc)})
-        raise
-    with _signals_held():
-        if companion is not None:
+        error = exc
+    else:
+        error = None
+    with _signals_held():  # one way out, whatever happened: logs closed, companion stopped, a summary written
+        if companion is not None and error is None:
             companion.note_death(flight.t_s)
         flight.close()
         if companion is not None:
             companion_exit = companion.stop()
+        if error is not None:
+            _write_summary(summary_path, {**identity, "end_reason": "error", "error": str(error)})
+            raise error
         if plots and not interrupted:
             flight.write_failures.attempt("plots", write_plots, out_dir, mission, terrain, flight)
         summary = build_summary(mission, flight, flight.outcome, companion_exit, companion)
