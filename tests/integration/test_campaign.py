@@ -135,10 +135,10 @@ def test_flights_of_a_lost_worker_are_flown_again(tmp_path):
         victim, deadline = None, time.monotonic() + 60
         while victim is None and time.monotonic() < deadline:
             busy = [w for w, keys in client.processing().items() if keys]
-            # a flight is in the air once it has written truth rows (one a second of sim time)
-            flying = any(path.read_bytes().count(b"\n") > 5 for path in (tmp_path / "c").glob("flights/*/*/truth.csv"))
-            if busy and flying and client.processing().get(busy[0]):
-                victim = busy[0]
+            if busy:
+                time.sleep(3.0)  # let its flight get going (a 120 s lq flight takes longer than this)
+                if client.processing().get(busy[0]):
+                    victim = busy[0]
             time.sleep(0.1)
         assert victim is not None, "no flight started on the cluster"
         os.kill(pids[victim], signal.SIGKILL)
