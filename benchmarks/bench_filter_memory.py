@@ -41,9 +41,9 @@ def measure(n_particles: int, cycles: int = 60) -> dict:
     """Peak RSS growth (bytes) of building and cycling the mission's filter with ``n_particles``."""
     import numpy as np
 
-    from companion.service import build_filter
-    from missions import load_mission
-    from terrain import load_map
+    from dualnav.companion.service import build_filter
+    from dualnav.missions import load_mission
+    from dualnav.terrain import load_map
 
     mission = load_mission("detour").with_overrides(prior__position_ned_m=RELIEF_NED_M)
     terrain = load_map(mission.resolve_map_path())

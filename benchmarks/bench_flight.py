@@ -45,7 +45,7 @@ def parse_arguments(argv=None) -> argparse.Namespace:
 
 
 def fly(args, out: Path) -> dict:
-    command = [sys.executable, "-m", "sim.cli", "fly", args.mission, "--policy", args.policy, "--out", str(out),
+    command = [sys.executable, "-m", "dualnav.sim.cli", "fly", args.mission, "--policy", args.policy, "--out", str(out),
                "--no-plots"]
     if args.seed is not None:
         command += ["--seed", str(args.seed)]

@@ -67,12 +67,12 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from companion.particle_filter import Posterior  # noqa: E402
-from companion.plant_model import PlantModel  # noqa: E402
-from companion.policy import make_policy  # noqa: E402
-from companion.service import build_feedback, build_filter  # noqa: E402
-from missions import load_mission  # noqa: E402
-from terrain import load_map  # noqa: E402
+from dualnav.companion.particle_filter import Posterior  # noqa: E402
+from dualnav.companion.plant_model import PlantModel  # noqa: E402
+from dualnav.companion.policy import make_policy  # noqa: E402
+from dualnav.companion.service import build_feedback, build_filter  # noqa: E402
+from dualnav.missions import load_mission  # noqa: E402
+from dualnav.terrain import load_map  # noqa: E402
 
 logger = logging.getLogger("bench_mpc")
 
@@ -204,7 +204,7 @@ def build_policy(name: str, mission, feedback, terrain, variant: str | None = No
     the one source of the mission-to-constructor mapping."""
     if variant is None:
         return make_policy(name, mission, feedback, terrain)
-    import companion.mpc_fisher as mpc_fisher
+    import dualnav.companion.mpc_fisher as mpc_fisher
 
     original = mpc_fisher.FisherDriftMpc
     solver_variant, _, suffix = variant.partition("+")
@@ -401,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     report["load_at_start"] = wait_for_quiet(arguments.max_load, arguments.max_wait)
     report["waited_for_load_s"] = round(time.perf_counter() - started, 1)
-    import companion.mpc_fisher as mpc_fisher
+    import dualnav.companion.mpc_fisher as mpc_fisher
 
     report["default_solver_variant"] = mpc_fisher.DEFAULT_SOLVER_VARIANT
     if arguments.variants is None or arguments.grid:

@@ -89,9 +89,9 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from cpu_pinning import pin_to_cpu  # noqa: E402
 
-from companion.particle_filter import ParticleFilter  # noqa: E402
-from companion.plant_model import PlantModel  # noqa: E402
-from terrain import load_map  # noqa: E402
+from dualnav.companion.particle_filter import ParticleFilter  # noqa: E402
+from dualnav.companion.plant_model import PlantModel  # noqa: E402
+from dualnav.terrain import load_map  # noqa: E402
 
 logger = logging.getLogger("bench_particle_filter")
 

@@ -28,8 +28,8 @@ import numpy as np
 from scipy.interpolate import NdBSpline
 from scipy.ndimage import binary_dilation
 
-from terrain import TerrainMap, load_map
-from terrain.terrain_map import bicubic_coefficients
+from dualnav.terrain import TerrainMap, load_map
+from dualnav.terrain.terrain_map import bicubic_coefficients
 
 logger = logging.getLogger("bench_sea_level")
 

@@ -51,7 +51,7 @@ SPACING_M = {200: 90.0, 1201: 90.0, 3601: 30.0}
 
 def write_map(size: int, folder: Path) -> Path:
     """A ``size × size`` synthetic map (relief std 40 m, correlation length 400 m) as ``.npz``."""
-    from terrain import synthetic_map
+    from dualnav.terrain import synthetic_map
 
     spacing = SPACING_M.get(size, 90.0)
     path = folder / f"synthetic-{size}.npz"
@@ -66,7 +66,7 @@ def write_map(size: int, folder: Path) -> Path:
 
 def write_mission(map_path: Path, folder: Path) -> Path:
     """The detour mission on ``map_path``."""
-    from missions import dump_mission, load_mission
+    from dualnav.missions import dump_mission, load_mission
 
     text = dump_mission(load_mission("detour"))
     old = 'name = "detour"\n\n[start]'
@@ -98,7 +98,7 @@ def companion_up_wall_s(log_path: Path) -> float | None:
 
 
 def fly(mission: Path, policy: str, out: Path, time_limit_s: float, one_thread: bool = False) -> dict:
-    command = [sys.executable, "-m", "sim.cli", "fly", str(mission), "--policy", policy, "--out", str(out),
+    command = [sys.executable, "-m", "dualnav.sim.cli", "fly", str(mission), "--policy", policy, "--out", str(out),
                "--no-plots", "--time-limit", str(time_limit_s)]
     environment = dict(os.environ, **(dict.fromkeys(THREAD_VARIABLES, "1") if one_thread else {}))
     launched = time.time()

@@ -52,7 +52,7 @@ import scipy  # noqa: E402
 from cpu_pinning import pin_to_cpu  # noqa: E402
 from scipy.interpolate import NdBSpline, RectBivariateSpline  # noqa: E402
 
-from terrain import load_map  # noqa: E402
+from dualnav.terrain import load_map  # noqa: E402
 
 logger = logging.getLogger("bench_terrain")
 

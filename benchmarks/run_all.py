@@ -75,7 +75,7 @@ def main(argv=None) -> int:
         if name == "mpc" and not (args.out / "mpc-flight" / "truth.csv").exists():
             # the MPC benchmark replays a recorded flight's posteriors: record one first
             log.info("== recording the jacksboro fisher-drift flight the MPC benchmark replays")
-            subprocess.call([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--policy", "fisher-drift",
+            subprocess.call([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro", "--policy", "fisher-drift",
                              "--out", str(args.out / "mpc-flight"), "--no-plots"])
         command = [sys.executable, str(HERE / script), *options, "--json", str(path)]
         log.info("== %s (load %.2f): %s", name, load, " ".join(command[1:]))

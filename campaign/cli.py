@@ -1,8 +1,8 @@
-"""``dualnav-sim campaign``: fly a Monte Carlo campaign and write its report.
+"""``dualnav-campaign``: fly a Monte Carlo campaign and write its report.
 
-    dualnav-sim campaign                                   # detour, 30 runs, lq,fisher-distance,fisher-drift
-    dualnav-sim campaign detour --runs 2 --out campaigns/smoke --jobs 2
-    dualnav-sim campaign --report-only --out campaigns/detour   # rebuild campaign.json and the PNGs
+    dualnav-campaign                                   # detour, 30 runs, lq,fisher-distance,fisher-drift
+    dualnav-campaign detour --runs 2 --out campaigns/smoke --jobs 2
+    dualnav-campaign --report-only --out campaigns/detour   # rebuild campaign.json and the PNGs
 
 Running it again with the same ``--out`` resumes: complete flights are kept, failed or missing ones
 are flown. Ctrl-C stops every flight in the air; what is complete stays complete.
@@ -19,7 +19,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run", "DEFAULT_POLICIES"]
 
-log = logging.getLogger("campaign")
+log = logging.getLogger("dualnav.campaign")
 
 DEFAULT_POLICIES = "lq,fisher-distance,fisher-drift"
 
@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _command_line(args) -> str:
-    parts = ["dualnav-sim", "campaign", str(args.mission), "--runs", str(args.runs), "--policies", args.policies]
+    parts = ["dualnav-campaign", str(args.mission), "--runs", str(args.runs), "--policies", args.policies]
     for flag, value in (("--seed", args.seed), ("--time-limit", args.time_limit)):
         if value is not None:
             parts += [flag, str(value)]
@@ -65,14 +65,15 @@ def run(args) -> int:
     import signal
 
     signal.signal(signal.SIGTERM, _terminate_like_interrupt)
-    from campaign.flights import CampaignError, campaign_shape, parse_policies, plan_tasks, run_campaign
-    from campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
-    from campaign.report import build_report, markdown_table
-    from missions import MissionError, load_mission, with_settings
-    from missions.filter_memory import available_memory_bytes, check_filter_memory
-    from missions.output_folder import prepare_output_folder
-    from missions.preflight import check_flight_plan
-    from terrain import TerrainError, load_map
+    from dualnav.campaign.campaign_runner import run_campaign
+    from dualnav.campaign.flights import CampaignError, campaign_shape, parse_policies, plan_tasks
+    from dualnav.campaign.plots import pick_showcase_run, plot_final_errors, plot_rmse, plot_run_trajectories
+    from dualnav.campaign.report import build_report, markdown_table
+    from dualnav.missions import MissionError, load_mission, with_settings
+    from dualnav.missions.filter_memory import available_memory_bytes, check_filter_memory
+    from dualnav.missions.output_folder import prepare_output_folder
+    from dualnav.missions.preflight import check_flight_plan
+    from dualnav.terrain import TerrainError, load_map
 
     try:
         mission = with_settings(load_mission(args.mission), args.settings).with_overrides(
@@ -149,8 +150,18 @@ def _log_table(report: dict, out: Path) -> None:
     log.info("campaign report -> %s\n%s", out / "campaign.json", "\n".join(lines))
 
 
-if __name__ == "__main__":  # pragma: no cover
-    parser = argparse.ArgumentParser(prog="dualnav-campaign")
+def main(argv: list[str] | None = None) -> int:
+    """``dualnav-campaign``: fly a Monte Carlo campaign and write its report."""
+    parser = argparse.ArgumentParser(
+        prog="dualnav-campaign",
+        description="Fly a Monte Carlo campaign: every (run, policy) pair is its own SITL flight (a dualnav-sim "
+                    "process) with common random numbers across policies; resumable; writes campaign.json, "
+                    "campaign.md, rmse.png, trajectory.png, errors.png.")
     add_arguments(parser)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(message)s")
-    sys.exit(run(parser.parse_args()))
+    logging.raiseExceptions = False  # a log line that cannot be written is lost, not a traceback
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

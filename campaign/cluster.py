@@ -1,4 +1,4 @@
-"""Campaign flights as tasks of a Dask distributed cluster (``dualnav-sim campaign --scheduler tcp://HOST:PORT``).
+"""Campaign flights as tasks of a Dask distributed cluster (``dualnav-campaign --scheduler tcp://HOST:PORT``).
 
 Each (run, policy) flight is one task, :func:`fly_on_worker`: on the worker it writes the flight's
 mission into a temporary folder, runs ``dualnav-sim fly`` there (which starts its own companion
@@ -33,7 +33,8 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from missions import Mission, parse_mission
+from dualnav.campaign.flights import CampaignError, FlightResult, fly_task
+from dualnav.missions import Mission, dump_mission, parse_mission
 
 __all__ = ["fly_on_worker", "fly_on_cluster", "pack_folder", "unpack_folder"]
 
@@ -71,11 +72,9 @@ def unpack_folder(data: bytes, folder: Path) -> None:
 def fly_on_worker(task, mission_text: str, plots: bool, wall_limit_s: float, stop_event: str | None = None):
     """The Dask task: fly ``task`` in a temporary folder on this worker; return ``(result, packed folder)``.
 
-    ``result`` is a :class:`campaign.flights.FlightResult` whose task points at the client's folder.
+    ``result`` is a :class:`dualnav.campaign.flights.FlightResult` whose task points at the client's folder.
     Never raises for a failed flight (that is a result); raises only if the worker itself breaks.
     """
-    from campaign.flights import fly_task
-
     mission = parse_mission(_toml(mission_text), source="campaign.toml")
     should_stop = None
     if stop_event is not None:
@@ -113,8 +112,6 @@ def fly_on_cluster(scheduler: str, tasks: list, mission: Mission, plots: bool, w
     call ``on_result(result)``; on any exception (Ctrl-C) cancel and stop the flights, then re-raise."""
     from distributed import Client, Event, as_completed
 
-    from campaign.flights import CampaignError, FlightResult
-    from missions import dump_mission
 
     try:
         client = Client(scheduler, timeout=30)

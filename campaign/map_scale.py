@@ -1,11 +1,11 @@
 """The map-scale campaign: the same routes flown on the same DEM at several grid resolutions.
 
-    python -m campaign.map_scale --runs 30 --out campaigns/map-scale
-    python -m campaign.map_scale --routes lake-front --cells native,600 --runs 5 --out campaigns/pilot
+    python -m dualnav.campaign.map_scale --runs 30 --out campaigns/map-scale
+    python -m dualnav.campaign.map_scale --routes lake-front --cells native,600 --runs 5 --out campaigns/pilot
 
 For every route (a built-in mission or a TOML file) and every cell size (``native``: the DEM's own
 grid; a number: ``--set map.cell_m=N``, area means when coarser, :mod:`terrain.resample`) it flies a
-``dualnav-sim campaign`` of ``--runs`` runs for ``--policies`` (common random numbers, resumable,
+``dualnav-campaign`` of ``--runs`` runs for ``--policies`` (common random numbers, resumable,
 each flight its own pair of processes), one after the other, then writes ``map-scale.json`` and
 ``map-scale.md``: per route and grid, each policy's flights, arrivals (in ``C`` and localised),
 median final error, the ratio of the first policy's median to the second's, and the share of
@@ -24,7 +24,7 @@ from pathlib import Path
 
 __all__ = ["DEFAULT_ROUTES", "DEFAULT_CELLS", "grid_label", "campaign_command", "scale_table", "main"]
 
-log = logging.getLogger("campaign.map_scale")
+log = logging.getLogger("dualnav.campaign.map_scale")
 
 #: The routes: flat water beside real relief on the Jacksboro DEM (docs/map-scale.md).
 DEFAULT_ROUTES = ("lake-front", "lake-ridge-west", "lake-ridge-east")
@@ -38,8 +38,8 @@ def grid_label(cell: str) -> str:
 
 
 def campaign_command(route: str, cell: str, runs: int, policies: str, out: Path, jobs: int | None) -> list[str]:
-    """The ``dualnav-sim campaign`` command line of one route on one grid."""
-    command = [sys.executable, "-m", "sim.cli", "campaign", route, "--runs", str(runs), "--policies", policies,
+    """The ``dualnav-campaign`` command line of one route on one grid."""
+    command = [sys.executable, "-m", "dualnav.campaign.cli", route, "--runs", str(runs), "--policies", policies,
                "--out", str(out)]
     if cell != "native":
         command += ["--set", f"map.cell_m={float(cell)!r}"]
@@ -78,7 +78,7 @@ def scale_table(results: dict, policies: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m campaign.map_scale", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m dualnav.campaign.map_scale", description=__doc__.split("\n\n")[0])
     parser.add_argument("--routes", default=",".join(DEFAULT_ROUTES), help="comma-separated missions")
     parser.add_argument("--cells", default=",".join(DEFAULT_CELLS), help="comma-separated cell sizes (m) or native")
     parser.add_argument("--policies", default="fisher-drift,lq", help="comma-separated; the ratio is first/last")
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "map-scale.json").write_text(json.dumps(results, indent=1) + "\n")
     table = scale_table(results, policies)
-    command = shlex.join(["python", "-m", "campaign.map_scale", *(argv if argv is not None else sys.argv[1:])])
+    command = shlex.join(["python", "-m", "dualnav.campaign.map_scale", *(argv if argv is not None else sys.argv[1:])])
     (args.out / "map-scale.md").write_text(f"Command: `{command}`\n\n{table}")
     log.info("map-scale report -> %s\n%s", args.out / "map-scale.md", table)
     return 0

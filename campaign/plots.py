@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from sim.flight_report import read_particle_snapshots
-from sim.plots import plot_trajectory
+from dualnav.sim.flight_report import read_particle_snapshots
+from dualnav.sim.plots import plot_trajectory
 
 __all__ = ["POLICY_COLOURS", "plot_rmse", "plot_final_errors", "plot_run_trajectories", "pick_showcase_run"]
 

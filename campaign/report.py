@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from campaign.flights import FlightTask, is_complete
-from companion.fisher import initial_information, pcrb_along_trajectory
-from companion.plant_model import PlantModel
-from missions import Mission
-from sim.flight_report import read_truth_csv
+from dualnav.campaign.flights import FlightTask, is_complete
+from dualnav.companion.fisher import initial_information, pcrb_along_trajectory
+from dualnav.companion.plant_model import PlantModel
+from dualnav.missions import Mission
+from dualnav.sim.flight_report import read_truth_csv
 
 __all__ = ["FlightRecord", "read_flight", "carry_forward", "rmse_over_runs", "quantiles", "mean_trajectory",
            "pcrb_of_trajectory", "held_trajectory", "errors_on_grid", "policy_figures", "build_report",

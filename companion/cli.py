@@ -17,10 +17,10 @@ import signal
 import sys
 from pathlib import Path
 
-from missions import MissionError, load_mission
-from missions.schema import POLICY_NAMES, SOLVE_BUDGETS
+from dualnav.missions import MissionError, load_mission
+from dualnav.missions.schema import POLICY_NAMES, SOLVE_BUDGETS
 
-log = logging.getLogger("companion")
+log = logging.getLogger("dualnav.companion")
 
 LOG_FORMAT = "%(asctime)s companion %(levelname)s %(message)s"
 
@@ -54,9 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr, format=LOG_FORMAT)
     logging.raiseExceptions = False  # a log line that cannot be written (full disk) is lost, not a traceback
-    from link.connection_url import check_reachable, parse_connection_url
-    from missions.filter_memory import available_memory_bytes, check_filter_memory
-    from missions.output_folder import prepare_output_folder
+    from dualnav.link.connection_url import check_reachable, parse_connection_url
+    from dualnav.missions.filter_memory import available_memory_bytes, check_filter_memory
+    from dualnav.missions.output_folder import prepare_output_folder
 
     try:  # what can be checked before the heavy imports and before anything is allocated or opened
         connect = parse_connection_url(args.connect, "--connect")
@@ -71,14 +71,14 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     # Heavy imports after argument parsing so that --help is fast.
-    from companion.mavlink_io import CompanionLink
-    from companion.service import CompanionService
-    from companion.startup import StartupAnnouncer
-    from link.log_files import WriteFailures
-    from link.signing import key_fingerprint, load_signing_key
-    from link.signing_state import SigningStateFile
-    from link.tlog import TlogWriter
-    from terrain import TerrainError, load_map
+    from dualnav.companion.mavlink_io import CompanionLink
+    from dualnav.companion.service import CompanionService
+    from dualnav.companion.startup import StartupAnnouncer
+    from dualnav.link.log_files import WriteFailures
+    from dualnav.link.signing import key_fingerprint, load_signing_key
+    from dualnav.link.signing_state import SigningStateFile
+    from dualnav.link.tlog import TlogWriter
+    from dualnav.terrain import TerrainError, load_map
 
     tlog = link = None
     write_failures = WriteFailures(log)

@@ -44,7 +44,7 @@ guess and the fallback of the MPC.
 
 Usage::
 
-    from companion.drift import DriftConstraint
+    from dualnav.companion.drift import DriftConstraint
     drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.9, 1.0, 0.1, 100, rng)
     drift.satisfied(x_hat, u0)                 # x_hat (6,), u0 (3,)
     g = drift.casadi_expression(x_sym, u_sym)  # the same left-hand side, smoothed, for CasADi
@@ -59,8 +59,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-from companion.lyapunov import StabilisingFeedback
-from companion.plant_model import discretise
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.plant_model import discretise
 
 __all__ = [
     "DriftConstraintError",

@@ -39,9 +39,9 @@ from dataclasses import dataclass
 import casadi
 import numpy as np
 
-from companion.information_field import (N_MOMENTS, NODES_PER_BLUR, SAMPLES_PER_BLUR, FieldLevels,
-                                         blur_interpolation, smoothed_moments)
-from terrain.terrain_map import CUBIC_BSPLINE_POWER_MATRIX, TerrainMap
+from dualnav.companion.information_field import (N_MOMENTS, NODES_PER_BLUR, SAMPLES_PER_BLUR, FieldLevels,
+                                                  blur_interpolation, smoothed_moments)
+from dualnav.terrain.terrain_map import CUBIC_BSPLINE_POWER_MATRIX, TerrainMap
 
 __all__ = ["InformationWindow", "WindowLevel", "window_cells", "casadi_window_spline", "SPLINE_MARGIN",
            "SLOT_PARAMETERS"]

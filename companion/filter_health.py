@@ -65,8 +65,8 @@ Mission keys (for a later ``[filter]`` section; each is ``health_`` + a :class:`
 
 Usage::
 
-    from companion.filter_health import (FilterHealthMonitor, altimeter_nis, posterior_height_moments,
-                                         recovery_distribution)
+    from dualnav.companion.filter_health import (FilterHealthMonitor, altimeter_nis, posterior_height_moments,
+                                                  recovery_distribution)
     monitor = FilterHealthMonitor()                             # HealthSettings() defaults
     pf.predict(t, u)                                            # the predicted cloud at the reading's time
     y_hat, var_y = posterior_height_moments(pf.posterior(), terrain)

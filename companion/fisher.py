@@ -45,7 +45,7 @@ The CasADi twins (:func:`casadi_information_step`, :func:`casadi_expected_measur
 
 Usage::
 
-    from companion.fisher import expected_measurement_information, information_step, g_fish
+    from dualnav.companion.fisher import expected_measurement_information, information_step, g_fish
     info = expected_measurement_information(grad_n, grad_e, R)     # (S,), (S,), (4, 4) -> (6, 6)
     J1 = information_step(J0, A, Q, info)
     cost = g_fish(J1, "A")

@@ -28,10 +28,10 @@ from collections import Counter
 
 import numpy as np
 
-from link.contract import (COMPANION_STATUSTEXT_IDS, AccelerationSetpoint, Diagnostic, EstimateOdometry, mavlink,
-                           next_statustext_id, statustext_chunks)
-from link.datagram import parse_datagram
-from link.signing import is_signed_packet, setup_signing, signature_failure
+from dualnav.link.contract import (COMPANION_STATUSTEXT_IDS, AccelerationSetpoint, Diagnostic, EstimateOdometry,
+                                    mavlink, next_statustext_id, statustext_chunks)
+from dualnav.link.datagram import parse_datagram
+from dualnav.link.signing import is_signed_packet, setup_signing, signature_failure
 from pymavlink import mavutil  # after link.contract, which switches pymavlink to MAVLink 2
 
 __all__ = ["CompanionLink"]

@@ -16,7 +16,7 @@ which would say so at once, is not in pymavlink's ``common`` yet).
 
 from __future__ import annotations
 
-from link.mission_items import MissionItem
+from dualnav.link.mission_items import MissionItem
 
 __all__ = ["MissionDownload"]
 

@@ -100,22 +100,18 @@ from pathlib import Path
 import casadi
 import numpy as np
 
-from companion.drift import DriftConstraint
-from companion.fisher import (
-    casadi_g_fish,
-    casadi_information_step,
-    g_fish,
-    initial_information,
-)
-from companion.field_window import SLOT_PARAMETERS, InformationWindow, window_cells
-from companion.information_field import casadi_moment_measurement_information, field_levels, stage_distance_m
-from companion.lyapunov import StabilisingFeedback
-from companion.particle_filter import Posterior
-from companion.plant_model import PlantModel, discretise
-from companion.localisation import Localisation
-from companion.policy import PolicyResult, ipopt_budget_options, ipopt_failure_cause
-from companion.seek_set import SeekSet
-from companion.resampling import systematic_resample
+from dualnav.companion.drift import DriftConstraint
+from dualnav.companion.fisher import casadi_g_fish, casadi_information_step, g_fish, initial_information
+from dualnav.companion.field_window import SLOT_PARAMETERS, InformationWindow, window_cells
+from dualnav.companion.information_field import casadi_moment_measurement_information, field_levels, stage_distance_m
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.particle_filter import Posterior
+from dualnav.companion.plant_model import PlantModel, discretise
+from dualnav.companion.localisation import Localisation
+from dualnav.companion.ipopt_budget import ipopt_budget_options, ipopt_failure_cause
+from dualnav.companion.policy_result import PolicyResult
+from dualnav.companion.seek_set import SeekSet
+from dualnav.companion.resampling import systematic_resample
 
 __all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
            "scenario_horizontal_criterion", "scenario_position_criterion"]

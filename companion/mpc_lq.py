@@ -33,11 +33,12 @@ import casadi
 import numpy as np
 import scipy.linalg
 
-from companion.lyapunov import StabilisingFeedback
-from companion.particle_filter import Posterior
-from companion.plant_model import discretise
-from companion.localisation import Localisation
-from companion.policy import PolicyResult, ipopt_budget_options, ipopt_failure_cause
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.particle_filter import Posterior
+from dualnav.companion.plant_model import discretise
+from dualnav.companion.localisation import Localisation
+from dualnav.companion.ipopt_budget import ipopt_budget_options, ipopt_failure_cause
+from dualnav.companion.policy_result import PolicyResult
 
 __all__ = ["LqMpc", "lqr_gain"]
 

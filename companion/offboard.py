@@ -24,8 +24,8 @@ Every change is returned as a sentence for the companion to log and send as STAT
 
 from __future__ import annotations
 
-from link.contract import mavlink
-from link.flight_modes import FLIGHT_MODES, flight_mode_name
+from dualnav.link.contract import mavlink
+from dualnav.link.flight_modes import FLIGHT_MODES, flight_mode_name
 
 __all__ = ["OffboardControl", "ACQUIRING", "IN_CONTROL", "STANDBY"]
 

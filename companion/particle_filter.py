@@ -91,8 +91,8 @@ moves on.
 
 Usage::
 
-    from companion.particle_filter import ParticleFilter
-    from companion.plant_model import PlantModel
+    from dualnav.companion.particle_filter import ParticleFilter
+    from dualnav.companion.plant_model import PlantModel
     pf = ParticleFilter(PlantModel(), terrain_map, 5000, prior_mean, prior_std, rng)
     posterior = pf.update_altitude(t, height_above_terrain_m, u_ned)
     posterior = pf.update_velocity(t, v_ned, v_cov, u_ned)
@@ -109,8 +109,8 @@ from typing import Protocol
 
 import numpy as np
 
-from companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel, height_above_terrain
-from companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
+from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel, height_above_terrain
+from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 
 __all__ = [
     "ParticleFilterError",

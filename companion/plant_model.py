@@ -36,7 +36,7 @@ The observation of the radar altimeter is ``y = -d - h_m(n, e)`` (height above t
 
 Usage::
 
-    from companion.plant_model import PlantModel
+    from dualnav.companion.plant_model import PlantModel
     model = PlantModel()                      # DESIGN section 10 defaults
     A, B = model.transition(0.1)              # (6, 6), (6, 3)
     x_next = model.predict_mean(x, u, 0.1)    # x (6,) or (N, 6), u (3,)

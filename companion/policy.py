@@ -16,76 +16,17 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-from companion.localisation import Localisation
-from companion.lyapunov import StabilisingFeedback
-from companion.particle_filter import Posterior
-from link.diagnostics import FALLBACK_CAUSES, MODE_CODES
+from dualnav.companion.localisation import Localisation
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.particle_filter import Posterior
+from dualnav.companion.policy_result import Policy, PolicyResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PolicyResult", "Policy", "AlphaPolicy", "POLICIES", "make_policy", "MODE_CODES", "FALLBACK_CAUSES",
-           "ipopt_failure_cause", "ipopt_budget_options"]
-
-#: Ipopt return statuses by fallback cause (:data:`link.diagnostics.FALLBACK_CAUSES`); any other
-#: unsuccessful status is a ``solver_error``.
-_IPOPT_CAUSES = {
-    "Maximum_Iterations_Exceeded": "iteration_limit",
-    "Maximum_WallTime_Exceeded": "deadline",
-    "Maximum_CpuTime_Exceeded": "deadline",
-    "Infeasible_Problem_Detected": "infeasible",
-    "Restoration_Failed": "infeasible",
-    "Not_Enough_Degrees_Of_Freedom": "infeasible",
-}
-
-
-def ipopt_budget_options(solve_budget: str, solve_deadline_s: float) -> dict:
-    """Ipopt options of a solve budget (``policy.solve_budget``, resolved): ``"wall"`` sets
-    ``max_wall_time`` to the deadline; ``"iterations"`` leaves only ``max_iter`` (set by the caller),
-    so that the solution does not depend on how busy the machine is."""
-    if solve_budget == "wall":
-        return {"ipopt.max_wall_time": float(solve_deadline_s)}
-    if solve_budget == "iterations":
-        return {}
-    raise ValueError(f"solve_budget: must be 'wall' or 'iterations' (got {solve_budget!r})")
-
-
-def ipopt_failure_cause(status: str) -> str:
-    """The fallback cause of an unsuccessful Ipopt ``return_status`` (``solver_error`` if unknown)."""
-    return _IPOPT_CAUSES.get(status, "solver_error")
-
-
-@dataclass(frozen=True)
-class PolicyResult:
-    """What a policy decided for one control period.
-
-    u_ned: (3,) acceleration in m/s², ``||u|| <= U_max``; mode: one of :data:`MODE_CODES`;
-    success: the policy produced its intended control (False means the caller should fall back);
-    status: solver or policy status text; iterations: solver iterations (0 for feedback laws);
-    solve_time_s: wall time spent in ``step``; cause: when ``success`` is False, why (a key of
-    :data:`FALLBACK_CAUSES`).
-    """
-
-    u_ned: np.ndarray
-    mode: str
-    success: bool = True
-    status: str = "ok"
-    iterations: int = 0
-    solve_time_s: float = 0.0
-    cause: str = ""
-
-
-class Policy(Protocol):
-    """The policy interface: a name and ``step(posterior, localisation=None) -> PolicyResult``."""
-
-    name: str
-
-    def step(self, posterior: Posterior, localisation: Localisation | None = None) -> PolicyResult: ...
-
+__all__ = ["AlphaPolicy", "POLICIES", "make_policy"]
 
 class AlphaPolicy:
     """Certainty-equivalent stabilising feedback: ``u = α(x̂)`` (DESIGN section 6)."""
@@ -104,17 +45,17 @@ class AlphaPolicy:
 
 #: Policy factories by name: ``factory(mission, feedback, terrain) -> Policy``.
 def _lq(mission, feedback, terrain) -> Policy:
-    from companion.mpc_lq import LqMpc  # CasADi is imported only when an MPC flies
+    from dualnav.companion.mpc_lq import LqMpc  # CasADi is imported only when an MPC flies
 
     return LqMpc(feedback, horizon=mission.policy.horizon, solve_deadline_s=mission.policy.solve_deadline_s,
                  solve_budget=mission.policy.resolved_solve_budget(mission.sim.mode))
 
 
 def _fisher_drift(mission, feedback, terrain) -> Policy:
-    from companion.drift import DriftConstraint
-    from companion.mpc_fisher import FisherDriftMpc
-    from companion.plant_model import PlantModel
-    from missions import seed_streams
+    from dualnav.companion.drift import DriftConstraint
+    from dualnav.companion.mpc_fisher import FisherDriftMpc
+    from dualnav.companion.plant_model import PlantModel
+    from dualnav.missions import seed_streams
 
     p, pol = mission.plant, mission.policy
     rng = seed_streams(mission.seed)["policy"]
@@ -136,8 +77,8 @@ def _seek_set(mission, terrain):
     """fisher-drift's seek set (:mod:`companion.seek_set`): localising terrain is what one MPC horizon of
     altimeter readings localises to ``target.localised_2sigma_m``, mapped at the field's finest blur
     (the distance one stage flies) within ``policy.seek_radius_max_m`` of the target (0: none)."""
-    from companion.information_field import stage_distance_m
-    from companion.seek_set import SeekSet, localising_trace_bound
+    from dualnav.companion.information_field import stage_distance_m
+    from dualnav.companion.seek_set import SeekSet, localising_trace_bound
 
     p, pol = mission.plant, mission.policy
     if pol.seek_radius_max_m <= 0:
@@ -153,9 +94,9 @@ def _seek_set(mission, terrain):
 
 
 def _fisher_distance(mission, feedback, terrain) -> Policy:
-    from companion.mpc_fisher import FisherDriftMpc
-    from companion.plant_model import PlantModel
-    from missions import seed_streams
+    from dualnav.companion.mpc_fisher import FisherDriftMpc
+    from dualnav.companion.plant_model import PlantModel
+    from dualnav.missions import seed_streams
 
     p, pol = mission.plant, mission.policy
     model = PlantModel.from_spec(p)

@@ -24,7 +24,7 @@ holds all the weight).
 
 Usage::
 
-    from companion.resampling import RESAMPLING_SCHEMES, effective_sample_size
+    from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size
     indices = RESAMPLING_SCHEMES["systematic"](weights, rng)
     particles = particles[indices]
 """

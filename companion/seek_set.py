@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import binary_erosion, distance_transform_edt
 
-from companion.information_field import smoothed_moments
+from dualnav.companion.information_field import smoothed_moments
 
 __all__ = ["localising_trace_bound", "localising_mask", "SeekSet"]
 

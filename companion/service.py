@@ -33,23 +33,25 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.filter_health import (FilterHealthMonitor, HealthSettings, altimeter_nis, posterior_height_moments,
-                                     recovery_distribution)
-from companion.localisation import LocalisationGate, flat_ground_growth_m2_s, time_to_go_s
-from companion.lyapunov import StabilisingFeedback
-from companion.mavlink_io import CompanionLink
-from companion.mission_client import MissionDownload
-from companion.offboard import OffboardControl
-from companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
-from companion.plant_model import PlantModel
-from companion.stream_clock import StreamClock
-from companion.policy import FALLBACK_CAUSES, MODE_CODES, PolicyResult, make_policy
-from companion.restart import (CheckpointError, bridge_gap, load_checkpoint, save_checkpoint, save_npz_atomically,
-                               widened_prior)
-from link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading, mavlink
-from link.flight_modes import do_set_mode_params
-from link.log_files import WriteFailures
-from missions import Mission, seed_streams
+from dualnav.companion.filter_health import (FilterHealthMonitor, HealthSettings, altimeter_nis,
+                                              posterior_height_moments, recovery_distribution)
+from dualnav.companion.localisation import LocalisationGate, flat_ground_growth_m2_s, time_to_go_s
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.mavlink_io import CompanionLink
+from dualnav.companion.mission_client import MissionDownload
+from dualnav.companion.offboard import OffboardControl
+from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
+from dualnav.companion.plant_model import PlantModel
+from dualnav.companion.stream_clock import StreamClock
+from dualnav.companion.policy import make_policy
+from dualnav.link.diagnostics import FALLBACK_CAUSES, MODE_CODES
+from dualnav.companion.policy_result import PolicyResult
+from dualnav.companion.restart import (CheckpointError, bridge_gap, load_checkpoint, save_checkpoint,
+                                       save_npz_atomically, widened_prior)
+from dualnav.link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading, mavlink
+from dualnav.link.flight_modes import do_set_mode_params
+from dualnav.link.log_files import WriteFailures
+from dualnav.missions import Mission, seed_streams
 
 __all__ = ["CompanionService", "ServiceStats", "build_filter", "build_feedback"]
 

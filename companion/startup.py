@@ -14,11 +14,11 @@ from __future__ import annotations
 import logging
 import threading
 
-from companion.mavlink_io import mavlink
+from dualnav.companion.mavlink_io import mavlink
 
 __all__ = ["StartupAnnouncer", "HEARTBEAT_PERIOD_S"]
 
-log = logging.getLogger("companion")
+log = logging.getLogger("dualnav.companion")
 
 #: Heartbeat period while starting up, wall seconds (the service's own rate).
 HEARTBEAT_PERIOD_S = 1.0

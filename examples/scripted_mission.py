@@ -31,9 +31,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-from link.ground_station import GroundStation, GroundStationError
-from terrain import GeodeticOrigin
-from terrain.terrain_map import local_to_geodetic
+from dualnav.link.ground_station import GroundStation, GroundStationError
+from dualnav.terrain import GeodeticOrigin
+from dualnav.terrain.terrain_map import local_to_geodetic
 
 log = logging.getLogger("scripted_mission")
 
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix="dualnav-scripted-"))
     port = free_udp_port()
     with GroundStation(f"udpin:127.0.0.1:{port}") as gcs:
-        sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro",
+        sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro",
                                 "--gcs", f"udpout:127.0.0.1:{port}", "--no-plots", "--out", str(out)],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:

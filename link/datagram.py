@@ -10,8 +10,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
-from link.contract import mavlink
-from link.signing import is_signed_packet, signature_failure
+from dualnav.link.contract import mavlink
+from dualnav.link.signing import is_signed_packet, signature_failure
 
 __all__ = ["Datagram", "parse_datagram", "reset_parser", "mavlink_msgid"]
 

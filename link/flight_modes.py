@@ -14,7 +14,7 @@ the autonomous modes the vehicle flies, ``AUTO | GUIDED | STABILIZE``, plus ``SA
 
 from __future__ import annotations
 
-from link.contract import mavlink
+from dualnav.link.contract import mavlink
 
 __all__ = ["PX4_MAIN_MODES", "PX4_AUTO_SUB_MODES", "px4_custom_mode", "px4_main_and_sub", "FLIGHT_MODES",
            "flight_mode_name", "heartbeat_base_mode", "do_set_mode_params"]

@@ -1,6 +1,6 @@
 """A small scripted ground station (pymavlink), for missions written in Python.
 
-    from link.ground_station import GroundStation
+    from dualnav.link.ground_station import GroundStation
 
     with GroundStation("udpin:127.0.0.1:14550") as gcs:   # the port the sim's --gcs sends to
         gcs.wait_vehicle()
@@ -22,9 +22,9 @@ from __future__ import annotations
 import logging
 import time
 
-from link.contract import StatustextAssembler, mavlink
-from link.flight_modes import do_set_mode_params, flight_mode_name
-from link.mission_items import MissionItem
+from dualnav.link.contract import StatustextAssembler, mavlink
+from dualnav.link.flight_modes import do_set_mode_params, flight_mode_name
+from dualnav.link.mission_items import MissionItem
 from pymavlink import mavutil  # after link.contract, which switches pymavlink to MAVLink 2
 
 __all__ = ["GroundStation", "GroundStationError"]

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from link.contract import mavlink
-from terrain.terrain_map import GeodeticOrigin, geodetic_to_local, local_to_geodetic
+from dualnav.link.contract import mavlink
+from dualnav.terrain.terrain_map import GeodeticOrigin, geodetic_to_local, local_to_geodetic
 
 __all__ = ["MissionItem", "FLOWN_COMMANDS", "GLOBAL_FRAMES", "RELATIVE_FRAMES", "item_problem", "COMMAND_NAMES"]
 

@@ -62,7 +62,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from link.signing import signing_timestamp_now
+from dualnav.link.signing import signing_timestamp_now
 
 __all__ = ["STATE_SUFFIX", "SigningState", "SigningStateError", "SigningStateFile", "format_state", "merge_newest",
            "parse_state", "parse_stream_name", "replay_floors", "start_timestamp", "state_path_for", "stream_name"]

@@ -19,7 +19,7 @@ import struct
 import time
 from pathlib import Path
 
-from link.log_files import WriteFailures, write_whole
+from dualnav.link.log_files import WriteFailures, write_whole
 
 __all__ = ["TlogWriter"]
 

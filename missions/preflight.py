@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from missions.schema import Mission, MissionError
+from dualnav.missions.schema import Mission, MissionError
 
 START_CLEARANCE_M = 10.0
 """Least height of the true start above the terrain, metres (five altimeter sigmas of the missions' 2 m)."""

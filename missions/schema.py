@@ -10,7 +10,7 @@ file and the dotted key, e.g. ``missions/x.toml: plant.u_max_m_s2: must be > 0 (
 
 Usage::
 
-    from missions import load_mission
+    from dualnav.missions import load_mission
     mission = load_mission("detour")          # a built-in name, or a path to a .toml file
     mission.plant.damping_c                   # 0.1
 
@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:  # terrain is imported when a map is resolved, not with the schema
-    from terrain import MapSource
+    from dualnav.terrain import MapSource
 
 __all__ = [
     "MissionError",
@@ -353,7 +353,7 @@ class Mission:
         """The :class:`terrain.GeodeticOrigin` that MAVLink's latitudes and longitudes are taken from:
         ``[sim] origin_lat_deg, origin_lon_deg`` if given, else the map's own origin, else 45° N 6° E at 0 m.
         The vehicle and the companion both use it (the companion with the map it loaded)."""
-        from terrain import GeodeticOrigin
+        from dualnav.terrain import GeodeticOrigin
 
         if self.sim.origin_lat_deg is not None:
             return GeodeticOrigin(self.sim.origin_lat_deg, self.sim.origin_lon_deg, 0.0)
@@ -408,7 +408,7 @@ class Mission:
         file) with its load options, ``[map] max_void_fraction``, ``sea_level_m`` and the local origin
         ``[sim] origin_lat_deg, origin_lon_deg`` if given. A path-like object (``os.fspath`` gives the path
         or built-in name), so ``load_map(mission.resolve_map_path())`` loads the map as the mission says."""
-        from terrain import GeodeticOrigin, MapSource
+        from dualnav.terrain import GeodeticOrigin, MapSource
 
         if self.map.file is None:
             spec = str(self.map.name)
@@ -869,7 +869,7 @@ def with_fault_settings(mission: Mission, settings: list[str], source: str = "co
 def builtin_missions() -> dict[str, str]:
     """Built-in mission names and their package resource file names."""
     names = {}
-    for entry in resources.files("missions").iterdir():
+    for entry in resources.files("dualnav.missions").iterdir():
         if entry.name.endswith(".toml"):
             names[entry.name[: -len(".toml")]] = entry.name
     return dict(sorted(names.items()))
@@ -883,7 +883,7 @@ def load_mission(spec: str | Path | None = None) -> Mission:
     spec = "detour" if spec is None else spec
     builtin = builtin_missions()
     if isinstance(spec, str) and spec in builtin:
-        text = resources.files("missions").joinpath(builtin[spec]).read_text(encoding="utf-8")
+        text = resources.files("dualnav.missions").joinpath(builtin[spec]).read_text(encoding="utf-8")
         source = f"builtin:{spec}"
     else:
         path = Path(spec)

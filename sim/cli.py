@@ -4,7 +4,7 @@
     dualnav-sim fly jacksboro --out runs/j1 --seed 3
     dualnav-sim fly missions/my.toml --realtime 1 --gcs udpout:127.0.0.1:14550
     dualnav-sim missions                     # list the built-in missions
-    dualnav-sim campaign --runs 30 --jobs 2  # Monte Carlo campaign of lq, fisher-distance, fisher-drift
+    dualnav-campaign --runs 30 --jobs 2      # Monte Carlo campaign of lq, fisher-distance, fisher-drift
 
 User errors (a bad mission, a missing map, a busy port, a companion that never connects) print one
 line and exit with status 2; the logs written so far stay in the output folder. Before anything flies:
@@ -23,10 +23,10 @@ import logging
 import sys
 from pathlib import Path
 
-from missions import MissionError, builtin_missions, load_mission, with_fault_settings, with_settings
-from missions.schema import POLICY_NAMES
+from dualnav.missions import MissionError, builtin_missions, load_mission, with_fault_settings, with_settings
+from dualnav.missions.schema import POLICY_NAMES
 
-log = logging.getLogger("sim")
+log = logging.getLogger("dualnav.sim")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,12 +65,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="sign the vehicle-companion link (MAVLink 2): a 32-byte key, 64 hex digits, "
                              "or a passphrase (SHA-256, as MAVProxy)")
     sub.add_parser("missions", help="list the built-in missions")
-    from campaign.cli import add_arguments as add_campaign_arguments  # argparse only; flights are processes
-
-    add_campaign_arguments(sub.add_parser(
-        "campaign", help="fly a Monte Carlo campaign (every run x policy a SITL flight) and write its report",
-        description="Every (run, policy) pair is its own SITL flight with common random numbers across "
-                    "policies; resumable; writes campaign.json, rmse.png, trajectory.png, errors.png."))
     return parser
 
 
@@ -97,7 +91,7 @@ def fault_settings(args) -> list[str]:
 def check_link_options(args) -> None:
     """``--port`` in 0..65535 (0: any free port) and a ``--gcs`` URL that is well formed and resolves;
     raises :class:`link.connection_url.ConnectionUrlError` (one line naming the option)."""
-    from link.connection_url import check_port, check_reachable, parse_connection_url
+    from dualnav.link.connection_url import check_port, check_reachable, parse_connection_url
 
     if args.port is not None:
         check_port(args.port, f"--port {args.port}", allow_any=True)
@@ -113,11 +107,11 @@ def _fly(args) -> int:
     import signal
 
     signal.signal(signal.SIGTERM, _terminate_like_interrupt)  # stop the companion, flush the logs
-    from missions.filter_memory import available_memory_bytes, check_filter_memory
-    from missions.output_folder import prepare_output_folder
-    from missions.preflight import check_flight_plan
-    from sim.runner import FlightError, fly
-    from terrain import TerrainError, load_map
+    from dualnav.missions.filter_memory import available_memory_bytes, check_filter_memory
+    from dualnav.missions.output_folder import prepare_output_folder
+    from dualnav.missions.preflight import check_flight_plan
+    from dualnav.sim.runner import FlightError, fly
+    from dualnav.terrain import TerrainError, load_map
 
     try:
         realtime = args.realtime is not None
@@ -168,10 +162,6 @@ def main(argv: list[str] | None = None) -> int:
             m = load_mission(name)
             log.info("%-12s %s", name, m.description)
         return 0
-    if args.command == "campaign":
-        from campaign.cli import run as run_campaign
-
-        return run_campaign(args)
     return _fly(args)
 
 

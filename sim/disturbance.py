@@ -29,7 +29,7 @@ metres.)
 
 Usage::
 
-    from sim.disturbance import draw_process_noise
+    from dualnav.sim.disturbance import draw_process_noise
     xi_p, xi_v = draw_process_noise(rng, sigma_p=1.0 * (0.1 / 1.0) ** 0.5, sigma_v=0.1 * (0.1 / 1.0) ** 0.5)
     plant.perturb(np.concatenate([xi_p, xi_v]))
 """

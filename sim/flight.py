@@ -41,21 +41,21 @@ from pathlib import Path
 
 import numpy as np
 
-from link.contract import mavlink
-from link.mission_items import MissionItem
-from missions import Mission, seed_streams
-from sim.autopilot import LAND, Autopilot
-from sim.disturbance import draw_process_noise
-from sim.jsbsim_plant import JSBSimPlant
-from sim.link_faults import FaultyChannel
-from sim.mavlink_endpoint import UdpEndpoint
-from sim.sensors import altimeter_reading, height_above_terrain, velocity_reading
-from link.log_files import RowLog, WriteFailures
-from link.tlog import TlogWriter
-from link.signing import load_signing_key, setup_signing
-from link.signing_state import SigningStateFile
-from sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
-from terrain.terrain_map import GeodeticOrigin
+from dualnav.link.contract import mavlink
+from dualnav.link.mission_items import MissionItem
+from dualnav.missions import Mission, seed_streams
+from dualnav.sim.autopilot import LAND, Autopilot
+from dualnav.sim.disturbance import draw_process_noise
+from dualnav.sim.jsbsim_plant import JSBSimPlant
+from dualnav.sim.link_faults import FaultyChannel
+from dualnav.sim.mavlink_endpoint import UdpEndpoint
+from dualnav.sim.sensors import altimeter_reading, height_above_terrain, velocity_reading
+from dualnav.link.log_files import RowLog, WriteFailures
+from dualnav.link.tlog import TlogWriter
+from dualnav.link.signing import load_signing_key, setup_signing
+from dualnav.link.signing_state import SigningStateFile
+from dualnav.sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
+from dualnav.terrain.terrain_map import GeodeticOrigin
 
 __all__ = ["Flight", "FlightOutcome", "true_start_state", "mission_items", "TRUTH_COLUMNS", "ESTIMATE_COLUMNS",
            "TOUCHDOWN_M"]

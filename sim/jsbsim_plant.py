@@ -89,7 +89,7 @@ arithmetic on cached property nodes, about 3 µs per JSBSim step beside JSBSim's
 
 Usage::
 
-    from sim.jsbsim_plant import JSBSimPlant
+    from dualnav.sim.jsbsim_plant import JSBSimPlant
     plant = JSBSimPlant(45.0, 7.0, 500.0, start_state_ned=np.zeros(6), damping_c=0.1)
     plant.step(np.array([0.5, 0.0, -0.2]), 0.1)      # hold u for 0.1 s
     plant.step(u, 0.1, disturbance=w1)               # w1 (3,) held over the step
@@ -106,7 +106,7 @@ from pathlib import Path
 import jsbsim
 import numpy as np
 
-from sim.disturbance import zoh_gains
+from dualnav.sim.disturbance import zoh_gains
 
 __all__ = [
     "AIRCRAFT_NAME",

@@ -45,8 +45,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from link.datagram import mavlink_msgid
-from missions import ChannelFaultSpec
+from dualnav.link.datagram import mavlink_msgid
+from dualnav.missions import ChannelFaultSpec
 
 __all__ = ["FaultyChannel", "packet_class", "burst_schedule", "mavlink_msgid", "SIM_TIMED_MSGIDS",
            "ChannelDecision", "decide"]

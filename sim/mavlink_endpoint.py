@@ -25,9 +25,9 @@ import socket
 from collections import Counter
 from collections.abc import Callable
 
-from link.connection_url import parse_connection_url
-from link.contract import mavlink
-from link.datagram import Datagram, parse_datagram, reset_parser
+from dualnav.link.connection_url import parse_connection_url
+from dualnav.link.contract import mavlink
+from dualnav.link.datagram import Datagram, parse_datagram, reset_parser
 
 __all__ = ["mavlink", "UdpEndpoint", "parse_udp_url", "parse_datagram", "reset_parser", "Datagram"]
 

@@ -23,9 +23,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from link.contract import mavlink
-from link.mission_items import MissionItem, item_problem
-from terrain.terrain_map import GeodeticOrigin
+from dualnav.link.contract import mavlink
+from dualnav.link.mission_items import MissionItem, item_problem
+from dualnav.terrain.terrain_map import GeodeticOrigin
 
 __all__ = ["MissionStore", "Reply"]
 

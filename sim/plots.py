@@ -15,7 +15,7 @@ import numpy as np
 from matplotlib import patheffects
 from matplotlib.colors import LightSource
 
-from sim.flight_report import ErrorSeries
+from dualnav.sim.flight_report import ErrorSeries
 
 __all__ = ["plot_trajectory", "plot_errors", "draw_terrain", "pick_snapshots"]
 

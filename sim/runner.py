@@ -39,12 +39,12 @@ from pathlib import Path
 
 import numpy as np
 
-from link.diagnostics import MODE_CODES, fallback_cause_name
-from link.log_files import reserve_file, rewrite_reserved
-from missions import Mission, dump_mission
-from sim.flight import Flight
-from sim.flight_report import estimation_errors, read_particle_snapshots
-from sim.plots import plot_errors, plot_trajectory
+from dualnav.link.diagnostics import MODE_CODES, fallback_cause_name
+from dualnav.link.log_files import reserve_file, rewrite_reserved
+from dualnav.missions import Mission, dump_mission
+from dualnav.sim.flight import Flight
+from dualnav.sim.flight_report import estimation_errors, read_particle_snapshots
+from dualnav.sim.plots import plot_errors, plot_trajectory
 
 __all__ = ["fly", "FlightError", "write_plots", "last_error_line", "die_with_parent", "CompanionProcess",
            "wait_until_ready", "strict_json", "SUMMARY_RESERVE_BYTES"]
@@ -84,7 +84,7 @@ class FlightError(RuntimeError):
 
 def _companion_command(mission_path: Path, port: int, out_dir: Path, resume: bool = False,
                        signing_key_file: str | None = None) -> list[str]:
-    cmd = [sys.executable, "-m", "companion.cli", "--mission", str(mission_path),
+    cmd = [sys.executable, "-m", "dualnav.companion.cli", "--mission", str(mission_path),
            "--connect", f"udpout:127.0.0.1:{port}", "--log-dir", str(out_dir)]
     if resume:
         cmd.append("--resume")

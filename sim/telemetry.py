@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 
-from link.contract import mavlink
+from dualnav.link.contract import mavlink
 
 __all__ = ["DEFAULT_INTERVALS_US", "TelemetryStreams"]
 

@@ -36,30 +36,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from link.contract import (
-    ACCEL_ONLY_TYPE_MASK,
-    AccelerationSetpoint,
-    AltimeterReading,
-    Diagnostic,
-    EstimateOdometry,
-    VEHICLE_STATUSTEXT_IDS,
-    StatustextAssembler,
-    VelocityReading,
-    float32_field,
-    mavlink,
-    next_statustext_id,
-    statustext_chunks,
-    text_field,
-    uint_field,
-)
-from link.flight_modes import FLIGHT_MODES, flight_mode_name, heartbeat_base_mode, px4_custom_mode
-from link.mission_items import MissionItem
-from sim.autopilot import COMPANION_LOST, HOLD, LAND, MISSION, OFFBOARD, RETURN, SETPOINT_LOSS, Autopilot
-from sim.mission_protocol import MissionStore
-from sim.mavlink_endpoint import UdpEndpoint, parse_datagram
-from sim.parameters import Parameter, ParameterTable
-from sim.telemetry import TelemetryStreams
-from terrain.terrain_map import GeodeticOrigin, geodetic_to_local, local_to_geodetic
+from dualnav.link.contract import (ACCEL_ONLY_TYPE_MASK, AccelerationSetpoint, AltimeterReading, Diagnostic,
+                                    EstimateOdometry, VEHICLE_STATUSTEXT_IDS, StatustextAssembler, VelocityReading,
+                                    float32_field, mavlink, next_statustext_id, statustext_chunks, text_field,
+                                    uint_field)
+from dualnav.link.flight_modes import FLIGHT_MODES, flight_mode_name, heartbeat_base_mode, px4_custom_mode
+from dualnav.link.mission_items import MissionItem
+from dualnav.sim.autopilot import COMPANION_LOST, HOLD, LAND, MISSION, OFFBOARD, RETURN, SETPOINT_LOSS, Autopilot
+from dualnav.sim.mission_protocol import MissionStore
+from dualnav.sim.mavlink_endpoint import UdpEndpoint, parse_datagram
+from dualnav.sim.parameters import Parameter, ParameterTable
+from dualnav.sim.telemetry import TelemetryStreams
+from dualnav.terrain.terrain_map import GeodeticOrigin, geodetic_to_local, local_to_geodetic
 
 __all__ = ["VehicleProtocol", "CompanionView", "SetpointTap", "OBSERVER_MSGIDS", "ACCEL_ONLY_TYPE_MASK",
            "VEHICLE_PARAMS"]

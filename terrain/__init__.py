@@ -10,10 +10,10 @@
 - :func:`geodetic_to_local`, :func:`local_to_geodetic`: the equirectangular projection the loaders use.
 """
 
-from terrain.builtin import BUILTIN_MAPS
-from terrain.loaders import MapSource, load_map
-from terrain.synthetic import detour_map, synthetic_map
-from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local, local_to_geodetic
+from dualnav.terrain.builtin import BUILTIN_MAPS
+from dualnav.terrain.loaders import MapSource, load_map
+from dualnav.terrain.synthetic import detour_map, synthetic_map
+from dualnav.terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local, local_to_geodetic
 
 __all__ = [
     "BUILTIN_MAPS",

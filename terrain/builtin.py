@@ -24,16 +24,17 @@ from collections.abc import Callable
 
 import numpy as np
 
-from terrain.loaders import geodetic_grid_to_map, load_npz
-from terrain.synthetic import detour_map
-from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
+from dualnav.terrain.grids import geodetic_grid_to_map
+from dualnav.terrain.npz_files import load_npz
+from dualnav.terrain.synthetic import detour_map
+from dualnav.terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
 
 JACKSBORO_SAMPLE = "jacksboro_fault_dem.npz"
 """File name of the matplotlib sample DEM."""
 
 
 def load_jacksboro(origin: GeodeticOrigin | None = None) -> TerrainMap:
-    """Load matplotlib's ``jacksboro_fault_dem.npz`` through :func:`terrain.loaders.load_npz` (no download)."""
+    """Load matplotlib's ``jacksboro_fault_dem.npz`` (:func:`dualnav.terrain.npz_files.load_npz`; no download)."""
     from matplotlib import cbook
 
     try:

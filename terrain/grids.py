@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from terrain.terrain_map import MIN_GRID_POINTS, GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local
+from dualnav.terrain.terrain_map import MIN_GRID_POINTS, GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local
 
 logger = logging.getLogger(__name__)
 
@@ -132,3 +132,8 @@ def check_grid_size(path: Path, shape: tuple[int, ...]) -> None:
         raise TerrainError(
             f"{path}: grid too small, {shape[0]} x {shape[1]} (need >= {MIN_GRID_POINTS} x {MIN_GRID_POINTS})"
         )
+
+
+def void_limit(max_void_fraction: float | None) -> float:
+    """The void fraction a reader refuses above: ``max_void_fraction``, or :data:`MAX_VOID_FRACTION` if None."""
+    return MAX_VOID_FRACTION if max_void_fraction is None else max_void_fraction

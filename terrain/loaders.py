@@ -60,28 +60,27 @@ import glob
 import logging
 import math
 import os
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from terrain.grids import (  # noqa: F401  (fill_voids, geodetic_grid_to_map: part of this module's API)
+from dualnav.terrain.grids import (  # noqa: F401  (fill_voids, geodetic_grid_to_map: part of this module's API)
     MAX_VOID_FRACTION,
     build_map,
     check_grid_size,
     fill_voids,
     geodetic_grid_to_map,
     require_file,
+    void_limit,
 )
-from terrain.mosaic import SRTM_VOID, is_srtm_file, load_srtm_mosaic, srtm_tile_corner  # noqa: F401
-from terrain.resample import crop_map, resample_map
-from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
+from dualnav.terrain.npz_files import MATPLOTLIB_NPZ_KEYS, OWN_NPZ_KEYS, load_npz  # noqa: F401
+from dualnav.terrain.mosaic import SRTM_VOID, is_srtm_file, load_srtm_mosaic, srtm_tile_corner  # noqa: F401
+from dualnav.terrain.resample import crop_map, resample_map
+from dualnav.terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
 
 logger = logging.getLogger(__name__)
 
-OWN_NPZ_KEYS = ("elevation_m", "north_m", "east_m")
-MATPLOTLIB_NPZ_KEYS = ("elevation", "dx", "dy", "xmin", "xmax", "ymin", "ymax")
 ASC_REQUIRED_KEYS = ("ncols", "nrows")
 ASC_KNOWN_KEYS = (
     "ncols", "nrows", "xllcorner", "xllcenter", "yllcorner", "yllcenter", "cellsize", "dx", "dy", "nodata_value",
@@ -135,7 +134,7 @@ def load_map(
     sets the water surface. A :class:`MapSource` carries all three (explicit arguments win). Built-in
     maps without ``origin`` and sea level are cached and shared (their arrays are read-only).
     """
-    from terrain.builtin import BUILTIN_MAPS, load_builtin
+    from dualnav.terrain.builtin import BUILTIN_MAPS, load_builtin
 
     shape: dict = {}
     if isinstance(spec, MapSource):
@@ -223,7 +222,7 @@ def _read_file(path: Path, origin: GeodeticOrigin | None, max_void_fraction: flo
         return load_esri_ascii(path, origin, max_void_fraction)
     if is_srtm_file(path):
         return load_srtm_mosaic([path], origin, max_void_fraction)
-    from terrain.raster import load_raster
+    from dualnav.terrain.raster import load_raster
 
     return load_raster(path, origin, max_void_fraction)
 
@@ -233,130 +232,6 @@ def load_srtm_hgt(
 ) -> TerrainMap:
     """Read one SRTM ``.hgt`` or ``.hgt.zip`` tile (a mosaic of one, :mod:`terrain.mosaic`)."""
     return load_srtm_mosaic([path], origin, max_void_fraction)
-
-
-def _void_limit(max_void_fraction: float | None) -> float:
-    return MAX_VOID_FRACTION if max_void_fraction is None else max_void_fraction
-
-
-# --------------------------------------------------------------------------------------------------
-# .npz
-# --------------------------------------------------------------------------------------------------
-
-
-def _npz_scalar(path: Path, archive, key: str) -> float:
-    array = archive[key]
-    if array.size != 1 or not np.issubdtype(array.dtype, np.number):
-        raise TerrainError(
-            f"{path}: key {key!r} must be a single number, got {array.dtype} array of shape {array.shape}"
-        )
-    value = float(array.reshape(()))
-    if not math.isfinite(value):
-        raise TerrainError(f"{path}: key {key!r} is not finite ({value})")
-    return value
-
-
-def _npz_array(path: Path, archive, key: str) -> np.ndarray:
-    array = archive[key]
-    if not (np.issubdtype(array.dtype, np.number) and not np.issubdtype(array.dtype, np.complexfloating)):
-        raise TerrainError(f"{path}: key {key!r} must be real numbers, got dtype {array.dtype}")
-    return array.astype(float)
-
-
-def load_npz(
-    path: str | os.PathLike,
-    origin: GeodeticOrigin | None = None,
-    name: str | None = None,
-    max_void_fraction: float | None = None,
-) -> TerrainMap:
-    """Read our ``.npz`` format or the matplotlib ``jacksboro_fault_dem.npz`` layout (module docstring)."""
-    path = Path(path)
-    require_file(path)
-    name = path.stem if name is None else name
-    if not zipfile.is_zipfile(path):
-        raise TerrainError(f"{path}: not a readable .npz archive (not a zip file)")
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            keys = set(archive.files)
-            if set(OWN_NPZ_KEYS) <= keys:
-                return _load_own_npz(path, archive, origin, name)
-            if set(MATPLOTLIB_NPZ_KEYS) <= keys:
-                return _load_matplotlib_npz(path, archive, origin, name, max_void_fraction)
-            if "elevation" in keys and not keys & set(OWN_NPZ_KEYS):
-                missing = [key for key in MATPLOTLIB_NPZ_KEYS if key not in keys]
-            else:
-                missing = [key for key in OWN_NPZ_KEYS if key not in keys]
-            raise TerrainError(
-                f"{path}: missing key(s) {', '.join(missing)} (expected {', '.join(OWN_NPZ_KEYS)} "
-                f"or the matplotlib DEM layout {', '.join(MATPLOTLIB_NPZ_KEYS)}; "
-                f"found {', '.join(sorted(keys)) or 'none'})"
-            )
-    except TerrainError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        reason = f"{type(err).__name__}: {err}".replace("\n", " ")
-        raise TerrainError(f"{path}: not a readable .npz archive ({reason})") from None
-
-
-def _load_own_npz(path: Path, archive, origin: GeodeticOrigin | None, name: str) -> TerrainMap:
-    elevation = _npz_array(path, archive, "elevation_m")
-    north = _npz_array(path, archive, "north_m")
-    east = _npz_array(path, archive, "east_m")
-    if "name" in archive.files and archive["name"].dtype.kind == "U" and archive["name"].size == 1:
-        name = str(archive["name"].reshape(())) or name
-    sea_level = _npz_scalar(path, archive, "sea_level_m") if "sea_level_m" in archive.files else None
-    if origin is None and "origin_lat_deg" in archive.files:
-        if "origin_lon_deg" not in archive.files:
-            raise TerrainError(f"{path}: origin_lat_deg given without origin_lon_deg")
-        alt = _npz_scalar(path, archive, "origin_alt_m") if "origin_alt_m" in archive.files else 0.0
-        try:
-            lat = _npz_scalar(path, archive, "origin_lat_deg")
-            origin = GeodeticOrigin(lat, _npz_scalar(path, archive, "origin_lon_deg"), alt)
-        except TerrainError as err:
-            raise TerrainError(f"{path}: {err}") from None
-    if elevation.ndim == 2:
-        check_grid_size(path, elevation.shape)
-    return build_map(path, name, TerrainMap, north, east, elevation, name=name, origin=origin, sea_level_m=sea_level)
-
-
-def _bounds_registration(path: Path, low: float, high: float, step: float, count: int, label: str) -> float:
-    """First sample coordinate of a bounded axis: cell-edge bounds (span = count·step) or sample bounds."""
-    lo, hi = min(low, high), max(low, high)
-    span = hi - lo
-    if math.isclose(span, count * step, rel_tol=1e-6):
-        return lo + 0.5 * step
-    if math.isclose(span, (count - 1) * step, rel_tol=1e-6):
-        return lo
-    raise TerrainError(
-        f"{path}: {label} bounds span {span:g} deg matches neither {count} cells nor {count} samples of {step:g} deg"
-    )
-
-
-def _load_matplotlib_npz(
-    path: Path, archive, origin: GeodeticOrigin | None, name: str, max_void_fraction: float | None
-) -> TerrainMap:
-    raw = archive["elevation"]
-    if not np.issubdtype(raw.dtype, np.number):
-        raise TerrainError(f"{path}: key 'elevation' must be numbers, got dtype {raw.dtype}")
-    check_grid_size(path, raw.shape)
-    dlon, dlat = _npz_scalar(path, archive, "dx"), _npz_scalar(path, archive, "dy")
-    if dlon <= 0.0 or dlat <= 0.0:
-        raise TerrainError(f"{path}: dx and dy must be > 0 degrees, got {dlon:g}, {dlat:g}")
-    rows, cols = raw.shape
-    x_bounds = (_npz_scalar(path, archive, "xmin"), _npz_scalar(path, archive, "xmax"))
-    y_bounds = (_npz_scalar(path, archive, "ymin"), _npz_scalar(path, archive, "ymax"))
-    lon_west = _bounds_registration(path, *x_bounds, dlon, cols, "x (longitude)")
-    lat_south = _bounds_registration(path, *y_bounds, dlat, rows, "y (latitude)")
-    if not (-90.0 <= lat_south and lat_south + (rows - 1) * dlat <= 90.0):
-        raise TerrainError(f"{path}: latitudes {lat_south:g}..{lat_south + (rows - 1) * dlat:g} deg out of range")
-    elevation = raw.astype(float)
-    if np.any(np.isinf(elevation)):
-        raise TerrainError(f"{path}: infinite values in 'elevation'")
-    void = np.isnan(elevation)
-    if np.issubdtype(raw.dtype, np.integer):
-        void |= raw == SRTM_VOID
-    elevation = fill_voids(elevation, void, str(path), _void_limit(max_void_fraction))
-    return build_map(path, name, geodetic_grid_to_map, elevation, lat_south, lon_west, dlat, dlon, name, origin)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -449,7 +324,7 @@ def load_esri_ascii(
         void = np.isclose(values, nodata, rtol=0.0, atol=1e-9 * max(1.0, abs(nodata)))
     if not np.all(np.isfinite(values[~void])):
         raise TerrainError(f"{path}: non-finite values in the grid")
-    limit = _void_limit(max_void_fraction)
+    limit = void_limit(max_void_fraction)
     grid = fill_voids(values.reshape(nrows, ncols), void.reshape(nrows, ncols), str(path), limit)[::-1]  # row 0 south
     logger.info("%s: local origin is the lower-left sample at projected (x %.3f, y %.3f)", path, x0, y0)
     name = path.stem

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from terrain.grids import MAX_VOID_FRACTION, build_map, fill_voids, geodetic_grid_to_map, require_file
-from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
+from dualnav.terrain.grids import MAX_VOID_FRACTION, build_map, fill_voids, geodetic_grid_to_map, require_file
+from dualnav.terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
 
 logger = logging.getLogger(__name__)
 

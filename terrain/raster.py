@@ -48,8 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
-from terrain.grids import MAX_VOID_FRACTION, build_map, check_grid_size, fill_voids, geodetic_grid_to_map
-from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap, metres_per_radian
+from dualnav.terrain.grids import MAX_VOID_FRACTION, build_map, check_grid_size, fill_voids, geodetic_grid_to_map
+from dualnav.terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap, metres_per_radian
 
 logger = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from terrain.terrain_map import MIN_GRID_POINTS, TerrainError, TerrainMap
+from dualnav.terrain.terrain_map import MIN_GRID_POINTS, TerrainError, TerrainMap
 
 __all__ = ["resample_axis", "subcell_offsets", "resample_map", "crop_map"]
 

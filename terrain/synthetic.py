@@ -44,7 +44,7 @@ from importlib import resources
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
+from dualnav.terrain.terrain_map import GeodeticOrigin, TerrainError, TerrainMap
 
 logger = logging.getLogger(__name__)
 
@@ -186,7 +186,7 @@ class DetourRecipe:
 
 def load_detour_recipe() -> DetourRecipe:
     """Read the packaged recipe ``terrain/data/detour.toml``."""
-    resource = resources.files("terrain").joinpath(DETOUR_RECIPE_RESOURCE)
+    resource = resources.files("dualnav.terrain").joinpath(DETOUR_RECIPE_RESOURCE)
     try:
         table = tomllib.loads(resource.read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as err:

@@ -51,13 +51,13 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.mavlink_io import CompanionLink
-from companion.service import CompanionService
-from missions import load_mission
-from sim.autopilot import Autopilot
-from sim.mavlink_endpoint import UdpEndpoint
-from sim.vehicle import ACCEL_ONLY_TYPE_MASK, VEHICLE_PARAMS, VehicleProtocol
-from terrain import load_map
+from dualnav.companion.mavlink_io import CompanionLink
+from dualnav.companion.service import CompanionService
+from dualnav.missions import load_mission
+from dualnav.sim.autopilot import Autopilot
+from dualnav.sim.mavlink_endpoint import UdpEndpoint
+from dualnav.sim.vehicle import ACCEL_ONLY_TYPE_MASK, VEHICLE_PARAMS, VehicleProtocol
+from dualnav.terrain import load_map
 
 VEHICLE_IDS = (1, 1)
 COMPANION_IDS = (1, 191)
@@ -487,7 +487,7 @@ def test_vehicle_counts_rejected_setpoints_and_keeps_the_one_in_force():
         np.testing.assert_allclose(rig.autopilot.setpoint, [0.5, 0.0, 0.0])  # still the first one
         # Every rejection is announced (the first of each reason at least), to the companion and the GCS.
         # Texts over 50 characters arrive whole, in MAVLink 2 chunks.
-        from link.contract import StatustextAssembler
+        from dualnav.link.contract import StatustextAssembler
 
         assembler = StatustextAssembler()
         texts = [assembler.add(m) for m in _decode_cleanly(_receive_all(rig.sender)) if m.get_type() == "STATUSTEXT"]

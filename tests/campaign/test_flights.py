@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from campaign.flights import CampaignError, is_complete, parse_policies, plan_tasks, run_campaign
-from missions import load_mission
+from dualnav.campaign.campaign_runner import run_campaign
+from dualnav.campaign.flights import CampaignError, is_complete, parse_policies, plan_tasks
+from dualnav.missions import load_mission
 
 
 def fake_flight(fail_seeds=(), hang_seeds=()):
@@ -107,16 +108,16 @@ def test_sigterm_stops_the_campaign_and_its_flights(tmp_path):
 
     script = (
         "import sys\n"
-        "from campaign import flights\n"
-        "from campaign.cli import _terminate_like_interrupt\n"
+        "from dualnav.campaign.campaign_runner import run_campaign\n"
+        "from dualnav.campaign.cli import _terminate_like_interrupt\n"
         "import signal\n"
         "signal.signal(signal.SIGTERM, _terminate_like_interrupt)\n"
-        "from missions import load_mission\n"
+        "from dualnav.missions import load_mission\n"
         "def command(task, mission_path, plots):\n"
         "    return [sys.executable, '-c', 'import time, pathlib; pathlib.Path(%r).write_text(\"x\"); time.sleep(120)'"
         " % str(task.out_dir / 'started')]\n"
         "try:\n"
-        f"    flights.run_campaign(load_mission('detour'), {str(tmp_path)!r}, 2, ['alpha'], jobs=2, "
+        f"    run_campaign(load_mission('detour'), {str(tmp_path)!r}, 2, ['alpha'], jobs=2, "
         "command_for=command)\n"
         "except KeyboardInterrupt:\n"
         "    sys.exit(130)\n"
@@ -135,7 +136,7 @@ def test_sigterm_stops_the_campaign_and_its_flights(tmp_path):
 
 
 def test_campaign_shape_is_read_from_the_folder(tmp_path, mission):
-    from campaign.flights import campaign_shape
+    from dualnav.campaign.flights import campaign_shape
 
     run_campaign(mission, tmp_path, 3, ["fisher-drift", "lq"], jobs=2, command_for=fake_flight(fail_seeds=(12,)))
     assert campaign_shape(tmp_path) == (3, ["lq", "fisher-drift"])

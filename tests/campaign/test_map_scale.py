@@ -1,14 +1,14 @@
-"""The map-scale campaign's command lines and table (the flights themselves are dualnav-sim campaigns)."""
+"""The map-scale campaign's command lines and table (the flights themselves are dualnav-campaigns)."""
 
 from pathlib import Path
 
-from campaign.map_scale import campaign_command, grid_label, main, scale_table
+from dualnav.campaign.map_scale import campaign_command, grid_label, main, scale_table
 
 
 def test_each_grid_is_a_campaign_of_the_same_route_with_its_cell_size():
     native = campaign_command("lake-front", "native", 5, "fisher-drift,lq", Path("out"), 2)
     coarse = campaign_command("lake-front", "600", 5, "fisher-drift,lq", Path("out"), None)
-    assert native[2:] == ["sim.cli", "campaign", "lake-front", "--runs", "5", "--policies", "fisher-drift,lq",
+    assert native[2:] == ["dualnav.campaign.cli", "lake-front", "--runs", "5", "--policies", "fisher-drift,lq",
                           "--out", "out", "--jobs", "2"]
     assert coarse[-2:] == ["--set", "map.cell_m=600.0"] and "--jobs" not in coarse
     assert grid_label("native") == "native" and grid_label("2000") == "2000 m"

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from campaign.report import carry_forward, pcrb_of_trajectory, quantiles, rmse_over_runs
-from missions import load_mission
-from terrain import load_map
+from dualnav.campaign.report import carry_forward, pcrb_of_trajectory, quantiles, rmse_over_runs
+from dualnav.missions import load_mission
+from dualnav.terrain import load_map
 
 
 def test_carry_forward_holds_the_last_value_and_is_nan_before_the_first():
@@ -57,7 +57,7 @@ def test_pcrb_starts_at_the_prior_and_falls_over_rough_terrain_but_not_over_flat
 
 
 def test_markdown_table_has_a_row_per_policy_and_dashes_for_missing_values():
-    from campaign.report import markdown_table
+    from dualnav.campaign.report import markdown_table
 
     entry = {"runs": 2, "completed": 2, "reached_target": 2, "crashes": 0,
              "final_error_m": {"median": 12.34, "p90": 20.0}, "miss_distance_m": {"median": 100.0, "p90": 120.0},

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from companion.drift import DriftConstraint
-from companion.lyapunov import StabilisingFeedback
-from companion.mpc_fisher import FisherDriftMpc
-from companion.plant_model import PlantModel
-from terrain import load_map
+from dualnav.companion.drift import DriftConstraint
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.mpc_fisher import FisherDriftMpc
+from dualnav.companion.plant_model import PlantModel
+from dualnav.terrain import load_map
 
 #: The target of the small MPC below (north, east, down), m.
 FISHER_TARGET = np.array([11000.0, 9000.0, -1150.0])

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from companion.drift import DriftConstraint, DriftConstraintError, lambda_min, noise_moment, stopping_point_noise
-from companion.plant_model import discretise
+from dualnav.companion.drift import (DriftConstraint, DriftConstraintError, lambda_min, noise_moment,
+                                      stopping_point_noise)
+from dualnav.companion.plant_model import discretise
 
 # DESIGN section 10 numbers.
 C, DT, UMAX, R_M = 0.1, 1.0, 2.0, 20.0

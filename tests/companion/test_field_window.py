@@ -6,9 +6,9 @@ import casadi
 import numpy as np
 import pytest
 
-from companion.field_window import InformationWindow, WindowLevel, window_cells
-from companion.information_field import field_levels, smoothed_moments
-from terrain import load_map
+from dualnav.companion.field_window import InformationWindow, WindowLevel, window_cells
+from dualnav.companion.information_field import field_levels, smoothed_moments
+from dualnav.terrain import load_map
 
 LEVELS = field_levels(100.0)
 N_CELLS = 40

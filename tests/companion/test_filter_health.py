@@ -19,21 +19,12 @@ import math
 import numpy as np
 import pytest
 
-from companion.filter_health import (
-    FilterHealthError,
-    FilterHealthMonitor,
-    HealthSettings,
-    HealthVerdict,
-    altimeter_nis,
-    posterior_height_moments,
-    predicted_height_moments,
-    recovery_distribution,
-    terrain_relief_std,
-    widened_distribution,
-)
-from companion.particle_filter import ParticleFilter, ParticleFilterError
-from companion.plant_model import PlantModel, height_above_terrain
-from terrain import TerrainMap, synthetic_map
+from dualnav.companion.filter_health import (FilterHealthError, FilterHealthMonitor, HealthSettings, HealthVerdict,
+                                              altimeter_nis, posterior_height_moments, predicted_height_moments,
+                                              recovery_distribution, terrain_relief_std, widened_distribution)
+from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterError
+from dualnav.companion.plant_model import PlantModel, height_above_terrain
+from dualnav.terrain import TerrainMap, synthetic_map
 
 MODEL = PlantModel()  # DESIGN section 10: c = 0.1 1/s, sigma_p = 1 m, sigma_v = 0.1 m/s per second
 SIGMA_ALT = 2.0

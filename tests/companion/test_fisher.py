@@ -5,21 +5,11 @@ import casadi
 import numpy as np
 import pytest
 
-from companion.fisher import (
-    G_FISH_KINDS,
-    FisherError,
-    casadi_expected_measurement_information,
-    casadi_g_fish,
-    casadi_information_step,
-    expected_measurement_information,
-    g_fish,
-    information_recursion,
-    information_step,
-    initial_information,
-    measurement_jacobian,
-    pcrb_along_trajectory,
-)
-from companion.plant_model import PlantModel, discretise
+from dualnav.companion.fisher import (G_FISH_KINDS, FisherError, casadi_expected_measurement_information,
+                                       casadi_g_fish, casadi_information_step, expected_measurement_information, g_fish,
+                                       information_recursion, information_step, initial_information,
+                                       measurement_jacobian, pcrb_along_trajectory)
+from dualnav.companion.plant_model import PlantModel, discretise
 
 SIGMA_ALT = 2.0
 SIGMA_VEL = 0.1
@@ -183,7 +173,7 @@ def test_casadi_twins_agree_with_numpy(model, symbol):
 
 def test_casadi_twin_with_terrain_gradients():
     """Gradients taken symbolically from the terrain's CasADi function feed the twin."""
-    from terrain import load_map
+    from dualnav.terrain import load_map
 
     terrain = load_map("jacksboro")
     n0, n1, e0, e1 = terrain.extent
@@ -199,7 +189,7 @@ def test_casadi_twin_with_terrain_gradients():
 
 
 def test_pcrb_on_a_real_map_is_finite_positive_and_falls(model):
-    from terrain import load_map
+    from dualnav.terrain import load_map
 
     transition, process_cov, measurement_cov, prior_cov = model
     terrain = load_map("jacksboro")
@@ -218,7 +208,7 @@ def test_pcrb_on_a_real_map_is_finite_positive_and_falls(model):
 
 
 def test_pcrb_rejects_a_trajectory_off_the_map(model):
-    from terrain import load_map
+    from dualnav.terrain import load_map
 
     transition, process_cov, measurement_cov, prior_cov = model
     terrain = load_map("jacksboro")

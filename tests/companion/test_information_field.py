@@ -5,17 +5,11 @@ import casadi
 import numpy as np
 import pytest
 
-from companion.fisher import expected_measurement_information
-from companion.information_field import (
-    blur_interpolation,
-    casadi_moment_measurement_information,
-    field_levels,
-    moment_measurement_information,
-    smoothed_moments,
-    stage_distance_m,
-    terrain_moments,
-)
-from terrain import TerrainMap, load_map
+from dualnav.companion.fisher import expected_measurement_information
+from dualnav.companion.information_field import (blur_interpolation, casadi_moment_measurement_information,
+                                                 field_levels, moment_measurement_information, smoothed_moments,
+                                                 stage_distance_m, terrain_moments)
+from dualnav.terrain import TerrainMap, load_map
 
 
 def test_moment_form_equals_the_scenario_average_of_outer_products():

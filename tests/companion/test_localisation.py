@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from companion.localisation import LocalisationGate, horizontal_two_sigma
-from companion.particle_filter import Posterior
+from dualnav.companion.localisation import LocalisationGate, horizontal_two_sigma
+from dualnav.companion.particle_filter import Posterior
 
 TARGET = np.array([11000.0, 9000.0, -1150.0])
 
@@ -159,7 +159,7 @@ def test_a_solution_that_breaks_the_drift_check_is_a_drift_check_fallback(policy
 
 
 def test_the_latch_keeps_a_return_margin_for_the_flat_way_back():
-    from companion.localisation import flat_ground_growth_m2_s, time_to_go_s
+    from dualnav.companion.localisation import flat_ground_growth_m2_s, time_to_go_s
 
     assert flat_ground_growth_m2_s(1.0, 1.0) == 8.0
     assert time_to_go_s(1200.0, 2.0, 0.1) == pytest.approx(70.0)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from companion.lyapunov import StabilisingFeedback, alpha_control, lyapunov_s, saturate, stopping_point_error
-from companion.plant_model import discretise
+from dualnav.companion.lyapunov import StabilisingFeedback, alpha_control, lyapunov_s, saturate, stopping_point_error
+from dualnav.companion.plant_model import discretise
 
 C, DT, UMAX, R = 0.1, 1.0, 2.0, 20.0
 TARGET = np.array([7000.0, 4000.0, -600.0])

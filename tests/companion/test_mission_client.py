@@ -1,9 +1,9 @@
 """The companion's download of the vehicle's mission: the request sequence, retries, giving up, refreshing."""
 
-from companion.mission_client import MissionDownload
-from link.contract import mavlink
-from link.mission_items import MissionItem
-from terrain import GeodeticOrigin
+from dualnav.companion.mission_client import MissionDownload
+from dualnav.link.contract import mavlink
+from dualnav.link.mission_items import MissionItem
+from dualnav.terrain import GeodeticOrigin
 
 VEHICLE = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
 ORIGIN = GeodeticOrigin(45.0, 6.0, 0.0)

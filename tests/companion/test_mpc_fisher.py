@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from companion.drift import DriftConstraint
-from companion.lyapunov import StabilisingFeedback
-from companion.mpc_fisher import FisherDriftMpc
-from companion.particle_filter import Posterior
-from companion.plant_model import PlantModel
-from terrain import load_map
+from dualnav.companion.drift import DriftConstraint
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.mpc_fisher import FisherDriftMpc
+from dualnav.companion.particle_filter import Posterior
+from dualnav.companion.plant_model import PlantModel
+from dualnav.terrain import load_map
 
 TARGET = np.array([11000.0, 9000.0, -1150.0])
 
@@ -72,7 +72,7 @@ def test_fisher_distance_solves_without_a_drift_constraint():
 
 
 def test_scenario_horizontal_criterion_matches_the_matrix_recursion():
-    from companion.mpc_fisher import scenario_horizontal_criterion
+    from dualnav.companion.mpc_fisher import scenario_horizontal_criterion
 
     j = np.array([[2e-4, 3e-5], [3e-5, 1e-4]])
     m = np.array([[0.02, -0.004], [-0.004, 0.01]])
@@ -84,7 +84,7 @@ def test_scenario_horizontal_criterion_matches_the_matrix_recursion():
 
 
 def test_scenario_position_criterion_matches_the_matrix_recursion():
-    from companion.mpc_fisher import scenario_position_criterion
+    from dualnav.companion.mpc_fisher import scenario_position_criterion
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(3, 3))
@@ -103,7 +103,7 @@ def test_scenario_position_criterion_matches_the_matrix_recursion():
 def test_scenario_position_criterion_gives_a_constant_slope_no_horizontal_information():
     """With the height unknown, a constant slope (``M = m mᵀ``) tells only ``d + ∇h·p``: the horizontal bound
     is the prior's grown by ``q``, while the horizontal-only recursion credits the slope."""
-    from companion.mpc_fisher import scenario_horizontal_criterion, scenario_position_criterion
+    from dualnav.companion.mpc_fisher import scenario_horizontal_criterion, scenario_position_criterion
 
     slope = np.array([0.05, 0.02])
     m = np.outer(slope, slope) + 1e-12 * np.eye(2)
@@ -170,7 +170,7 @@ def wavy_surface(north, east):
 
 
 def sampled_map(spacing):
-    from terrain import TerrainMap
+    from dualnav.terrain import TerrainMap
 
     axis = np.arange(0.0, 20000.0 + spacing / 2, spacing)
     return TerrainMap(axis, axis, wavy_surface(axis[:, None], axis[None, :]), name=f"wavy {spacing:g} m")
@@ -219,7 +219,7 @@ def test_fisher_drift_steers_towards_the_informative_side_and_mirrors_with_the_m
     maximises the Fisher information subject to the drift constraint, must add a sideways component towards
     the rough side, of the opposite sign on the mirrored map (the cloud mirrored too, so the same scenarios),
     and none on a flat map. Measured: +0.212, -0.215 and -0.008 m/s² east, with about 1.2 m/s² north."""
-    from terrain import TerrainMap
+    from dualnav.terrain import TerrainMap
 
     axis = np.arange(0.0, 20000.0 + 25.0, 50.0)
     north, east = np.meshgrid(axis, axis, indexing="ij")

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from companion.lyapunov import StabilisingFeedback
-from companion.mpc_lq import LqMpc
-from companion.particle_filter import Posterior
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.mpc_lq import LqMpc
+from dualnav.companion.particle_filter import Posterior
 
 TARGET = np.array([7000.0, 4000.0, -600.0])
 

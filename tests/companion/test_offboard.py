@@ -1,8 +1,8 @@
 """The companion's offboard state machine: ask for Offboard, notice a ground station taking it, get it back."""
 
-from companion.offboard import ACQUIRING, IN_CONTROL, STANDBY, OffboardControl
-from link.contract import mavlink
-from link.flight_modes import FLIGHT_MODES
+from dualnav.companion.offboard import ACQUIRING, IN_CONTROL, STANDBY, OffboardControl
+from dualnav.link.contract import mavlink
+from dualnav.link.flight_modes import FLIGHT_MODES
 
 ACTIVE, CRITICAL, STANDBY_STATUS = mavlink.MAV_STATE_ACTIVE, mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_STANDBY
 

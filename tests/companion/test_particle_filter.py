@@ -33,17 +33,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.particle_filter import (
-    LOG_WEIGHT_UNDERFLOW,
-    ParticleFilter,
-    ParticleFilterError,
-    Posterior,
-    capped_kernel_covariance,
-    psd_factor,
-    regularisation_bandwidth,
-    weighted_mean_and_covariance,
-)
-from companion.plant_model import PlantModel
+from dualnav.companion.particle_filter import (LOG_WEIGHT_UNDERFLOW, ParticleFilter, ParticleFilterError, Posterior,
+                                                capped_kernel_covariance, psd_factor, regularisation_bandwidth,
+                                                weighted_mean_and_covariance)
+from dualnav.companion.plant_model import PlantModel
 
 GRADIENT_N, GRADIENT_E, TERRAIN_H0 = 0.3, -0.2, 150.0
 MODEL = PlantModel(damping_c=0.1, control_period_s=1.0, u_max=2.0, sigma_p=1.0, sigma_v=0.1)
@@ -337,7 +330,7 @@ def test_update_with_the_whole_cloud_off_the_map_is_skipped(caplog):
     pf = make_filter(NowhereTerrain())
     pf.update_velocity(1.0, np.array([0.1, 0.0, 0.0]), VELOCITY_COV, np.zeros(3))
     weights_before = pf.weights.copy()
-    with caplog.at_level(logging.WARNING, logger="companion.particle_filter"):
+    with caplog.at_level(logging.WARNING, logger="dualnav.companion.particle_filter"):
         posterior = pf.update_altitude(2.0, 250.0, np.zeros(3))
     assert pf.n_degenerate_updates == 1 and pf.n_updates == 2
     assert "off the map" in caplog.text
@@ -350,7 +343,7 @@ def test_update_with_the_whole_cloud_off_the_map_is_skipped(caplog):
 def test_update_whose_likelihood_underflows_everywhere_is_skipped(caplog):
     pf = make_filter(PlaneTerrain())
     reading = 1e4  # the cloud predicts ~250 m: hundreds of sigmas away from every particle
-    with caplog.at_level(logging.WARNING, logger="companion.particle_filter"):
+    with caplog.at_level(logging.WARNING, logger="dualnav.companion.particle_filter"):
         posterior = pf.update_altitude(1.0, reading, np.zeros(3))
     assert pf.n_degenerate_updates == 1
     assert "far from every particle" in caplog.text

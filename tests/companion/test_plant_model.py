@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from companion.plant_model import PlantModel, PlantModelError, discretise, height_above_terrain
+from dualnav.companion.plant_model import PlantModel, PlantModelError, discretise, height_above_terrain
 
 
 def zoh_by_matrix_exponential(damping_c: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -7,16 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from companion.resampling import (
-    RESAMPLING_SCHEMES,
-    DegenerateWeightsError,
-    ResamplingError,
-    effective_sample_size,
-    multinomial_resample,
-    normalise_log_weights,
-    stratified_resample,
-    systematic_resample,
-)
+from dualnav.companion.resampling import (RESAMPLING_SCHEMES, DegenerateWeightsError, ResamplingError,
+                                           effective_sample_size, multinomial_resample, normalise_log_weights,
+                                           stratified_resample, systematic_resample)
 
 SCHEMES = sorted(RESAMPLING_SCHEMES)
 N_REPLICATES = 4000

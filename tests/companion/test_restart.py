@@ -2,7 +2,7 @@
 
 import pytest
 
-from companion.restart import CHECKPOINT_NAME, CheckpointError, load_checkpoint
+from dualnav.companion.restart import CHECKPOINT_NAME, CheckpointError, load_checkpoint
 
 
 def test_a_checkpoint_that_is_a_directory_says_so(tmp_path):

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from companion.localisation import LocalisationGate
-from companion.mpc_fisher import NO_SEEK_SET_M
-from companion.particle_filter import Posterior
-from companion.seek_set import SeekSet, localising_mask, localising_trace_bound
-from terrain import TerrainMap
+from dualnav.companion.localisation import LocalisationGate
+from dualnav.companion.mpc_fisher import NO_SEEK_SET_M
+from dualnav.companion.particle_filter import Posterior
+from dualnav.companion.seek_set import SeekSet, localising_mask, localising_trace_bound
+from dualnav.terrain import TerrainMap
 
 TARGET_NE = np.array([5000.0, 5000.0])
 
@@ -86,7 +86,7 @@ def test_without_localising_terrain_the_base_radius_stays_and_the_distance_is_in
 
 @pytest.fixture(scope="module")
 def seeker(fisher_drift_factory):
-    from terrain import load_map
+    from dualnav.terrain import load_map
     from tests.companion.conftest import FISHER_TARGET
 
     seek = SeekSet.around(load_map("jacksboro"), FISHER_TARGET[:2], 1500.0, 6000.0, 100.0,
@@ -211,7 +211,7 @@ def test_a_plan_pulled_beyond_the_seek_set_stops_at_its_edge(held, monkeypatch):
 def test_a_plan_pinned_to_the_edge_grows_the_seek_set_up_to_its_cap(monkeypatch):
     """The plan of the test above, held on the edge step after step: after SEEK_PINNED_STEPS steps the
     set grows by half the plan's reach, and never past ``seek_radius_max_m``."""
-    from companion.mpc_fisher import SEEK_PINNED_STEPS
+    from dualnav.companion.mpc_fisher import SEEK_PINNED_STEPS
 
     policy, target = hills_policy(6000.0, 1500.0, seek_set=False)
     policy.seek_radius_max_m = 1700.0
@@ -229,10 +229,10 @@ def test_a_plan_pinned_to_the_edge_grows_the_seek_set_up_to_its_cap(monkeypatch)
 
 
 def test_a_mission_builds_fisher_drift_with_its_seek_set_and_the_gate_with_its_margin():
-    from companion.policy import make_policy
-    from companion.service import build_feedback, build_localisation_gate
-    from missions import load_mission, with_settings
-    from terrain import load_map
+    from dualnav.companion.policy import make_policy
+    from dualnav.companion.service import build_feedback, build_localisation_gate
+    from dualnav.missions import load_mission, with_settings
+    from dualnav.terrain import load_map
 
     mission = load_mission("detour")
     terrain = load_map(mission.resolve_map_path())

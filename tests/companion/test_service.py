@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.service import CompanionService
-from missions import load_mission
-from terrain import load_map
+from dualnav.companion.service import CompanionService
+from dualnav.missions import load_mission
+from dualnav.terrain import load_map
 
 
 class FakeLink:
@@ -75,7 +75,7 @@ def test_no_decision_before_the_vehicles_mission_is_known():
 
 
 def test_a_mission_item_becomes_the_target_and_the_leg_is_published():
-    from link.mission_items import MissionItem
+    from dualnav.link.mission_items import MissionItem
 
     mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
     service = CompanionService(mission, load_map("jacksboro"), FakeLink())
@@ -135,7 +135,7 @@ def test_non_finite_policy_output_falls_back_to_alpha(service):
         name = "broken"
 
         def step(self, posterior, localisation=None):
-            from companion.policy import PolicyResult
+            from dualnav.companion.policy_result import PolicyResult
 
             return PolicyResult(u_ned=np.array([np.nan, 0.0, 0.0]), mode="mpc")
 
@@ -180,7 +180,7 @@ def _tick(service, t_s, clearance, v=(0.0, 0.0, 0.0)):
 
 def test_telemetry_loss_is_warned_once_and_its_return_announced(service, monkeypatch):
     clock = [1000.0]
-    monkeypatch.setattr("companion.service.time.monotonic", lambda: clock[0])
+    monkeypatch.setattr("dualnav.companion.service.time.monotonic", lambda: clock[0])
     _tick(service, 0.0, 400.0)
     service._watch_telemetry(clock[0] + 1.0)
     assert not [a for n, a in service.link.sent if n == "send_statustext"]
@@ -198,7 +198,7 @@ def test_telemetry_loss_is_warned_once_and_its_return_announced(service, monkeyp
 def test_a_solve_over_its_deadline_applies_alpha_only_on_a_wall_clock_budget(budget):
     """Real time (``wall``): a late solve applies alpha and is counted with its cause; lockstep
     (``iterations``, the default there): wall time never changes the control, so load cannot either."""
-    from companion.policy import PolicyResult
+    from dualnav.companion.policy_result import PolicyResult
 
     mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, policy__solve_budget=budget)
     service = with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink()))

@@ -1,7 +1,7 @@
 """The companion's anchoring of reading stamps to the stream: a stray far-future stamp is held, never raising
 the bar; a real jump (the vehicle's clock ran on through a gap) is confirmed by the stream."""
 
-from companion.stream_clock import StreamClock
+from dualnav.companion.stream_clock import StreamClock
 
 
 def test_a_single_far_future_stamp_is_held_and_the_stream_goes_on():

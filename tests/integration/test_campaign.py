@@ -2,7 +2,7 @@
 process over UDP on 127.0.0.1, real JSBSim and CasADi; then a resume that flies nothing.
 
 The flights are cut at 60 s of sim time to keep CI short; the full 30-run campaign is
-``dualnav-sim campaign --runs 30 --jobs 2`` (README, "Results").
+``dualnav-campaign --runs 30 --jobs 2`` (README, "Results").
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ import sys
 import numpy as np
 import pytest
 
-from sim.flight_report import read_truth_csv
+from dualnav.sim.flight_report import read_truth_csv
 
 POLICIES = ["lq", "fisher-distance", "fisher-drift"]
 
 
 def campaign(*args, timeout=900):
-    return subprocess.run([sys.executable, "-m", "sim.cli", "campaign", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "dualnav.campaign.cli", *map(str, args)], capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -121,8 +121,8 @@ def test_flights_of_a_lost_worker_are_flown_again(tmp_path):
 
     from distributed import Client, LocalCluster
 
-    from campaign.flights import run_campaign
-    from missions import load_mission
+    from dualnav.campaign.campaign_runner import run_campaign
+    from dualnav.missions import load_mission
 
     mission = load_mission("detour").with_overrides(time_limit_s=120.0, seed=11)
     results = []

@@ -17,7 +17,7 @@ def test_jacksboro_localises_over_ten_seeds(tmp_path):
     errors = []
     for seed in range(1, 11):
         out = tmp_path / f"s{seed}"
-        proc = subprocess.run([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out), "--seed",
+        proc = subprocess.run([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro", "--out", str(out), "--seed",
                                str(seed), "--no-plots"], capture_output=True, text=True, timeout=900)
         assert proc.returncode == 0, proc.stderr[-3000:]
         summary = json.loads((out / "summary.json").read_text())

@@ -29,8 +29,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from link.diagnostics import MODE_CODES  # noqa: E402
-from link.flight_modes import do_set_mode_params  # noqa: E402
+from dualnav.link.diagnostics import MODE_CODES  # noqa: E402
+from dualnav.link.flight_modes import do_set_mode_params  # noqa: E402
 
 HOLD_AT_S, OFFBOARD_AT_S = 20.0, 40.0
 CONTROL_PERIOD_S = 1.0  # the detour mission's
@@ -57,7 +57,8 @@ def test_a_ground_station_takes_control_and_gives_it_back(tmp_path):
     out = tmp_path / "flight"
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
                                      dialect="common")
-    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--time-limit", "60",
+    sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "detour", "--policy", "alpha",
+                            "--time-limit", "60",
                             "--gcs", f"udpout:127.0.0.1:{port}", "--no-plots", "--out", str(out)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     acks = []

@@ -1,5 +1,5 @@
 """One packet must never ground the vehicle: the attacks that once did, against real
-processes (``python -m sim.cli fly`` spawning the real companion, real JSBSim, UDP on 127.0.0.1) and a
+processes (``python -m dualnav.sim.cli fly`` spawning the real companion, real JSBSim, UDP on 127.0.0.1) and a
 hostile sender of our own (:mod:`hostile_sender`, bounded in packets and time).
 
 Two flights. The first (lockstep) takes, in order: before the companion's first packet, one setpoint
@@ -37,11 +37,11 @@ STOPPED_TIME_LIMIT_S = 30
 
 
 class SimProcess:
-    """``python -m sim.cli fly jacksboro ...`` with its log read as it comes (the companion's pid)."""
+    """``python -m dualnav.sim.cli fly jacksboro ...`` with its log read as it comes (the companion's pid)."""
 
     def __init__(self, out: Path, port: int, *args):
         self.out = out
-        self.proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out),
+        self.proc = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro", "--out", str(out),
                                       "--port", str(port), "--no-plots", *map(str, args)],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                      text=True)

@@ -86,7 +86,7 @@ def _attack(port: int, tlog: Path, stop: float) -> dict:
 
     unsigned = mavlink.MAVLink(Sink(), 1, 191)
     wrong = mavlink.MAVLink(Sink(), 1, 191)
-    from link.signing import setup_signing
+    from dualnav.link.signing import setup_signing
 
     setup_signing(wrong, b"w" * 32)
     nan = float("nan")
@@ -124,7 +124,8 @@ def test_signed_link_refuses_unsigned_wrong_key_and_replayed_setpoints(tmp_path)
     gcs.bind(("127.0.0.1", 0))
     gcs.settimeout(0.2)
     out = tmp_path / "signed"
-    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out), "--port", str(port),
+    sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro", "--out", str(out), "--port",
+                            str(port),
                             "--time-limit", "150", "--no-plots", "--signing-key-file", str(key_file), *LIGHT_FILTER,
                             "--gcs", f"udpout:127.0.0.1:{gcs.getsockname()[1]}"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -161,7 +162,7 @@ def test_signed_link_refuses_unsigned_wrong_key_and_replayed_setpoints(tmp_path)
     assert any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 for m in watched)
     assert any("signing: refused" in e["text"] for e in summary["events"])
     # The key never appears in what the flight wrote.
-    from link.signing import key_from_passphrase
+    from dualnav.link.signing import key_from_passphrase
 
     key = key_from_passphrase(passphrase)
     for path in out.iterdir():

@@ -16,13 +16,14 @@ import sys
 import time
 from pathlib import Path
 
-from missions import dump_mission, load_mission
+from dualnav.missions import dump_mission, load_mission
 
 BUSY_LOOP = "import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end:\n    pass\n"
 
 
 def fly(mission_path: Path, out: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sim.cli", "fly", str(mission_path), "--out", str(out), "--no-plots"],
+    return subprocess.run([sys.executable, "-m", "dualnav.sim.cli", "fly", str(mission_path), "--out", str(out),
+                           "--no-plots"],
                           capture_output=True, text=True, timeout=600)
 
 

@@ -78,7 +78,8 @@ def _rows(path: Path) -> np.ndarray:
 def _spawn(out: Path, *args) -> tuple[subprocess.Popen, Path]:
     out.mkdir(parents=True, exist_ok=True)
     err = out.parent / f"{out.name}.sim.stderr"
-    proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "detour", "--out", str(out), *map(str, args)],
+    proc = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "detour", "--out", str(out), *map(str,
+                             args)],
                             stdout=subprocess.DEVNULL, stderr=open(err, "w"), text=True)
     return proc, err
 

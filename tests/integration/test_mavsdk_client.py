@@ -35,7 +35,8 @@ def test_mavsdk_reads_modes_arming_position_distance_and_health(tmp_path):
     watcher = subprocess.Popen([sys.executable, str(WATCHER), str(port), "60", str(samples_path)],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     flight = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "2", "--time-limit", "40",
+        [sys.executable, "-m", "dualnav.sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "2",
+         "--time-limit", "40",
          "--gcs", f"udpout:127.0.0.1:{port}", "--kill-companion-at", "12", "--fault", "companion_restart=false",
          "--set", "link.land_after_s=8.0", "--no-plots", "--out", str(tmp_path / "flight")],
         capture_output=True, text=True, timeout=300)
@@ -82,7 +83,7 @@ def test_mavsdk_arms_holds_flies_a_mission_returns_and_disarms(tmp_path):
     pilot = subprocess.Popen([sys.executable, str(PILOT), str(port), str(tmp_path / "pilot.json")],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     flight = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "6",
+        [sys.executable, "-m", "dualnav.sim.cli", "fly", "detour", "--policy", "alpha", "--realtime", "6",
          "--time-limit", "500", "--gcs", f"udpout:127.0.0.1:{port}", "--set", "link.land_speed_m_s=10.0",
          # at 6x real time a 0.17 s stall of the companion is 1 s of sim time: this test is not about failsafes
          "--set", "link.setpoint_timeout_s=3.0", "--no-plots", "--out", str(out)],

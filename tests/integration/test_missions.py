@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from link.ground_station import GroundStation
-from missions import dump_mission, load_mission
-from terrain import GeodeticOrigin
-from terrain.terrain_map import local_to_geodetic
+from dualnav.link.ground_station import GroundStation
+from dualnav.missions import dump_mission, load_mission
+from dualnav.terrain import GeodeticOrigin
+from dualnav.terrain.terrain_map import local_to_geodetic
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -51,7 +51,8 @@ def test_a_new_mission_mid_flight_is_obeyed(tmp_path):
     port = free_udp_port()
     out = tmp_path / "flight"
     with GroundStation(f"udpin:127.0.0.1:{port}") as gcs:
-        sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", str(path), "--gcs", f"udpout:127.0.0.1:{port}",
+        sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", str(path), "--gcs",
+                                f"udpout:127.0.0.1:{port}",
                                 "--no-plots", "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                text=True)
         try:

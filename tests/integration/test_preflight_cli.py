@@ -15,7 +15,8 @@ from test_sitl_flight import free_udp_port, mission_file, run_sim
 
 
 def run_companion(*args, timeout=60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "companion.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "dualnav.companion.cli", *map(str, args)], capture_output=True,
+                           text=True,
                           timeout=timeout)
 
 

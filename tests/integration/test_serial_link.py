@@ -112,7 +112,7 @@ def test_a_flight_over_a_serial_link(tmp_path):
     out = tmp_path / "serial"
     radio = PtyRadio(port, max_s=90.0)
     radio.start()
-    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "detour", "--external-companion", "--port",
+    sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "detour", "--external-companion", "--port",
                             str(port), "--time-limit", "20", "--no-plots", "--out", str(out)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     companion = None
@@ -121,7 +121,8 @@ def test_a_flight_over_a_serial_link(tmp_path):
         while not (out / "mission.toml").exists():
             assert time.monotonic() < deadline and sim.poll() is None, "sim did not start"
             time.sleep(0.1)
-        companion = subprocess.Popen([sys.executable, "-m", "companion.cli", "--mission", str(out / "mission.toml"),
+        companion = subprocess.Popen([sys.executable, "-m", "dualnav.companion.cli", "--mission",
+                                      str(out / "mission.toml"),
                                       "--connect", f"{radio.device},57600", "--log-dir", str(out)],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         _, sim_stderr = sim.communicate(timeout=80)

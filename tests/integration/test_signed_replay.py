@@ -70,7 +70,7 @@ def test_a_recorded_flight_replayed_into_the_next_flight_is_refused_whole(tmp_pa
     sent: Counter = Counter()
     attacker = threading.Thread(target=_replay, args=(port, recorded, sent, time.monotonic() + 30), daemon=True)
     attacker.start()
-    proc = subprocess.run([sys.executable, "-m", "sim.cli", "fly", *FLIGHT, "--signing-key-file", str(key_file),
+    proc = subprocess.run([sys.executable, "-m", "dualnav.sim.cli", "fly", *FLIGHT, "--signing-key-file", str(key_file),
                            "--out", str(out_b), "--port", str(port)], capture_output=True, text=True, timeout=120)
     attacker.join(35)
     assert proc.returncode == 0, proc.stderr[-3000:]

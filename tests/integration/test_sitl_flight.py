@@ -32,7 +32,7 @@ LIGHT_FILTER = ("--set", "filter.n_particles_acquisition=5000")
 def mission_file(tmp_path: Path, base: str = "detour", map_file=None, **replacements) -> Path:
     """Built-in mission ``base`` as ``tmp_path/mission.toml``, on ``map_file`` if given, with text
     ``replacements`` (each must occur)."""
-    from missions import dump_mission, load_mission
+    from dualnav.missions import dump_mission, load_mission
 
     text = dump_mission(load_mission(base))
     if map_file is not None:
@@ -46,7 +46,7 @@ def mission_file(tmp_path: Path, base: str = "detour", map_file=None, **replacem
 
 
 def run_sim(*args, timeout=FLY_TIMEOUT_S) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sim.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "dualnav.sim.cli", *map(str, args)], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -144,7 +144,7 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
     heartbeat), then landing 60 s later: the flight ends on the ground."""
     port = free_udp_port()
     out = tmp_path / "killed"
-    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(out),
+    sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro", "--out", str(out),
                             "--external-companion", "--port", str(port), "--time-limit", "1200", "--no-plots",
                             *LIGHT_FILTER],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -153,7 +153,8 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
         while not (out / "mission.toml").exists():
             assert time.monotonic() < deadline, "sim did not start"
             time.sleep(0.1)
-        companion = subprocess.Popen([sys.executable, "-m", "companion.cli", "--mission", str(out / "mission.toml"),
+        companion = subprocess.Popen([sys.executable, "-m", "dualnav.companion.cli", "--mission",
+                                      str(out / "mission.toml"),
                                       "--connect", f"udpout:127.0.0.1:{port}"],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         truth = out / "truth.csv"
@@ -188,7 +189,7 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
     heartbeats = [m for m in messages if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
     in_failsafe = [m for m in heartbeats if texts[0][0] < m._timestamp < texts[2][0]]
     assert in_failsafe and all(m.system_status == mavutil.mavlink.MAV_STATE_CRITICAL for m in in_failsafe)
-    from link.flight_modes import FLIGHT_MODES, flight_mode_name
+    from dualnav.link.flight_modes import FLIGHT_MODES, flight_mode_name
 
     assert all(m.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4 for m in heartbeats)
     assert {flight_mode_name(m.custom_mode) for m in in_failsafe} == {"Hold"}  # both holds are PX4's Hold
@@ -242,7 +243,7 @@ def test_gcs_output_lets_a_ground_station_connect(tmp_path):
     port = free_udp_port()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
                                      dialect="common")
-    sim = subprocess.Popen([sys.executable, "-m", "sim.cli", "fly", "jacksboro", "--out", str(tmp_path / "g"),
+    sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro", "--out", str(tmp_path / "g"),
                             "--gcs", f"udpout:127.0.0.1:{port}", "--time-limit", "120", "--no-plots", *LIGHT_FILTER],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     seen: dict = {}

@@ -20,7 +20,7 @@ from test_sitl_flight import free_udp_port, mission_file, run_sim  # noqa: E402
     (3601, 30.0, 2500.0),  # an SRTM-1 tile: 108 km square at 30 m (17 s here, a 104 MB file)
 ])
 def test_a_full_size_map_starts_within_the_connect_timeout_and_flies(tmp_path, size, spacing, rss_limit_mb):
-    from terrain import synthetic_map
+    from dualnav.terrain import synthetic_map
 
     map_file = tmp_path / f"synthetic-{size}.npz"
     synthetic_map(np.random.default_rng(size), size_m=(size - 1) * spacing, spacing_m=spacing,

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import link.contract  # noqa: F401  (MAVLink 2 before pymavlink)
-from missions import load_mission
+import dualnav.link.contract  # noqa: F401  (MAVLink 2 before pymavlink)
+from dualnav.missions import load_mission
 from pymavlink import mavutil
 
 PROTECTED = ("north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s", "height_above_terrain_m")
@@ -113,7 +113,8 @@ def test_the_checker_finds_a_disguised_leak_and_passes_sensor_readings():
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("isolation")
-    proc = subprocess.run([sys.executable, "-m", "sim.cli", "fly", "detour", "--policy", "alpha", "--time-limit", "150",
+    proc = subprocess.run([sys.executable, "-m", "dualnav.sim.cli", "fly", "detour", "--policy", "alpha",
+                           "--time-limit", "150",
                            "--no-plots", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out

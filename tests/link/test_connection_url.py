@@ -4,8 +4,8 @@ import os
 
 import pytest
 
-from link.connection_url import (DEFAULT_BAUD, ConnectionUrl, ConnectionUrlError, check_port, check_reachable,
-                                 parse_connection_url)
+from dualnav.link.connection_url import (DEFAULT_BAUD, ConnectionUrl, ConnectionUrlError, check_port, check_reachable,
+                                          parse_connection_url)
 
 
 @pytest.mark.parametrize("text, scheme, host, port", [

@@ -6,19 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from link.contract import (
-    ACCEL_ONLY_TYPE_MASK,
-    AccelerationSetpoint,
-    AltimeterReading,
-    Diagnostic,
-    EstimateOdometry,
-    StatustextAssembler,
-    VelocityReading,
-    covariance_from_upper_triangle,
-    covariance_upper_triangle,
-    mavlink,
-    statustext_chunks,
-)
+from dualnav.link.contract import (ACCEL_ONLY_TYPE_MASK, AccelerationSetpoint, AltimeterReading, Diagnostic,
+                                    EstimateOdometry, StatustextAssembler, VelocityReading,
+                                    covariance_from_upper_triangle, covariance_upper_triangle, mavlink,
+                                    statustext_chunks)
 
 VEHICLE, COMPANION = (1, 1), (1, 191)
 

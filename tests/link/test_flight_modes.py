@@ -4,8 +4,9 @@
 import pytest
 from pymavlink import mavutil
 
-from link.contract import mavlink
-from link.flight_modes import FLIGHT_MODES, flight_mode_name, heartbeat_base_mode, px4_custom_mode, px4_main_and_sub
+from dualnav.link.contract import mavlink
+from dualnav.link.flight_modes import (FLIGHT_MODES, flight_mode_name, heartbeat_base_mode, px4_custom_mode,
+                                       px4_main_and_sub)
 
 PYMAVLINK_NAME = {"Offboard": "OFFBOARD", "Hold": "LOITER", "Mission": "MISSION", "Return": "RTL", "Land": "LAND"}
 

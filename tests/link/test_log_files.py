@@ -7,10 +7,10 @@ import os
 
 import pytest
 
-from link import log_files
-from link.log_files import RowLog, WriteFailures, reserve_file, rewrite_reserved, write_whole
-from link.tlog import TlogWriter
-from sim.runner import strict_json
+from dualnav.link import log_files
+from dualnav.link.log_files import RowLog, WriteFailures, reserve_file, rewrite_reserved, write_whole
+from dualnav.link.tlog import TlogWriter
+from dualnav.sim.runner import strict_json
 
 FULL = "/dev/full"  # every write fails with ENOSPC (Linux)
 needs_dev_full = pytest.mark.skipif(not os.path.exists(FULL), reason="needs /dev/full")

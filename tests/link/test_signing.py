@@ -8,15 +8,9 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from link.datagram import parse_datagram
-from link.signing import (
-    SigningKeyError,
-    key_fingerprint,
-    key_from_passphrase,
-    load_signing_key,
-    setup_signing,
-    signature_failure,
-)
+from dualnav.link.datagram import parse_datagram
+from dualnav.link.signing import (SigningKeyError, key_fingerprint, key_from_passphrase, load_signing_key,
+                                  setup_signing, signature_failure)
 
 
 class _Sink:

@@ -10,19 +10,10 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from link.datagram import parse_datagram
-from link.signing import setup_signing, signing_timestamp_now
-from link.signing_state import (
-    SigningState,
-    SigningStateError,
-    SigningStateFile,
-    format_state,
-    merge_newest,
-    parse_state,
-    replay_floors,
-    start_timestamp,
-    state_path_for,
-)
+from dualnav.link.datagram import parse_datagram
+from dualnav.link.signing import setup_signing, signing_timestamp_now
+from dualnav.link.signing_state import (SigningState, SigningStateError, SigningStateFile, format_state, merge_newest,
+                                        parse_state, replay_floors, start_timestamp, state_path_for)
 
 KEY = b"k" * 32
 COMPANION, VEHICLE = (1, 191), (1, 1)
@@ -172,7 +163,7 @@ def test_ticks_are_cheap_and_catch_up_with_the_clock(key_file):
 @pytest.mark.parametrize("content", [b"{ not json", b"\xff\xfe", b'{"format": "dualnav-signing-state/1", "sent": 5}'])
 def test_a_corrupt_state_file_is_one_warning_and_the_wall_clock(key_file, content, caplog):
     state_path_for(key_file).write_bytes(content)
-    with caplog.at_level(logging.WARNING, logger="link.signing_state"):
+    with caplog.at_level(logging.WARNING, logger="dualnav.link.signing_state"):
         before = signing_timestamp_now()
         mav, state = _mav(COMPANION, key_file)
         assert before <= mav.signing.timestamp <= signing_timestamp_now()
@@ -184,7 +175,7 @@ def test_a_corrupt_state_file_is_one_warning_and_the_wall_clock(key_file, conten
 
 
 def _fly_on_unwritable(key_file, caplog, expected_reason):
-    with caplog.at_level(logging.WARNING, logger="link.signing_state"):
+    with caplog.at_level(logging.WARNING, logger="dualnav.link.signing_state"):
         mav, state = _mav(COMPANION, key_file, save_every_s=0.0)
         _heartbeat(mav)
         state.tick()
@@ -214,7 +205,7 @@ def test_a_full_disk_is_one_warning_and_counted(key_file, caplog, monkeypatch):
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr("link.signing_state.tempfile.mkstemp", full)
+    monkeypatch.setattr("dualnav.link.signing_state.tempfile.mkstemp", full)
     _fly_on_unwritable(key_file, caplog, "No space left on device")
     assert not state_path_for(key_file).exists()
 

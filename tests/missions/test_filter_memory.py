@@ -4,9 +4,9 @@ import dataclasses
 
 import pytest
 
-from missions import MissionError, load_mission
-from missions.filter_memory import (FILTER_BYTES_PER_PARTICLE, GIB, available_memory_bytes, check_filter_memory,
-                                    filter_memory_bytes, parse_mem_available, peak_particle_count)
+from dualnav.missions import MissionError, load_mission
+from dualnav.missions.filter_memory import (FILTER_BYTES_PER_PARTICLE, GIB, available_memory_bytes, check_filter_memory,
+                                            filter_memory_bytes, parse_mem_available, peak_particle_count)
 
 MEMINFO = """MemTotal:       32791300 kB
 MemFree:         1016540 kB

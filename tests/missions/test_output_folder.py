@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from missions.output_folder import OutputFolderError, prepare_output_folder
+from dualnav.missions.output_folder import OutputFolderError, prepare_output_folder
 
 
 def test_a_new_nested_folder_is_created(tmp_path):

@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from missions import MissionError, load_mission
-from missions.preflight import START_CLEARANCE_M, check_flight_plan, flight_plan_positions, is_on_map
-from missions.schema import StartSpec, TargetSpec, WaypointSpec
-from terrain import TerrainMap
+from dualnav.missions import MissionError, load_mission
+from dualnav.missions.preflight import START_CLEARANCE_M, check_flight_plan, flight_plan_positions, is_on_map
+from dualnav.missions.schema import StartSpec, TargetSpec, WaypointSpec
+from dualnav.terrain import TerrainMap
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +39,8 @@ def test_a_plan_on_the_map_above_the_terrain_passes(slope):
 
 
 def test_every_built_in_mission_passes():
-    from missions import builtin_missions
-    from terrain import load_map
+    from dualnav.missions import builtin_missions
+    from dualnav.terrain import load_map
 
     for name in builtin_missions():
         m = load_mission(name)

@@ -5,7 +5,7 @@ import tomllib
 
 import pytest
 
-from missions import MissionError, builtin_missions, dump_mission, load_mission, parse_mission, seed_streams
+from dualnav.missions import MissionError, builtin_missions, dump_mission, load_mission, parse_mission, seed_streams
 
 
 def _base() -> dict:
@@ -179,7 +179,7 @@ def test_bad_fault_settings_name_the_key(extra, expected):
 
 
 def test_fault_settings_from_the_command_line():
-    from missions import with_fault_settings
+    from dualnav.missions import with_fault_settings
 
     m = with_fault_settings(load_mission("detour"), ["loss_pct=20", "to_vehicle.latency_ms=100",
                                                      "outages=[[60, 5]]", "companion_kill_at_s=[30.5]"])
@@ -205,7 +205,7 @@ def test_signing_key_path_is_relative_to_the_mission_file(tmp_path):
 
 
 def test_any_key_can_be_set_from_the_command_line_and_bad_ones_are_named():
-    from missions import with_settings
+    from dualnav.missions import with_settings
 
     mission = load_mission("detour")
     changed = with_settings(mission, ["policy.horizon=8", "target.localised_2sigma_m=30", "time_limit_s=600",
@@ -242,7 +242,7 @@ def _write_geotiff(path, lat_north=46.0, lon_west=7.0, step=0.001, size=40):
 def test_map_options_reach_load_map_geotiff_sea_level_and_origin(tmp_path):
     import numpy as np
 
-    from terrain import GeodeticOrigin, MapSource, load_map
+    from dualnav.terrain import GeodeticOrigin, MapSource, load_map
 
     (tmp_path / "maps").mkdir()
     _write_geotiff(tmp_path / "maps" / "dem.tif")
@@ -271,7 +271,7 @@ def test_map_options_reach_load_map_geotiff_sea_level_and_origin(tmp_path):
 def test_map_mosaic_folder_and_glob_through_the_mission(tmp_path):
     import numpy as np
 
-    from terrain import load_map
+    from dualnav.terrain import load_map
 
     tiles = tmp_path / "srtm"
     tiles.mkdir()
@@ -286,7 +286,7 @@ def test_map_mosaic_folder_and_glob_through_the_mission(tmp_path):
 
 
 def test_map_void_limit_from_the_mission_refuses_naming_the_file(tmp_path):
-    from terrain import TerrainError, load_map
+    from dualnav.terrain import TerrainError, load_map
 
     (tmp_path / "holes.asc").write_text("ncols 4\nnrows 4\nxllcorner 0\nyllcorner 0\ncellsize 10\n"
                                         "NODATA_value -1\n" + "\n".join(["-1 2 3 4"] * 4) + "\n")
@@ -299,7 +299,7 @@ def test_map_void_limit_from_the_mission_refuses_naming_the_file(tmp_path):
 
 
 def test_builtin_map_with_sea_level():
-    from terrain import load_map
+    from dualnav.terrain import load_map
 
     data = _base()
     data["map"] = {"name": "jacksboro", "sea_level_m": 500.0}

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from sim.autopilot import (COMPANION_LOST, HOLD, LAND, OFFBOARD, RETURN, SETPOINT_LOSS, Autopilot, brake_command,
-                           clamp_norm)
+from dualnav.sim.autopilot import (COMPANION_LOST, HOLD, LAND, OFFBOARD, RETURN, SETPOINT_LOSS, Autopilot,
+                                    brake_command, clamp_norm)
 
 
 def engage(ap, t, u=(0.0, 0.0, 0.0)):

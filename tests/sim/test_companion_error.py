@@ -1,6 +1,6 @@
 """What the runner reports of a companion that died (sim.runner.companion_error)."""
 
-from sim.runner import companion_error
+from dualnav.sim.runner import companion_error
 
 INFO = "2026-12-22 03:50:57,576 companion INFO vehicle in Offboard: the companion flies it\n"
 

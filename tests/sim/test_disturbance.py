@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from sim.disturbance import DisturbanceError, draw_process_noise, zoh_gains
+from dualnav.sim.disturbance import DisturbanceError, draw_process_noise, zoh_gains
 
 
 def hold_exactly(p0, v0, w, c: float, h: float) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,7 @@ import jsbsim
 import numpy as np
 import pytest
 
-from sim.jsbsim_plant import JSBSIM_ROOT, JSBSimPlant, PlantError, _silence_jsbsim
+from dualnav.sim.jsbsim_plant import JSBSIM_ROOT, JSBSimPlant, PlantError, _silence_jsbsim
 
 C = 0.1  # damping (1/s), DESIGN section 10
 STEP_S = 0.1  # plant.step duration used by the sim

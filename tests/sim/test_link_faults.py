@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from link.datagram import parse_datagram
-from missions import ChannelFaultSpec
-from sim.link_faults import FaultyChannel, burst_schedule, decide, packet_class
+from dualnav.link.datagram import parse_datagram
+from dualnav.missions import ChannelFaultSpec
+from dualnav.sim.link_faults import FaultyChannel, burst_schedule, decide, packet_class
 
 
 class _Sink:

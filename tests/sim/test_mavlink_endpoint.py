@@ -4,7 +4,7 @@ import socket
 
 import pytest
 
-from sim.mavlink_endpoint import UdpEndpoint, mavlink, parse_udp_url
+from dualnav.sim.mavlink_endpoint import UdpEndpoint, mavlink, parse_udp_url
 
 COMPANION = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
 STRANGER = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)

@@ -8,12 +8,12 @@ encoder and parsed back, as on the wire.
 import numpy as np
 import pytest
 
-from link.contract import EstimateOdometry, StatustextAssembler, mavlink
-from link.flight_modes import FLIGHT_MODES, do_set_mode_params
-from link.mission_items import MissionItem
-from sim.autopilot import HOLD, MISSION, OFFBOARD, RETURN, Autopilot
-from sim.vehicle import VehicleProtocol
-from terrain.terrain_map import GeodeticOrigin
+from dualnav.link.contract import EstimateOdometry, StatustextAssembler, mavlink
+from dualnav.link.flight_modes import FLIGHT_MODES, do_set_mode_params
+from dualnav.link.mission_items import MissionItem
+from dualnav.sim.autopilot import HOLD, MISSION, OFFBOARD, RETURN, Autopilot
+from dualnav.sim.vehicle import VehicleProtocol
+from dualnav.terrain.terrain_map import GeodeticOrigin
 
 GCS = (255, 190)
 ORIGIN = GeodeticOrigin(45.0, 6.0, 100.0)

@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from link.contract import EstimateOdometry, StatustextAssembler, mavlink
-from link.flight_modes import FLIGHT_MODES, PX4_AUTO_SUB_MODES, PX4_MAIN_MODES, flight_mode_name
-from sim.autopilot import HOLD, LAND, OFFBOARD, RETURN, Autopilot
-from sim.vehicle import VEHICLE_PARAMS, VehicleProtocol
+from dualnav.link.contract import EstimateOdometry, StatustextAssembler, mavlink
+from dualnav.link.flight_modes import FLIGHT_MODES, PX4_AUTO_SUB_MODES, PX4_MAIN_MODES, flight_mode_name
+from dualnav.sim.autopilot import HOLD, LAND, OFFBOARD, RETURN, Autopilot
+from dualnav.sim.vehicle import VEHICLE_PARAMS, VehicleProtocol
 
 GCS_IDS = (255, 190)
 
@@ -245,7 +245,7 @@ def test_arm_and_disarm(vehicle):
 
 
 def test_reposition_holds_at_the_point_given(vehicle):
-    from terrain.terrain_map import local_to_geodetic
+    from dualnav.terrain.terrain_map import local_to_geodetic
 
     reposition = mavlink.MAV_CMD_DO_REPOSITION
     lat, lon = local_to_geodetic(1500.0, 2500.0, vehicle.origin)
@@ -314,7 +314,7 @@ def test_local_position_is_the_companions_fresh_estimate(vehicle):
 
 
 def test_global_and_home_position_from_the_map_origin_and_truth_only_to_the_gcs(vehicle):
-    from terrain.terrain_map import local_to_geodetic
+    from dualnav.terrain.terrain_map import local_to_geodetic
 
     mean = np.array([1000.0, 2000.0, -600.0, 0.0, 0.0, 0.0])
     vehicle.handle_link(0.0, 0.0, [parsed(EstimateOdometry(0.0, mean, np.eye(6)).encode(vehicle.link.mav), (1, 191))])

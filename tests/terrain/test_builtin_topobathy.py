@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from terrain import load_map, local_to_geodetic
+from dualnav.terrain import load_map, local_to_geodetic
 
 
 def test_topobathy_is_the_strait_of_georgia_on_a_regular_grid():

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from terrain import TerrainError, TerrainMap
-from terrain.resample import crop_map, resample_axis, resample_map, subcell_offsets
+from dualnav.terrain import TerrainError, TerrainMap
+from dualnav.terrain.resample import crop_map, resample_axis, resample_map, subcell_offsets
 
 
 def grid_map(f, spacing=50.0, size=20000.0):
@@ -70,8 +70,8 @@ def test_crop_keeps_the_samples_and_the_coordinates():
 
 
 def test_a_map_source_crops_then_resamples_then_floors_at_the_sea_level():
-    from terrain import load_map
-    from terrain.loaders import MapSource
+    from dualnav.terrain import load_map
+    from dualnav.terrain.loaders import MapSource
 
     source = MapSource("topobathy", sea_level_m=0.0, crop_north_m=(10000.0, 50000.0),
                        crop_east_m=(130000.0, 170000.0), cell_m=600.0)
@@ -87,7 +87,7 @@ def test_a_map_source_crops_then_resamples_then_floors_at_the_sea_level():
 
 
 def test_mission_map_keys_are_checked():
-    from missions import MissionError, load_mission, with_settings
+    from dualnav.missions import MissionError, load_mission, with_settings
 
     mission = load_mission("detour")
     assert with_settings(mission, ["map.cell_m=50.0"]).resolve_map_path().cell_m == 50.0

@@ -5,9 +5,9 @@ import zipfile
 import numpy as np
 import pytest
 
-from terrain import BUILTIN_MAPS, GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local, load_map
-from terrain.loaders import MAX_VOID_FRACTION, fill_voids, srtm_tile_corner
-from terrain.terrain_map import metres_per_radian
+from dualnav.terrain import BUILTIN_MAPS, GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local, load_map
+from dualnav.terrain.loaders import MAX_VOID_FRACTION, fill_voids, srtm_tile_corner
+from dualnav.terrain.terrain_map import metres_per_radian
 
 
 def smooth_field(rows: int, cols: int) -> np.ndarray:
@@ -341,7 +341,7 @@ def test_a_map_file_that_is_a_directory_says_so(tmp_path, name):
         load_map(path)
     assert_names_file(info, path)
     if name.endswith((".npz", ".asc")):
-        from terrain.loaders import load_esri_ascii, load_npz
+        from dualnav.terrain.loaders import load_esri_ascii, load_npz
 
         with pytest.raises(TerrainError, match="is a directory, not a map file"):
             (load_npz if name.endswith(".npz") else load_esri_ascii)(path)

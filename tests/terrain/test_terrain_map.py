@@ -7,13 +7,9 @@ import numpy as np
 import pytest
 from scipy.interpolate import RectBivariateSpline
 
-from terrain import GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local, local_to_geodetic
-from terrain.terrain_map import (
-    cubic_bspline_weight_derivatives,
-    cubic_bspline_weights,
-    metres_per_radian,
-    not_a_knot_coefficients,
-)
+from dualnav.terrain import GeodeticOrigin, TerrainError, TerrainMap, geodetic_to_local, local_to_geodetic
+from dualnav.terrain.terrain_map import (cubic_bspline_weight_derivatives, cubic_bspline_weights, metres_per_radian,
+                                         not_a_knot_coefficients)
 
 SIDE_M = 1000.0
 
@@ -349,7 +345,7 @@ def test_sea_level_exact_at_every_grid_point():
 
 
 def test_sea_level_survives_npz_pickle_and_origin_change(tmp_path):
-    from terrain import load_map
+    from dualnav.terrain import load_map
 
     coast, _ = steep_coast(-2.5)
     path = tmp_path / "coast.npz"

@@ -6,8 +6,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from terrain import GeodeticOrigin, TerrainError, geodetic_to_local, load_map
-from terrain.mosaic import assemble_tiles, missing_tiles, mosaic_shape, tile_name
+from dualnav.terrain import GeodeticOrigin, TerrainError, geodetic_to_local, load_map
+from dualnav.terrain.mosaic import assemble_tiles, missing_tiles, mosaic_shape, tile_name
 
 SIDE = 1201
 

@@ -12,9 +12,9 @@ import rasterio.errors
 from rasterio.transform import Affine, from_origin
 from rasterio.warp import transform as warp_transform
 
-from terrain import GeodeticOrigin, TerrainError, load_map
-from terrain.raster import convergence_from_step, north_up_slices, sample_axes, vertical_unit_factor
-from terrain.terrain_map import metres_per_radian
+from dualnav.terrain import GeodeticOrigin, TerrainError, load_map
+from dualnav.terrain.raster import convergence_from_step, north_up_slices, sample_axes, vertical_unit_factor
+from dualnav.terrain.terrain_map import metres_per_radian
 
 TERRA_ELEV = Path("/usr/lib/R/site-library/terra/ex/elev.tif")
 
@@ -131,7 +131,7 @@ def test_geotiff_utm_axes_origin_round_trip_and_convergence(tmp_path, caplog):
     x_west, y_north, cell = 350000.0, 5_100_000.0, 30.0
     path = tmp_path / "utm.tif"
     write_tif(path, values, "EPSG:32632", from_origin(x_west, y_north, cell, cell))
-    with caplog.at_level(logging.INFO, logger="terrain.raster"):
+    with caplog.at_level(logging.INFO, logger="dualnav.terrain.raster"):
         loaded = load_map(path)
     assert loaded.spacing_m == (30.0, 30.0)
     assert loaded.extent == (0.0, 39 * 30.0, 0.0, 49 * 30.0)
@@ -179,7 +179,7 @@ def test_scale_offset_and_multiband(tmp_path, caplog):
     path = tmp_path / "scaled.tif"
     raw = np.stack([np.arange(100, dtype=np.int16).reshape(10, 10), np.full((10, 10), 7, dtype=np.int16)])
     write_tif(path, raw, "EPSG:32633", from_origin(400000.0, 6_000_000.0, 10.0, 10.0), scale=0.5, offset=-20.0)
-    with caplog.at_level(logging.INFO, logger="terrain.raster"):
+    with caplog.at_level(logging.INFO, logger="dualnav.terrain.raster"):
         loaded = load_map(path)
     np.testing.assert_allclose(loaded.elevation_m, raw[0][::-1] * 0.5 - 20.0)
     assert any("2 bands, elevation read from band 1" in r.getMessage() for r in caplog.records)
@@ -283,7 +283,7 @@ def test_esri_float_grid_and_ascii_grid_agree_with_our_asc_reader(tmp_path):
     values.astype("<f4").tofile(flt)
     (tmp_path / "grid.hdr").write_text(text_header + "byteorder LSBFIRST\n")
     ours = load_map(asc)
-    from terrain.raster import load_raster
+    from dualnav.terrain.raster import load_raster
 
     for through_gdal in (load_map(flt), load_raster(asc)):
         assert through_gdal.extent == ours.extent and through_gdal.spacing_m == ours.spacing_m

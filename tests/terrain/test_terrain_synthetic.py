@@ -6,15 +6,9 @@ import time
 import numpy as np
 import pytest
 
-from terrain import GeodeticOrigin, TerrainError, detour_map, synthetic_map
-from terrain.synthetic import (
-    DetourRecipe,
-    detour_map_from_recipe,
-    gaussian_random_field,
-    load_detour_recipe,
-    plateau_blend,
-    smooth_step,
-)
+from dualnav.terrain import GeodeticOrigin, TerrainError, detour_map, synthetic_map
+from dualnav.terrain.synthetic import (DetourRecipe, detour_map_from_recipe, gaussian_random_field, load_detour_recipe,
+                                       plateau_blend, smooth_step)
 
 
 @pytest.fixture(scope="module")
