@@ -3,7 +3,7 @@
 Each particle count N runs in a fresh process (``python benchmarks/bench_filter_memory.py --child N``):
 imports, the detour map, a 10-particle filter cycled once (so that the map's and numpy's own buffers
 are in place), then the peak resident set is reset (``/proc/self/clear_refs``, Linux) and the mission's
-filter (``companion.service.build_filter`` on the built-in ``detour`` mission, ``n_particles`` =
+filter (``dualnav.companion.estimator.build_filter`` on the built-in ``detour`` mission, ``n_particles`` =
 ``n_particles_acquisition`` = N) is built and cycled 60 times at 10 Hz as the companion does
 (``update_altitude`` then ``update_velocity`` at the same time stamp, the prior and the truth over the
 steepest relief of the map, so that it resamples and regularises), with the newest posterior kept alive as
@@ -41,7 +41,7 @@ def measure(n_particles: int, cycles: int = 60) -> dict:
     """Peak RSS growth (bytes) of building and cycling the mission's filter with ``n_particles``."""
     import numpy as np
 
-    from dualnav.companion.service import build_filter
+    from dualnav.companion.estimator import build_filter
     from dualnav.missions import load_mission
     from dualnav.terrain import load_map
 

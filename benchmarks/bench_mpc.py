@@ -1,6 +1,6 @@
 """Solve time of the MPC policies over a recorded flight's posteriors (median, p95, max per setting).
 
-States: the companion's own particle filter (``companion.service.build_filter``, the mission's prior,
+States: the companion's own particle filter (``dualnav.companion.estimator.build_filter``, the mission's prior,
 particle counts and settings) is run offline along a recorded flight's ``truth.csv`` (one row per
 control period: true state and the acceleration in force), with altimeter and velocity readings
 simulated at the mission's 10 Hz from the truth (interpolated between rows by the plant model, the
@@ -70,7 +70,8 @@ import numpy as np  # noqa: E402
 from dualnav.companion.particle_filter import Posterior  # noqa: E402
 from dualnav.companion.plant_model import PlantModel  # noqa: E402
 from dualnav.companion.policy import make_policy  # noqa: E402
-from dualnav.companion.service import build_feedback, build_filter  # noqa: E402
+from dualnav.companion.estimator import build_filter  # noqa: E402
+from dualnav.companion.service import build_feedback  # noqa: E402
 from dualnav.missions import load_mission  # noqa: E402
 from dualnav.terrain import load_map  # noqa: E402
 

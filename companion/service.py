@@ -1,24 +1,26 @@
-"""The companion service: MAVLink in, particle filter, policy, MAVLink out.
+"""The companion service: MAVLink in, estimator, policy, MAVLink out.
 
-The loop, in prose: drain the socket; feed each new altimeter reading (ALTITUDE's ``bottom_clearance``,
-or a downward DISTANCE_SENSOR) and velocity reading (LOCAL_POSITION_NED's ``vx, vy, vz``, or
-VISION_SPEED_ESTIMATE) to the filter (predicting over the true interval between measurement timestamps
-with the acceleration the vehicle echoed as in force); when a measurement reaches a control tick (every ``Δ`` of
-measurement time), ask the policy for the next acceleration and publish the estimate; after every new measurement time,
-(re-)send the setpoint in force, stamped with that time, so the vehicle's lockstep sees its answer.
+The loop, in the terms of its parts::
+
+    for reading in readings:                                   # ALTITUDE / DISTANCE_SENSOR, velocity
+        posterior = estimator.step(reading, u_in_force)        # companion.estimator
+        if ticker.due(reading time):                           # companion.control_ticker
+            result = policy.step(posterior, localisation)      # companion.policy
+            u = guard.apply(result, posterior)                 # companion.fallback_guard
+            publish(u, posterior)                              # setpoint, odometry, diagnostics
+
+Readings are ALTITUDE's ``bottom_clearance`` or a downward DISTANCE_SENSOR, and LOCAL_POSITION_NED's
+``vx, vy, vz`` or VISION_SPEED_ESTIMATE; the estimator predicts over the true interval between their
+timestamps with the acceleration the vehicle echoed as in force. After every new reading time the
+service (re-)sends the setpoint in force, stamped with that time, so the vehicle's lockstep sees its
+answer.
 
 Offboard control is taken the PX4 way and given up when a ground station takes the vehicle
-(:mod:`companion.offboard`): once its setpoint stream has started the companion asks for Offboard
+(:mod:`dualnav.companion.offboard`): once its setpoint stream has started the companion asks for Offboard
 (MAV_CMD_DO_SET_MODE, sent just before its second setpoint), and while the vehicle's HEARTBEAT shows a mode a ground
 station chose it stands by: it estimates and publishes, streams ``α(x̂)`` as a keep-alive that is not flown, and runs no
-policy.
-
-Stale and duplicated measurements (timestamp not newer than the last one of their kind) are ignored, and a
-reading stamped far ahead of the stream's clock is held until the stream confirms the jump
-(:mod:`companion.stream_clock`), so one stray reading cannot make the genuine ones after it stale.
-``bottom_clearance < 0`` means "no measurement": the filter only predicts. The companion never sends
-a non-finite setpoint: a policy result that is not finite falls back to ``α(x̂)``, and if even that
-is not finite (a broken estimate) it sends zero acceleration.
+policy. The vehicle's mission (:mod:`dualnav.companion.mission_client`) is downloaded before the first decision and
+its current item is the leg flown.
 
 Truth never reaches this process: it reads the mission's prior, plant, sensor, filter and policy
 settings, never ``[start]``.
@@ -33,27 +35,25 @@ from pathlib import Path
 
 import numpy as np
 
-from dualnav.companion.filter_health import (FilterHealthMonitor, HealthSettings, altimeter_nis,
-                                              posterior_height_moments, recovery_distribution)
+from dualnav.companion.control_ticker import ControlTicker
+from dualnav.companion.estimator import Estimator
+from dualnav.companion.fallback_guard import FallbackGuard
 from dualnav.companion.localisation import LocalisationGate, flat_ground_growth_m2_s, time_to_go_s
 from dualnav.companion.lyapunov import StabilisingFeedback
 from dualnav.companion.mavlink_io import CompanionLink
 from dualnav.companion.mission_client import MissionDownload
 from dualnav.companion.offboard import OffboardControl
-from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
-from dualnav.companion.plant_model import PlantModel
-from dualnav.companion.stream_clock import StreamClock
+from dualnav.companion.particle_filter import Posterior
 from dualnav.companion.policy import make_policy
-from dualnav.link.diagnostics import FALLBACK_CAUSES, MODE_CODES
 from dualnav.companion.policy_result import PolicyResult
-from dualnav.companion.restart import (CheckpointError, bridge_gap, load_checkpoint, save_checkpoint,
-                                       save_npz_atomically, widened_prior)
+from dualnav.companion.restart import CheckpointError, load_checkpoint, save_npz_atomically
 from dualnav.link.contract import AccelerationSetpoint, AltimeterReading, StatustextAssembler, VelocityReading, mavlink
+from dualnav.link.diagnostics import FALLBACK_CAUSES, MODE_CODES
 from dualnav.link.flight_modes import do_set_mode_params
 from dualnav.link.log_files import WriteFailures
 from dualnav.missions import Mission, seed_streams
 
-__all__ = ["CompanionService", "ServiceStats", "build_filter", "build_feedback"]
+__all__ = ["CompanionService", "ServiceStats", "build_feedback", "build_localisation_gate"]
 
 log = logging.getLogger(__name__)
 
@@ -63,19 +63,6 @@ def build_feedback(mission: Mission) -> StabilisingFeedback:
     p = mission.plant
     return StabilisingFeedback.from_parameters(mission.target.position_ned_m, p.damping_c, p.control_period_s,
                                                p.u_max_m_s2, mission.policy.r_m, mission.policy.kappa_s)
-
-
-def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> ParticleFilter:
-    """The particle filter of DESIGN section 5 from the mission's prior, plant and filter settings."""
-    p, f = mission.plant, mission.filter
-    model = PlantModel.from_spec(p)
-    return ParticleFilter(model, terrain, f.n_particles, mission.prior.mean, mission.prior.std, rng,
-                          sigma_alt_m=mission.sensors.altimeter_sigma_m, resample_threshold=f.resample_threshold,
-                          regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap,
-                          velocity_update=f.velocity_update,
-                          n_acquisition=max(f.n_particles_acquisition, f.n_particles),
-                          acquisition_radius_m=f.acquisition_radius_m, acquisition_max_s=f.acquisition_max_s,
-                          marginalise_down=f.marginalise_down)
 
 
 def build_localisation_gate(mission: Mission, seek_radius_m: float = float("inf")) -> LocalisationGate:
@@ -89,47 +76,11 @@ def build_localisation_gate(mission: Mission, seek_radius_m: float = float("inf"
                             time_limit_s=mission.time_limit_s, return_reserve_s=t.return_reserve_s)
 
 
-def build_health_monitor(mission: Mission) -> FilterHealthMonitor | None:
-    """The filter-health monitor from the mission's ``filter.health_*`` keys (None if ``health_check`` is off)."""
-    f = mission.filter
-    if not f.health_check:
-        return None
-    return FilterHealthMonitor(HealthSettings(**{name[len("health_"):]: getattr(f, name)
-                                                 for name in HealthSettings.mission_keys()}))
+def sigma_h_m(posterior: Posterior) -> float:
+    """The horizontal position's standard deviation, ``sqrt(P_nn + P_ee)``, m."""
+    return float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
 
 
-def wire_setpoint(u: np.ndarray, u_max: float) -> np.ndarray:
-    """The acceleration exactly as it will travel: clamped to ``||u|| <= U_max (1 - 1e-6)``, then
-    rounded to float32 (the field type of SET_POSITION_TARGET_LOCAL_NED).
-
-    The filter predicts with this value until the vehicle's echo arrives, and the echo carries the
-    same bits (the small margin keeps float32 rounding from pushing the norm over ``U_max``, which
-    would make the vehicle clamp it), so the prediction does not depend on which of the two came
-    first: a lockstep flight is bit-reproducible.
-    """
-    u = np.asarray(u, dtype=float)
-    limit = u_max * (1.0 - 1e-6)
-    norm = float(np.linalg.norm(u))
-    if norm > limit:
-        u = u * (limit / norm)
-    return u.astype(np.float32).astype(float)
-
-
-def _is_covariance(cov: np.ndarray) -> bool:
-    """Finite, symmetric and positive definite (else the mission's sensor sigma is used instead)."""
-    if not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
-        return False
-    try:
-        np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        return False
-    return True
-
-
-#: Largest altimeter reading taken as a measurement, m (radar altimeters reach a few km).
-MAX_CLEARANCE_M = 100_000.0
-#: Largest speed taken as a velocity measurement, m/s.
-MAX_SPEED_M_S = 1000.0
 #: Sim seconds per wall second a lockstep sim can run at most while it flies on without the companion
 #: (measured well under 50 here); bounds how far ahead a reading may be after a silence (companion.stream_clock).
 LOCKSTEP_MAX_RATE = 100.0
@@ -137,45 +88,48 @@ LOCKSTEP_MAX_RATE = 100.0
 
 @dataclass
 class ServiceStats:
-    """Counters the service keeps (logged at the end, published where useful)."""
+    """The service's own counters (the readings' are :class:`dualnav.companion.estimator.ReadingCounts`, the
+    fallbacks' :class:`dualnav.companion.fallback_guard.FallbackGuard`)."""
 
-    altimeter_updates: int = 0
-    velocity_updates: int = 0
-    no_measurement: int = 0
-    stale_measurements: int = 0
-    rejected_readings: int = 0
     control_steps: int = 0
-    fallbacks: int = 0
-    policy_failures: int = 0
     setpoints_sent: int = 0
     standby_steps: int = 0  # control ticks while a ground station flew the vehicle (companion.offboard)
     telemetry_losses: int = 0
-    skipped_while_resuming: int = 0
-    held_readings: int = 0  # stamped ahead of the stream's clock and not confirmed (companion.stream_clock)
     implausible_echoes: int = 0
-    filter_resets: int = 0
-    deadline_misses: int = 0
-    fallback_causes: dict = field(default_factory=dict)
     solve_times_s: list = field(default_factory=list)
 
 
 class CompanionService:
-    """Runs the filter and the policy against one MAVLink vehicle."""
+    """Runs the estimator and the policy against one MAVLink vehicle (module docstring)."""
 
     def __init__(self, mission: Mission, terrain, link: CompanionLink, policy_name: str | None = None,
                  log_dir: str | Path | None = None, snapshot_every_s: float = 30.0, snapshot_size: int = 1000,
                  resume: bool = False, write_failures: WriteFailures | None = None):
         self.mission = mission
         self.link = link
-        rng = seed_streams(mission.seed)["companion"]
-        self._rng = rng
-        self.filter = build_filter(mission, terrain, rng)
-        self.feedback = build_feedback(mission)
         self.terrain = terrain
-        self.health = build_health_monitor(mission)
+        self.log_dir = Path(log_dir) if log_dir else None
+        #: failed writes of snapshots, checkpoints, the tlog and the profile: warnings, published as the
+        #: ``log_fail`` diagnostic, never a reason to stop (link.log_files)
+        self.write_failures = write_failures if write_failures is not None else WriteFailures(log)
         self._policy_name = policy_name or mission.policy.name
+        self.feedback = build_feedback(mission)
         self.policy = make_policy(self._policy_name, mission, self.feedback, terrain)
         self.localisation = build_localisation_gate(mission, getattr(self.policy, "seek_radius_m", float("inf")))
+        self._identity = {"mission": mission.name, "seed": int(mission.seed), "policy": self.policy.name,
+                          "n_particles": int(mission.filter.n_particles)}
+        #: the vehicle's clock from the readings (companion.stream_clock): in real time the vehicle's sim time
+        #: runs at most twice the real-time factor; in lockstep at most LOCKSTEP_MAX_RATE times the wall clock
+        #: (when the sim flies on without the companion, after a lockstep timeout)
+        rate = LOCKSTEP_MAX_RATE if mission.sim.mode == "lockstep" else 2.0 * mission.sim.realtime_factor
+        self.estimator = Estimator(mission, terrain, seed_streams(mission.seed)["companion"], clock_rate=rate,
+                                   checkpoint=self._read_checkpoint() if resume else None, resuming=resume,
+                                   notify=self.link.send_statustext)
+        self.ticker = ControlTicker(round(mission.plant.control_period_s * 1000), wait_s=0.25)
+        #: "wall": a solve over policy.solve_deadline_s is late and applies alpha; "iterations"
+        #: (lockstep by default): only the solver's iteration limit, so load cannot change the flight.
+        self.guard = FallbackGuard(mission.plant.u_max_m_s2, mission.policy.resolved_solve_budget(mission.sim.mode),
+                                   mission.policy.solve_deadline_s)
         #: the vehicle's mission (companion.mission_client) and the leg flown: (copy version, item) or None
         #: for the mission file's own target
         self.vehicle_mission = MissionDownload()
@@ -183,31 +137,14 @@ class CompanionService:
         self.home_down_m: float | None = None
         self.leg: tuple[int, int] | None = None
         self.legs_flown = 0
-        #: "wall": a solve over policy.solve_deadline_s is late and applies alpha; "iterations"
-        #: (lockstep by default): only the solver's iteration limit, so load cannot change the flight.
-        self.solve_budget = mission.policy.resolved_solve_budget(mission.sim.mode)
-        self.control_period_ms = round(mission.plant.control_period_s * 1000)
-        self.u_cmd = np.zeros(3)
-        self.u_in_force = np.zeros(3)
-        self.last_alt_us = -1
-        self.last_vel_us = -1
-        self._vehicle_texts = StatustextAssembler()
         self.offboard = OffboardControl()
-        #: the vehicle's clock from the readings (companion.stream_clock): in real time the vehicle's sim time
-        #: runs at most twice the real-time factor; in lockstep at most LOCKSTEP_MAX_RATE times the wall clock
-        #: (when the sim flies on without the companion, after a lockstep timeout)
-        rate = LOCKSTEP_MAX_RATE if mission.sim.mode == "lockstep" else 2.0 * mission.sim.realtime_factor
-        self.stream_clock = StreamClock(rate=rate)
-        self.last_meas_ms = -1
-        self.last_sent_ms = -1
-        self.next_control_ms = 0
+        self.u_cmd = np.zeros(3)  # the command in force, as on the wire
+        self.u_in_force = np.zeros(3)  # what the vehicle applies, as its echo says
+        self.last_meas_ms = -1  # the newest reading time
+        self.last_sent_ms = -1  # the newest setpoint's stamp
         self.last_result: PolicyResult | None = None
-        self.posterior: Posterior | None = None
         self.stats = ServiceStats()
-        self.log_dir = Path(log_dir) if log_dir else None
-        #: failed writes of snapshots, checkpoints, the tlog and the profile: warnings, published as the
-        #: ``log_fail`` diagnostic, never a reason to stop (link.log_files)
-        self.write_failures = write_failures if write_failures is not None else WriteFailures(log)
+        self._vehicle_texts = StatustextAssembler()
         self.snapshot_every_ms = round(snapshot_every_s * 1000)
         self.snapshot_size = snapshot_size
         self._snap_rng = np.random.default_rng(0)  # subsampling for plots only; never touches the filter
@@ -221,27 +158,32 @@ class CompanionService:
         #: it is the filter and the messages). Written to ``log_dir/companion_profile.json`` at the end.
         self.profile_s: dict[str, float] = dict.fromkeys(("wait", "mavlink_in", "handling", "policy", "checkpoint"),
                                                          0.0)
-        self._control_due_since: float | None = None  # wall time a tick's first reading arrived
-        self.readings_wait_s = 0.25
-        self._alt_period_ms = round(1000 / mission.sensors.altimeter_rate_hz)
-        self._vel_period_ms = round(1000 / mission.sensors.velocity_rate_hz)
         if self.log_dir is not None:
             self.write_failures.attempt("particles/", (self.log_dir / "particles").mkdir, parents=True, exist_ok=True)
-        self._identity = {"mission": mission.name, "seed": int(mission.seed), "policy": self.policy.name,
-                          "n_particles": int(mission.filter.n_particles)}
-        self._resuming = bool(resume)
-        self.resumed_from: str | None = None
-        self._checkpoint: dict | None = None
-        if resume:
-            try:
-                if self.log_dir is None:
-                    raise CheckpointError("no --log-dir to read a checkpoint from")
-                self._checkpoint = load_checkpoint(self.log_dir, self._identity)
-                log.info("resuming: checkpoint of t=%.1f s found; waiting for the first velocity reading",
-                         float(self._checkpoint["time_s"]))
-            except CheckpointError as exc:
-                log.warning("resuming without a checkpoint (%s): the filter restarts from the prior widened by "
-                            "the elapsed time", exc)
+
+    def _read_checkpoint(self) -> dict | None:
+        """The restart checkpoint in ``log_dir`` for this flight, or None (the filter then restarts from the
+        prior widened by the elapsed time)."""
+        try:
+            if self.log_dir is None:
+                raise CheckpointError("no --log-dir to read a checkpoint from")
+            checkpoint = load_checkpoint(self.log_dir, self._identity)
+        except CheckpointError as exc:
+            log.warning("resuming without a checkpoint (%s): the filter restarts from the prior widened by "
+                        "the elapsed time", exc)
+            return None
+        log.info("resuming: checkpoint of t=%.1f s found; waiting for the first velocity reading",
+                 float(checkpoint["time_s"]))
+        return checkpoint
+
+    @property
+    def posterior(self) -> Posterior | None:
+        """The estimator's newest posterior (None before the first reading)."""
+        return self.estimator.posterior
+
+    @property
+    def resumed_from(self) -> str | None:
+        return self.estimator.resumed_from
 
     def stop(self) -> None:
         """Ask the loop to finish after the current iteration (signal handlers call this)."""
@@ -257,7 +199,7 @@ class CompanionService:
         last_traffic = time.monotonic()
         while not self._stop:
             mark = time.perf_counter()
-            self.link.wait(0.002 if self._control_due_since is not None else 0.2)
+            self.link.wait(0.002 if self.ticker.waiting_since is not None else 0.2)
             waited = time.perf_counter()
             messages = self.link.drain()
             drained = time.perf_counter()
@@ -271,7 +213,7 @@ class CompanionService:
                 # of messages, not of how the datagrams happened to be batched into one drain.
                 if self.handle(msg):
                     self._after_measurements()
-            if self._control_due_since is not None:
+            if self.ticker.waiting_since is not None:
                 self._after_measurements()
             self.profile_s["handling"] += time.perf_counter() - drained
             self._send_mission(self.vehicle_mission.tick(now))
@@ -340,20 +282,19 @@ class CompanionService:
         self._last_measurement_wall = now
 
     def handle(self, msg) -> bool:
-        """Act on one message; True when it brought a measurement newer than any processed."""
+        """Act on one message; True when it brought a reading newer than any processed."""
         if not self.link.from_vehicle(msg):
             return False
         kind = msg.get_type()
         if kind == "ALTITUDE":
-            return self._handle_altimeter(AltimeterReading.decode(msg))
+            return self._reading(AltimeterReading.decode(msg))
         if kind == "LOCAL_POSITION_NED":
-            sigma = self.mission.sensors.velocity_sigma_m_s
-            return self._handle_velocity(VelocityReading.decode_local_position(msg, sigma))
+            return self._reading(VelocityReading.decode_local_position(msg, self.mission.sensors.velocity_sigma_m_s))
         if kind == "VISION_SPEED_ESTIMATE":
-            return self._handle_velocity(VelocityReading.decode(msg))
+            return self._reading(VelocityReading.decode(msg))
         if kind == "DISTANCE_SENSOR":
             reading = AltimeterReading.decode_distance_sensor(msg)
-            return False if reading is None else self._handle_altimeter(reading)
+            return False if reading is None else self._reading(reading)
         if kind == "POSITION_TARGET_LOCAL_NED":
             u = AccelerationSetpoint.decode(msg).u_ned
             if np.all(np.isfinite(u)):
@@ -376,6 +317,25 @@ class CompanionService:
                 self.home_down_m = float(msg.z)
         elif kind == "COMMAND_ACK":
             self._say(self.offboard.on_ack(msg.command, msg.result), mavlink.MAV_SEVERITY_WARNING)
+        return False
+
+    def _reading(self, reading: AltimeterReading | VelocityReading) -> bool:
+        """One reading to the estimator; True when it was used and is newer than any before."""
+        est = self.estimator
+        was_resuming = est.resuming
+        posterior = est.step(reading, self.u_in_force, time.monotonic())
+        # the stamps the estimator has taken (a reading the filter refused is in all the same)
+        self.ticker.reading("altimeter", est.last_alt_us // 1000)
+        self.ticker.reading("velocity", est.last_vel_us // 1000)
+        if was_resuming and not est.resuming:
+            self.ticker.restart(reading.stamp_us // 1000)
+        if posterior is None:
+            return False
+        self._telemetry_arrived(time.monotonic())
+        t_ms = reading.stamp_us // 1000
+        if t_ms > self.last_meas_ms:
+            self.last_meas_ms = t_ms
+            return True
         return False
 
     def _send_mission(self, messages: list) -> None:
@@ -428,197 +388,23 @@ class CompanionService:
         if text is not None:
             self.link.send_statustext(text, severity)
 
-    def _handle_altimeter(self, reading: AltimeterReading) -> bool:
-        if not self._plausible(reading):
-            self.stats.rejected_readings += 1
-            return False
-        if not self.stream_clock.admit(reading.stamp_us // 1000, time.monotonic()):
-            self.stats.held_readings += 1  # a jump ahead of the stream's clock, not (yet) confirmed
-            return False
-        if self._resuming:
-            self.stats.skipped_while_resuming += 1
-            return False
-        if reading.stamp_us <= self.last_alt_us:
-            self.stats.stale_measurements += 1
-            return False
-        t_s = reading.time_s
-        if t_s < self.filter.time_s:  # older than a reading of the other sensor already used
-            self.stats.stale_measurements += 1
-            return False
-        self.last_alt_us = reading.stamp_us
-        if reading.clearance_m is None:
-            self.stats.no_measurement += 1
-            self._predict(t_s)
-        else:
-            try:
-                self._update_altitude(t_s, float(reading.clearance_m))
-            except (ParticleFilterError, np.linalg.LinAlgError) as exc:
-                self.stats.rejected_readings += 1
-                log.warning("altimeter reading at t=%.3f s refused: %s", t_s, exc)
-                return False
-            self.stats.altimeter_updates += 1
-        return self._note_time(reading.stamp_us // 1000)
-
-    def _handle_velocity(self, reading: VelocityReading) -> bool:
-        if not self._plausible(reading):
-            self.stats.rejected_readings += 1
-            return False
-        if not self.stream_clock.admit(reading.stamp_us // 1000, time.monotonic()):
-            self.stats.held_readings += 1  # a jump ahead of the stream's clock, not (yet) confirmed
-            return False
-        if self._resuming and not self._resume(reading):
-            self.stats.skipped_while_resuming += 1
-            return False
-        if reading.stamp_us <= self.last_vel_us:
-            self.stats.stale_measurements += 1
-            return False
-        v, cov = reading.velocity_ned, reading.cov
-        if not np.all(np.isfinite(v)):
-            self.stats.no_measurement += 1
-            return False
-        if reading.time_s < self.filter.time_s:
-            self.stats.stale_measurements += 1
-            return False
-        cov = 0.5 * (cov + cov.T)
-        if not _is_covariance(cov):
-            cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
-        self.last_vel_us = reading.stamp_us
-        try:
-            self.posterior = self.filter.update_velocity(reading.time_s, v, cov, self.u_in_force)
-        except (ParticleFilterError, np.linalg.LinAlgError) as exc:  # a refused reading must not stop us
-            self.stats.rejected_readings += 1
-            log.warning("velocity reading at t=%.3f s refused: %s", reading.time_s, exc)
-            return False
-        self.stats.velocity_updates += 1
-        return self._note_time(reading.stamp_us // 1000)
-
-    def _update_altitude(self, t_s: float, reading: float) -> None:
-        """Altimeter update with the health check of :mod:`companion.filter_health`: the reading's NIS
-        against the predicted cloud, the ESS and skipped updates feed the monitor; on a verdict the
-        cloud is redrawn from the widened distribution (the reason goes to the log and a STATUSTEXT)."""
-        pf = self.filter
-        if self.health is None:
-            self.posterior = pf.update_altitude(t_s, reading, self.u_in_force)
-            return
-        pf.predict(t_s, self.u_in_force)
-        y_hat, var_y = posterior_height_moments(pf.posterior(), self.terrain)
-        skipped = pf.n_degenerate_updates
-        self.posterior = pf.update_altitude(t_s, reading, self.u_in_force)
-        verdict = self.health.observe(t_s, altimeter_nis(reading, y_hat, var_y, pf.sigma_alt_m), self.posterior.ess,
-                                      self.posterior.n_particles, pf.n_degenerate_updates > skipped)
-        if verdict is None:
-            return
-        f = self.mission.filter
-        mean, std = recovery_distribution(self.posterior.mean, self.posterior.cov, self.mission.prior.std,
-                                          self.terrain, factor=f.health_widen_factor)
-        self.posterior = pf.reinitialise(t_s, mean, std)
-        self.stats.filter_resets += 1
-        log.warning("t=%.1f s: filter lost (%s): re-initialised from the widened distribution (horizontal std "
-                    "%.0f m, down %.0f m)", t_s, verdict.reason, max(std[0], std[1]), std[2])
-        self.link.send_statustext(f"filter lost ({verdict.criterion}): re-initialised", 4)
-
-    def _plausible(self, reading: AltimeterReading | VelocityReading) -> bool:
-        """Readings a real vehicle can send: a timestamp that a setpoint's ``uint32`` milliseconds can
-        echo (under 49.7 days), a clearance under :data:`MAX_CLEARANCE_M`, a speed under
-        :data:`MAX_SPEED_M_S`. Anything else is refused (counted in ``rejected_readings``); "no
-        measurement" (a negative or NaN clearance, a non-finite velocity) is handled by the caller."""
-        if isinstance(reading, AltimeterReading):
-            ok = reading.clearance_m is None or reading.clearance_m <= MAX_CLEARANCE_M
-            kind = "altimeter reading"
-        else:
-            v = reading.velocity_ned
-            ok = not np.all(np.isfinite(v)) or float(np.sqrt(v @ v)) <= MAX_SPEED_M_S
-            kind = "velocity reading"
-        if reading.stamp_us // 1000 >= 2**32 - 1:
-            ok = False
-        if not ok:
-            count = self.stats.rejected_readings + 1
-            if count in (1, 10, 100) or count % 1000 == 0:
-                log.warning("implausible %s refused (x%d)", kind, count)
-        return ok
-
-    def _resume(self, reading: VelocityReading) -> bool:
-        """Re-initialise the filter after a restart from the first usable velocity reading (see
-        :mod:`companion.restart`); True when done (the reading is then assimilated as usual)."""
-        v = reading.velocity_ned
-        t_s = reading.time_s
-        if not np.all(np.isfinite(v)) or t_s <= 0:
-            return False
-        m, p = self.mission, self.mission.plant
-        if self._checkpoint is not None:
-            state = dict(self._checkpoint)
-            t0 = float(state["time_s"])
-            if t_s >= t0:
-                particles = np.asarray(state["state"], dtype=float).T  # (N, 6)
-                weights = np.exp(np.asarray(state["log_weights"], dtype=float) - np.max(state["log_weights"]))
-                moved = bridge_gap(particles, weights, v, t_s - t0, p.sigma_p_m, p.control_period_s, self._rng)
-                state["state"] = moved.T
-                state["time_s"] = np.asarray(t_s)
-                self.filter.load_state_dict(state)
-                self.resumed_from = "checkpoint"
-                text = f"resumed from checkpoint: gap {t_s - t0:.1f} s"
-            else:
-                self._checkpoint = None
-        if self._checkpoint is None:
-            v_max = p.u_max_m_s2 / p.damping_c
-            mean, std = widened_prior(m.prior.mean, m.prior.std, t_s, v_max, v, m.sensors.velocity_sigma_m_s)
-            self.filter.reinitialise(t_s, mean, std)
-            self.resumed_from = "widened prior"
-            text = f"resumed from prior widened by {t_s:.0f} s"
-        self._resuming = False
-        self.next_control_ms = (reading.stamp_us // 1000 // self.control_period_ms) * self.control_period_ms
-        self.posterior = self.filter.posterior()
-        self.link.send_statustext(text, 5)
-        return True
-
     def write_checkpoint(self) -> None:
         """The filter state to ``log_dir/checkpoint.npz`` (atomic), for a restart after a crash."""
-        if self.log_dir is None:
-            return
-        self.write_failures.attempt("checkpoint.npz", save_checkpoint, self.log_dir, self.filter.state_dict(),
-                                    self._identity)
-
-    def _predict(self, t_s: float) -> None:
-        if t_s > self.filter.time_s:
-            self.filter.predict(t_s, self.u_in_force)
-        self.posterior = self.filter.posterior()
-
-    def _note_time(self, t_ms: int) -> bool:
-        self._telemetry_arrived(time.monotonic())
-        if t_ms > self.last_meas_ms:
-            self.last_meas_ms = t_ms
-            return True
-        return False
-
-    def _readings_complete(self, t_ms: int) -> bool:
-        """Have both sensors' readings due at ``t_ms`` been processed? (Both are sent at a tick.)"""
-        altitude_due = t_ms % self._alt_period_ms == 0
-        velocity_due = t_ms % self._vel_period_ms == 0
-        return ((not altitude_due or self.last_alt_us // 1000 >= t_ms)
-                and (not velocity_due or self.last_vel_us // 1000 >= t_ms))
+        if self.log_dir is not None:
+            self.estimator.save_checkpoint(self.log_dir, self._identity, self.write_failures)
 
     def _after_measurements(self) -> None:
-        """At a control tick, decide once every reading of that tick is in; then (re-)send the setpoint.
-
-        Waiting for both sensors' readings of the tick (up to ``readings_wait_s`` of wall time, in
-        case one was lost) makes the decision independent of how the datagrams were batched, so a
-        lockstep flight is reproducible.
-        """
+        """At a control tick, decide once every reading of that tick is in (:mod:`dualnav.companion.control_ticker`);
+        then (re-)send the setpoint in force, stamped with the newest reading's time."""
         t_ms = self.last_meas_ms
-        if t_ms >= self.next_control_ms and self.posterior is not None:
+        if self.posterior is not None and t_ms >= self.ticker.next_ms:
             if not self.mission_ready:  # decide on the vehicle's mission, never before it is known
-                if self._control_due_since is None:
-                    self._control_due_since = time.monotonic()
+                self.ticker.wait(time.monotonic())
                 return
-            if t_ms == self.next_control_ms and not self._readings_complete(t_ms):
-                now = time.monotonic()
-                if self._control_due_since is None:
-                    self._control_due_since = now
-                if now - self._control_due_since < self.readings_wait_s:
-                    return
-            self._control_due_since = None
+            if not self.ticker.due(t_ms, time.monotonic()):
+                return  # the setpoint in force goes out with the decision, not before it
+            self.ticker.ticked(t_ms)
             self._control_step(t_ms)
-            self.next_control_ms = (t_ms // self.control_period_ms + 1) * self.control_period_ms
         if t_ms > self.last_sent_ms and self.posterior is not None:
             # The Offboard request goes just before a setpoint, once a stream exists (PX4 refuses it before):
             # the vehicle then handles it at the sim time of the frame that setpoint answers, whatever the
@@ -631,22 +417,32 @@ class CompanionService:
             if self.offboard.flying:  # in standby the vehicle flies its own mode (its echo says what)
                 self.u_in_force = self.u_cmd.copy()
 
-    def _fallback_cause(self, result: PolicyResult, late: bool, u: np.ndarray) -> str | None:
-        """Why this step must apply ``α(x̂)`` instead of the policy's control (None: it need not)."""
-        if late:
-            return "deadline"
-        if not result.success:
-            return result.cause if result.cause in FALLBACK_CAUSES else "solver_error"
-        if u.shape != (3,) or not np.all(np.isfinite(u)):
-            return "bound"
-        return None
-
     def _control_step(self, t_ms: int) -> None:
+        """One control tick: the leg flown, the localisation gate, the policy behind the guard, then publish."""
         self._follow_mission()
-        if not self.offboard.flying:
-            self._standby_step(t_ms)
-            return
         posterior = self.posterior
+        if not self.offboard.flying:
+            self.u_cmd = self.guard.keep_alive(self.feedback.control(posterior.mean))
+            self.stats.standby_steps += 1
+            self._publish(t_ms, posterior, [("ess", posterior.ess), ("mode", MODE_CODES["standby"]),
+                                            ("sigma_h_m", sigma_h_m(posterior)), ("in_target", 0.0)])
+            return
+        localisation = self._localisation(posterior)
+        started = time.perf_counter()
+        result = self.policy.step(posterior, localisation)
+        self.profile_s["policy"] += time.perf_counter() - started
+        control = self.guard.apply(result, posterior, self.feedback, t_ms / 1000, self.policy.name)
+        self.u_cmd = control.u_ned
+        self.last_result = result
+        self.stats.control_steps += 1
+        self.stats.solve_times_s.append(result.solve_time_s)
+        self._publish(t_ms, posterior, self._diagnostics(posterior, result, control.mode, control.cause,
+                                                         localisation))
+        if localisation.arrived:
+            self.write_snapshot(posterior)
+
+    def _localisation(self, posterior: Posterior):
+        """The localisation gate's verdict for this tick (:mod:`dualnav.companion.localisation`)."""
         p = self.mission.plant
         to_go = time_to_go_s(float(np.linalg.norm(np.asarray(posterior.mean[:2]) - self.feedback.target[:2])),
                              p.u_max_m_s2, p.damping_c)
@@ -656,49 +452,24 @@ class CompanionService:
         if localisation.returning and not returning:
             log.info("return deadline at %.0f s: %.0f s to the target, %.0f s left; flying to it with 2σ = %.0f m",
                      posterior.time_s, to_go, self.mission.time_limit_s - posterior.time_s, localisation.two_sigma_m)
-        started = time.perf_counter()
-        result = self.policy.step(posterior, localisation)
-        self.profile_s["policy"] += time.perf_counter() - started
-        u = np.asarray(result.u_ned, dtype=float)
-        mode = result.mode
-        late = self.solve_budget == "wall" and result.solve_time_s > self.mission.policy.solve_deadline_s
-        if late:
-            self.stats.deadline_misses += 1
-        cause = self._fallback_cause(result, late, u)
-        if cause is not None:
-            self.stats.fallbacks += 1
-            if not result.success:
-                self.stats.policy_failures += 1
-            self.stats.fallback_causes[cause] = self.stats.fallback_causes.get(cause, 0) + 1
-            count = self.stats.fallback_causes[cause]
-            if count <= 10 or count % 100 == 0:
-                log.warning("t=%.1f s: %s fallback to alpha (%s; %s, %d iterations, %.0f ms)%s", t_ms / 1000,
-                            self.policy.name, cause, result.status or "-", result.iterations,
-                            result.solve_time_s * 1000, f" [{count} so far]" if count > 10 else "")
-            u = self.feedback.control(posterior.mean)
-            mode = "fallback"
-            if not np.all(np.isfinite(u)):
-                log.error("t=%.1f s: estimate is not finite; commanding zero acceleration", t_ms / 1000)
-                u = np.zeros(3)
-        self.u_cmd = wire_setpoint(u, self.mission.plant.u_max_m_s2)
-        self.last_result = result
-        self.stats.control_steps += 1
-        self.stats.solve_times_s.append(result.solve_time_s)
-        in_target = localisation.arrived
-        self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
-        sigma_h = float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
+        return localisation
+
+    def _diagnostics(self, posterior: Posterior, result: PolicyResult, mode: str, cause: str | None,
+                     localisation) -> list[tuple[str, float]]:
+        """The NAMED_VALUE_FLOATs of a control tick (the vehicle logs them in diagnostics.csv)."""
+        counts = self.estimator.counts
         diagnostics = [("ess", posterior.ess), ("mode", MODE_CODES[mode]),
-                       ("s_m", float(self.feedback.s(posterior.mean))),
-                       ("sigma_h_m", sigma_h), ("solve_ms", result.solve_time_s * 1000.0),
+                       ("s_m", float(self.feedback.s(posterior.mean))), ("sigma_h_m", sigma_h_m(posterior)),
+                       ("solve_ms", result.solve_time_s * 1000.0),
                        ("iters", float(result.iterations)), ("solver_ok", 1.0 if result.success else 0.0),
                        ("in_c", 1.0 if localisation.in_target_set else 0.0),
                        ("localised", 1.0 if localisation.localised else 0.0),
                        ("returning", 1.0 if localisation.returning else 0.0),
-                       ("in_target", 1.0 if in_target else 0.0), ("pf_resets", float(self.stats.filter_resets)),
-                       ("late", float(self.stats.deadline_misses)),
+                       ("in_target", 1.0 if localisation.arrived else 0.0), ("pf_resets", float(counts.filter_resets)),
+                       ("late", float(self.guard.deadline_misses)),
                        # readings refused, held as clock jumps, stale; undecodable packets (summary.json)
-                       ("refused", float(self.stats.rejected_readings)), ("held", float(self.stats.held_readings)),
-                       ("stale", float(self.stats.stale_measurements)),
+                       ("refused", float(counts.rejected_readings)), ("held", float(counts.held_readings)),
+                       ("stale", float(counts.stale_measurements)),
                        ("bad_pkts", float(getattr(self.link, "bad_packets", 0)))]
         if cause is not None:
             diagnostics.append(("fb_cause", FALLBACK_CAUSES[cause]))
@@ -707,30 +478,16 @@ class CompanionService:
         # the mission item flown; "in_target" is about it (sent first: the vehicle reads it so)
         if self.leg is not None:
             diagnostics.insert(0, ("leg", float(self.leg[1])))
+        return diagnostics
+
+    def _publish(self, t_ms: int, posterior: Posterior, diagnostics: list[tuple[str, float]]) -> None:
+        """The estimate (ODOMETRY), the tick's diagnostics, the checkpoint and, when due, a snapshot."""
+        self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
         for name, value in diagnostics:
             self.link.send_named_float(t_ms, name, value)
         started = time.perf_counter()
         self.write_checkpoint()
         self.profile_s["checkpoint"] += time.perf_counter() - started
-        if t_ms >= self._next_snapshot_ms:
-            self.write_snapshot(posterior)
-            self._next_snapshot_ms = t_ms + self.snapshot_every_ms
-        if in_target:
-            self.write_snapshot(posterior)
-
-    def _standby_step(self, t_ms: int) -> None:
-        """A control tick while a ground station flies the vehicle: estimate, publish, keep the stream alive
-        with ``α(x̂)`` (not flown), but no policy (:mod:`companion.offboard`)."""
-        posterior = self.posterior
-        u = self.feedback.control(posterior.mean)
-        self.u_cmd = wire_setpoint(u if np.all(np.isfinite(u)) else np.zeros(3), self.mission.plant.u_max_m_s2)
-        self.stats.standby_steps += 1
-        self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
-        sigma_h = float(np.sqrt(max(posterior.cov[0, 0] + posterior.cov[1, 1], 0.0)))
-        for name, value in (("ess", posterior.ess), ("mode", MODE_CODES["standby"]), ("sigma_h_m", sigma_h),
-                            ("in_target", 0.0)):
-            self.link.send_named_float(t_ms, name, value)
-        self.write_checkpoint()
         if t_ms >= self._next_snapshot_ms:
             self.write_snapshot(posterior)
             self._next_snapshot_ms = t_ms + self.snapshot_every_ms
@@ -761,12 +518,12 @@ class CompanionService:
             profile["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
             self.write_failures.attempt("companion_profile.json", (self.log_dir / "companion_profile.json").write_text,
                                         json.dumps(profile, indent=2) + "\n")
-        s = self.stats
+        s, c, g = self.stats, self.estimator.counts, self.guard
         log.info("companion done: %d altimeter and %d velocity updates, %d control steps, %d fallbacks "
                  "(%d late), %d stale, %d no-measurement, %d refused, %d held as clock jumps (%d confirmed), "
                  "%d setpoints, %d filter resets, "
-                 "%d telemetry losses, signing refused %s; fallback causes %s", s.altimeter_updates, s.velocity_updates,
-                 s.control_steps, s.fallbacks, s.deadline_misses, s.stale_measurements, s.no_measurement,
-                 s.rejected_readings, s.held_readings, self.stream_clock.jumps, s.setpoints_sent, s.filter_resets,
-                 s.telemetry_losses, dict(getattr(self.link, "signature_rejections", {})) or "nothing",
-                 s.fallback_causes or "none")
+                 "%d telemetry losses, signing refused %s; fallback causes %s", c.altimeter_updates, c.velocity_updates,
+                 s.control_steps, g.fallbacks, g.deadline_misses, c.stale_measurements, c.no_measurement,
+                 c.rejected_readings, c.held_readings, self.estimator.stream_clock.jumps, s.setpoints_sent,
+                 c.filter_resets, s.telemetry_losses, dict(getattr(self.link, "signature_rejections", {})) or "nothing",
+                 g.causes or "none")

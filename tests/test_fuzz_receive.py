@@ -593,7 +593,7 @@ class CompanionRig:
         mission, terrain = _detour()
         self.mission = mission
         self.service = CompanionService(mission, terrain, self.link, policy_name="alpha")
-        self.service.readings_wait_s = readings_wait_s
+        self.service.ticker.wait_s = readings_wait_s
         # The vehicle has no mission (what the sim's vehicle answers to the companion's download).
         vehicle_mav = mavlink.MAVLink(None, srcSystem=VEHICLE_IDS[0], srcComponent=VEHICLE_IDS[1])
         self.service.vehicle_mission.start(0.0)
@@ -618,7 +618,7 @@ class CompanionRig:
         for msg in messages:
             if self.service.handle(msg):
                 self.service._after_measurements()
-        if self.service._control_due_since is not None:
+        if self.service.ticker.waiting_since is not None:
             self.service._after_measurements()
 
     def captured(self) -> list:
@@ -655,9 +655,10 @@ def _fuzz_companion(batches: list[Batch], wait: float) -> None:
             rig.captured()
             _assert_admissible(rig.service.u_cmd)
         assert len(rig.setpoints) == rig.service.stats.setpoints_sent
-        stats = rig.service.stats
-        event(f"companion: altimeter updates {min(stats.altimeter_updates, 3)}+, "
-              f"velocity updates {min(stats.velocity_updates, 3)}+, control steps {min(stats.control_steps, 2)}+")
+        counts = rig.service.estimator.counts
+        event(f"companion: altimeter updates {min(counts.altimeter_updates, 3)}+, "
+              f"velocity updates {min(counts.velocity_updates, 3)}+, "
+              f"control steps {min(rig.service.stats.control_steps, 2)}+")
 
 
 @FUZZ
@@ -700,12 +701,13 @@ def test_companion_ignores_foreign_and_stale_readings_and_answers_the_vehicle():
     vehicle, stranger = _mav(VEHICLE_IDS), _mav((1, 2))
     with companion_rig(readings_wait_s=0.25) as rig:
         rig.step(rig.deliver(_altitude(stranger, 0, 400.0)) + rig.deliver(_velocity(stranger, 0)))
-        assert rig.service.stats.altimeter_updates == 0 and rig.captured() == []
+        assert rig.service.estimator.counts.altimeter_updates == 0 and rig.captured() == []
         # The tick at t = 0 is decided once both of its readings are in: one admissible setpoint.
         rig.step(rig.deliver(_altitude(vehicle, 0, 400.0)))
         assert rig.service.stats.control_steps == 0 and rig.captured() == []
         rig.step(rig.deliver(_velocity(vehicle, 0)))
-        assert rig.service.stats.altimeter_updates == 1 and rig.service.stats.velocity_updates == 1
+        counts = rig.service.estimator.counts
+        assert counts.altimeter_updates == 1 and counts.velocity_updates == 1
         assert rig.service.stats.control_steps == 1
         rig.captured()
         assert [m.time_boot_ms for m in rig.setpoints] == [0]
@@ -715,7 +717,7 @@ def test_companion_ignores_foreign_and_stale_readings_and_answers_the_vehicle():
         assert [m.time_boot_ms for m in rig.setpoints] == [0, 100] and rig.service.stats.control_steps == 1
         # A repeated and an older reading are counted as stale and change nothing.
         rig.step(rig.deliver(_altitude(vehicle, 100_000, 400.0) + _velocity(vehicle, 50_000)))
-        assert rig.service.stats.stale_measurements == 2 and rig.service.stats.altimeter_updates == 2
+        assert counts.stale_measurements == 2 and counts.altimeter_updates == 2
         assert rig.captured() == []
 
 

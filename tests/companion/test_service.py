@@ -104,7 +104,7 @@ def test_new_readings_update_the_filter_and_answer(service):
     assert kinds.count("send_setpoint") == 1 and "send_odometry" in kinds
     stamp, u = service.link.sent[[n for n, _ in service.link.sent].index("send_setpoint")][1]
     assert stamp == 0 and np.all(np.isfinite(u)) and np.linalg.norm(u) <= 2.0 + 1e-9
-    assert service.stats.altimeter_updates == 1 and service.stats.velocity_updates == 1
+    assert service.estimator.counts.altimeter_updates == 1 and service.estimator.counts.velocity_updates == 1
 
 
 def test_stale_duplicate_and_foreign_readings_are_ignored(service):
@@ -113,21 +113,21 @@ def test_stale_duplicate_and_foreign_readings_are_ignored(service):
     assert service.handle(altitude(1.0, 400.0)) is False  # duplicate
     assert service.handle(altitude(0.5, 400.0)) is False  # older than the last
     assert service.handle(velocity(0.9, (0.0, 0.0, 0.0))) is False
-    assert service.stats.stale_measurements == 3
+    assert service.estimator.counts.stale_measurements == 3
     assert service.handle(altitude(2.0, 400.0, mav=STRANGER)) is False  # not the vehicle
-    assert service.stats.altimeter_updates == 1
+    assert service.estimator.counts.altimeter_updates == 1
 
 
 def test_no_measurement_only_predicts(service):
     service.handle(altitude(0.0, 400.0))
     assert service.handle(altitude(0.5, -1.0)) is True
-    assert service.stats.no_measurement == 1 and service.filter.time_s == pytest.approx(0.5)
+    assert service.estimator.counts.no_measurement == 1 and service.estimator.filter.time_s == pytest.approx(0.5)
 
 
 def test_bad_velocity_covariance_falls_back_to_the_mission_sigma(service):
     assert service.handle(velocity(0.0, (1.0, 0.0, 0.0), cov=(1, 5, 0, 0, 1, 0, 0, 0, 1))) is True
     assert service.handle(velocity(0.1, (1.0, 0.0, 0.0), cov=(float("nan"),) * 9)) is True
-    assert service.stats.velocity_updates == 2
+    assert service.estimator.counts.velocity_updates == 2
 
 
 def test_non_finite_policy_output_falls_back_to_alpha(service):
@@ -143,7 +143,7 @@ def test_non_finite_policy_output_falls_back_to_alpha(service):
     service.handle(altitude(0.0, 400.0))
     service.handle(velocity(0.0, (0.0, 0.0, 0.0)))
     service._after_measurements()
-    assert service.stats.fallbacks == 1
+    assert service.guard.fallbacks == 1
     np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean), rtol=2e-6)
 
 
@@ -158,7 +158,7 @@ def test_control_waits_for_every_reading_of_the_tick(service):
 
 
 def test_control_goes_ahead_when_a_reading_is_lost(service):
-    service.readings_wait_s = 0.0
+    service.ticker.wait_s = 0.0
     service.handle(altitude(0.0, 400.0))
     service._after_measurements()
     assert service.stats.control_steps == 1
@@ -169,7 +169,7 @@ def test_a_reading_the_filter_refuses_does_not_stop_the_service(service):
     assert service.handle(velocity(0.0, (0.0, 0.0, 0.0), cov=(0.01, 1e-13, 0, 0, 0.01, 0, 0, 0, 0.01))) is True
     # Non-finite velocity: counted as no measurement, not raised.
     assert service.handle(velocity(0.1, (float("nan"), 0.0, 0.0))) is False
-    assert service.stats.velocity_updates == 1
+    assert service.estimator.counts.velocity_updates == 1
 
 
 def _tick(service, t_s, clearance, v=(0.0, 0.0, 0.0)):
@@ -213,12 +213,12 @@ def test_a_solve_over_its_deadline_applies_alpha_only_on_a_wall_clock_budget(bud
     _tick(service, 0.0, 400.0)
     named = [a for n, a in service.link.sent if n == "send_named_float"]
     if budget == "wall":
-        assert service.stats.deadline_misses == 1 and service.stats.fallbacks == 1
-        assert service.stats.fallback_causes == {"deadline": 1}
+        assert service.guard.deadline_misses == 1 and service.guard.fallbacks == 1
+        assert service.guard.causes == {"deadline": 1}
         assert any(a[1] == "fb_cause" and a[2] == 2.0 for a in named)
         np.testing.assert_allclose(service.u_cmd, service.feedback.control(service.posterior.mean), rtol=2e-6)
     else:
-        assert service.stats.deadline_misses == 0 and service.stats.fallbacks == 0
+        assert service.guard.deadline_misses == 0 and service.guard.fallbacks == 0
         assert not any(a[1] == "fb_cause" for a in named)
         np.testing.assert_allclose(service.u_cmd, [1.0, 1.0, 0.0], rtol=1e-6)
 
@@ -235,13 +235,13 @@ def test_a_lost_filter_is_reinitialised_and_reported(service):
     """Readings 300 m off every particle: the updates are skipped (degenerate) until the monitor redraws the cloud."""
     for k in range(0, 11):
         _tick(service, k * 0.1, 400.0)
-    assert service.stats.filter_resets == 0
+    assert service.estimator.counts.filter_resets == 0
     for k in range(11, 60):  # 4.9 s of impossible readings
         _tick(service, k * 0.1, 5000.0)
-    assert service.stats.filter_resets >= 1
+    assert service.estimator.counts.filter_resets >= 1
     texts = [a[0] for n, a in service.link.sent if n == "send_statustext"]
     assert any(t.startswith("filter lost (") for t in texts)
-    assert service.filter.n_degenerate_updates >= 30
+    assert service.estimator.filter.n_degenerate_updates >= 30
 
 
 def test_checkpoint_then_resume_bridges_the_gap(tmp_path):
@@ -254,11 +254,11 @@ def test_checkpoint_then_resume_bridges_the_gap(tmp_path):
     mean_before = first.posterior.mean.copy()
     again = with_empty_mission(CompanionService(mission, terrain, FakeLink(), log_dir=tmp_path, resume=True))
     assert again.handle(altitude(5.0, 400.0)) is False  # waits for a velocity reading
-    assert again.stats.skipped_while_resuming == 1
+    assert again.estimator.counts.skipped_while_resuming == 1
     assert again.handle(velocity(5.0, (2.0, 0.0, 0.0))) is True
     assert again.resumed_from == "checkpoint"
     # 3 s after the checkpoint (t = 2.0 s) at 2 m/s north: about 6 m further north.
-    assert again.filter.time_s == pytest.approx(5.0)
+    assert again.estimator.filter.time_s == pytest.approx(5.0)
     assert again.posterior.mean[0] - mean_before[0] == pytest.approx(6.0, abs=2.0)
     assert abs(again.posterior.mean[1] - mean_before[1]) < 2.0
 
