@@ -2,7 +2,7 @@
 
 A vehicle flies straight and level over the map's centre at 10 m/s (noise-free truth, ``u = 0``) with a
 10 Hz radar altimeter (sigma 2 m) and, for the as-flown configuration, a 10 Hz velocity sensor
-(sigma 0.1 m/s). Every filter starts from the DESIGN section 10 prior (300 m horizontal, 20 m
+(sigma 0.1 m/s). Every filter starts from the default prior (300 m horizontal, 20 m
 vertical, 1 m/s, independent Gaussians) centred on the truth, and every filter of one particle count
 N gets the *same* readings (one seeded draw per N). A cycle is one 0.1 s step; its time is the
 wall-clock time of the call(s) that do it, measured with ``time.perf_counter`` around each step

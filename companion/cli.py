@@ -3,7 +3,7 @@
     dualnav-companion --mission missions/detour.toml --connect udpout:127.0.0.1:14600
 
 It runs the particle filter and the chosen policy against any MAVLink vehicle that follows the
-contract of DESIGN section 9 and sends acceleration setpoints back. User errors (a bad mission, a
+contract (docs/contract.md) and sends acceleration setpoints back. User errors (a bad mission, a
 missing map, a connection that cannot be opened) print one line and exit with status 2; the URL
 (:mod:`link.connection_url`), the log folder and the filter's memory (:mod:`missions.filter_memory`)
 are checked before the link is opened or the filter allocated.

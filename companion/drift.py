@@ -1,8 +1,8 @@
-r"""The stochastic drift constraint on the first control (DESIGN section 6, derived).
+r"""The stochastic drift constraint on the first control (derived; docs/design.md, 'Lyapunov drift').
 
 Stopping-point noise
 --------------------
-The plant (DESIGN section 3) over one control period ``Δ`` is ``x+ = A x + B u + ξ`` with
+The plant (docs/design.md, 'Plant') over one control period ``Δ`` is ``x+ = A x + B u + ξ`` with
 ``ξ = (ξ_p, ξ_v) ~ N(0, diag(σ_p² I3, σ_v² I3))``, ``a = exp(-c Δ)``, ``d_u = (1 - a)/c``:
 
 .. math::

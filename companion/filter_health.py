@@ -40,7 +40,7 @@ Lost (:class:`FilterHealthMonitor`), any of, in measurement time (the readings' 
     from a mean of 1 it takes 13 clipped readings within a window (1.3 s at 10 Hz) to reach 4.
 
 Measured (ours; the filter as flown, N = 5000 with the 50 000-particle acquisition, marginalised
-down, 10 Hz, the plant of DESIGN section 10; scratch runs, not a test): over 9 healthy flights
+down, 10 Hz, the default plant of docs/design.md, 'Defaults'; scratch runs, not a test): over 9 healthy flights
 (jacksboro 6 x 600 s, detour 3 x 900 s, acquisition from the 300 m prior included) the largest
 full-window mean NIS was 1.62, the smallest ESS/N 0.033 (a first reading) and no update was
 degenerate: no false verdict, margins 2.5 on (c) and 16 on (b).

@@ -1,4 +1,4 @@
-r"""Posterior Fisher information for terrain-aided navigation (DESIGN section 7).
+r"""Posterior Fisher information for terrain-aided navigation (docs/design.md, 'Fisher information').
 
 Tichavský, Muravchik and Nehorai (1998) give a recursion for the posterior (Bayesian) information
 matrix ``J_k`` whose inverse bounds the mean square error of any estimator,
@@ -32,7 +32,7 @@ gradient would see none).
 Scalar costs of ``J`` (``g_fish``, :data:`G_FISH_KINDS`): ``"A"`` (default) ``tr([J⁻¹]_ne)``, the
 bound on the horizontal mean square error; ``"D"`` ``-log det J``; ``"T"`` ``-tr J``.
 
-Rough floor (derived, DESIGN section 7): a horizontal axis following a random walk of variance
+Rough floor (derived): a horizontal axis following a random walk of variance
 ``σ_p²`` per step, observed through slopes of mean square ``ḡ²`` with altimeter noise ``σ_alt``,
 settles at variance ``P`` solving ``P² + σ_p² P = σ_p² σ_alt²/ḡ²``, i.e. ``P ≈ σ_p σ_alt / ḡ``; for an
 isotropic slope of magnitude ``g`` (``ḡ² = g²/2`` per axis) the std is ``(2 σ_p² σ_alt² / g²)^{1/4}``.

@@ -1,4 +1,4 @@
-r"""Lyapunov function, stabilising feedback and target set (DESIGN section 6, derived).
+r"""Lyapunov function, stabilising feedback and target set (derived; docs/design.md, 'Lyapunov function').
 
 The paper's literal ``V(X) = exp(||X||)`` cannot satisfy its own drift condition on the damped
 double integrator, so we work in stopping-point coordinates. With the zero-order-hold plant
@@ -67,7 +67,7 @@ def alpha_control(x: np.ndarray, target: np.ndarray, damping_c: float, period_s:
 class StabilisingFeedback:
     """The stabilising feedback, Lyapunov function and target set for one mission.
 
-    Build it with :meth:`from_parameters`; every quantity of DESIGN section 6 that does not need
+    Build it with :meth:`from_parameters`; every quantity of the module docstring that does not need
     the noise distribution is a property here (``λ_min`` needs ``M(θ)`` and lives with the drift
     constraint).
     """

@@ -2,15 +2,15 @@
 
 The posterior of the state ``X = (n, e, d, vn, ve, vd)`` is approximated by N weighted particles,
 ``mu^N = sum_l w_l delta_{x_l}``, with the estimate ``x_hat = sum_l w_l x_l`` (normalised weights;
-the paper prints a stray ``1/N``, DESIGN section 2). Arrays: particles (N, 6), weights (N,).
+the paper prints a stray ``1/N``; docs/design.md, 'Particle filter'). Arrays: particles (N, 6), weights (N,).
 
 One cycle, for a measurement ``y`` at time ``t``:
 
 1. **Prediction** from the filter's time to ``t`` with the interval ``dt`` actually elapsed
-   (DESIGN section 3): ``x_l <- A(dt) x_l + B(dt) u + xi_l``, ``xi_l ~ N(0, Q(dt))``, vectorised as
+   (docs/design.md, 'Plant'): ``x_l <- A(dt) x_l + B(dt) u + xi_l``, ``xi_l ~ N(0, Q(dt))``, vectorised as
    ``A S + L E + (B u) 1^T`` on the state-major cloud ``S = X^T`` (6, N), with ``E`` (6, N)
    standard normal draws and ``L L^T = Q(dt)``; ``u`` is the control held over the interval.
-2. **Correction** in log space (DESIGN section 5): ``log w_l += -1/2 r_l^T R^-1 r_l`` with the
+2. **Correction** in log space: ``log w_l += -1/2 r_l^T R^-1 r_l`` with the
    residual ``r_l = y - h(x_l)``; then subtract the maximum, exponentiate and normalise. Two
    measurement functions:
 

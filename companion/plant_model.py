@@ -1,4 +1,4 @@
-"""The plant model of DESIGN section 3, discretised exactly for any interval.
+"""The plant model (docs/design.md, 'Plant'), discretised exactly for any interval.
 
 State ``X = (n, e, d, vn, ve, vd)`` in the local NED frame (metres, m/s); control
 ``u = (an, ae, ad)`` in m/s², gravity already compensated. Per axis the continuous model is
@@ -26,7 +26,7 @@ both coefficients are evaluated through ``phi_1(x) = (1 - e^{-x})/x`` and
 ``phi_2(x) = (x - 1 + e^{-x})/x²`` with ``x = c dt``, by a Taylor series near ``x = 0``, so no
 division by zero and no cancellation.
 
-Process noise (the model's convention, DESIGN section 3 and 10): ``sigma_p`` and ``sigma_v`` are the
+Process noise (the model's convention, docs/design.md, 'Plant'): ``sigma_p`` and ``sigma_v`` are the
 standard deviations per control period ``Δ``; over an interval ``dt`` the variance grows linearly,
 ``Q(dt) = (dt/Δ) diag(sigma_p² I, sigma_v² I)``. The filter predicts over the actual interval
 between two measurements, so a lost packet only means a longer prediction with a larger ``Q``.
@@ -37,7 +37,7 @@ The observation of the radar altimeter is ``y = -d - h_m(n, e)`` (height above t
 Usage::
 
     from dualnav.companion.plant_model import PlantModel
-    model = PlantModel()                      # DESIGN section 10 defaults
+    model = PlantModel()                      # the mission defaults (docs/design.md, 'Defaults')
     A, B = model.transition(0.1)              # (6, 6), (6, 3)
     x_next = model.predict_mean(x, u, 0.1)    # x (6,) or (N, 6), u (3,)
 """
@@ -142,7 +142,7 @@ def height_above_terrain(states: np.ndarray, terrain) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PlantModel:
-    """The plant of DESIGN section 3 with the defaults of section 10.
+    """The plant ``p' = v``, ``v' = u - c v + w`` with the mission defaults (docs/design.md, 'Defaults').
 
     Attributes:
         damping_c: linear velocity damping ``c``, 1/s (>= 0).

@@ -29,7 +29,8 @@ log = logging.getLogger(__name__)
 __all__ = ["AlphaPolicy", "POLICIES", "make_policy"]
 
 class AlphaPolicy:
-    """Certainty-equivalent stabilising feedback: ``u = α(x̂)`` (DESIGN section 6)."""
+    """Certainty-equivalent stabilising feedback: ``u = α(x̂) = -(1/b_z) sat_r(z)`` (docs/design.md, 'Lyapunov
+    function')."""
 
     name = "alpha"
 

@@ -7,7 +7,7 @@ particle ``i`` is unbiased, ``E[N_i] = N w_i``. All schemes here invert the cumu
 ``p_k`` with ``C_{i-1} <= p_k < C_i`` (``numpy.searchsorted(C, p, side="right")``). They differ in
 how the points are drawn:
 
-- systematic (default, DESIGN section 5): one uniform ``U``, ``p_k = (k + U)/N``. Each particle
+- systematic (default): one uniform ``U``, ``p_k = (k + U)/N``. Each particle
   gets ``floor(N w_i)`` or ``ceil(N w_i)`` offspring: the lowest resampling noise of the three.
 - stratified: one uniform per stratum, ``p_k = (k + U_k)/N``.
 - multinomial: N independent uniforms, ``N_i ~ Multinomial(N, w)``; the reference scheme.

@@ -66,7 +66,7 @@ def build_feedback(mission: Mission) -> StabilisingFeedback:
 
 
 def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> ParticleFilter:
-    """The particle filter of DESIGN section 5 from the mission's prior, plant and filter settings."""
+    """The particle filter (docs/design.md, 'Particle filter') from the mission's prior, plant and filter settings."""
     p, f = mission.plant, mission.filter
     model = PlantModel.from_spec(p)
     return ParticleFilter(model, terrain, f.n_particles, mission.prior.mean, mission.prior.std, rng,

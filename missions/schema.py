@@ -173,7 +173,7 @@ WAYPOINT_KINDS = ("waypoint", "loiter", "land", "return")
 
 @dataclass(frozen=True)
 class PlantSpec:
-    """``[plant]``: the plant model of DESIGN section 3 (``p' = v``, ``v' = u - c v + w``)."""
+    """``[plant]``: the plant model (docs/design.md, 'Plant': ``p' = v``, ``v' = u - c v + w``)."""
 
     control_period_s: float = 1.0
     damping_c: float = 0.1
@@ -194,7 +194,7 @@ class SensorSpec:
 
 @dataclass(frozen=True)
 class FilterSpec:
-    """``[filter]``: particle filter settings (DESIGN section 5)."""
+    """``[filter]``: particle filter settings (docs/design.md, 'Particle filter')."""
 
     n_particles: int = 5000
     resample_threshold: float = 0.5

@@ -1,6 +1,6 @@
 """Process noise of the truth simulator: discrete draws added to the state.
 
-The plant (DESIGN section 3) is, per axis,
+The plant (docs/design.md, 'Plant') is, per axis,
 
 .. math::
 
@@ -75,7 +75,7 @@ def zoh_gains(damping_c: float, interval_s: float) -> tuple[float, float, float]
     Returns ``(a, d, e)`` with ``a = exp(-c h)``, ``d = (1 - a)/c``, ``e = (h - d)/c`` so that a
     constant ``w`` held over ``h`` maps ``(p, v)`` to ``(p + d v + e w, a v + d w)``. Evaluated
     through ``phi_1``, ``phi_2`` (no division by ``c``): exact at ``c = 0`` (``d = h``,
-    ``e = h²/2``). The plant matrices of DESIGN section 3 are ``A = [[I, d I], [0, a I]]``,
+    ``e = h²/2``). The plant matrices (docs/design.md, 'Plant') are ``A = [[I, d I], [0, a I]]``,
     ``B = [[e I], [d I]]``.
     """
     c = float(damping_c)

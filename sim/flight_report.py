@@ -1,6 +1,6 @@
 """What a flight's logs say: estimation errors, the summary, and reading a flight folder back.
 
-Figures of merit (DESIGN section 10):
+Figures of merit (docs/design.md, 'Figures of merit'):
 
 - estimation error ``e(t) = ||p̂_ne(t) - p_ne(t)||``: the companion's published estimate (ODOMETRY)
   against the truth at the same sim time;

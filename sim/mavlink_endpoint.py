@@ -3,7 +3,7 @@
 Two roles, as in pymavlink's ``udpin:`` / ``udpout:``:
 
 - bound (``udpin``): listens on ``host:port`` and only sends to the peer it has heard from
-  (whoever binds must hear first, DESIGN section 9);
+  (whoever binds must hear first: a ``udpin:`` endpoint only sends to peers it has heard from);
 - connecting (``udpout``): sends to a fixed ``host:port`` (the GCS output).
 
 Encoding and decoding use pymavlink's ``common`` dialect in MAVLink 2 (``MAVLink.send`` keeps the

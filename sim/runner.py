@@ -461,7 +461,7 @@ def counter_total(values) -> int:
 
 def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int | None,
                   companion: CompanionProcess | None = None) -> dict:
-    """The ``summary.json`` fields (figures of merit named as in DESIGN section 10)."""
+    """The ``summary.json`` fields (figures of merit named as in docs/design.md, 'Figures of merit')."""
     truth, est_mean, series = _errors_of(flight)
     target = flight.final_target()
     final_state = flight.plant.state

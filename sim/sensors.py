@@ -2,7 +2,7 @@
 
 - Radar altimeter: ``y_alt = -d - h_m(n, e) + ε``, ``ε ~ N(0, σ_alt²)``: height above the terrain
   under the true position. Over a point outside the map there is nothing to measure: the reading is
-  ``None`` and goes out as ``bottom_clearance = -1`` ("no measurement", DESIGN section 9).
+  ``None`` and goes out as ``bottom_clearance = -1`` ("no measurement", docs/contract.md).
 - Velocity sensor: ``y_v = v + ε_v``, ``ε_v ~ N(0, σ_v² I₃)``, in NED.
 
 Each sensor draws from its own generator so the draws of one do not shift the other's.

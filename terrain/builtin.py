@@ -1,9 +1,9 @@
 """Built-in terrain maps, by name: ``BUILTIN_MAPS[name]()`` returns a cached :class:`TerrainMap`.
 
-- ``"detour"``: the default mission's synthetic map (DESIGN §10, :func:`terrain.synthetic.detour_map`):
+- ``"detour"``: the default mission's synthetic map (:func:`terrain.synthetic.detour_map`):
   north, east in 0..8000 m, a flat 300 m plateau over ``|east - 4000| <= 1000``, rough relief beside.
 - ``"jacksboro"``: matplotlib's sample DEM ``jacksboro_fault_dem.npz`` (real terrain, 3 arc-second,
-  Tennessee; DESIGN §11) read by the ``.npz`` loader, local origin at its south-west sample
+  Tennessee) read by the ``.npz`` loader, local origin at its south-west sample
   (36.44667 N, 84.41333 W): north 0..31 718 m, east 0..30 034 m on a 92.47 m x 74.71 m grid
   (344 x 403), elevation 236..1076 m.
 

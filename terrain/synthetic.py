@@ -1,4 +1,4 @@
-"""Synthetic terrain: smooth random relief and the built-in ``detour`` map (DESIGN §10).
+"""Synthetic terrain: smooth random relief and the built-in ``detour`` map (docs/maps.md).
 
 Random relief
 -------------
@@ -207,7 +207,7 @@ def detour_map_from_recipe(recipe: DetourRecipe) -> TerrainMap:
 
 
 def detour_map() -> TerrainMap:
-    """The default mission's map (DESIGN §10), built from ``terrain/data/detour.toml``.
+    """The default mission's map (docs/maps.md), built from ``terrain/data/detour.toml``.
 
     8 km square on a 25 m grid (north, east in 0..8000 m); a flat plateau at exactly 300 m over
     ``|east - 4000| <= 1000`` for all north, a C^∞ transition 400 m wide, rough relief (std 40 m,

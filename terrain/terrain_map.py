@@ -1,6 +1,6 @@
 """A terrain elevation map on a local NED grid, with a C² bicubic spline interpolant.
 
-The map holds elevations above mean sea level on a regular grid of the local frame (DESIGN §2):
+The map holds elevations above mean sea level on a regular grid of the local frame (docs/design.md, 'Conventions'):
 
 - ``north_m``: ``(nr,)`` strictly ascending, evenly spaced, metres north of the map origin;
 - ``east_m``: ``(nc,)`` strictly ascending, evenly spaced, metres east of the map origin;

@@ -1,4 +1,4 @@
-"""Fuzz both MAVLink receive paths (DESIGN section 9) over real UDP sockets on 127.0.0.1.
+"""Fuzz both MAVLink receive paths (docs/contract.md) over real UDP sockets on 127.0.0.1.
 
 What is fed, per datagram (``hypothesis``, derandomised so CI sees the same examples every run):
 

@@ -1,4 +1,4 @@
-"""Drift constraint of DESIGN section 6: M(θ), λ_min, the drift bound of α, validation, CasADi twin."""
+"""Drift constraint (docs/design.md, 'Lyapunov drift'): M(θ), λ_min, the drift bound of α, validation, CasADi twin."""
 
 import math
 
@@ -11,7 +11,7 @@ from dualnav.companion.drift import (DriftConstraint, DriftConstraintError, lamb
                                       stopping_point_noise)
 from dualnav.companion.plant_model import discretise
 
-# DESIGN section 10 numbers.
+# The mission defaults (docs/design.md, 'Defaults').
 C, DT, UMAX, R_M = 0.1, 1.0, 2.0, 20.0
 SIGMA_P, SIGMA_V = 1.0, 0.1
 THETA, LAM, N_DR = 0.2, 0.9, 100
@@ -77,7 +77,7 @@ def test_lambda_min_at_design_numbers(drift):
     """``M(θ)`` by Monte Carlo (2e5 draws, relative standard error 0.25/sqrt(2e5) ≈ 6e-4) agrees with a
     quadrature to 0.5 %; ``λ_min = exp(-θ ρ r) M ≈ 0.233`` (tolerance 0.003, ≈ 20 standard errors).
 
-    DESIGN's "≈ 0.26" is the same M with ``ρ ≈ 0.5`` (``d_u ≈ Δ``); the exact ``ρ = 1 - κ d_u/b_z = 0.524``
+    The first estimate, "≈ 0.26", is the same M with ``ρ ≈ 0.5`` (``d_u ≈ Δ``); the exact ``ρ = 1 - κ d_u/b_z = 0.524``
     gives 0.233. Both are checked, so a change of either number shows here.
     """
     fb = drift.feedback

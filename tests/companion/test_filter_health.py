@@ -1,6 +1,6 @@
 """Filter health: ``ParticleFilter.reinitialise``, the altimeter innovation, the lost-filter monitor.
 
-Flights here are the filter as flown (10 Hz altimeter and velocity, the DESIGN section 10 plant) over
+Flights here are the filter as flown (10 Hz altimeter and velocity, the default plant) over
 a real :class:`terrain.TerrainMap`: smooth random relief (:func:`terrain.synthetic_map`, 40 m or
 100 m relief, 200 m correlation length) or a flat map. The truth follows the plant model with its
 own process noise (the readings are consistent with the filter's model); a lost filter is made by
@@ -26,7 +26,7 @@ from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterErro
 from dualnav.companion.plant_model import PlantModel, height_above_terrain
 from dualnav.terrain import TerrainMap, synthetic_map
 
-MODEL = PlantModel()  # DESIGN section 10: c = 0.1 1/s, sigma_p = 1 m, sigma_v = 0.1 m/s per second
+MODEL = PlantModel()  # the defaults: c = 0.1 1/s, sigma_p = 1 m, sigma_v = 0.1 m/s per second
 SIGMA_ALT = 2.0
 SIGMA_V = 0.1
 DT = 0.1
@@ -461,7 +461,7 @@ def test_reading_far_from_the_terrain_gets_a_verdict_after_3_s(flat):
     assert min(nis) > 1000.0
 
 
-PRIOR_STD = np.array([300.0, 300.0, 20.0, 1.0, 1.0, 1.0])  # DESIGN section 10
+PRIOR_STD = np.array([300.0, 300.0, 20.0, 1.0, 1.0, 1.0])  # the default prior (docs/design.md, 'Defaults')
 
 
 @pytest.mark.parametrize("marginalise_down", [False, True])

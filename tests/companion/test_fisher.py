@@ -1,5 +1,6 @@
 """Tests of companion.fisher: the information recursion against a Kalman filter, scenario averaging,
-flat and rough terrain against the rough floor of DESIGN section 7, g_fish kinds, CasADi twins, PCRB."""
+flat and rough terrain against the rough floor (docs/design.md, 'Fisher information'), g_fish kinds, CasADi
+twins, PCRB."""
 
 import casadi
 import numpy as np
@@ -106,7 +107,7 @@ def test_constant_gradient_along_one_axis_matches_the_floor_only_with_sign_chang
     """A constant plane gradient g along north: the altimeter sees only d + g n, so north is
     confounded with height and stays near σ_d/g (measured 167 m for g = 0.1) instead of the floor;
     with the sign of the gradient varying (scenarios ±g) north settles at (σp² σalt² / g²)^(1/4)
-    (measured ratio 0.99), i.e. within a factor 2^(1/4) of the DESIGN formula (2 σp² σalt² / g²)^(1/4)."""
+    (measured ratio 0.99), i.e. within a factor 2^(1/4) of the rough-floor formula (2 σp² σalt² / g²)^(1/4)."""
     transition, process_cov, measurement_cov, prior_cov = model
     slope = 0.1
     design_floor = (2 * SIGMA_P**2 * SIGMA_ALT**2 / slope**2) ** 0.25

@@ -1,4 +1,4 @@
-"""Stabilising feedback α, Lyapunov function s and target set C (DESIGN section 6)."""
+"""Stabilising feedback α, Lyapunov function s and target set C (docs/design.md, 'Lyapunov function')."""
 
 import numpy as np
 import pytest

@@ -22,7 +22,7 @@ def zoh_by_matrix_exponential(damping_c: float, dt_s: float) -> tuple[np.ndarray
 @pytest.mark.parametrize(
     ("damping_c", "dt_s"),
     [
-        (0.1, 1.0),  # DESIGN section 10 default
+        (0.1, 1.0),  # the mission default
         (0.1, 0.1),  # one sensor period at 10 Hz
         (0.1, 3.7),  # several lost packets
         (2.0, 0.5),

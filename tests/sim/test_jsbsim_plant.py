@@ -1,4 +1,4 @@
-"""The JSBSim truth plant against the exact discrete plant model of DESIGN section 3."""
+"""The JSBSim truth plant against the exact discrete plant model (docs/design.md, 'Plant')."""
 
 import math
 import time
@@ -9,7 +9,7 @@ import pytest
 
 from dualnav.sim.jsbsim_plant import JSBSIM_ROOT, JSBSimPlant, PlantError, _silence_jsbsim
 
-C = 0.1  # damping (1/s), DESIGN section 10
+C = 0.1  # damping (1/s), the mission default
 STEP_S = 0.1  # plant.step duration used by the sim
 ORIGINS = [(45.0, 7.0, 500.0), (-33.9, 151.2, 20.0), (0.5, -120.0, 1500.0), (68.0, 20.0, 300.0)]
 
@@ -65,7 +65,7 @@ def test_varied_commands_follow_the_discrete_model(origin):
     worst_p, worst_v, x_model = fly_against_model(plant, commands, hold_steps=10, c=C)
     assert plant.time_s == pytest.approx(120.0)
     assert np.ptp([x_model[2], -100.0]) > 1.0  # the flight did move vertically
-    # DESIGN asks for 0.5 m; measured about 1e-4 m (JSBSim's AB2 position lags at command jumps).
+    # The design asked for 0.5 m; measured about 1e-4 m (JSBSim's AB2 position lags at command jumps).
     assert worst_p < 0.01
     assert worst_v < 1e-6
 
@@ -155,7 +155,7 @@ def test_constructor_prints_nothing(capfd):
 
 
 def test_real_time_factor():
-    # DESIGN saw ~1400x; measured here 1000-1900x depending on load. A loose floor catches regressions.
+    # First measured ~1400x (Euler integrators); here 1000-1900x depending on load. A loose floor catches regressions.
     plant = JSBSimPlant(45.0, 7.0, 500.0, np.zeros(6), C)
     u = np.array([0.1, -0.2, 0.05])
     started = time.perf_counter()
