@@ -16,7 +16,7 @@ has the property that matters over a wide flat area: where every scenario sits o
 exact moments are zero with zero gradient (the optimiser cannot see the rough relief 1 km away and
 flies straight), while the smoothed field still slopes towards the relief.
 
-Resolution (measured, see the README's "What is flown"): the field is computed on its own lattices,
+Resolution (measured, see docs/notes/what-is-flown.md): the field is computed on its own lattices,
 never on the DEM's grid, so the MPC sees the same field on a 30 m and on a 2.5 km DEM of the same
 surface. The rule, from the physics of the plan (:func:`field_levels`):
 

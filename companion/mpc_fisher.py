@@ -7,7 +7,7 @@ At each control period, with the filter's posterior:
 - propagate ``X_{i+1}^l = A X_i^l + B u_i + ξ_i^l`` (affine in the controls);
 - information term, ``information_average``:
 
-  - ``"information"`` (the paper, DESIGN section 7): one posterior information recursion along the
+  - ``"information"`` (the paper): one posterior information recursion along the
     horizon, ``J_{i+1} = (Q + A J_i^{-1} A^T)^{-1} + (1/N_s) Σ_l E[H^T R^{-1} H](X_{i+1}^l)``, from
     ``J_0`` = the inverse of the particle covariance; stage term ``g_fish(J_i)/g_fish(J_0)``;
   - ``"criterion"`` (default, measured): each scenario its own recursion on its position ``(n, e, d)``
@@ -53,16 +53,17 @@ Once localised the policy applies ``α(x̂)``, and so it does inside ``C`` witho
 
 The NLP is built once per flight (CasADi MX, Ipopt with a
 limited-memory Hessian) with the scenarios, ``x̂``, ``J_0`` and the normaliser as parameters, and
-warm-started from the previous plan shifted by one step. A solve that fails, runs out of its CPU
-budget or returns a ``u0`` that violates the drift constraint (checked again in numpy) is reported
-as a failure, and the service applies ``α(x̂)``.
+warm-started from the previous plan shifted by one step. A solve that fails, runs out of its budget
+(Ipopt's 100 iterations; in real time also the wall-clock ``solve_deadline_s``, ``solve_budget``) or
+returns a ``u0`` that violates the drift constraint (checked again in numpy) is reported as a failure,
+and the service applies ``α(x̂)``.
 
 Solver variants (``solver_variant``, :data:`SOLVER_VARIANTS`; measured with ``benchmarks/bench_mpc.py``
 over 475 posteriors of a recorded jacksboro flight, ``N_s = 20``, ``T = 10``, ``N_dr = 50``, one core).
 Most of a solve is the map's B-spline (200 points per evaluation) and Ipopt's own L-BFGS algebra, in
-about equal parts, at ~50 iterations. The default, ``ipopt-lbfgs-mx-extended``, is the same
-algorithm as before (``ipopt-lbfgs-mx-wrapped``, still selectable) with three changes that leave the
-solutions alone:
+about equal parts, at ~50 iterations. ``ipopt-lbfgs-mx-extended`` is the same algorithm as before
+(``ipopt-lbfgs-mx-wrapped``, still selectable) with three changes that leave the solutions alone; the
+default, ``ipopt-lbfgs-mx`` (:data:`DEFAULT_SOLVER_VARIANT`), has the first two only (bit for bit):
 
 - the B-spline is mapped over the scenarios directly, the clamping to the map done on whole rows,
   instead of calling the field's wrapper function once per point (bit-identical when measured; to
@@ -71,9 +72,10 @@ solutions alone:
 - ``ipopt.limited_memory_aug_solver = "extended"``: the L-BFGS step from one factorisation of the
   augmented system instead of Sherman-Morrison updates (the same step up to rounding; ~0.85x).
 
-Median 64 -> 43 ms, p95 146 -> 95 ms. From the same start, ``u0`` agrees with the old path to ~1e-13
-(median) wherever both solve; along a flight's warm-start chain, rounding differences grow into another
-local minimum at a quarter to a third of the states, as they do for any rounding-level change (an SX
+Median 64 -> 43 ms, p95 146 -> 95 ms (``-extended``; the default: 50 / 113 ms, docs/results.md). From
+the same start, ``u0`` agrees with the old path to ~1e-13 (median) wherever both solve; along a
+flight's warm-start chain, rounding differences grow into another local minimum at a quarter to a third
+of the states, as they do for any rounding-level change (an SX
 graph of the same expressions: 25 %). ``codegen_dir`` compiles the NLP's
 functions to C once and caches the library (bit-identical, another ~0.75x; the C file carries the
 B-spline tables: minutes and ~5.5 GB to compile, per problem, since the drift samples and the target
@@ -116,7 +118,7 @@ from dualnav.companion.resampling import systematic_resample
 __all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
            "scenario_horizontal_criterion", "scenario_position_criterion"]
 
-#: How the scenarios enter the information term: ``"information"`` (the paper, DESIGN section 7: one
+#: How the scenarios enter the information term: ``"information"`` (the paper: one
 #: recursion on the scenario-averaged information, cost ``g_fish(J_i)``), ``"criterion"`` (each
 #: scenario its own recursion on ``(n, e, d)``, cost the scenarios' mean ``tr([J_l⁻¹]_ne)``) or
 #: ``"criterion-horizontal"`` (the same on ``(n, e)`` alone, which credits a constant slope).
@@ -129,7 +131,7 @@ INFORMATION_AVERAGES = ("information", "criterion", "criterion-horizontal")
 #:   B-spline was before; otherwise the same spline is evaluated on whole rows, the clamping too
 #:   done on whole rows (the same values, bit for bit);
 #: - ``solver``: ``ipopt`` (MUMPS: the only linear solver this build has) or ``sqpmethod`` with
-#:   ``qpsol`` (DESIGN section 8: ``max_iter_ls = 10``, ``convexify_strategy = "eigen-reflect"``);
+#:   ``qpsol`` (``max_iter_ls = 10``, ``convexify_strategy = "eigen-reflect"``);
 #: - ``hessian``: ``limited-memory`` (L-BFGS) or ``exact``;
 #: - ``options``: further nlpsol options (``calc_lam_p = False``: the parameters' multipliers are never
 #:   used, so do not compute them after each solve);
@@ -215,7 +217,8 @@ NO_SEEK_SET_M = float("inf")
 #: hovering vehicle's altimeter informs one direction only (its slope's), which the field, blurred by at
 #: least one stage's distance, cannot show: it credited hovering with information in both axes, and
 #: seeking vehicles hovered on one slope while their 2σ grew (lake-front seed 2: 50 to 140 m in 1000 s).
-#: At 0.2 a cruise at half the top speed outweighs its control cost (w_eco 0.1) twice over.
+#: At 0.2 a cruise at half the top speed outweighs its control cost (w_eco 0.1; missions default to 0.01)
+#: twice over.
 SEEK_SPEED_WEIGHT = 0.2
 #: Control steps the plan may sit on the seek set's edge before the set grows by half the plan's reach.
 SEEK_PINNED_STEPS = 30
@@ -510,7 +513,7 @@ class FisherDriftMpc:
                             "ipopt.hessian_approximation": variant["hessian"], "ipopt.tol": 1e-6,
                             "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100,
                             **ipopt_budget_options(self.solve_budget, solve_deadline_s)})
-        else:  # sqpmethod (DESIGN section 8: eigen-reflect convexification and a 10-step line search)
+        else:  # sqpmethod (eigen-reflect convexification and a 10-step line search)
             qp_options = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False,
                                    "error_on_fail": False},
                           "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 4000},

@@ -1,6 +1,6 @@
 """The truth plant: JSBSim integrates a point mass flown by three local-NED forces.
 
-What the closed loop obeys (DESIGN section 3), per axis of the flat local NED frame::
+What the closed loop obeys (docs/design.md, 'Plant'), per axis of the flat local NED frame::
 
     p' = v,    v' = u + w - c v
 
@@ -10,7 +10,7 @@ State ``(n, e, d, vn, ve, vd)`` in m and m/s; the frame's origin is the geodetic
 terrain map, its axes the north, east and down of the tangent plane there, and it stays flat
 (a terrain map is a flat metric grid): altitude above sea level is ``-d``.
 
-JSBSim (DESIGN section 4) integrates the vehicle: ``sim/aircraft/pointmass/pointmass.xml`` has no
+JSBSim (docs/design.md, 'Truth simulator') integrates the vehicle: ``sim/aircraft/pointmass/pointmass.xml`` has no
 aerodynamics, engines or ground contacts, only three ``<external_reactions>`` forces of frame
 ``LOCAL`` (north, east, down at the vehicle) at the CG, commanded in lbf through
 ``external_reactions/{north,east,down}/magnitude``. The autopilot in :class:`JSBSimPlant` sets
@@ -52,7 +52,7 @@ irrelevant to a force at the CG). Over one JSBSim step ``δ`` (default 0.01 s)::
 
 so a constant acceleration is integrated exactly, and the AB2 position lags only where the
 acceleration changes (error ``δ²/2 · Δa`` per change, ~1e-4 m for a 2 m/s² jump). Euler on
-both (DESIGN section 4) would shift the position by ``δ/2`` times the velocity change, a few
+both (the first choice, with jsbsim 1.3.3) would shift the position by ``δ/2`` times the velocity change, a few
 centimetres in two minutes.
 
 The damping is discretised exactly: per JSBSim step the autopilot commands
@@ -77,9 +77,11 @@ Against the exact discrete model ``x+ = A x + B u`` sampled every 0.1 s:
   1.0e-4 m, velocity within 1e-13 m/s;
 - 120 s at 20 m/s to 2.4 km from the origin with a vertical weave: position within 2.1e-5 m;
 - hovering 60 s at 2.4 km from the origin: drift below 1e-6 m;
-- the two-piece disturbance of :mod:`sim.disturbance` (``σp = 1 m``, ``σv = 0.1 m/s``, ``Δ = 1 s``)
-  moves the truth by the drawn ``xi`` to within 7e-4 m and 1e-14 m/s per period (the AB2 lag at
-  the three jumps of ``w``, accelerations of up to ~10 m/s²).
+- the two-piece disturbance acceleration that :mod:`sim.disturbance` used to realise (``σp = 1 m``,
+  ``σv = 0.1 m/s``, ``Δ = 1 s``) moved the truth by the drawn ``xi`` to within 7e-4 m and 1e-14 m/s
+  per period (the AB2 lag at the three jumps of ``w``, accelerations of up to ~10 m/s²). The process
+  noise is now a state increment at the end of each frame (:meth:`JSBSimPlant.perturb`), after which
+  the plant follows the discrete model from the new state (``test_perturb_adds_the_increment...``).
 
 For comparison, with the same plant: the local frame frozen at the origin (curvature ignored)
 puts the 2.4 km flight 1.5 m off; ``φ = 1`` costs 2.6 cm on the varied flight and 0.1 m on a

@@ -1,16 +1,17 @@
 """The vehicle's parameters, as a ground station reads and sets them (MAVLink's parameter protocol).
 
-=================  ==========  ========================================================  ===============
-name               unit        meaning                                                   set?
-=================  ==========  ========================================================  ===============
-``FS_SP_TIMEOUT``  s           setpoint loss: brake and hold after this long without     0.1-60
-                               a valid setpoint (``Autopilot.setpoint_timeout_s``)
-``FS_HB_TIMEOUT``  s           companion lost: hold after this long without its          0.5-300
-                               HEARTBEAT (``Autopilot.heartbeat_timeout_s``)
-``FS_LAND_AFTER``  s           land this long after the companion was lost; -1: never    -1, or 0-3600
-``U_MAX``          m/s²        the acceleration bound                                    read-only
-``DAMPING_C``      1/s         the plant's linear drag ``c``                             read-only
-=================  ==========  ========================================================  ===============
+===================  ==========  ========================================================  ===============
+name                 unit        meaning                                                   set?
+===================  ==========  ========================================================  ===============
+``FS_SP_TIMEOUT``    s           setpoint loss: brake and hold after this long without     0.1-60
+                                 a valid setpoint (``Autopilot.setpoint_timeout_s``)
+``FS_HB_TIMEOUT``    s           companion lost: hold after this long without its          0.5-300
+                                 HEARTBEAT (``Autopilot.heartbeat_timeout_s``)
+``FS_LAND_AFTER``    s           land this long after the companion was lost; -1: never    -1, or 0-3600
+``COM_DISARM_LAND``  s           disarm this long after touching down; -1: only when told  -1, or 0-3600
+``U_MAX``            m/s²        the acceleration bound                                    read-only
+``DAMPING_C``        1/s         the plant's linear drag ``c``                             read-only
+===================  ==========  ========================================================  ===============
 
 Every ``PARAM_SET`` gets exactly one answer (:meth:`ParameterTable.set`): the ``PARAM_VALUE`` of the
 parameter (its new value when set, its unchanged value when refused, which is how the protocol says
