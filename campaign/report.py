@@ -267,7 +267,7 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
 
 
 def markdown_table(report: dict) -> str:
-    """The per-policy table of ``campaign.json`` as GitHub Markdown (for the README and ``campaign.md``)."""
+    """The per-policy table of ``campaign.json`` as GitHub Markdown (for docs/results.md and ``campaign.md``)."""
     def cell(value, spec: str) -> str:
         return "–" if value is None else format(value, spec)
 

@@ -58,7 +58,7 @@ On a verdict the monitor forgets everything it has seen and gives no verdict, an
 evidence, for ``cooldown_s`` (10 s) of measurement time: the reinitialised cloud is expected to
 have a low ESS while it converges again.
 
-Mission keys (for a later ``[filter]`` section; each is ``health_`` + a :class:`HealthSettings` field,
+Mission keys (``[filter]``; each is ``health_`` + a :class:`HealthSettings` field,
 :meth:`HealthSettings.mission_keys`): ``health_degenerate_s``, ``health_ess_floor``,
 ``health_ess_collapse_s``, ``health_nis_window_s``, ``health_nis_threshold``, ``health_nis_clip``,
 ``health_cooldown_s``, ``health_widen_factor``.

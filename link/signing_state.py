@@ -37,7 +37,7 @@ Rules (:class:`SigningStateFile`; the arithmetic in the pure functions below):
    (read-only folder, full disk, lock busy) is logged once per kind through ``logging``, counted in
    :attr:`SigningStateFile.problems`, and the flight goes on (from the wall clock, if unreadable).
 
-What this does not cover (documented in the README):
+What this does not cover (documented in docs/robustness.md):
 
 - A process killed without clean-up (SIGKILL, power loss) loses up to its last second of timestamps.
   Its peer's record usually covers them (it saves what it accepted), but packets nobody accepted

@@ -2,7 +2,7 @@
 process over UDP on 127.0.0.1, real JSBSim and CasADi; then a resume that flies nothing.
 
 The flights are cut at 60 s of sim time to keep CI short; the full 30-run campaign is
-``dualnav-campaign --runs 30 --jobs 2`` (README, "Results").
+``dualnav-campaign --runs 30 --jobs 2`` (docs/results.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Slow: the jacksboro mission over ten seeds, the robustness figure the README reports.
+"""Slow: the jacksboro mission over ten seeds, the robustness figure docs/results.md reports.
 
 Run with ``python -m pytest --runslow tests/integration/test_filter_robustness.py`` (about 2.5 minutes
 here). Each seed changes the process and sensor noise and the filter's draws; the true start and the
