@@ -57,12 +57,12 @@ def with_empty_mission(service):
 
 @pytest.fixture
 def service():
-    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
     return with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink()))
 
 
 def test_no_decision_before_the_vehicles_mission_is_known():
-    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
     waiting = CompanionService(mission, load_map("jacksboro"), FakeLink())
     waiting.vehicle_mission.start(0.0)
     waiting.handle(altitude(0.0, 400.0))
@@ -77,7 +77,7 @@ def test_no_decision_before_the_vehicles_mission_is_known():
 def test_a_mission_item_becomes_the_target_and_the_leg_is_published():
     from dualnav.link.mission_items import MissionItem
 
-    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500)
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
     service = CompanionService(mission, load_map("jacksboro"), FakeLink())
     service.vehicle_mission.start(0.0)
     item = MissionItem.at_ned(0, mavlink.MAV_CMD_NAV_WAYPOINT, (2500.0, 1500.0, -800.0), service.origin)

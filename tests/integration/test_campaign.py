@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -113,6 +115,18 @@ def test_a_campaign_on_a_dask_cluster_gives_the_local_results(smoke, tmp_path):
     assert again.returncode == 0 and "0 flights to fly (6 complete already)" in again.stderr
 
 
+def _flight_in_the_air(since_wall: float) -> bool:
+    """A worker's flight folder (``$TMPDIR/dualnav-flight-*/flight``) written since ``since_wall`` holds truth rows."""
+    for path in Path(tempfile.gettempdir()).glob("dualnav-flight-*/flight/truth.csv"):
+        try:
+            stat = path.stat()
+        except FileNotFoundError:  # the flight ended and its folder went between the glob and the stat
+            continue
+        if stat.st_mtime >= since_wall and stat.st_size > 300:
+            return True
+    return False
+
+
 def test_flights_of_a_lost_worker_are_flown_again(tmp_path):
     import os
     import signal
@@ -132,13 +146,13 @@ def test_flights_of_a_lost_worker_are_flown_again(tmp_path):
         runner = threading.Thread(target=lambda: results.extend(run_campaign(
             mission, tmp_path / "c", 2, ["lq"], scheduler=cluster.scheduler_address)))
         runner.start()
-        victim, deadline = None, time.monotonic() + 60
+        victim, deadline, started_wall = None, time.monotonic() + 60, time.time()
         while victim is None and time.monotonic() < deadline:
             busy = [w for w, keys in client.processing().items() if keys]
-            if busy:
-                time.sleep(3.0)  # let its flight get going (a 120 s lq flight takes longer than this)
-                if client.processing().get(busy[0]):
-                    victim = busy[0]
+            # kill a worker once a flight is in the air: a worker flies in a temporary folder of its own
+            # (campaign.cluster), whose truth.csv gets a row a second of sim time
+            if busy and _flight_in_the_air(started_wall):
+                victim = busy[0]
             time.sleep(0.1)
         assert victim is not None, "no flight started on the cluster"
         os.kill(pids[victim], signal.SIGKILL)

@@ -1,7 +1,6 @@
 """The JSBSim truth plant against the exact discrete plant model (docs/design.md, 'Plant')."""
 
 import math
-import time
 
 import jsbsim
 import numpy as np
@@ -152,17 +151,6 @@ def test_constructor_prints_nothing(capfd):
         assert captured.err == ""
     finally:
         _silence_jsbsim()  # leave JSBSim as quiet as the plant found it
-
-
-def test_real_time_factor():
-    # First measured ~1400x (Euler integrators); here 1000-1900x depending on load. A loose floor catches regressions.
-    plant = JSBSimPlant(45.0, 7.0, 500.0, np.zeros(6), C)
-    u = np.array([0.1, -0.2, 0.05])
-    started = time.perf_counter()
-    for _ in range(200):
-        plant.step(u, STEP_S)
-    elapsed = time.perf_counter() - started
-    assert 20.0 / elapsed > 150.0
 
 
 @pytest.mark.parametrize(

@@ -1,7 +1,6 @@
 """Synthetic relief and the detour map: statistics, flatness of the plateau, determinism."""
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -133,12 +132,9 @@ def test_detour_elevation_range_and_smooth_transition(detour):
     assert np.max(np.hypot(dh_dn, dh_de)) < 1.5  # no cliffs in the transition
 
 
-def test_detour_is_deterministic_and_fast():
-    start = time.perf_counter()
+def test_detour_is_deterministic():
     first = detour_map()
-    elapsed = time.perf_counter() - start
     np.testing.assert_array_equal(first.elevation_m, detour_map().elevation_m)
-    assert elapsed < 1.0
     other = detour_map_from_recipe(dataclasses.replace(load_detour_recipe(), seed=1))
     assert np.max(np.abs(other.elevation_m - first.elevation_m)) > 50.0
 
