@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dualnav.missions import Mission, dump_mission
-from dualnav.missions.schema import POLICY_NAMES
+from dualnav.missions import POLICY_NAMES
 from dualnav.sim.runner import die_with_parent, last_error_line
 
 __all__ = ["CampaignError", "FlightTask", "FlightResult", "plan_tasks", "flight_command", "fly_task", "is_complete",

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from dualnav.missions import MissionError, load_mission
-from dualnav.missions.schema import POLICY_NAMES, SOLVE_BUDGETS
+from dualnav.missions import POLICY_NAMES, SOLVE_BUDGETS
 
 log = logging.getLogger("dualnav.companion")
 

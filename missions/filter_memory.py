@@ -26,7 +26,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from dualnav.missions.schema import FilterSpec, MissionError
+from dualnav.missions.errors import MissionError
+from dualnav.missions.schema import FilterSpec
 
 FILTER_BYTES_PER_PARTICLE = 400
 """Peak resident bytes of the particle filter per particle (module docstring: measured 367-401 B)."""

@@ -21,7 +21,8 @@ import math
 
 import numpy as np
 
-from dualnav.missions.schema import Mission, MissionError
+from dualnav.missions.errors import MissionError
+from dualnav.missions.mission import Mission
 
 START_CLEARANCE_M = 10.0
 """Least height of the true start above the terrain, metres (five altimeter sigmas of the missions' 2 m)."""

@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from dualnav.missions import MissionError, builtin_missions, load_mission, with_fault_settings, with_settings
-from dualnav.missions.schema import POLICY_NAMES
+from dualnav.missions import POLICY_NAMES
 
 log = logging.getLogger("dualnav.sim")
 
