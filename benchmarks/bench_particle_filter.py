@@ -16,7 +16,7 @@ The three filters, exactly:
 
 ``ours-bootstrap`` (like for like with ``particles``):
     ``ParticleFilter(PlantModel(), map, N, prior, rng, sigma_alt_m=2, resample_threshold=0.5,
-    resampling="systematic", regularise=False, marginalise_down=False, velocity_update="weights")``
+    resampling="systematic", regularise=False, marginalise_down=False)``
     and one ``update_altitude(t, y, u=0)`` per step, no velocity readings. Each step: draw the 6-D
     process noise (``numpy.random.Generator``, PCG64), ``x <- A x + B u + L xi`` (ZOH transition and
     process noise of ``companion/plant_model.py``); ``TerrainMap.elevation`` on the N particles
@@ -39,7 +39,7 @@ The three filters, exactly:
     resampler is compiled before timing starts.
 ``ours-as-flown`` (for information; not comparable with ``particles``):
     the mission defaults (``missions/schema.py`` ``FilterSpec``): ``marginalise_down=True``,
-    ``velocity_update="local"``, ``regularise=True``, ``jitter_cap=16``, systematic resampling at
+    ``regularise=True``, ``jitter_cap=16``, systematic resampling at
     ``ESS < N/2``, and per step ``update_altitude(t, ...)`` then ``update_velocity(t, ...)`` (same
     time stamp, as ``sim/flight.py`` sends them; the second prediction is a no-op).
 
@@ -223,11 +223,11 @@ class OurFilter:
         rng = np.random.default_rng(seed)
         if as_flown:
             self.pf = ParticleFilter(model, terrain, n_particles, flight["truth"][0], PRIOR_STD, rng,
-                                     sigma_alt_m=SIGMA_ALT_M, marginalise_down=True, velocity_update="local")
+                                     sigma_alt_m=SIGMA_ALT_M, marginalise_down=True)
         else:
             self.pf = ParticleFilter(model, terrain, n_particles, flight["truth"][0], PRIOR_STD, rng,
                                      sigma_alt_m=SIGMA_ALT_M, resample_threshold=0.5, resampling="systematic",
-                                     regularise=False, marginalise_down=False, velocity_update="weights")
+                                     regularise=False, marginalise_down=False)
         self.velocity_cov = SIGMA_VEL_M_S**2 * np.eye(3)
         self.velocity_ms: list[float] = []
         self.posterior = None

@@ -10,12 +10,11 @@ One cycle, for a measurement ``y`` at time ``t``:
    (DESIGN section 3): ``x_l <- A(dt) x_l + B(dt) u + xi_l``, ``xi_l ~ N(0, Q(dt))``, vectorised as
    ``A S + L E + (B u) 1^T`` on the state-major cloud ``S = X^T`` (6, N), with ``E`` (6, N)
    standard normal draws and ``L L^T = Q(dt)``; ``u`` is the control held over the interval.
-2. **Correction** in log space (DESIGN section 5): ``log w_l += -1/2 r_l^T R^-1 r_l`` with the
-   residual ``r_l = y - h(x_l)``; then subtract the maximum, exponentiate and normalise. Two
-   measurement functions:
-
-   - radar altimeter, scalar: ``h(x) = -d - h_m(n, e)``, ``R = sigma_alt²``;
-   - velocity sensor: ``h(x) = (vn, ve, vd)``, ``R`` the (3, 3) covariance sent with it.
+2. **Correction** of an altimeter reading in log space (DESIGN section 5): ``log w_l += -1/2 (r_l/σ)²``
+   with the residual ``r_l = y - h(x_l)``, ``h(x) = -d - h_m(n, e)``, ``σ = sigma_alt``; then subtract
+   the maximum, exponentiate and normalise. A velocity reading (``h(x) = (vn, ve, vd)``, ``R`` the (3, 3)
+   covariance sent with it) moves the particles' velocities instead (ensemble Kalman update,
+   :meth:`ParticleFilter._ensemble_velocity_update`).
 
 3. **Adaptive resampling**: when ``ESS = 1 / sum w_l² < threshold · N`` (threshold 1/2), draw N
    ancestors (systematic resampling by default, :mod:`companion.resampling`) and reset the
@@ -321,10 +320,6 @@ class Posterior:
 # ----------------------------------------------------------------------------------------------
 
 
-#: The ways velocity readings enter the filter (``velocity_update``).
-VELOCITY_UPDATES = ("local", "ensemble", "weights")
-
-
 class ParticleFilter:
     """Regularised bootstrap particle filter with adaptive resampling (see the module docstring).
 
@@ -342,16 +337,12 @@ class ParticleFilter:
         resampling: name of a scheme in :data:`companion.resampling.RESAMPLING_SCHEMES`.
         time_s: time of the prior, s.
         jitter_cap: the regularisation kernel's variance is capped at ``jitter_cap`` times the
-            position process-noise variance accumulated since the previous resampling
-            (0: no cap, the plain Musso-Oudjane-Le Gland kernel).
+            position process-noise variance accumulated since the previous resampling (> 0; the plain
+            Musso-Oudjane-Le Gland kernel, uncapped, was measured worse: see the module docstring).
         n_acquisition: particles to start with (>= n_particles; None: n_particles). The cloud is
             cut down to ``n_particles`` at the first resampling where its horizontal spread (square
             root of the largest eigenvalue of the weighted north-east covariance) is below
             ``acquisition_radius_m``, or at the first resampling after ``acquisition_max_s``.
-        velocity_update: ``"local"`` moves the particles' velocities by an ensemble Kalman update
-            for the (linear-Gaussian) velocity reading and leaves their positions alone;
-            ``"ensemble"`` moves positions too, through their sample cross-covariance with
-            velocity; ``"weights"`` reweights them like the altimeter.
         marginalise_down: carry the down position as a per-particle Gaussian (see the module
             docstring) instead of sampling it.
 
@@ -376,7 +367,6 @@ class ParticleFilter:
         resampling: str = "systematic",
         time_s: float = 0.0,
         jitter_cap: float = 16.0,
-        velocity_update: str = "local",
         n_acquisition: int | None = None,
         acquisition_radius_m: float = 30.0,
         acquisition_max_s: float = 60.0,
@@ -416,15 +406,11 @@ class ParticleFilter:
         self.acquisition_radius_m = _as_finite(acquisition_radius_m, "acquisition_radius_m")
         self.acquisition_max_s = _as_finite(acquisition_max_s, "acquisition_max_s")
         self.regularise = bool(regularise)
-        if velocity_update not in VELOCITY_UPDATES:
-            raise ParticleFilterError(f"velocity_update: must be one of {', '.join(VELOCITY_UPDATES)} "
-                                      f"(got {velocity_update!r})")
-        self.velocity_update = velocity_update
         self.marginalise_down = bool(marginalise_down)
         self._jitter_dim = 2 if self.marginalise_down else _JITTERED_DIM
         self.jitter_cap = _as_finite(jitter_cap, "jitter_cap")
-        if self.jitter_cap < 0.0:
-            raise ParticleFilterError(f"jitter_cap: must be >= 0 (got {jitter_cap!r})")
+        if self.jitter_cap <= 0.0:
+            raise ParticleFilterError(f"jitter_cap: must be > 0 (got {jitter_cap!r})")
         self.resampling = resampling
         self._resample_scheme = RESAMPLING_SCHEMES[resampling]
         self.bandwidth = regularisation_bandwidth(self.n_particles, self._jitter_dim)
@@ -686,11 +672,8 @@ class ParticleFilter:
         return -0.5 * residual * residual / innovation_var
 
     def update_velocity(self, time_s: float, v_ned, cov, u_ned) -> Posterior:
-        """Predict to ``time_s``, then correct with a velocity reading ``v_ned`` (3,) of covariance ``cov`` (3, 3).
-
-        ``log w_l += -1/2 r_l^T R^-1 r_l``, ``r_l = y - (vn_l, ve_l, vd_l)``, evaluated as
-        ``|L^-1 r_l|²`` with ``L L^T = R`` (Cholesky; ``R`` must be symmetric positive definite).
-        """
+        """Predict to ``time_s``, then correct with a velocity reading ``v_ned`` (3,) of covariance ``cov`` (3, 3)
+        (symmetric positive definite) by moving the particles' velocities (:meth:`_ensemble_velocity_update`)."""
         reading = _as_vector(v_ned, 3, "v_ned")
         covariance = np.asarray(cov, dtype=float)
         if covariance.shape != (3, 3) or not np.all(np.isfinite(covariance)):
@@ -701,18 +684,13 @@ class ParticleFilter:
             cholesky = np.linalg.cholesky(0.5 * (covariance + covariance.T))
         except np.linalg.LinAlgError:
             raise ParticleFilterError("cov: must be positive definite") from None
-        whitening = np.linalg.inv(cholesky)
         self.predict(time_s, u_ned)
         if self._velocity_from_prior:
             return self._first_velocity_update(reading, covariance)
-        if self.velocity_update in ("ensemble", "local"):
-            return self._ensemble_velocity_update(reading, covariance, cholesky, self.velocity_update == "local")
-        whitened = whitening @ (reading[:, None] - self._state[3:])  # (3, N)
-        log_likelihood = -0.5 * np.einsum("ij,ij->j", whitened, whitened)
-        return self._correct(log_likelihood, "velocity")
+        return self._ensemble_velocity_update(reading, covariance, cholesky)
 
-    def _ensemble_velocity_update(self, reading: np.ndarray, covariance: np.ndarray, noise_factor: np.ndarray,
-                                  local: bool = True) -> Posterior:
+    def _ensemble_velocity_update(self, reading: np.ndarray, covariance: np.ndarray,
+                                  noise_factor: np.ndarray) -> Posterior:
         """Velocity reading assimilated by moving the particles (ensemble Kalman update), not by weights.
 
         The velocity sensor is linear and Gaussian, ``y = H x + eps``, ``H = [0 I₃]``,
@@ -729,24 +707,21 @@ class ParticleFilter:
         600 m from the truth). The hybrid of Frei and Künsch (2013, "Bridging the ensemble Kalman
         and particle filters") uses the same idea for the linear part of the observation.
 
-        ``local`` (the default) keeps only the velocity rows of ``K`` (covariance localisation): the
-        position rows ``P_pv (P_vv + R)^-1`` come from a *sample* cross-covariance whose noise,
-        ``~ σ_p σ_v / sqrt(N)``, is as large as its true value here (velocities measured to 0.1 m/s,
-        positions spread over hundreds of metres), and moved the whole cloud by a few metres per
-        reading at random: measured on the detour plateau over 30 runs, the horizontal RMSE of
-        ``lq`` grew from the prior's 424 m to 521 m in 300 s over flat ground, where no reading
-        says anything about horizontal position.
+        Only the velocity rows of ``K`` are applied (covariance localisation): the position rows
+        ``P_pv (P_vv + R)^-1`` come from a *sample* cross-covariance whose noise, ``~ σ_p σ_v / sqrt(N)``,
+        is as large as its true value here (velocities measured to 0.1 m/s, positions spread over
+        hundreds of metres), and moved the whole cloud by a few metres per reading at random: measured
+        on the detour plateau over 30 runs, the horizontal RMSE of ``lq`` grew from the prior's 424 m to
+        521 m in 300 s over flat ground, where no reading says anything about horizontal position (the
+        full update was ``velocity_update = "ensemble"``, the reweighting ``"weights"``; both removed).
         """
         weights = self._weights
         mean, cov = weighted_mean_and_covariance(self.particles, weights, self._workspace)
-        gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3)
+        gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3); its velocity rows are applied
         perturbation = noise_factor @ self.rng.standard_normal((3, self.n_particles))
         innovation = reading[:, None] + perturbation - self._state[3:]
         state = np.array(self._state)
-        if local:
-            state[3:] += gain[3:] @ innovation
-        else:
-            state += gain @ innovation
+        state[3:] += gain[3:] @ innovation
         self._state = _read_only(state)
         self.n_updates += 1
         self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
@@ -846,7 +821,7 @@ class ParticleFilter:
                             self.time_s, spread, self.n_particles, n_out)
         if self.regularise:
             elapsed = self.time_s - self._last_resample_time
-            cap = self.jitter_cap * self.model.process_noise_cov(elapsed)[0, 0] if self.jitter_cap > 0 else math.inf
+            cap = self.jitter_cap * self.model.process_noise_cov(elapsed)[0, 0]
             kernel_factor = psd_factor(capped_kernel_covariance(position_cov, self.bandwidth, cap))
         ancestors = self._resample_scheme(weights, self.rng, n_out)
         resampled = np.take(self._state, ancestors, axis=1)  # (6, N)

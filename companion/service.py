@@ -72,7 +72,6 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
     return ParticleFilter(model, terrain, f.n_particles, mission.prior.mean, mission.prior.std, rng,
                           sigma_alt_m=mission.sensors.altimeter_sigma_m, resample_threshold=f.resample_threshold,
                           regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap,
-                          velocity_update=f.velocity_update,
                           n_acquisition=max(f.n_particles_acquisition, f.n_particles),
                           acquisition_radius_m=f.acquisition_radius_m, acquisition_max_s=f.acquisition_max_s,
                           marginalise_down=f.marginalise_down)

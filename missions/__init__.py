@@ -10,6 +10,7 @@ The package by job:
 - :mod:`missions.dumping`: a mission back to TOML;
 - :mod:`missions.loading`: built-in missions by name, files by path;
 - :mod:`missions.random_streams`: the seeded random streams of a flight;
+- :mod:`missions.retired_keys`: keys that were removed or moved, and what to say about them;
 - :mod:`missions.errors`: :class:`MissionError`, whose one-line message names the file and the key.
 """
 

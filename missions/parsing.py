@@ -11,6 +11,7 @@ from typing import Any
 
 from dualnav.missions.errors import mission_error as _err
 from dualnav.missions.mission import Mission
+from dualnav.missions.retired_keys import retired_key_problem
 from dualnav.missions.schema import (FAULT_DIRECTIONS, SECTIONS, TOP_LEVEL_KEYS, ChannelFaultSpec, LinkFaultSpec,
                                      LinkSpec, WaypointSpec)
 from dualnav.missions.validation import validate_mission
@@ -123,6 +124,9 @@ def _section(source: str, name: str, cls: type, table: Any) -> Any:
     kwargs = {}
     for key, value in table.items():
         if key not in fields:
+            retired = retired_key_problem(f"{name}.{key}")
+            if retired is not None:
+                raise _err(source, f"{name}.{key}", retired)
             known = ", ".join(sorted(fields))
             raise _err(source, f"{name}.{key}", f"unknown key (known: {known})")
         if cls is LinkSpec and key == "faults":

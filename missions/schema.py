@@ -173,7 +173,6 @@ class FilterSpec:
     regularise: bool = True
     resampling: str = "systematic"
     jitter_cap: float = 16.0
-    velocity_update: str = "local"
     n_particles_acquisition: int = 50000
     acquisition_radius_m: float = 30.0
     acquisition_max_s: float = 60.0

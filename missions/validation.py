@@ -87,14 +87,14 @@ def validate_mission(m, source: str) -> None:
            f"must be in (0, 1] (got {f.resample_threshold})")
     _check(f.resampling in ("systematic", "multinomial", "stratified"), source, "filter.resampling",
            f"must be 'systematic', 'multinomial' or 'stratified' (got {f.resampling!r})")
-    _check(f.jitter_cap >= 0, source, "filter.jitter_cap", f"must be >= 0 (got {f.jitter_cap})")
+    _check(f.jitter_cap > 0, source, "filter.jitter_cap",
+           f"must be > 0 (0, the uncapped kernel, was removed: it random-walked the cloud faster than the "
+           f"dynamics allow) (got {f.jitter_cap:g})")
     _check(f.n_particles_acquisition >= 1, source, "filter.n_particles_acquisition",
            f"must be >= 1 (got {f.n_particles_acquisition})")
     _check(f.acquisition_radius_m > 0, source, "filter.acquisition_radius_m",
            f"must be > 0 (got {f.acquisition_radius_m})")
     _check(f.acquisition_max_s >= 0, source, "filter.acquisition_max_s", f"must be >= 0 (got {f.acquisition_max_s})")
-    _check(f.velocity_update in ("local", "ensemble", "weights"), source, "filter.velocity_update",
-           f"must be 'local', 'ensemble' or 'weights' (got {f.velocity_update!r})")
     for key, ok, rule in (("health_degenerate_s", f.health_degenerate_s > 0, "> 0"),
                           ("health_ess_floor", 0 < f.health_ess_floor < 1, "in (0, 1)"),
                           ("health_ess_collapse_s", f.health_ess_collapse_s > 0, "> 0"),

@@ -76,10 +76,7 @@ Against the exact discrete model ``x+ = A x + B u`` sampled every 0.1 s:
   (3, -2, 1) m/s, 116 m of climb and descent), four origins from 34° S to 68° N: position within
   1.0e-4 m, velocity within 1e-13 m/s;
 - 120 s at 20 m/s to 2.4 km from the origin with a vertical weave: position within 2.1e-5 m;
-- hovering 60 s at 2.4 km from the origin: drift below 1e-6 m;
-- the two-piece disturbance of :mod:`sim.disturbance` (``σp = 1 m``, ``σv = 0.1 m/s``, ``Δ = 1 s``)
-  moves the truth by the drawn ``xi`` to within 7e-4 m and 1e-14 m/s per period (the AB2 lag at
-  the three jumps of ``w``, accelerations of up to ~10 m/s²).
+- hovering 60 s at 2.4 km from the origin: drift below 1e-6 m.
 
 For comparison, with the same plant: the local frame frozen at the origin (curvature ignored)
 puts the 2.4 km flight 1.5 m off; ``φ = 1`` costs 2.6 cm on the varied flight and 0.1 m on a
@@ -92,7 +89,6 @@ Usage::
     from dualnav.sim.jsbsim_plant import JSBSimPlant
     plant = JSBSimPlant(45.0, 7.0, 500.0, start_state_ned=np.zeros(6), damping_c=0.1)
     plant.step(np.array([0.5, 0.0, -0.2]), 0.1)      # hold u for 0.1 s
-    plant.step(u, 0.1, disturbance=w1)               # w1 (3,) held over the step
     x = plant.state                                  # (6,) n, e, d, vn, ve, vd
 """
 
@@ -100,7 +96,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 from pathlib import Path
 
 import jsbsim
@@ -397,23 +392,6 @@ class JSBSimPlant:
             raise PlantError(f"duration_s: must be a positive multiple of dt_s = {self._dt}, got {duration}")
         return n
 
-    def _commands_ecef(self, u: np.ndarray, disturbance, n: int) -> list[list[float]]:
-        """``u + w`` in ECEF ft/s² per JSBSim step of the call: ``(n, 3)``, or ``(1, 3)`` if constant."""
-        if disturbance is None:
-            total = u[None, :]
-        elif callable(disturbance):
-            try:
-                w = np.array([disturbance(k * self._dt) for k in range(n)], dtype=float)
-            except (TypeError, ValueError) as error:
-                raise PlantError(f"disturbance: the callable must return (3,) values ({error})") from None
-            if w.shape != (n, 3) or not np.all(np.isfinite(w)):
-                shape = w.shape[1:]
-                raise PlantError(f"disturbance: the callable must return finite (3,) values, got {shape}")
-            total = u[None, :] + w
-        else:
-            total = (u + _finite_vector(disturbance, "disturbance", 3))[None, :]
-        return ((total @ self._R0) / FT_M).tolist()  # row-wise R0ᵀ q
-
     def _command(self, x: float, y: float, z: float, ax: float, ay: float, az: float) -> None:
         """Set the LOCAL forces (lbf) that give the ECEF acceleration ``(ax, ay, az)`` at ``(x, y, z)``.
 
@@ -453,16 +431,15 @@ class JSBSimPlant:
         self._fdm.resume_integration()
         return ax, ay, az
 
-    def step(self, u_ned, duration_s: float, disturbance: np.ndarray | Callable | None = None) -> None:
+    def step(self, u_ned, duration_s: float) -> None:
         """Hold the control ``u_ned`` (3,) (m/s², local NED) for ``duration_s`` (a multiple of ``dt_s``).
 
-        ``disturbance`` is ``None``, a ``(3,)`` acceleration held over the whole call, or a callable
-        ``t_rel -> (3,)`` evaluated at the start of every JSBSim step, ``t_rel = k dt_s`` seconds
-        after the start of this call, and held over that JSBSim step.
+        The process noise is not an acceleration here but a state increment, :meth:`perturb` (see
+        :mod:`sim.disturbance` for why).
         """
         u = _finite_vector(u_ned, "u_ned", 3)
         n = self._steps_in(duration_s)
-        commands = self._commands_ecef(u, disturbance, n)
+        command_ecef = ((u[None, :] @ self._R0) / FT_M).tolist()[0]  # R0ᵀ u in ECEF ft/s²
         run = self._fdm.run
         read_x, read_y, read_z = self._read_r
         read_vx, read_vy, read_vz = self._read_v
@@ -473,16 +450,15 @@ class JSBSimPlant:
         px, py, pz = self._v_prev
 
         # The new command acts from the current state on; then each force is set one JSBSim step ahead.
-        ax, ay, az = self._latch(commands[0])
-        last = len(commands) - 1
-        for k in range(1, n + 1):
+        ax, ay, az = self._latch(command_ecef)
+        qx, qy, qz = command_ecef
+        for _ in range(n):
             # The state the next run() will produce (JSBSim's AB2 position, Euler velocity) ...
             xn = x + dt * (1.5 * vx - 0.5 * px)
             yn = y + dt * (1.5 * vy - 0.5 * py)
             zn = z + dt * (1.5 * vz - 0.5 * pz)
             vxn, vyn, vzn = vx + dt * ax, vy + dt * ay, vz + dt * az
-            # ... and the force to apply from there (the last one holds the final command).
-            qx, qy, qz = commands[min(k, last)]
+            # ... and the force to apply from there.
             ax, ay, az = phi * (qx - c * vxn), phi * (qy - c * vyn), phi * (qz - c * vzn)
             command(xn, yn, zn, ax, ay, az)
             run()
@@ -493,6 +469,6 @@ class JSBSimPlant:
         self._r = [x, y, z]
         self._v = [vx, vy, vz]
         self._v_prev = [px, py, pz]
-        self._last_command = list(commands[last])
+        self._last_command = list(command_ecef)
         self._n_steps += n
         self._state_cache = None

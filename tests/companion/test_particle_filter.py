@@ -172,21 +172,19 @@ def test_importance_sampling_matches_kalman(measurements, kalman):
 
 
 def test_resampling_filter_matches_kalman(measurements, kalman):
-    posterior, pf = run_filter(measurements, seed=2, n_particles=20_000, regularise=False, velocity_update="weights")
-    assert pf.n_resamples >= 2  # the default threshold 0.5 does trigger here
+    # Only altimeter readings reweight (velocity readings move the particles): at threshold 0.9 they resample twice.
+    posterior, pf = run_filter(measurements, seed=2, n_particles=20_000, regularise=False, resample_threshold=0.9)
+    assert pf.n_resamples >= 2
     z, w = whitened_errors(posterior, *kalman)
     scale = math.sqrt(pf.n_particles)
     assert np.max(np.abs(scale * z)) < 16.0, scale * z
     assert np.max(np.abs(scale * w)) < 25.0, scale * w
 
 
-@pytest.mark.parametrize("velocity_update", ["local", "ensemble"])
-def test_ensemble_velocity_update_matches_kalman(measurements, kalman, velocity_update):
-    """Velocity readings move the particles (EnKF; "local", the default, moves velocities only),
-    altimeter readings reweight them; both stay within the Kalman tolerances here."""
-    posterior, pf = run_filter(measurements, seed=5, n_particles=20_000, regularise=True,
-                               velocity_update=velocity_update)
-    assert pf.velocity_update == velocity_update
+def test_ensemble_velocity_update_matches_kalman(measurements, kalman):
+    """Velocity readings move the particles' velocities (EnKF), altimeter readings reweight them; together
+    they stay within the Kalman tolerances here."""
+    posterior, pf = run_filter(measurements, seed=5, n_particles=20_000, regularise=True)
     z, w = whitened_errors(posterior, *kalman)
     scale = math.sqrt(pf.n_particles)
     assert np.max(np.abs(scale * z)) < 16.0, scale * z
@@ -208,7 +206,7 @@ def test_regularised_filter_mean_matches_kalman(measurements, kalman):
     # The jitter inflates the position covariance by about (1 + h²) per resampling, but it has zero
     # mean: the estimate still agrees (measured std of sqrt(N) z up to 3.8 over 40 seeds; the
     # whitened position variances come out about 12-24 % above the KF's after 4 resamplings).
-    posterior, pf = run_filter(measurements, seed=3, n_particles=20_000, regularise=True, velocity_update="weights")
+    posterior, pf = run_filter(measurements, seed=3, n_particles=20_000, regularise=True, resample_threshold=0.9)
     assert pf.n_resamples >= 2
     z, w = whitened_errors(posterior, *kalman)
     assert np.max(np.abs(math.sqrt(pf.n_particles) * z)) < 16.0, z
@@ -257,16 +255,23 @@ def test_capped_kernel_covariance():
     np.testing.assert_allclose(capped / capped[0, 0], cov / cov[0, 0])  # same shape
 
 
+class FlatTerrain:
+    def elevation(self, north, east):
+        return np.zeros(np.shape(north))
+
+
 def test_jitter_never_outruns_the_process_noise():
-    """Resampling every 0.1 s of a 300 m cloud: with the cap the spread grows like the dynamics allow."""
-    terrain = PlaneTerrain()
-    for cap, bound in ((4.0, 1.0), (0.0, None)):
+    """Resampling every 0.1 s of a 300 m cloud: with the cap the spread grows like the dynamics allow; a cap so
+    large it never binds (the plain kernel, once ``jitter_cap = 0``) inflates it by tens of metres."""
+    terrain = FlatTerrain()  # the altimeter reweights by the down position only: the horizontal spread stays
+    for cap, bound in ((4.0, 1.0), (1e12, None)):
         pf = ParticleFilter(MODEL, terrain, 4000, PRIOR_MEAN, np.array([300.0, 300.0, 5.0, 0.3, 0.3, 0.3]),
                             np.random.default_rng(9), sigma_alt_m=SIGMA_ALT, resample_threshold=1.0,
-                            jitter_cap=cap, velocity_update="weights")
+                            jitter_cap=cap)
         spread0 = np.sqrt(pf.posterior().cov[0, 0])
         for k in range(1, 51):
-            pf.update_velocity(0.1 * k, PRIOR_MEAN[3:], np.eye(3) * 0.09, np.zeros(3))
+            pf.update_altitude(0.1 * k, -PRIOR_MEAN[2], np.zeros(3))
+        assert pf.n_resamples == 50
         growth = np.sqrt(pf.posterior().cov[0, 0]) - spread0
         if bound is None:
             assert growth > 50.0  # the plain kernel inflates a 300 m cloud by tens of metres in 5 s
@@ -602,19 +607,14 @@ def test_acquisition_count_below_the_target_is_refused():
         ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(0), n_acquisition=100)
 
 
-class FlatTerrain:
-    def elevation(self, north, east):
-        return np.zeros(np.shape(north))
-
-
-def _drift_over_flat_ground(velocity_update: str) -> float:
+def _drift_over_flat_ground() -> float:
     """Horizontal distance (m) between the cloud's mean and the mean dead-reckoned from the prior after
     60 s of 10 Hz velocity readings over flat ground (nothing observes horizontal position)."""
     rng = np.random.default_rng(11)
     prior_mean = np.array([0.0, 0.0, -500.0, 5.0, 0.0, 0.0])
     prior_std = np.array([300.0, 300.0, 5.0, 1.0, 1.0, 1.0])
     pf = ParticleFilter(MODEL, FlatTerrain(), 2000, prior_mean, prior_std, np.random.default_rng(3),
-                        velocity_update=velocity_update, resample_threshold=0.0)
+                        resample_threshold=0.0)
     cov = np.eye(3) * 0.01
     start = None
     for k in range(1, 601):
@@ -626,10 +626,9 @@ def _drift_over_flat_ground(velocity_update: str) -> float:
 
 
 def test_local_velocity_update_does_not_move_the_cloud_over_flat_ground():
-    local = _drift_over_flat_ground("local")
-    full = _drift_over_flat_ground("ensemble")
-    assert local < 20.0  # dead reckoning with the estimated velocity (measured 9.4 m)
-    assert full > 10.0 * local  # the sample cross-covariance moves the whole cloud at random (measured 771 m)
+    # Dead reckoning with the estimated velocity (measured 9.4 m); the removed full update through the
+    # sample cross-covariance (velocity_update = "ensemble") moved the whole cloud at random, 771 m.
+    assert _drift_over_flat_ground() < 20.0
 
 
 @pytest.mark.parametrize("regularise", [False, True])

@@ -52,7 +52,8 @@ def test_dump_round_trip():
     ("plant", "dampnig_c", 0.1, "plant.dampnig_c: unknown key"),
     ("filter", "n_particles", 2.5, "filter.n_particles: must be an integer"),
     ("filter", "resampling", "residual", "filter.resampling"),
-    ("filter", "jitter_cap", -1.0, "filter.jitter_cap: must be >= 0"),
+    ("filter", "jitter_cap", -1.0, "filter.jitter_cap: must be > 0"),
+    ("filter", "jitter_cap", 0.0, "filter.jitter_cap: must be > 0 (0, the uncapped kernel, was removed"),
     ("prior", "position_std_m", [1.0, 2.0], "prior.position_std_m: must be a list of 3 numbers"),
     ("prior", "position_std_m", [1.0, -2.0, 3.0], "prior.position_std_m: must be > 0"),
     ("policy", "name", "magic", "policy.name: unknown policy 'magic'"),
@@ -80,6 +81,23 @@ def test_bad_values_name_the_key(section, key, value, expected):
     assert message.startswith("m.toml: ")
     assert expected in message
     assert "\n" not in message
+
+
+@pytest.mark.parametrize("key, value", [("filter.velocity_update", '"local"'),
+                                        ("filter.velocity_update", '"ensemble"')])
+def test_a_removed_key_is_refused_in_one_line_saying_so(tmp_path, key, value):
+    """Even at its old default: a removed setting is never silently ignored."""
+    from dualnav.missions import with_settings
+
+    section, name = key.split(".")
+    path = tmp_path / "old.toml"
+    path.write_text(dump_mission(load_mission("detour")).replace(f"[{section}]\n", f"[{section}]\n{name} = {value}\n"))
+    with pytest.raises(MissionError) as info:
+        load_mission(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: {key}: removed: ") and "measured worse" in message and "\n" not in message
+    with pytest.raises(MissionError, match=f"{key}: removed: "):
+        with_settings(load_mission("detour"), [f"{key}={value}"])
 
 
 def test_missing_required_section():

@@ -105,16 +105,6 @@ def test_without_damping_it_is_a_double_integrator():
     assert worst_p < 0.01 and worst_v < 1e-6
 
 
-def test_constant_callable_equals_constant_disturbance():
-    start = np.array([0.0, 0.0, -100.0, 1.0, 1.0, 0.0])
-    a = JSBSimPlant(45.0, 7.0, 500.0, start, C)
-    b = JSBSimPlant(45.0, 7.0, 500.0, start, C)
-    w = np.array([0.3, -0.2, 0.1])
-    a.step(np.array([0.5, 0.0, 0.0]), 0.5, w)
-    b.step(np.array([0.5, 0.0, 0.0]), 0.5, lambda t_rel: w)
-    np.testing.assert_allclose(a.state, b.state, atol=1e-12)
-
-
 def test_mass_scales_the_forces_but_not_the_trajectory():
     start = np.array([0.0, 0.0, -100.0, 1.0, -1.0, 0.5])
     light = JSBSimPlant(45.0, 7.0, 500.0, start, C, mass_kg=2.0)
@@ -194,10 +184,8 @@ def test_step_rejects_bad_values():
         plant.step(np.zeros(3), 0.0)
     with pytest.raises(PlantError, match="u_ned"):
         plant.step(np.zeros(2), STEP_S)
-    with pytest.raises(PlantError, match="disturbance"):
-        plant.step(np.zeros(3), STEP_S, np.array([np.inf, 0.0, 0.0]))
-    with pytest.raises(PlantError, match="disturbance"):
-        plant.step(np.zeros(3), STEP_S, lambda t_rel: np.zeros(2))
+    with pytest.raises(PlantError, match="u_ned"):
+        plant.step(np.array([np.inf, 0.0, 0.0]), STEP_S)
     np.testing.assert_array_equal(plant.state, before)  # nothing ran
     assert plant.time_s == 0.0
 

@@ -1,0 +1,27 @@
+"""Keys a mission may no longer hold: settings that were removed (and why) or moved (and where to).
+
+A mission file or a ``--set`` that still uses one fails with a one-line :class:`MissionError` naming the key
+and saying what became of it, rather than being silently ignored or refused as unknown.
+"""
+
+from __future__ import annotations
+
+__all__ = ["REMOVED_KEYS", "MOVED_KEYS", "retired_key_problem"]
+
+#: Removed settings, by dotted key: why (a few words).
+REMOVED_KEYS: dict[str, str] = {
+    "filter.velocity_update": "removed: velocity readings always move the particles' velocities by an ensemble Kalman "
+                              "update ('ensemble', positions too, and 'weights', reweighting, were measured worse)",
+}
+
+#: Moved settings, by old dotted key: the new dotted key.
+MOVED_KEYS: dict[str, str] = {}
+
+
+def retired_key_problem(key: str) -> str | None:
+    """What to say about the dotted ``key`` if it was removed or moved, else None."""
+    if key in REMOVED_KEYS:
+        return REMOVED_KEYS[key]
+    if key in MOVED_KEYS:
+        return f"moved to {MOVED_KEYS[key]}"
+    return None
