@@ -15,14 +15,16 @@ least when other processes share the core.
 The three filters, exactly:
 
 ``ours-bootstrap`` (like for like with ``particles``):
-    ``ParticleFilter(PlantModel(), map, N, prior, rng, sigma_alt_m=2, resample_threshold=0.5,
-    resampling="systematic", regularise=False, marginalise_down=False)``
-    and one ``update_altitude(t, y, u=0)`` per step, no velocity readings. Each step: draw the 6-D
-    process noise (``numpy.random.Generator``, PCG64), ``x <- A x + B u + L xi`` (ZOH transition and
-    process noise of ``companion/plant_model.py``); ``TerrainMap.elevation`` on the N particles
-    (bicubic spline, vectorised); ``log w += -1/2 ((y + d + h(n, e))/sigma)^2`` (``-inf`` off the
-    map); normalise in log space; ESS; systematic resampling when ``ESS < N/2``; and the weighted
-    mean *and full 6 x 6 covariance* of the cloud (every step, the filter always summarises).
+    the textbook filter of ``companion/bootstrap_filter.py``,
+    ``BootstrapFilter(PlantModel(), AltimeterModel(map, 2), N, prior, rng, resample_threshold=0.5,
+    resampling="systematic")``, and one ``update_altitude(t, y, u=0)`` per step, no velocity readings,
+    then its weighted mean *and full 6 x 6 covariance*. Each step: draw the 6-D process noise
+    (``numpy.random.Generator``, PCG64), ``x <- A x + B u + L xi`` (ZOH transition and process noise of
+    ``companion/plant_model.py``); ``TerrainMap.elevation`` on the N particles (bicubic spline,
+    vectorised); ``log w += -1/2 ((y + d + h(n, e))/sigma)^2`` (``-inf`` off the map,
+    ``companion/observation_models.py``); normalise in log space; ESS; systematic resampling when
+    ``ESS < N/2``. (Until 2026-12-22 this row was the flown ``ParticleFilter`` with its additions
+    switched off, which still assimilated the first reading in closed form.)
 ``particles-bootstrap`` (``particles`` 0.4, N. Chopin's SMC library, what a user might pick):
     a ``particles.state_space_models.StateSpaceModel`` with ``PX0`` = the law of the prior after
     the first 0.1 s prediction (exact Gaussian push-forward, so that its time 0 is our first
@@ -89,6 +91,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from cpu_pinning import pin_to_cpu  # noqa: E402
 
+from dualnav.companion.bootstrap_filter import BootstrapFilter  # noqa: E402
+from dualnav.companion.observation_models import AltimeterModel  # noqa: E402
 from dualnav.companion.particle_filter import ParticleFilter  # noqa: E402
 from dualnav.companion.plant_model import PlantModel  # noqa: E402
 from dualnav.terrain import load_map  # noqa: E402
@@ -214,7 +218,7 @@ def _summary(label: str, n_particles: int, step_ms, cpu_ms, resampled, mean, tru
 
 
 class OurFilter:
-    """``ParticleFilter`` bootstrap-configured or as flown; ``step(k)`` is one cycle (see the module docstring)."""
+    """``BootstrapFilter`` or the flown ``ParticleFilter``; ``step(k)`` is one cycle (see the module docstring)."""
 
     def __init__(self, terrain, model: PlantModel, flight: dict, n_particles: int, seed: int, as_flown: bool):
         self.label = "ours-as-flown" if as_flown else "ours-bootstrap"
@@ -225,9 +229,8 @@ class OurFilter:
             self.pf = ParticleFilter(model, terrain, n_particles, flight["truth"][0], PRIOR_STD, rng,
                                      sigma_alt_m=SIGMA_ALT_M, marginalise_down=True)
         else:
-            self.pf = ParticleFilter(model, terrain, n_particles, flight["truth"][0], PRIOR_STD, rng,
-                                     sigma_alt_m=SIGMA_ALT_M, resample_threshold=0.5, resampling="systematic",
-                                     regularise=False, marginalise_down=False)
+            self.pf = BootstrapFilter(model, AltimeterModel(terrain, SIGMA_ALT_M), n_particles, flight["truth"][0],
+                                      PRIOR_STD, rng, resample_threshold=0.5, resampling="systematic")
         self.velocity_cov = SIGMA_VEL_M_S**2 * np.eye(3)
         self.velocity_ms: list[float] = []
         self.posterior = None
@@ -236,6 +239,11 @@ class OurFilter:
         """Cycle ``k`` (reading ``k``, time ``(k + 1) · 0.1 s``); returns whether it resampled."""
         t = (k + 1) * SENSOR_PERIOD_S
         u = self.flight["u"]
+        if not self.as_flown:  # the textbook filter: the update, then its summary (the flown one always summarises)
+            resamples = self.pf.n_resamples
+            self.pf.update_altitude(t, self.flight["altimeter"][k], u)
+            self.posterior = (self.pf.mean, self.pf.cov)
+            return self.pf.n_resamples > resamples
         self.posterior = self.pf.update_altitude(t, self.flight["altimeter"][k], u)
         resampled = self.posterior.resampled
         if self.as_flown:
@@ -245,7 +253,7 @@ class OurFilter:
         return resampled
 
     def mean(self) -> np.ndarray:
-        return self.posterior.mean
+        return self.posterior.mean if self.as_flown else self.posterior[0]
 
     def parts(self, repeats: int, warmup: int) -> dict:
         particles = self.pf.particles

@@ -108,7 +108,8 @@ from typing import Protocol
 
 import numpy as np
 
-from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel, height_above_terrain
+from dualnav.companion.observation_models import AltimeterModel
+from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 
 __all__ = [
@@ -400,6 +401,7 @@ class ParticleFilter:
             raise ParticleFilterError(f"n_acquisition: expected an integer >= n_particles (got {n_acquisition!r})")
         self.model = model
         self.terrain = terrain
+        self.altimeter = AltimeterModel(terrain, self.sigma_alt_m)
         self.rng = rng
         self.target_n_particles = int(n_particles)
         self.n_particles = int(n_acquisition or n_particles)
@@ -646,9 +648,7 @@ class ParticleFilter:
         elif self._down_from_prior:
             log_likelihood = self._first_altitude_update(reading, sigma)
         else:
-            residual = reading - height_above_terrain(self.particles, self.terrain)
-            residual /= sigma
-            log_likelihood = -0.5 * residual * residual
+            log_likelihood = self.altimeter.log_likelihood(reading, *self._state[:3], sigma)
         log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
         posterior = self._correct(log_likelihood, "altitude")
         if self.marginalise_down and self.n_degenerate_updates > before[2]:
@@ -658,18 +658,14 @@ class ParticleFilter:
         return posterior
 
     def _marginal_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
-        """Kalman update of every particle's down mean ``m_l`` and of the shared ``P``; returns the log
-        predictive likelihood ``-1/2 r_l²/(P + σ²)``, ``r_l = y + m_l + h_l`` (NaN off the map)."""
-        north, east = self._state[0], self._state[1]
-        terrain_height = np.asarray(self.terrain.elevation(north, east), dtype=float)
-        residual = reading + self._state[2] + terrain_height
-        innovation_var = self._down_var + sigma * sigma
+        """Kalman update of every particle's down mean ``m_l`` and of the shared ``P``
+        (:meth:`AltimeterModel.marginal_update`); returns the log predictive likelihood (NaN off the map)."""
+        log_likelihood, means, self._down_var = self.altimeter.marginal_update(
+            reading, self._state[0], self._state[1], self._state[2], self._down_var, sigma)
         state = np.array(self._state)
-        gain = self._down_var / innovation_var
-        state[2] = np.where(np.isfinite(residual), state[2] - gain * residual, state[2])
+        state[2] = means
         self._state = _read_only(state)
-        self._down_var = self._down_var * sigma * sigma / innovation_var
-        return -0.5 * residual * residual / innovation_var
+        return log_likelihood
 
     def update_velocity(self, time_s: float, v_ned, cov, u_ned) -> Posterior:
         """Predict to ``time_s``, then correct with a velocity reading ``v_ned`` (3,) of covariance ``cov`` (3, 3)
@@ -762,8 +758,7 @@ class ParticleFilter:
         Returns the log predictive likelihood (N,) (``-inf`` off the map).
         """
         m_d, s_d = float(self._prior_mean[2]), float(self._prior_std[2])
-        north, east = self._state[0], self._state[1]
-        terrain_height = np.asarray(self.terrain.elevation(north, east), dtype=float)
+        terrain_height = self.altimeter.terrain_height(self._state[0], self._state[1])
         predictive_var = s_d * s_d + sigma * sigma
         residual = reading - (-m_d - terrain_height)
         log_likelihood = -0.5 * residual * residual / predictive_var

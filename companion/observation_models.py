@@ -1,0 +1,101 @@
+"""The sensors' observation models, beside the plant model (:mod:`dualnav.companion.plant_model`).
+
+What a reading ``y`` is, given the state ``x = (n, e, d, vn, ve, vd)``:
+
+- **radar altimeter** (:class:`AltimeterModel`): the height above the terrain,
+  ``y = h(x) + ε``, ``h(x) = -d - h_m(n, e)``, ``ε ~ N(0, σ²)``; ``h_m`` is the map, NaN off it;
+- **velocity sensor** (:class:`VelocitySensorModel`): ``y = H x + ε``, ``H = [0 I₃]``, ``ε ~ N(0, R)``
+  with ``R`` the covariance sent with the reading.
+
+Each model gives the noise-free observation and the log-likelihood ``log p(y | x)`` up to a constant,
+vectorised over a cloud of particles; a particle off the map cannot explain an altimeter reading and gets
+``-inf``. The altimeter also gives the exact update of a Gaussian down position (the Rao-Blackwellised
+filter's, :meth:`AltimeterModel.marginal_update`). Both filters use these objects: the production filter
+(:mod:`dualnav.companion.particle_filter`) and the textbook one (:mod:`dualnav.companion.bootstrap_filter`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["AltimeterModel", "VelocitySensorModel"]
+
+
+@dataclass(frozen=True)
+class AltimeterModel:
+    """``y = -d - h_m(n, e) + ε``, ``ε ~ N(0, σ²)``.
+
+    Attributes:
+        terrain: any object with ``elevation(north, east) -> array`` (m above mean sea level, NaN off the map).
+        sigma_m: the reading's noise standard deviation ``σ``, m (> 0).
+    """
+
+    terrain: object
+    sigma_m: float
+
+    def __post_init__(self) -> None:
+        if not callable(getattr(self.terrain, "elevation", None)):
+            raise ValueError(f"terrain: needs an elevation(north, east) method (got {type(self.terrain).__name__})")
+        if not (np.isfinite(self.sigma_m) and self.sigma_m > 0.0):
+            raise ValueError(f"sigma_m: must be > 0 (got {self.sigma_m!r})")
+
+    def terrain_height(self, north: np.ndarray, east: np.ndarray) -> np.ndarray:
+        """``h_m(n, e)``, float, NaN off the map."""
+        return np.asarray(self.terrain.elevation(north, east), dtype=float)
+
+    def observe(self, north: np.ndarray, east: np.ndarray, down: np.ndarray) -> np.ndarray:
+        """The noise-free reading ``h(x) = -d - h_m(n, e)`` (NaN off the map)."""
+        return -np.asarray(down, dtype=float) - self.terrain_height(north, east)
+
+    def log_likelihood(self, reading: float, north: np.ndarray, east: np.ndarray, down: np.ndarray,
+                       sigma_m: float | None = None) -> np.ndarray:
+        """``log p(y | x_l) = -1/2 ((y - h(x_l)) / σ)²`` per particle, ``-inf`` off the map (``sigma_m``
+        overrides ``σ`` for this reading)."""
+        sigma = self.sigma_m if sigma_m is None else sigma_m
+        residual = reading - self.observe(north, east, down)
+        residual /= sigma
+        log_likelihood = -0.5 * residual * residual
+        log_likelihood[np.isnan(log_likelihood)] = -np.inf
+        return log_likelihood
+
+    def marginal_update(self, reading: float, north: np.ndarray, east: np.ndarray, down_mean: np.ndarray,
+                        down_var: float, sigma_m: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+        """The reading against a Gaussian down position ``d_l ~ N(m_l, P)`` (the same ``P`` for every particle).
+
+        With the residual ``r_l = y + m_l + h_m(n_l, e_l)`` and ``S = P + σ²``: the log predictive
+        likelihood ``-1/2 r_l² / S`` (NaN off the map), the Kalman-updated means
+        ``m_l - (P/S) r_l`` (unchanged off the map) and variance ``P σ²/S``.
+
+        Returns:
+            (log likelihood (N,), updated means (N,), updated variance).
+        """
+        sigma = self.sigma_m if sigma_m is None else sigma_m
+        down_mean = np.asarray(down_mean, dtype=float)
+        residual = reading + down_mean + self.terrain_height(north, east)
+        innovation_var = down_var + sigma * sigma
+        gain = down_var / innovation_var
+        means = np.where(np.isfinite(residual), down_mean - gain * residual, down_mean)
+        return -0.5 * residual * residual / innovation_var, means, down_var * sigma * sigma / innovation_var
+
+
+@dataclass(frozen=True)
+class VelocitySensorModel:
+    """``y = (vn, ve, vd) + ε``, ``ε ~ N(0, R)``; ``R`` comes with each reading."""
+
+    #: the observation matrix ``H = [0 I₃]`` (3, 6)
+    H = np.hstack([np.zeros((3, 3)), np.eye(3)])
+
+    @staticmethod
+    def observe(velocities: np.ndarray) -> np.ndarray:
+        """The noise-free reading ``H x``: the velocities themselves, (3, N) or (3,)."""
+        return np.asarray(velocities, dtype=float)
+
+    @staticmethod
+    def log_likelihood(reading: np.ndarray, velocities: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+        """``log p(y | x_l) = -1/2 r_lᵀ R⁻¹ r_l``, ``r_l = y - v_l``, for velocities (3, N); (N,)."""
+        factor = np.linalg.cholesky(np.asarray(covariance, dtype=float))
+        residual = np.asarray(reading, dtype=float)[:, None] - np.asarray(velocities, dtype=float)
+        whitened = np.linalg.solve(factor, residual)
+        return -0.5 * np.sum(whitened * whitened, axis=0)
