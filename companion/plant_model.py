@@ -50,6 +50,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dualnav.link.zero_order_hold import zoh_gains
+
 __all__ = [
     "PlantModelError",
     "STATE_DIM",
@@ -62,30 +64,8 @@ __all__ = [
 STATE_DIM = 6
 CONTROL_DIM = 3
 
-# Below this |c dt| the phi functions are evaluated by their Taylor series: the truncation error
-# (x^6/7! for phi_1, x^6/8! for phi_2) is below 1e-16 there, and the direct formulas lose at most
-# ~2 eps / x of relative accuracy above it.
-_SERIES_THRESHOLD = 1e-2
-
-
 class PlantModelError(ValueError):
     """A plant parameter or an interval that the model cannot use; the message names it."""
-
-
-def _phi1(x: float) -> float:
-    """``phi_1(x) = (1 - exp(-x))/x``, with ``phi_1(0) = 1``."""
-    if abs(x) < _SERIES_THRESHOLD:
-        # sum_k (-x)^k / (k+1)!
-        return 1.0 - x / 2.0 + x**2 / 6.0 - x**3 / 24.0 + x**4 / 120.0 - x**5 / 720.0
-    return -math.expm1(-x) / x
-
-
-def _phi2(x: float) -> float:
-    """``phi_2(x) = (x - 1 + exp(-x))/x²``, with ``phi_2(0) = 1/2``."""
-    if abs(x) < _SERIES_THRESHOLD:
-        # sum_k (-x)^k / (k+2)!
-        return 0.5 - x / 6.0 + x**2 / 24.0 - x**3 / 120.0 + x**4 / 720.0 - x**5 / 5040.0
-    return (x + math.expm1(-x)) / (x * x)
 
 
 def discretise(damping_c: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -103,16 +83,10 @@ def discretise(damping_c: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         ``A`` of shape (6, 6) and ``B`` of shape (6, 3) for ``X = (n, e, d, vn, ve, vd)``,
         ``u = (an, ae, ad)``.
     """
-    c = float(damping_c)
-    dt = float(dt_s)
-    if not math.isfinite(c) or c < 0.0:
-        raise PlantModelError(f"damping_c: must be a finite number >= 0 (got {damping_c!r})")
-    if not math.isfinite(dt) or dt < 0.0:
-        raise PlantModelError(f"dt_s: must be a finite number >= 0 (got {dt_s!r})")
-    x = c * dt
-    a = math.exp(-x)
-    d_u = dt * _phi1(x)
-    d_p = dt * dt * _phi2(x)
+    try:
+        a, d_u, d_p = zoh_gains(damping_c, dt_s)  # exp(-c dt), dt phi_1(c dt), dt² phi_2(c dt)
+    except ValueError as exc:
+        raise PlantModelError(str(exc)) from None
     eye = np.eye(3)
     transition = np.zeros((STATE_DIM, STATE_DIM))
     transition[:3, :3] = eye

@@ -42,50 +42,11 @@ import numpy as np
 
 __all__ = [
     "DisturbanceError",
-    "zoh_gains",
     "draw_process_noise",
 ]
 
-# Below this |c h| the ZOH gains use their Taylor series: the truncation error (x^6/7!, x^6/8!)
-# is below 1e-16 there, and the direct formulas lose at most ~2 eps/x of relative accuracy above.
-_SERIES_THRESHOLD = 1e-2
-
-
 class DisturbanceError(ValueError):
     """A noise level, damping or period that the disturbance cannot use; the message names it."""
-
-
-def _phi1(x: float) -> float:
-    """``phi_1(x) = (1 - exp(-x))/x`` with ``phi_1(0) = 1`` (so ``d(h) = h phi_1(c h)``)."""
-    if abs(x) < _SERIES_THRESHOLD:
-        return 1.0 - x / 2.0 + x**2 / 6.0 - x**3 / 24.0 + x**4 / 120.0 - x**5 / 720.0
-    return -math.expm1(-x) / x
-
-
-def _phi2(x: float) -> float:
-    """``phi_2(x) = (x - 1 + exp(-x))/x²`` with ``phi_2(0) = 1/2`` (so ``e(h) = h² phi_2(c h)``)."""
-    if abs(x) < _SERIES_THRESHOLD:
-        return 0.5 - x / 6.0 + x**2 / 24.0 - x**3 / 120.0 + x**4 / 720.0 - x**5 / 5040.0
-    return (x + math.expm1(-x)) / (x * x)
-
-
-def zoh_gains(damping_c: float, interval_s: float) -> tuple[float, float, float]:
-    """Exact zero-order-hold gains of ``p' = v, v' = -c v + w`` over ``h = interval_s``.
-
-    Returns ``(a, d, e)`` with ``a = exp(-c h)``, ``d = (1 - a)/c``, ``e = (h - d)/c`` so that a
-    constant ``w`` held over ``h`` maps ``(p, v)`` to ``(p + d v + e w, a v + d w)``. Evaluated
-    through ``phi_1``, ``phi_2`` (no division by ``c``): exact at ``c = 0`` (``d = h``,
-    ``e = h²/2``). The plant matrices (docs/design.md, 'Plant') are ``A = [[I, d I], [0, a I]]``,
-    ``B = [[e I], [d I]]``.
-    """
-    c = float(damping_c)
-    h = float(interval_s)
-    if not math.isfinite(c) or c < 0.0:
-        raise DisturbanceError(f"damping_c: must be finite and >= 0, got {damping_c!r}")
-    if not math.isfinite(h) or h < 0.0:
-        raise DisturbanceError(f"interval_s: must be finite and >= 0, got {interval_s!r}")
-    x = c * h
-    return math.exp(-x), h * _phi1(x), h * h * _phi2(x)
 
 
 def draw_process_noise(

@@ -101,7 +101,7 @@ from pathlib import Path
 import jsbsim
 import numpy as np
 
-from dualnav.sim.disturbance import zoh_gains
+from dualnav.link.zero_order_hold import zoh_gains
 
 __all__ = [
     "AIRCRAFT_NAME",

@@ -1,35 +1,9 @@
-"""The truth simulator's process noise: ZOH gains and the discrete draws."""
+"""The truth simulator's process noise: the discrete draws."""
 
 import numpy as np
 import pytest
-from scipy.linalg import expm
 
-from dualnav.sim.disturbance import DisturbanceError, draw_process_noise, zoh_gains
-
-
-def hold_exactly(p0, v0, w, c: float, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(p, v)`` after holding ``w`` for ``h`` in ``p' = v, v' = -c v + w``, by the matrix exponential."""
-    generator = np.array([[0.0, 1.0, 0.0], [0.0, -c, 1.0], [0.0, 0.0, 0.0]]) * h
-    flow = expm(generator)
-    stacked = np.stack([p0, v0, w])  # (3, axes)
-    out = flow @ stacked
-    return out[0], out[1]
-
-
-@pytest.mark.parametrize("c", [0.0, 1e-7, 0.1, 2.0])
-@pytest.mark.parametrize("h", [0.01, 0.5, 3.0])
-def test_zoh_gains_equal_the_matrix_exponential(c, h):
-    a, d, e = zoh_gains(c, h)
-    p, v = hold_exactly(np.array([0.0]), np.array([1.0]), np.array([0.0]), c, h)
-    assert v[0] == pytest.approx(a, rel=1e-13)
-    assert p[0] == pytest.approx(d, rel=1e-13)
-    p, v = hold_exactly(np.array([0.0]), np.array([0.0]), np.array([1.0]), c, h)
-    assert v[0] == pytest.approx(d, rel=1e-13)
-    assert p[0] == pytest.approx(e, rel=1e-12)
-
-
-def test_zoh_gains_at_zero_damping_are_the_double_integrator():
-    assert zoh_gains(0.0, 0.4) == (1.0, 0.4, pytest.approx(0.08, rel=1e-15))
+from dualnav.sim.disturbance import DisturbanceError, draw_process_noise
 
 
 def test_process_noise_statistics():
