@@ -18,11 +18,9 @@ from __future__ import annotations
 import csv
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -31,25 +29,10 @@ from pymavlink import mavutil  # noqa: E402
 
 from dualnav.link.diagnostics import MODE_CODES  # noqa: E402
 from dualnav.link.flight_modes import do_set_mode_params  # noqa: E402
+from test_sitl_flight import free_udp_port, read_tlog  # noqa: E402
 
 HOLD_AT_S, OFFBOARD_AT_S = 20.0, 40.0
 CONTROL_PERIOD_S = 1.0  # the detour mission's
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def read_tlog(path: Path) -> list:
-    conn = mavutil.mavlink_connection(str(path), dialect="common")
-    messages = []
-    while (msg := conn.recv_msg()) is not None:
-        if msg.get_type() != "BAD_DATA":
-            messages.append(msg)
-    conn.close()
-    return messages
 
 
 def test_a_ground_station_takes_control_and_gives_it_back(tmp_path):

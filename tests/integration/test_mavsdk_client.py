@@ -12,21 +12,15 @@ and the health flags.
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+from test_sitl_flight import free_udp_port
 
 WATCHER = Path(__file__).with_name("mavsdk_watch.py")
 PILOT = Path(__file__).with_name("mavsdk_pilot.py")
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_mavsdk_reads_modes_arming_position_distance_and_health(tmp_path):

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+from test_sitl_flight import free_udp_port
 
 from dualnav.link.ground_station import GroundStation
 from dualnav.missions import dump_mission, load_mission
@@ -19,12 +19,6 @@ from dualnav.terrain import GeodeticOrigin
 from dualnav.terrain.terrain_map import local_to_geodetic
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_the_scripted_mission_example_runs(tmp_path):

@@ -12,28 +12,13 @@ from dualnav.link.contract import EstimateOdometry, StatustextAssembler, mavlink
 from dualnav.link.flight_modes import FLIGHT_MODES, do_set_mode_params
 from dualnav.link.mission_items import MissionItem
 from dualnav.sim.autopilot import HOLD, MISSION, OFFBOARD, RETURN, Autopilot
+from capturing_endpoint import GCS_IDS, CapturingEndpoint, parsed
+
 from dualnav.sim.vehicle import VehicleProtocol
 from dualnav.terrain.terrain_map import GeodeticOrigin
 
-GCS = (255, 190)
+GCS = GCS_IDS
 ORIGIN = GeodeticOrigin(45.0, 6.0, 100.0)
-
-
-class CapturingEndpoint:
-    def __init__(self):
-        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        self.sent = []
-
-    def send(self, msg, stamp_ms=None):
-        self.sent.append(msg)
-
-    def forward(self, msg):
-        self.sent.append(msg)
-
-
-def parsed(msg, sender=GCS):
-    packer = mavlink.MAVLink(None, srcSystem=sender[0], srcComponent=sender[1])
-    return mavlink.MAVLink(None).parse_buffer(msg.pack(packer))[0]
 
 
 def gcs():

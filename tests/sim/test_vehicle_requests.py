@@ -12,26 +12,10 @@ import pytest
 from dualnav.link.contract import EstimateOdometry, StatustextAssembler, mavlink
 from dualnav.link.flight_modes import FLIGHT_MODES, PX4_AUTO_SUB_MODES, PX4_MAIN_MODES, flight_mode_name
 from dualnav.sim.autopilot import HOLD, LAND, OFFBOARD, RETURN, Autopilot
+from capturing_endpoint import GCS_IDS, CapturingEndpoint, parsed
+
 from dualnav.sim.vehicle import VEHICLE_PARAMS, VehicleProtocol
 
-GCS_IDS = (255, 190)
-
-
-class CapturingEndpoint:
-    def __init__(self):
-        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        self.sent = []
-
-    def send(self, msg, stamp_ms=None):
-        self.sent.append(msg)
-
-    def forward(self, msg):
-        self.sent.append(msg)
-
-
-def parsed(msg, sender=GCS_IDS):
-    packer = mavlink.MAVLink(None, srcSystem=sender[0], srcComponent=sender[1])
-    return mavlink.MAVLink(None).parse_buffer(msg.pack(packer))[0]
 
 
 @pytest.fixture
