@@ -39,20 +39,7 @@ Lost (:class:`FilterHealthMonitor`), any of, in measurement time (the readings' 
     clipped at ``nis_clip`` (25, a 5-sigma reading) so that one outlier cannot carry the mean:
     from a mean of 1 it takes 13 clipped readings within a window (1.3 s at 10 Hz) to reach 4.
 
-Measured (ours; the filter as flown, N = 5000 with the 50 000-particle acquisition, marginalised
-down, 10 Hz, the default plant of docs/design.md, 'Defaults'; scratch runs, not a test): over 9 healthy flights
-(jacksboro 6 x 600 s, detour 3 x 900 s, acquisition from the 300 m prior included) the largest
-full-window mean NIS was 1.62, the smallest ESS/N 0.033 (a first reading) and no update was
-degenerate: no false verdict, margins 2.5 on (c) and 16 on (b).
-Truth moved by 400 m and 1.8 km after 300 s on jacksboro: verdict (c) 1.3 s and 6.2 s after the
-jump; by 150 m: largest window mean 2.5, no verdict (the filter stayed 110 m off). Only a short
-burst shows a loss: within a second or two the filter explains the readings again with a wrong
-altitude (with marginalised down the down estimate follows the terrain mismatch: ~100 m within
-1.3 s after a 400 m jump over 100 m relief), after which its NIS is about 1 again while it stays
-lost. A cloud that starts confidently in the wrong place over gentle relief (30 m wide, 600 m
-off, over 40 m relief of 200 m correlation length) is not seen at all: its NIS is about 1 after
-the first seconds, as is that of a filter given a flat map while the readings come from that relief.
-What the monitor sees is readings the cloud cannot explain *now*, not a cloud in the wrong place.
+How well these criteria separate healthy from lost filters, measured on flights: docs/notes/filter-health.md.
 
 On a verdict the monitor forgets everything it has seen and gives no verdict, and gathers no
 evidence, for ``cooldown_s`` (10 s) of measurement time: the reinitialised cloud is expected to
@@ -63,19 +50,9 @@ Mission keys (``[filter]``; each is ``health_`` + a :class:`HealthSettings` fiel
 ``health_ess_collapse_s``, ``health_nis_window_s``, ``health_nis_threshold``, ``health_nis_clip``,
 ``health_cooldown_s``, ``health_widen_factor``.
 
-Usage::
-
-    from dualnav.companion.filter_health import (FilterHealthMonitor, altimeter_nis, posterior_height_moments,
-                                                  recovery_distribution)
-    monitor = FilterHealthMonitor()                             # HealthSettings() defaults
-    pf.predict(t, u)                                            # the predicted cloud at the reading's time
-    y_hat, var_y = posterior_height_moments(pf.posterior(), terrain)
-    skipped = pf.n_degenerate_updates
-    posterior = pf.update_altitude(t, y, u)
-    verdict = monitor.observe(t, altimeter_nis(y, y_hat, var_y, pf.sigma_alt_m), posterior.ess,
-                              posterior.n_particles, pf.n_degenerate_updates > skipped)
-    if verdict is not None:                                     # verdict.reason: one line for the log
-        pf.reinitialise(t, *recovery_distribution(posterior.mean, posterior.cov, prior_std, terrain))
+The sequence around each altimeter reading (predict, the predicted moments, the update, ``observe``, and on
+a verdict ``reinitialise`` from :func:`recovery_distribution`) is
+:meth:`dualnav.companion.estimator.Estimator._update_altitude`'s.
 """
 
 from __future__ import annotations

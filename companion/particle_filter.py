@@ -27,15 +27,13 @@ One cycle, for a measurement ``y`` at time ``t``:
    restores diversity after resampling at the price of inflating the position covariance by
    about ``(1 + h²)`` (h² ≈ 0.08 at N = 5000, 0.035 at N = 100000).
 
-   **Kernel cap** (ours, measured): at 10 Hz the filter resamples on most updates, and while the
-   position is still spread over hundreds of metres the plain kernel (``h·σ`` ≈ 86 m for
-   σ = 300 m at N = 5000) random-walks the cloud far faster than the dynamics allow; offline
-   closed-loop runs on the jacksboro map diverged by kilometres. The kernel is therefore
+   **Kernel cap** (ours): at 10 Hz the filter resamples on most updates, and while the position is
+   still spread over hundreds of metres the plain kernel (``h·σ`` ≈ 86 m for σ = 300 m at N = 5000)
+   random-walks the cloud far faster than the dynamics allow. The kernel is therefore
    ``K = h² P`` scaled so that its largest variance is at most ``jitter_cap`` (default 16) times
    the position process-noise variance accumulated since the previous resampling
-   (:func:`capped_kernel_covariance`): diversity is restored at a scale tied to the dynamics.
-   Measured on the jacksboro mission, 8 seeds, N = 5000 (final error under 35 m): cap 4, 5 of 8;
-   cap 16, 7 of 8; cap 64, 4 of 7; the failures lock on a wrong mode 300-700 m away early on.
+   (:func:`capped_kernel_covariance`): diversity is restored at a scale tied to the dynamics
+   (the cap's value was chosen on flights: docs/notes/particle-filter.md).
 
 **Marginalised down position** (``marginalise_down``, Rao-Blackwellisation; ours, measured): the
 altimeter is linear in ``d`` and so are the dynamics, so given a particle's sampled horizontal
@@ -50,10 +48,8 @@ particle. The cloud then samples ``(n, e, v)`` and carries ``m_l`` in its down c
   only.
 
 Over flat ground every particle then gets the same weight (``h_l`` is the same), so the cloud is not
-resampled and its horizontal positions do not collapse into clumps; with sampled ``d``, each
-reading reweighted the particles by their down values, the cloud was resampled every few seconds,
-and after a few hundred seconds over the detour plateau its horizontal positions had collapsed into
-a few clusters hundreds of metres apart.
+resampled and its horizontal positions do not collapse into clumps (with sampled ``d`` they did:
+docs/notes/particle-filter.md).
 
 **First readings** (exact): until the first prediction, the prior's velocity and its down
 position are independent Gaussian draws, so the first velocity reading and the first altimeter

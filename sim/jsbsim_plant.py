@@ -51,9 +51,7 @@ irrelevant to a force at the CG). Over one JSBSim step ``δ`` (default 0.01 s)::
     r_{k+1} = r_k + δ (3/2 ṙ_k - 1/2 ṙ_{k-1}),     ṙ_{k+1} = ṙ_k + δ a_k
 
 so a constant acceleration is integrated exactly, and the AB2 position lags only where the
-acceleration changes (error ``δ²/2 · Δa`` per change, ~1e-4 m for a 2 m/s² jump). Euler on
-both (the first choice, with jsbsim 1.3.3) would shift the position by ``δ/2`` times the velocity change, a few
-centimetres in two minutes.
+acceleration changes (error ``δ²/2 · Δa`` per change, ~1e-4 m for a 2 m/s² jump).
 
 The damping is discretised exactly: per JSBSim step the autopilot commands
 ``a_k = φ (u + w - c v_k)`` with ``φ = (1 - e^{-cδ})/(cδ)``, so Euler's velocity update is the
@@ -68,21 +66,8 @@ update formulas above (exact: they are JSBSim's own integrators) and evaluates `
 current state by re-running the models with integration suspended, so the command acts from
 that very instant (zero-order hold, no one-step delay).
 
-Measured residual (jsbsim 1.3.3, δ = 0.01 s, 0.1 s steps, c = 0.1; tests/sim/test_jsbsim_plant.py)
-----------------------------------------------------------------------------------------------------
-Against the exact discrete model ``x+ = A x + B u`` sampled every 0.1 s:
-
-- 120 s of commands changing every second (random 3-D directions, ||u|| <= 2 m/s², start velocity
-  (3, -2, 1) m/s, 116 m of climb and descent), four origins from 34° S to 68° N: position within
-  1.0e-4 m, velocity within 1e-13 m/s;
-- 120 s at 20 m/s to 2.4 km from the origin with a vertical weave: position within 2.1e-5 m;
-- hovering 60 s at 2.4 km from the origin: drift below 1e-6 m.
-
-For comparison, with the same plant: the local frame frozen at the origin (curvature ignored)
-puts the 2.4 km flight 1.5 m off; ``φ = 1`` costs 2.6 cm on the varied flight and 0.1 m on a
-decay from 20 m/s. A :meth:`JSBSimPlant.step` of 0.1 s costs about 50 µs: about 2000× real time
-on an idle core (1000-1400× with the other core busy); the per-step Python work is plain float
-arithmetic on cached property nodes, about 3 µs per JSBSim step beside JSBSim's own 2.6 µs.
+Its accuracy against the exact discrete model, and its speed, measured: docs/notes/jsbsim-plant.md (the
+residuals are asserted by tests/sim/test_jsbsim_plant.py).
 
 Usage::
 
