@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
                      help="set any mission key (a TOML value), e.g. --set policy.horizon=8 --set "
                           "target.localised_2sigma_m=30; repeatable")
-    faults = fly.add_argument_group("link faults and security (see [link.faults] in the README)")
+    faults = fly.add_argument_group("link faults and security (docs/robustness.md; [link.faults] in docs/missions.md)")
     faults.add_argument("--loss", type=float, metavar="PCT", help="independent packet loss, both directions")
     faults.add_argument("--latency", type=float, metavar="MS", help="one-way latency, both directions")
     faults.add_argument("--jitter", type=float, metavar="MS", help="latency jitter (uniform ±), both directions")
