@@ -140,3 +140,13 @@ def test_the_checks_catch_what_they_claim(tmp_path):
     assert missing_modules("companion/drift.py dualnav.companion.drift") == []
     assert missing_modules("companion/no_such.py and dualnav.sim.no_such") == ["companion/no_such.py",
                                                                             "dualnav.sim.no_such"]
+
+
+def test_the_module_map_is_up_to_date():
+    """docs/modules.md lists every module with its docstring's first sentence (python tools/module_map.py)."""
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, str(ROOT / "tools" / "module_map.py"), "--check"], capture_output=True,
+                            text=True)
+    assert result.returncode == 0, result.stderr
