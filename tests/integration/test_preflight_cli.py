@@ -108,7 +108,8 @@ def test_the_companion_log_dir_that_is_a_file_is_one_line(tmp_path):
 
 def test_a_campaign_with_its_target_off_the_map_flies_nothing(tmp_path):
     out = tmp_path / "campaign"
-    proc = run_sim("campaign", "detour", "--runs", "1", "--policies", "alpha", "--out", out,
-                   "--set", "target.position_ned_m=[1400000.0, 4000.0, -600.0]")
+    proc = subprocess.run([sys.executable, "-m", "dualnav.campaign.cli", "detour", "--runs", "1", "--policies", "alpha",
+                           "--out", str(out), "--set", "target.position_ned_m=[1400000.0, 4000.0, -600.0]"],
+                          capture_output=True, text=True, timeout=120)
     assert_one_line_exit_2(proc, "target.position_ned_m = [1.4e+06, 4000, -600] is off the map")
     assert not out.exists()
