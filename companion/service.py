@@ -246,7 +246,7 @@ class CompanionService:
             self._send_mission(copy.tick(time.monotonic()))
         if copy.failed:
             log.warning("the vehicle's mission could not be downloaded: flying the mission file's target")
-        else:
+        elif copy.items is not None:  # None: stopped (a signal) before the download completed
             log.info("the vehicle's mission: %d items", len(copy.items))
 
     def _heartbeat(self, now: float) -> None:

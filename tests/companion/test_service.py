@@ -74,6 +74,17 @@ def test_no_decision_before_the_vehicles_mission_is_known():
     assert [name for name, _ in waiting.link.sent].count("send_setpoint") == 1
 
 
+def test_stopped_during_the_mission_download_it_returns_quietly():
+    """A signal (stop()) before the vehicle answered the download: download_mission returns, the copy still
+    unknown (it used to log len(copy.items) of None, a TypeError)."""
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500)
+    service = CompanionService(mission, load_map("jacksboro"), FakeLink())
+    service.link.wait = lambda timeout_s: service.stop()
+    service.link.drain = lambda: []
+    service.download_mission()
+    assert not service.vehicle_mission.known and "send_heartbeat" in [name for name, _ in service.link.sent]
+
+
 def test_a_mission_item_becomes_the_target_and_the_leg_is_published():
     from dualnav.link.mission_items import MissionItem
 
