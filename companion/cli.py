@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         link = CompanionLink(connect.pymavlink_device, lk.companion_system_id, lk.companion_component_id,
                              vehicle_ids=(lk.vehicle_system_id, lk.vehicle_component_id), tlog=tlog,
                              baud=connect.baud)
-        if key is not None:
+        if key is not None and key_path is not None:  # (the key came from key_path)
             link.enable_signing(key, state=SigningStateFile(key_path))
             log.info("MAVLink 2 signing on (key id %s)", key_fingerprint(key))
         # The map and the solver can take seconds on a full-size DEM: heart-beat (MAV_STATE_BOOT) meanwhile and

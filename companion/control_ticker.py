@@ -80,6 +80,7 @@ class ControlTicker:
             return False
         if t_ms == self.next_ms and not self.complete(t_ms):
             self.wait(wall_s)
+            assert self.waiting_since is not None  # wait() set it if it was not
             if wall_s - self.waiting_since < self.wait_s:
                 return False
         return True

@@ -35,6 +35,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import cast
 
 import casadi
 import numpy as np
@@ -109,7 +110,7 @@ class WindowLevel:
         blur, spacing, sample_spacing = (levels.blur_m[level], levels.node_spacing_m[level],
                                          levels.sample_spacing_m[level])
         ratio = SAMPLES_PER_BLUR // NODES_PER_BLUR
-        centre = tuple(int(round(float(c) / spacing)) for c in centre_ne)
+        centre = cast(tuple[int, int], tuple(int(round(float(c) / spacing)) for c in centre_ne))
         low = [c - n_cells // 2 - SPLINE_MARGIN for c in centre]
         nodes = n_cells + 1 + 2 * SPLINE_MARGIN
         samples = smoothed_moments(terrain, blur, sample_spacing, (ratio * low[0], ratio * low[1]),
@@ -193,11 +194,12 @@ class InformationWindow:
                 continue
             if current is None or current.level != level or not current.covers(mean_ne, need):
                 started = time.perf_counter()
-                self.slots[slot] = WindowLevel.compute(self.terrain, self.levels, level, mean_ne, self.n_cells)
+                window = WindowLevel.compute(self.terrain, self.levels, level, mean_ne, self.n_cells)
+                self.slots[slot] = window
                 self.recomputations += 1
                 changed.append(slot)
                 log.debug("information window: level %d (b = %.0f m) centred at %s in %.1f ms", level,
-                          self.levels.blur_m[level], self.slots[slot].origin_m, 1e3 * (time.perf_counter() - started))
+                          self.levels.blur_m[level], window.origin_m, 1e3 * (time.perf_counter() - started))
         self.weights[k % 2], self.weights[(k + 1) % 2] = 1.0 - w, w
         return changed
 

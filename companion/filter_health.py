@@ -113,6 +113,18 @@ class FilterHealthError(ValueError):
     """A bad setting or input given to the health functions; the message names it."""
 
 
+def _is_real(value: object) -> bool:
+    """A ``numbers.Real`` (int, float, numpy's numbers). These two take an object: mypy does not know that int and
+    float are ``numbers`` ABCs (registered at run time), and on a value annotated ``int`` or ``float`` it takes the
+    isinstance to be always false and everything after it to be unreachable."""
+    return isinstance(value, numbers.Real)
+
+
+def _is_integer(value: object) -> bool:
+    """An integer, not a bool (a ``numbers.Integral``: int, numpy's integers)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def _finite(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
         raise FilterHealthError(f"{name}: expected a finite number (got {value!r})")
@@ -173,7 +185,7 @@ def terrain_relief_std(terrain, mean, std, n_sigma: float = 2.0, n_grid: int = 2
     if mean.shape[:1] != std.shape[:1] or mean.ndim != 1 or mean.shape[0] < 2:
         raise FilterHealthError(f"terrain_relief_std: expected mean and std of the same shape (>= 2,) "
                                 f"(got {mean.shape}, {std.shape})")
-    if isinstance(n_grid, bool) or not isinstance(n_grid, numbers.Integral) or n_grid < 2:
+    if not _is_integer(n_grid) or n_grid < 2:
         raise FilterHealthError(f"n_grid: expected an integer >= 2 (got {n_grid!r})")
     offsets = _finite(n_sigma, "n_sigma") * np.linspace(-1.0, 1.0, int(n_grid))
     north, east = np.meshgrid(mean[0] + offsets * std[0], mean[1] + offsets * std[1], indexing="ij")
@@ -407,12 +419,12 @@ class FilterHealthMonitor:
         t = _finite(t_s, "t_s")
         if t < self._last_time_s:
             raise FilterHealthError(f"t_s: {t} s is before the previous reading's {self._last_time_s} s")
-        if not (isinstance(nis, numbers.Real) and (math.isnan(nis) or (math.isfinite(nis) and nis >= 0.0))):
+        if not (_is_real(nis) and (math.isnan(nis) or (math.isfinite(nis) and nis >= 0.0))):
             raise FilterHealthError(f"nis: expected a finite number >= 0 or NaN (got {nis!r})")
         ess = _finite(ess, "ess")
         if ess < 0.0:
             raise FilterHealthError(f"ess: must be >= 0 (got {ess!r})")
-        if isinstance(n_particles, bool) or not isinstance(n_particles, numbers.Integral) or n_particles < 1:
+        if not _is_integer(n_particles) or n_particles < 1:
             raise FilterHealthError(f"n_particles: expected an integer >= 1 (got {n_particles!r})")
         self._last_time_s = t
         if t < self._quiet_until_s - _TIME_TOLERANCE_S:

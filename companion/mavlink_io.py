@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,6 +34,9 @@ from dualnav.link.contract import (COMPANION_STATUSTEXT_IDS, AccelerationSetpoin
 from dualnav.link.datagram import parse_datagram
 from dualnav.link.signing import is_signed_packet, setup_signing, signature_failure
 from pymavlink import mavutil  # after link.contract, which switches pymavlink to MAVLink 2
+
+if TYPE_CHECKING:
+    from dualnav.link.signing_state import SigningStateFile
 
 __all__ = ["CompanionLink"]
 
@@ -70,11 +74,11 @@ class CompanionLink:
         self.bad_packets = 0
         self.signature_rejections: Counter[str] = Counter()
         self.tlog = tlog
-        self.signing_state = None
+        self.signing_state: SigningStateFile | None = None
         if tlog is not None:
             self.mav.file = _LoggedWriter(self.conn, tlog)
 
-    def enable_signing(self, key: bytes, link_id: int = 0, state=None) -> None:
+    def enable_signing(self, key: bytes, link_id: int = 0, state: SigningStateFile | None = None) -> None:
         """Sign what is sent; accept only messages correctly signed with ``key`` (replays refused, also of
         earlier processes if ``state``, a :class:`link.signing_state.SigningStateFile`, is given)."""
         setup_signing(self.mav, key, link_id=link_id, sign_outgoing=True, allow_unsigned_callback=None, state=state)

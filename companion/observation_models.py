@@ -17,10 +17,18 @@ filter's, :meth:`AltimeterModel.marginal_update`). Both filters use these object
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-__all__ = ["AltimeterModel", "VelocitySensorModel"]
+__all__ = ["AltimeterModel", "VelocitySensorModel", "TerrainLike"]
+
+
+class TerrainLike(Protocol):
+    """What the altimeter (and the filter) needs from a map: ``elevation(north, east)``, metres above mean sea
+    level, same shape as the inputs, NaN outside the map (e.g. :class:`terrain.TerrainMap`)."""
+
+    def elevation(self, north: np.ndarray, east: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -32,7 +40,7 @@ class AltimeterModel:
         sigma_m: the reading's noise standard deviation ``σ``, m (> 0).
     """
 
-    terrain: object
+    terrain: TerrainLike
     sigma_m: float
 
     def __post_init__(self) -> None:

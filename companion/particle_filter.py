@@ -104,11 +104,10 @@ import logging
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-from dualnav.companion.observation_models import AltimeterModel
+from dualnav.companion.observation_models import AltimeterModel, TerrainLike
 from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 
@@ -134,13 +133,6 @@ _JITTERED_DIM = 3
 
 class ParticleFilterError(ValueError):
     """A bad setting or measurement given to the particle filter; the message names it."""
-
-
-class TerrainLike(Protocol):
-    """What the filter needs from a map: ``elevation(north, east)``, metres above mean sea level,
-    same shape as the inputs, NaN outside the map (e.g. :class:`terrain.TerrainMap`)."""
-
-    def elevation(self, north: np.ndarray, east: np.ndarray) -> np.ndarray: ...
 
 
 # ----------------------------------------------------------------------------------------------
@@ -230,6 +222,13 @@ def _as_vector(value, size: int, name: str) -> np.ndarray:
     if array.shape != (size,) or not np.all(np.isfinite(array)):
         raise ParticleFilterError(f"{name}: expected {size} finite numbers (got {value!r})")
     return array
+
+
+def _is_integer(value: object) -> bool:
+    """An integer, not a bool (a ``numbers.Integral``: int, numpy's integers). It takes an object: mypy does not
+    know that int is a ``numbers.Integral`` (the ABCs are registered at run time), and on a value annotated
+    ``int`` it takes the isinstance to be always false and everything after it to be unreachable."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def _as_finite(value, name: str) -> float:
@@ -377,7 +376,7 @@ class ParticleFilter:
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
         if not callable(getattr(terrain, "elevation", None)):
             raise ParticleFilterError(f"terrain: needs an elevation(north, east) method (got {type(terrain).__name__})")
-        if isinstance(n_particles, bool) or not isinstance(n_particles, numbers.Integral) or n_particles < 1:
+        if not _is_integer(n_particles) or n_particles < 1:
             raise ParticleFilterError(f"n_particles: expected an integer >= 1 (got {n_particles!r})")
         if not isinstance(rng, np.random.Generator):
             raise ParticleFilterError(f"rng: expected a numpy.random.Generator (got {type(rng).__name__})")
@@ -395,9 +394,7 @@ class ParticleFilter:
             known = ", ".join(RESAMPLING_SCHEMES)
             raise ParticleFilterError(f"resampling: unknown scheme {resampling!r} (known: {known})")
 
-        if n_acquisition is not None and (isinstance(n_acquisition, bool)
-                                          or not isinstance(n_acquisition, numbers.Integral)
-                                          or n_acquisition < n_particles):
+        if n_acquisition is not None and (not _is_integer(n_acquisition) or n_acquisition < n_particles):
             raise ParticleFilterError(f"n_acquisition: expected an integer >= n_particles (got {n_acquisition!r})")
         self.model = model
         self.terrain = terrain
@@ -648,7 +645,8 @@ class ParticleFilter:
         elif self._down_from_prior:
             log_likelihood = self._first_altitude_update(reading, sigma)
         else:
-            log_likelihood = self.altimeter.log_likelihood(reading, *self._state[:3], sigma)
+            state = self._state
+            log_likelihood = self.altimeter.log_likelihood(reading, state[0], state[1], state[2], sigma)
         log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
         posterior = self._correct(log_likelihood, "altitude")
         if self.marginalise_down and self.n_degenerate_updates > before[2]:

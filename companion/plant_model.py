@@ -140,6 +140,12 @@ def height_above_terrain(states: np.ndarray, terrain) -> np.ndarray:
     return -states[..., 2] - elevation
 
 
+def _is_real(value: object) -> bool:
+    """A ``numbers.Real`` (int, float, numpy's numbers). It takes an object: mypy does not know that float is a
+    ``numbers.Real`` (the ABCs are registered at run time) and takes the isinstance on a float to be always false."""
+    return isinstance(value, numbers.Real)
+
+
 @dataclass(frozen=True)
 class PlantModel:
     """The plant ``p' = v``, ``v' = u - c v + w`` with the mission defaults (docs/design.md, 'Defaults').
@@ -167,7 +173,7 @@ class PlantModel:
             ("sigma_v", self.sigma_v, lambda v: v >= 0.0, ">= 0"),
         )
         for name, value, ok, rule in checks:
-            if not isinstance(value, numbers.Real) or not math.isfinite(value) or not ok(value):
+            if not _is_real(value) or not math.isfinite(value) or not ok(value):
                 raise PlantModelError(f"PlantModel.{name}: must be a finite number {rule} (got {value!r})")
 
     @classmethod

@@ -32,7 +32,7 @@ Usage::
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
@@ -43,6 +43,7 @@ __all__ = [
     "stratified_resample",
     "multinomial_resample",
     "RESAMPLING_SCHEMES",
+    "ResamplingScheme",
     "effective_sample_size",
     "normalise_log_weights",
 ]
@@ -127,7 +128,13 @@ def multinomial_resample(weights: np.ndarray, rng: np.random.Generator, n_out: i
     return _inverse_cdf(cumulative, rng.random(cumulative.size if n_out is None else int(n_out)))
 
 
-RESAMPLING_SCHEMES: dict[str, Callable[[np.ndarray, np.random.Generator], np.ndarray]] = {
+class ResamplingScheme(Protocol):
+    """What every scheme is: ``scheme(weights, rng, n_out=None)`` -> ancestor indices (``n_out or N`` of them)."""
+
+    def __call__(self, weights: np.ndarray, rng: np.random.Generator, n_out: int | None = None, /) -> np.ndarray: ...
+
+
+RESAMPLING_SCHEMES: dict[str, ResamplingScheme] = {
     "systematic": systematic_resample,
     "stratified": stratified_resample,
     "multinomial": multinomial_resample,

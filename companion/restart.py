@@ -99,7 +99,8 @@ def save_checkpoint(directory: str | Path, filter_state: dict, identity: dict) -
     """Write ``checkpoint.npz`` atomically (:func:`save_npz_atomically`); returns its path."""
     arrays = {f"filter_{k}": np.asarray(v) for k, v in filter_state.items()}
     arrays.update({f"id_{k}": np.asarray(v) for k, v in identity.items()})
-    return save_npz_atomically(Path(directory) / CHECKPOINT_NAME, **arrays)
+    # compressed=False given by position, so that (for mypy too) no key of arrays can stand for it
+    return save_npz_atomically(Path(directory) / CHECKPOINT_NAME, False, **arrays)
 
 
 def load_checkpoint(directory: str | Path, identity: dict) -> dict:

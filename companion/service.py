@@ -367,6 +367,7 @@ class CompanionService:
             target = np.asarray(self.mission.target.position_ned_m, dtype=float)
             text = f"flying to the mission file's target ({target[0]:.0f}, {target[1]:.0f}, {target[2]:.0f}) m"
         else:
+            assert current is not None  # leg is (version, current)
             item = items[current]
             home_d = self.home_down_m if self.home_down_m is not None else (
                 float(self.posterior.mean[2]) if self.posterior is not None else 0.0)
@@ -421,6 +422,7 @@ class CompanionService:
         """One control tick: the leg flown, the localisation gate, the policy behind the guard, then publish."""
         self._follow_mission()
         posterior = self.posterior
+        assert posterior is not None  # a tick is decided only once there is one (_after_measurements)
         if not self.offboard.flying:
             self.u_cmd = self.guard.keep_alive(self.feedback.control(posterior.mean))
             self.stats.standby_steps += 1

@@ -50,7 +50,7 @@ class StreamClock:
             return True
         candidate = self._candidate_ms
         fresh = candidate is not None and wall_s - self._candidate_wall_s <= self.expire_s
-        if fresh and candidate <= stamp_ms <= candidate + self.window_ms:
+        if fresh and candidate is not None and candidate <= stamp_ms <= candidate + self.window_ms:
             self._candidate_count += 1
             if self._candidate_count >= self.confirm:
                 self.jumps += 1

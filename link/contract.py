@@ -150,8 +150,11 @@ class AltimeterReading:
         return self.stamp_us / 1e6
 
     def encode(self, mav):
-        measured = self.clearance_m is not None and math.isfinite(self.clearance_m) and self.clearance_m >= 0
-        clearance = float32_field(self.clearance_m) if measured else -1.0
+        clearance_m = self.clearance_m
+        if clearance_m is not None and math.isfinite(clearance_m) and clearance_m >= 0:
+            measured, clearance = True, float32_field(clearance_m)
+        else:
+            measured, clearance = False, -1.0
         nan = float("nan")
         return mav.altitude_encode(uint_field(self.stamp_us, 64), nan, nan, nan, nan, clearance if measured else nan,
                                    clearance)

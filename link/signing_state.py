@@ -109,7 +109,7 @@ def parse_stream_name(name: str) -> Stream:
         values = ()
     if len(values) != 3 or not all(0 <= v <= 255 for v in values):
         raise SigningStateError(f"stream {name!r} is not link_id/system/component (each 0..255)")
-    return values  # type: ignore[return-value]
+    return values
 
 
 def merge_newest(*tables: dict[Stream, int]) -> dict[Stream, int]:
