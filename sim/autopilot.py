@@ -201,6 +201,7 @@ class Autopilot:
         """``p̂ = p_fix + v (t - t_fix)``: the companion's fix dead-reckoned with the vehicle's velocity."""
         if not self.estimate_fresh(time_s):
             return None
+        assert self.estimate_time_s is not None and self.estimate_position is not None  # fresh: both noted
         return self.estimate_position + np.asarray(velocity, dtype=float) * (time_s - self.estimate_time_s)
 
     def request_mode(self, time_s: float, mode: int) -> ModeRequest:
@@ -277,10 +278,12 @@ class Autopilot:
                 age = math.inf if self.setpoint_time_s is None else time_s - self.setpoint_time_s
                 self._enter(time_s, SETPOINT_LOSS, f"FAILSAFE: no setpoint for {age:.1f} s, braking and holding",
                             events)
-            if (self.mode == COMPANION_LOST and self.land_on_companion_loss
-                    and time_s - self._lost_since_s >= self.land_after_s - eps):
-                self._enter(time_s, LAND, f"FAILSAFE: companion lost for {time_s - self._lost_since_s:.0f} s, "
-                            "landing", events)
+            if self.mode == COMPANION_LOST and self.land_on_companion_loss:
+                lost_since_s = self._lost_since_s
+                assert lost_since_s is not None  # set on entering COMPANION_LOST, cleared only on leaving it
+                if time_s - lost_since_s >= self.land_after_s - eps:
+                    self._enter(time_s, LAND, f"FAILSAFE: companion lost for {time_s - lost_since_s:.0f} s, "
+                                "landing", events)
         position, velocity = np.asarray(state[:3], dtype=float), np.asarray(state[3:6], dtype=float)
         if self.mode == RETURN:
             u = self._return(time_s, position, velocity, events)
@@ -300,6 +303,7 @@ class Autopilot:
             return land_command(position, velocity, self._hold_point, self.u_max, self.land_speed_m_s,
                                 self.damping_c), events
         if self.mode == OFFBOARD:
+            assert self.setpoint is not None  # OFFBOARD is entered only with a fresh setpoint
             return self.setpoint.copy(), events
         if self.mode == HOLD and self.hold_goal is not None:
             estimate = self.position_estimate(time_s, velocity)
@@ -317,6 +321,7 @@ class Autopilot:
                         recoverable=False)
             return None
         if self._return_goal is None:
+            assert self.home is not None  # RETURN is granted only with a home, which is never unset
             self._return_goal = np.array([self.home[0], self.home[1], min(self.home[2], estimate[2])])
         if np.linalg.norm(self._return_goal[:2] - estimate[:2]) <= self.acceptance_radius_m:
             self._set_mode(LAND)

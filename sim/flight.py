@@ -107,6 +107,7 @@ def true_start_state(mission: Mission, rng: np.random.Generator) -> np.ndarray:
     """The true initial state (6,): explicit, or ``mean + std · ε`` drawn from the prior."""
     if mission.start.sample_from_prior:
         return mission.prior.mean + mission.prior.std * rng.standard_normal(6)
+    assert mission.start.position_ned_m is not None  # given unless drawn from the prior (missions.validation)
     return np.array(mission.start.position_ned_m + mission.start.velocity_ned_m_s, dtype=float)
 
 
@@ -150,15 +151,17 @@ class Flight:
         self.signing_key = None if key_path is None else load_signing_key(key_path)
         # Timestamps and streams of earlier flights with this key (link.signing_state), read now only.
         self.signing_state = None if key_path is None else SigningStateFile(key_path)
-        self.faults_to_companion = self.faults_to_vehicle = self.tap = None
+        self.faults_to_companion: FaultyChannel | None = None
+        self.faults_to_vehicle: FaultyChannel | None = None
+        self.tap: SetpointTap | None = None
         if lk.faults.active:
             rng_to_companion, rng_to_vehicle = self.streams["link"].spawn(2)
             self.faults_to_companion = FaultyChannel(lk.faults.to_companion, rng_to_companion, "to companion")
             self.faults_to_vehicle = FaultyChannel(lk.faults.to_vehicle, rng_to_vehicle, "to vehicle")
+            key, state = self.signing_key, self.signing_state  # both None or neither (key_path)
             self.tap = SetpointTap((lk.companion_system_id, lk.companion_component_id),
-                                   None if self.signing_key is None else
-                                   lambda mav: setup_signing(mav, self.signing_key, sign_outgoing=False,
-                                                             state=self.signing_state.load_only()))
+                                   None if key is None or state is None else
+                                   lambda mav: setup_signing(mav, key, sign_outgoing=False, state=state.load_only()))
         self.start_state = true_start_state(mission, self.streams["truth_start"])
         self.plant = JSBSimPlant(*self._origin(), self.start_state, mission.plant.damping_c,
                                  dt_s=mission.sim.jsbsim_dt_s)
@@ -255,6 +258,7 @@ class Flight:
             self.vehicle.handle_gcs(self.t_s, wall, self.gcs.poll())
         if self.signing_key is not None:
             self.vehicle.report_signature_rejections(self.t_s)
+            assert self.signing_state is not None  # both come from the key file
             self.signing_state.tick()
 
     def _write_truth(self, row) -> None:

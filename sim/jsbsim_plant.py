@@ -425,7 +425,8 @@ class JSBSimPlant:
         vx, vy, vz = self._v
         phi, c = self._phi, self._c
         ax, ay, az = phi * (qx - c * vx), phi * (qy - c * vy), phi * (qz - c * vz)
-        self._command(*self._r, ax, ay, az)
+        x, y, z = self._r
+        self._command(x, y, z, ax, ay, az)
         self._fdm.suspend_integration()
         self._fdm.run()
         self._fdm.resume_integration()

@@ -135,7 +135,8 @@ class FaultyChannel:
         self._rngs = dict(zip(PACKET_CLASSES, class_rngs))
         self._bursts: list[tuple[float, float]] = []
         self._burst_index = 0
-        self._queue: list[tuple[float, int, bytes, object]] = []
+        #: (release, order, packet, (meta, corrupted))
+        self._queue: list[tuple[float, int, bytes, tuple[object, bool]]] = []
         self._order = 0
         self._last_in_order_s = {c: -math.inf for c in PACKET_CLASSES}
         self.counts: Counter[str] = Counter()
@@ -200,7 +201,7 @@ class FaultyChannel:
 
     def summary(self) -> dict:
         """Counters plus the achieved loss fraction, for ``summary.json``."""
-        out = dict(sorted(self.counts.items()))
+        out: dict[str, float] = dict(sorted(self.counts.items()))
         n = self.counts["packets"]
         dropped = sum(v for k, v in self.counts.items() if k.startswith("dropped_"))
         out["loss_fraction"] = round(dropped / n, 4) if n else 0.0

@@ -89,11 +89,12 @@ class ParameterTable:
             return SetResult(name, None, math.nan, False, f"no parameter {name!r}")
         p = self.parameters[index]
         current = float(p.get())
-        if not p.writable:
+        setter = p.set
+        if setter is None:  # not p.writable
             return SetResult(name, index, current, False, f"{name} is read-only")
         value = float(value)
         if not (math.isfinite(value) and (p.low <= value <= p.high or value in p.also)):
             allowed = f"{p.low:g}-{p.high:g}" + "".join(f" or {v:g}" for v in p.also)
             return SetResult(name, index, current, False, f"{name} = {value:g} refused: allowed {allowed}")
-        p.set(value)
+        setter(value)
         return SetResult(name, index, float(p.get()), True)

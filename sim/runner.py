@@ -36,6 +36,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -110,7 +111,7 @@ class CompanionProcess:
         self.out_dir = out_dir
         self.signing_key_file = signing_key_file
         self.proc: subprocess.Popen | None = None
-        self.stderr_file = None
+        self.stderr_file: IO[str] | None = None
         self.kills = sorted(mission.link.faults.companion_kill_at_s)
         self.restart_at_s: float | None = None
         self.killed_at_s: list[float] = []
@@ -153,6 +154,7 @@ class CompanionProcess:
         if self.kills and t_s >= self.kills[0] - 1e-9:
             self.kills.pop(0)
             if self.alive():
+                assert self.proc is not None  # alive
                 self._killed.add(self.proc.pid)
                 self.proc.kill()
                 self.proc.wait(10)
@@ -164,6 +166,7 @@ class CompanionProcess:
         if self.restart_at_s is not None and t_s >= self.restart_at_s - 1e-9:
             self.restart_at_s = None
             heard = flight.vehicle.companion.ready_count
+            assert self.port is not None  # a restart follows a kill of a started companion
             self.start(self.port, resume=True)
             self.restarted_at_s.append(t_s)
             flight.vehicle.send_statustext(t_s, f"fault injection: companion restarted at t={t_s:.1f} s", severity=5)
@@ -313,6 +316,7 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
     companion = None
     companion_exit = None
     interrupted = False
+    error: BaseException | None
     try:
         try:
             if external_companion:
@@ -327,6 +331,7 @@ def fly(mission: Mission, out_dir: str | Path, terrain, gcs_url: str | None = No
             not_ready = wait_until_ready(flight, mission.link.connect_timeout_s, alive)
             if not_ready is not None:
                 if companion is not None and not companion.alive():
+                    assert companion.stderr_file is not None and companion.proc is not None  # started above
                     companion.stderr_file.flush()
                     reason = last_error_line(out_dir / "companion.stderr")
                     raise FlightError(f"the companion exited with status {companion.proc.returncode} before "
@@ -529,7 +534,7 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
                                         {f"{reason} {kind}": n for (reason, kind), n
                                          in sorted(flight.gcs.signature_rejections.items())})},
         "bad_packets": flight.link.bad_packets,
-        "link_faults": (None if flight.faults_to_vehicle is None else
+        "link_faults": (None if flight.faults_to_vehicle is None or flight.faults_to_companion is None else
                         {"to_companion": flight.faults_to_companion.summary(),
                          "to_vehicle": flight.faults_to_vehicle.summary()}),
         "companion_killed_at_s": [] if companion is None else companion.killed_at_s,

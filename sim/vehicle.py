@@ -29,10 +29,13 @@ Every MAVLink timestamp is sim time since the start of the flight.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -172,8 +175,7 @@ def _package_version() -> str:
         return "0.0.0"
 
 
-def vehicle_parameters(autopilot: Autopilot, damping_c: float,
-                       vehicle: VehicleProtocol | None = None) -> ParameterTable:
+def vehicle_parameters(autopilot: Autopilot, damping_c: float, vehicle: VehicleProtocol) -> ParameterTable:
     """The parameter table of :mod:`sim.parameters`: the failsafe timings set the autopilot's own
     attributes, so a PARAM_SET takes effect at the next frame; ``U_MAX`` and ``DAMPING_C`` are read-only."""
     ap = autopilot
@@ -642,8 +644,8 @@ class VehicleProtocol:
                 # tc1 = 0 marks a request, so a reply at sim time 0 says 1 ns
                 self._reply(from_gcs, mav.timesync_encode(max(1, int(round(t_s * 1e9))), msg.ts1))
         elif kind == "PARAM_REQUEST_LIST" and self._for_me(msg):
-            for index in range(len(self.parameters)):
-                self._reply(from_gcs, self._param_value(index))
+            for i in range(len(self.parameters)):
+                self._reply(from_gcs, self._param_value(i))
         elif kind == "PARAM_REQUEST_READ" and self._for_me(msg):
             index = self.parameters.lookup(text_field(msg.param_id), int(msg.param_index))
             if index is not None:
@@ -703,10 +705,10 @@ class VehicleProtocol:
         result = mavlink.MAV_RESULT_UNSUPPORTED
         if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             wanted = float(msg.param1)
-            replies = {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
-                       mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat_message}
+            replies: dict[int, Callable[[], Any]] = {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+                                                    mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat_message}
             for stream in self.streams.defaults:
-                replies[stream] = lambda stream=stream: self._stream_message(stream)
+                replies[stream] = functools.partial(self._stream_message, stream)
             make = replies.get(int(wanted)) if math.isfinite(wanted) and wanted == int(wanted) else None
             message = None if make is None else make()
             if message is None:
