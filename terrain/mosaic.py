@@ -25,6 +25,7 @@ import logging
 import os
 import re
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -149,7 +150,7 @@ def read_srtm_tile(path: str | os.PathLike) -> np.ndarray:
 
 
 def load_srtm_mosaic(
-    paths: list[str | os.PathLike],
+    paths: Sequence[str | os.PathLike],
     origin: GeodeticOrigin | None = None,
     max_void_fraction: float | None = None,
     label: str | None = None,
@@ -159,13 +160,13 @@ def load_srtm_mosaic(
     ``label`` (the folder or glob the tiles came from) names the mosaic in messages, its last part
     is the map's name (default: the single tile's stem, or ``"<first>..<last>"`` of the tile names).
     """
-    paths = [Path(path) for path in paths]
-    if not paths:
+    tile_paths = [Path(path) for path in paths]
+    if not tile_paths:
         raise TerrainError(f"{label or 'mosaic'}: no SRTM tiles given")
     corners: dict[tuple[int, int], Path] = {}
     tiles: dict[tuple[int, int], np.ndarray] = {}
     first_side: tuple[int, Path] | None = None
-    for path in paths:
+    for path in tile_paths:
         corner = srtm_tile_corner(path)
         if corner in corners:
             raise TerrainError(f"{path}: tile {tile_name(*corner)} given twice (also {corners[corner]})")
@@ -179,9 +180,9 @@ def load_srtm_mosaic(
             )
         corners[corner] = path
         tiles[corner] = raw
-    if len(paths) == 1:
-        name = paths[0].name.split(".")[0]
-        source = str(paths[0])
+    if len(tile_paths) == 1:
+        name = tile_paths[0].name.split(".")[0]
+        source = str(tile_paths[0])
     else:
         ordered = sorted(corners)
         name = Path(label).name if label else f"{tile_name(*ordered[0])}..{tile_name(*ordered[-1])}"
@@ -190,6 +191,7 @@ def load_srtm_mosaic(
     if missing:
         names = ", ".join(tile_name(*corner) for corner in missing)
         raise TerrainError(f"{source}: tile(s) {names} missing inside the mosaic's bounding rectangle")
+    assert first_side is not None  # set by the first of the (non-empty) tiles
     side = first_side[0]
     grid, void = assemble_tiles(tiles, side)
     limit = MAX_VOID_FRACTION if max_void_fraction is None else max_void_fraction
@@ -197,6 +199,6 @@ def load_srtm_mosaic(
     lat_south = float(min(lat for lat, _ in corners))
     lon_west = float(min(lon for _, lon in corners))
     step = 1.0 / (side - 1)
-    if len(paths) > 1:
-        logger.info("%s: mosaic of %d SRTM tiles, %d x %d samples", source, len(paths), *grid.shape)
+    if len(tile_paths) > 1:
+        logger.info("%s: mosaic of %d SRTM tiles, %d x %d samples", source, len(tile_paths), *grid.shape)
     return build_map(Path(source), name, geodetic_grid_to_map, elevation, lat_south, lon_west, step, step, name, origin)

@@ -401,7 +401,8 @@ class TerrainMap:
 
     def elevation_and_gradient(self, north, east) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(h, dh/dnorth, dh/deast)`` at the points, each the broadcast shape of the inputs; NaN outside."""
-        return self._evaluate(north, east, with_gradient=True)
+        h, dh_dnorth, dh_deast = self._evaluate(north, east, with_gradient=True)
+        return h, dh_dnorth, dh_deast
 
     def _evaluate(self, north, east, with_gradient: bool) -> tuple[np.ndarray, ...]:
         north, east = np.broadcast_arrays(np.asarray(north, dtype=float), np.asarray(east, dtype=float))
@@ -512,7 +513,7 @@ class TerrainMap:
         if the origin is known, ``origin_lat_deg``, ``origin_lon_deg``, ``origin_alt_m``, and if a sea
         level is set, ``sea_level_m``.
         """
-        arrays = {
+        arrays: dict[str, np.ndarray | np.generic] = {
             "elevation_m": self.elevation_m, "north_m": self.north_m, "east_m": self.east_m, "name": np.str_(self.name)
         }
         if self.origin is not None:
@@ -524,7 +525,8 @@ class TerrainMap:
         if self.sea_level_m is not None:
             arrays["sea_level_m"] = np.float64(self.sea_level_m)
         with open(os.fspath(path), "wb") as stream:
-            np.savez(stream, **arrays)
+            # numpy's stubs let **kwds stand for allow_pickle (no key here is; numpy 1.26's savez has none to pass)
+            np.savez(stream, **arrays)  # type: ignore[arg-type]
         logger.info("saved terrain map %r to %s", self.name, os.fspath(path))
 
     def with_origin(self, origin: GeodeticOrigin | None) -> TerrainMap:
