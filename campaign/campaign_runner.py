@@ -108,12 +108,12 @@ def run_campaign(mission: Mission, out_dir: Path, runs: int, policies: list[str]
     for result in results.values():
         bar.update(result, len(todo), jobs)
     if scheduler is not None:
-        remaining = [len(todo)]
+        left = [len(todo)]  # flights not yet back from the cluster
 
         def on_result(result: FlightResult) -> None:
             results[result.task] = result
-            remaining[0] -= 1
-            bar.update(result, remaining[0], jobs)
+            left[0] -= 1
+            bar.update(result, left[0], jobs)
 
         fly_on_cluster(scheduler, todo, mission, plots, wall_limit_s, on_result)
         return [results[task] for task in tasks]

@@ -169,7 +169,7 @@ class RunningFlights:
 
 
 def fly_task(task: FlightTask, mission: Mission, plots: bool, wall_limit_s: float,
-             command_for: Callable[[FlightTask, Path, bool], list[str]] = None,
+             command_for: Callable[[FlightTask, Path, bool], list[str]] | None = None,
              running: RunningFlights | None = None, should_stop: Callable[[], bool] | None = None) -> FlightResult:
     """Fly one task in its own process group; never raises (a failure is a result).
 

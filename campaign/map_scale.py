@@ -114,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "map-scale.json").write_text(json.dumps(results, indent=1) + "\n")
     table = scale_table(results, policies)
-    command = shlex.join(["python", "-m", "dualnav.campaign.map_scale", *(argv if argv is not None else sys.argv[1:])])
-    (args.out / "map-scale.md").write_text(f"Command: `{command}`\n\n{table}")
+    command_line = shlex.join(["python", "-m", "dualnav.campaign.map_scale",
+                               *(argv if argv is not None else sys.argv[1:])])
+    (args.out / "map-scale.md").write_text(f"Command: `{command_line}`\n\n{table}")
     log.info("map-scale report -> %s\n%s", args.out / "map-scale.md", table)
     return 0
 

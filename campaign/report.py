@@ -22,6 +22,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -130,8 +131,10 @@ def _at_times(series: np.ndarray | None, grid: np.ndarray) -> dict[str, float | 
     out: dict[str, float | None] = {}
     for t in RMSE_TIMES_S:
         idx = np.flatnonzero(np.isclose(grid, t))
-        ok = series is not None and idx.size and np.isfinite(series[idx[0]])
-        out[str(t)] = round(float(series[idx[0]]), 3) if ok else None
+        if series is not None and idx.size and np.isfinite(series[idx[0]]):
+            out[str(t)] = round(float(series[idx[0]]), 3)
+        else:
+            out[str(t)] = None
     return out
 
 
@@ -226,7 +229,7 @@ def build_report(mission: Mission, terrain, tasks: list[FlightTask], runs: int, 
     longest = max((rec.truth_t[-1] for recs in records.values() for rec in recs), default=mission.time_limit_s)
     period = mission.plant.control_period_s
     grid = np.arange(0.0, longest + 0.5 * period, period)
-    report = {
+    report: dict[str, Any] = {
         "mission": mission.name,
         "map": mission.map.spec,
         "runs": runs,
