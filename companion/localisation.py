@@ -45,6 +45,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dualnav.missions.schema import TargetSpec
+
 __all__ = ["horizontal_two_sigma", "flat_ground_growth_m2_s", "time_to_go_s", "Localisation", "LocalisationGate"]
 
 
@@ -100,9 +102,9 @@ class LocalisationGate:
         return_reserve_s: ``t_reserve``, the return deadline's reserve (s).
     """
 
-    def __init__(self, two_sigma_m: float, lost_two_sigma_m: float, required: bool = True,
+    def __init__(self, two_sigma_m: float, lost_two_sigma_m: float, required: bool = TargetSpec.require_localised,
                  growth_m2_s: float = 0.0, margin_within_s: float = float("inf"),
-                 time_limit_s: float = float("inf"), return_reserve_s: float = 0.0):
+                 time_limit_s: float = float("inf"), return_reserve_s: float = TargetSpec.return_reserve_s):
         if not return_reserve_s >= 0:
             raise ValueError(f"return_reserve_s: must be >= 0 (got {return_reserve_s})")
         self.time_limit_s = float(time_limit_s)

@@ -114,6 +114,9 @@ from dualnav.companion.ipopt_budget import ipopt_budget_options, ipopt_failure_c
 from dualnav.companion.policy_result import PolicyResult
 from dualnav.companion.seek_set import SeekSet
 from dualnav.companion.resampling import systematic_resample
+from dualnav.missions.schema import PolicySpec
+
+_POLICY = PolicySpec  # the settings' defaults (class attributes of the schema's dataclass)
 
 __all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
            "scenario_horizontal_criterion", "scenario_position_criterion"]
@@ -213,13 +216,6 @@ log = logging.getLogger(__name__)
 
 #: :meth:`FisherDriftMpc.plan_seek_radius_m` when the plan is not held in the seek set.
 NO_SEEK_SET_M = float("inf")
-#: Reward ``w Σ_i |v̄_i|² / v_max²`` for the scenarios' mean speed while the plan is held in the seek set. A
-#: hovering vehicle's altimeter informs one direction only (its slope's), which the field, blurred by at
-#: least one stage's distance, cannot show: it credited hovering with information in both axes, and
-#: seeking vehicles hovered on one slope while their 2σ grew (lake-front seed 2: 50 to 140 m in 1000 s).
-#: At 0.2 a cruise at half the top speed outweighs its control cost (w_eco 0.1; missions default to 0.01)
-#: twice over.
-SEEK_SPEED_WEIGHT = 0.2
 #: Control steps the plan may sit on the seek set's edge before the set grows by half the plan's reach.
 SEEK_PINNED_STEPS = 30
 #: Weight of the guide ``(|p̄_T - q| / (T d_stage))²`` to the nearest localising node ``q`` (companion.seek_set):
@@ -230,6 +226,9 @@ GUIDE_WEIGHT = 1.0
 class FisherDriftMpc:
     """The ``fisher-drift`` policy: ``result = policy.step(posterior)``.
 
+    The settings' defaults are the mission schema's (:class:`missions.schema.PolicySpec`), defined there once;
+    ``solve_budget`` is the resolved one (``"wall"`` or ``"iterations"``, :meth:`PolicySpec.resolved_solve_budget`).
+
     ``solver_variant`` names an entry of :data:`SOLVER_VARIANTS` (None: :data:`DEFAULT_SOLVER_VARIANT`;
     ``"ipopt-lbfgs-mx-wrapped"`` is the solver as it was); ``solver_options`` are nlpsol options applied
     last; ``codegen_dir`` (a folder) compiles the NLP to C there once and reuses the library.
@@ -238,15 +237,17 @@ class FisherDriftMpc:
     name = "fisher-drift"
 
     def __init__(self, feedback: StabilisingFeedback, drift: DriftConstraint | None, terrain, model: PlantModel,
-                 sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, horizon: int = 10,
-                 n_scenarios: int = 20, fisher_kind: str = "A", w_eco: float = 0.1, solve_deadline_s: float = 0.5,
-                 stage_periods: int = 5, fisher_weight: float = 1.0, fisher_decay_s: float = 300.0,
-                 information_blur: float = 1.0, information_field: InformationWindow | None = None,
-                 information_average: str = "criterion", solver_variant: str | None = None,
+                 sigma_alt_m: float, sigma_vel_m_s: float, rng: np.random.Generator, *, solve_budget: str,
+                 horizon: int = _POLICY.horizon, n_scenarios: int = _POLICY.n_scenarios,
+                 fisher_kind: str = _POLICY.g_fish, w_eco: float = _POLICY.w_eco,
+                 solve_deadline_s: float = _POLICY.solve_deadline_s, stage_periods: int = _POLICY.stage_periods,
+                 fisher_weight: float = _POLICY.fisher_weight, fisher_decay_s: float = _POLICY.fisher_decay_s,
+                 information_blur: float = _POLICY.information_blur, information_field: InformationWindow | None = None,
+                 information_average: str = _POLICY.information_average, solver_variant: str | None = None,
                  solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None,
-                 solve_budget: str = "wall", seek_radius_m: float = 0.0, localised_feedback: bool = True,
-                 seek_set: SeekSet | None = None, seek_radius_max_m: float = 0.0,
-                 seek_speed_weight: float = SEEK_SPEED_WEIGHT):
+                 seek_radius_m: float = _POLICY.seek_radius_m, localised_feedback: bool = _POLICY.localised_feedback,
+                 seek_set: SeekSet | None = None, seek_radius_max_m: float = _POLICY.seek_radius_max_m,
+                 seek_speed_weight: float = _POLICY.seek_speed_weight):
         self.feedback = feedback
         self.solve_budget = solve_budget
         # With a localisation verdict (step's ``localisation``): while seeking, the drift constraint

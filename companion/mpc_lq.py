@@ -39,6 +39,7 @@ from dualnav.companion.plant_model import discretise
 from dualnav.companion.localisation import Localisation
 from dualnav.companion.ipopt_budget import ipopt_budget_options, ipopt_failure_cause
 from dualnav.companion.policy_result import PolicyResult
+from dualnav.missions.schema import PolicySpec
 
 __all__ = ["LqMpc", "lqr_gain"]
 
@@ -53,12 +54,14 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tupl
 
 
 class LqMpc:
-    """The ``lq`` policy: ``result = policy.step(posterior)``."""
+    """The ``lq`` policy: ``result = policy.step(posterior)``. Defaults are the mission schema's
+    (:class:`missions.schema.PolicySpec`); ``solve_budget`` is the resolved one (``"wall"`` or ``"iterations"``)."""
 
     name = "lq"
 
-    def __init__(self, feedback: StabilisingFeedback, horizon: int = 10, position_scale_m: float = 100.0,
-                 velocity_scale_m_s: float = 10.0, solve_deadline_s: float = 0.5, solve_budget: str = "wall"):
+    def __init__(self, feedback: StabilisingFeedback, *, solve_budget: str, horizon: int = PolicySpec.horizon,
+                 position_scale_m: float = 100.0, velocity_scale_m_s: float = 10.0,
+                 solve_deadline_s: float = PolicySpec.solve_deadline_s):
         self.feedback = feedback
         self.horizon = int(horizon)
         A, B = discretise(feedback.damping_c, feedback.period_s)

@@ -106,6 +106,7 @@ import numpy as np
 from dualnav.companion.observation_models import AltimeterModel, TerrainLike
 from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
+from dualnav.missions.schema import FilterSpec, SensorSpec
 
 __all__ = [
     "ParticleFilterError",
@@ -319,6 +320,8 @@ class Posterior:
 class ParticleFilter:
     """Regularised bootstrap particle filter with adaptive resampling (see the module docstring).
 
+    The settings' defaults are the mission schema's (:class:`missions.schema.FilterSpec`), defined there once.
+
     Args:
         model: the plant (``A(dt)``, ``B(dt)``, ``Q(dt)``).
         terrain: any object with ``elevation(north, east)`` returning NaN outside the map.
@@ -357,16 +360,16 @@ class ParticleFilter:
         prior_mean,
         prior_std,
         rng: np.random.Generator,
-        sigma_alt_m: float = 2.0,
-        resample_threshold: float = 0.5,
-        regularise: bool = True,
-        resampling: str = "systematic",
+        sigma_alt_m: float = SensorSpec.altimeter_sigma_m,
+        resample_threshold: float = FilterSpec.resample_threshold,
+        regularise: bool = FilterSpec.regularise,
+        resampling: str = FilterSpec.resampling,
         time_s: float = 0.0,
-        jitter_cap: float = 16.0,
+        jitter_cap: float = FilterSpec.jitter_cap,
         n_acquisition: int | None = None,
-        acquisition_radius_m: float = 30.0,
-        acquisition_max_s: float = 60.0,
-        marginalise_down: bool = False,
+        acquisition_radius_m: float = FilterSpec.acquisition_radius_m,
+        acquisition_max_s: float = FilterSpec.acquisition_max_s,
+        marginalise_down: bool = FilterSpec.marginalise_down,
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")

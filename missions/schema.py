@@ -219,7 +219,12 @@ class PolicySpec:
     solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
     seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while |p̂ - p*| <= this
     seek_radius_max_m: float = 8000.0  # ... or farther, to reach localising terrain within this (0: fixed radius)
-    seek_speed_weight: float = 0.2  # reward for the plan's speed while seeking in the seek set
+    # Reward w Σ_i |v̄_i|² / v_max² for the plan's speed while seeking in the seek set. A hovering vehicle's
+    # altimeter informs one direction only (its slope's), which the field, blurred by at least one stage's
+    # distance, cannot show: it credited hovering with information in both axes, and seeking vehicles hovered on
+    # one slope while their 2σ grew (lake-front seed 2: 50 to 140 m in 1000 s). At 0.2 a cruise at half the top
+    # speed outweighs its control cost (w_eco 0.1) twice over.
+    seek_speed_weight: float = 0.2
     localised_feedback: bool = True  # fisher-drift, localised: apply alpha (progress) instead of the MPC
 
     def resolved_solve_budget(self, sim_mode: str) -> str:

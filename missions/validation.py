@@ -9,7 +9,7 @@ import math
 from dualnav.missions.errors import check as _check
 from dualnav.missions.errors import mission_error as _err
 from dualnav.missions.schema import (FAULT_DIRECTIONS, POLICY_NAMES, SECTIONS, SOLVE_BUDGETS, WAYPOINT_KINDS,
-                                     ChannelFaultSpec, LinkFaultSpec)
+                                     ChannelFaultSpec, LinkFaultSpec, PolicySpec)
 
 __all__ = ["validate_mission"]
 
@@ -116,6 +116,9 @@ def validate_mission(m, source: str) -> None:
     _check(1 <= pol.n_drift_samples <= 5000, source, "policy.n_drift_samples",
            f"must be in 1..5000 (got {pol.n_drift_samples})")
     _check(pol.g_fish in ("A", "D", "T"), source, "policy.g_fish", f"must be 'A', 'D' or 'T' (got {pol.g_fish!r})")
+    _check(pol.g_fish == PolicySpec.g_fish or pol.information_average == "information", source, "policy.g_fish",
+           f"is used only with policy.information_average = 'information'; the criterion averages are "
+           f"tr([J⁻¹]_ne) (got {pol.g_fish!r} with {pol.information_average!r})")
     _check(pol.w_eco >= 0, source, "policy.w_eco", f"must be >= 0 (got {pol.w_eco})")
     _check(1 <= pol.stage_periods <= 60, source, "policy.stage_periods", f"must be in 1..60 (got {pol.stage_periods})")
     _check(pol.fisher_weight >= 0, source, "policy.fisher_weight", f"must be >= 0 (got {pol.fisher_weight})")

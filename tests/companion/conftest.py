@@ -19,8 +19,9 @@ def small_fisher_drift(terrain=None, target=FISHER_TARGET, **options) -> FisherD
     feedback = StabilisingFeedback.from_parameters(target, 0.1, 1.0, 2.0, 20.0)
     drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
                                             np.random.default_rng(1))
+    settings = {"horizon": 8, "n_scenarios": 10, "solve_budget": "wall", **options}
     return FisherDriftMpc(feedback, drift, load_map("jacksboro") if terrain is None else terrain, PlantModel(), 2.0,
-                          0.1, np.random.default_rng(2), **{"horizon": 8, "n_scenarios": 10, **options})
+                          0.1, np.random.default_rng(2), **settings)
 
 
 @pytest.fixture(scope="module")

@@ -55,7 +55,7 @@ def flat() -> TerrainMap:
 
 def make_filter(terrain, prior_mean, prior_std, n=2000, seed=0, **settings) -> ParticleFilter:
     return ParticleFilter(MODEL, terrain, n, prior_mean, prior_std, np.random.default_rng(seed),
-                          sigma_alt_m=SIGMA_ALT, **settings)
+                          sigma_alt_m=SIGMA_ALT, **{"marginalise_down": False, **settings})
 
 
 def fly(pf: ParticleFilter, terrain, truth: np.ndarray, duration_s: float, rng: np.random.Generator,

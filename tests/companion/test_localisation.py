@@ -198,7 +198,7 @@ def test_the_return_deadline_stops_the_search_for_good_and_flies_alpha_to_the_ta
     short = LocalisationGate(50.0, 100.0, time_limit_s=90.0, return_reserve_s=120.0)
     assert short.update(wide, False, 300.0, 0.0).seeking and short.update(wide, False, 10.0, 80.0).seeking
     far = cloud([6000.0, 5000.0, -1150.0, 3.0, 2.0, 0.0], WIDE)
-    late = LocalisationGate(50.0, 100.0, time_limit_s=500.0)
+    late = LocalisationGate(50.0, 100.0, time_limit_s=500.0, return_reserve_s=0.0)
     assert late.update(far.cov, False, 400.0, 0.0).seeking
     result = policy.step(far, late.update(far.cov, False, 400.0, 100.0))
     assert result.mode == "returning" and result.success

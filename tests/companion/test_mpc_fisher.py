@@ -58,7 +58,7 @@ def test_fisher_distance_solves_without_a_drift_constraint():
     terrain = load_map("jacksboro")
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
     policy = FisherDriftMpc(feedback, None, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(4),
-                            horizon=6, n_scenarios=8, fisher_weight=2.0, fisher_decay_s=100.0)
+                            solve_budget="wall", horizon=6, n_scenarios=8, fisher_weight=2.0, fisher_decay_s=100.0)
     assert policy.name == "fisher-distance"
     assert policy.fisher_weight_at(0.0) == pytest.approx(2.0)
     assert policy.fisher_weight_at(100.0) == pytest.approx(2.0 / np.e)
@@ -122,7 +122,7 @@ def test_criterion_average_solves_and_respects_the_drift_constraint():
     drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
                                             np.random.default_rng(1))
     policy = FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                            horizon=6, n_scenarios=8, information_average="criterion")
+                            solve_budget="wall", horizon=6, n_scenarios=8, information_average="criterion")
     mean = np.array([6000.0, 5000.0, -1150.0, 0.0, 0.0, 0.0])
     posterior = cloud_posterior(mean, np.array([200.0, 200.0, 5.0, 0.5, 0.5, 0.5]))
     result = policy.step(posterior)
@@ -131,7 +131,7 @@ def test_criterion_average_solves_and_respects_the_drift_constraint():
     assert drift.satisfied(posterior.mean, result.u_ned)
     with pytest.raises(ValueError, match="information_average"):
         FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                       horizon=3, n_scenarios=2, information_average="median")
+                       solve_budget="wall", horizon=3, n_scenarios=2, information_average="median")
 
 
 def test_the_default_solver_gives_the_wrapped_paths_solutions_to_rounding():
@@ -143,7 +143,7 @@ def test_the_default_solver_gives_the_wrapped_paths_solutions_to_rounding():
         drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
                                                 np.random.default_rng(1))
         return FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                              horizon=6, n_scenarios=8, solver_variant=variant)
+                              solve_budget="wall", horizon=6, n_scenarios=8, solver_variant=variant)
 
     default, wrapped = build(None), build("ipopt-lbfgs-mx-wrapped")
     for seed, offset in ((3, [-4000.0, -3000.0, 0.0]), (4, [-2500.0, 1500.0, 0.0])):
@@ -159,8 +159,8 @@ def test_an_unknown_solver_variant_is_refused():
     terrain = load_map("jacksboro")
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
     with pytest.raises(ValueError, match="solver_variant"):
-        FisherDriftMpc(feedback, None, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2), horizon=4,
-                       n_scenarios=4, solver_variant="fastest-please")
+        FisherDriftMpc(feedback, None, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2), solve_budget="wall",
+                       horizon=4, n_scenarios=4, solver_variant="fastest-please")
 
 
 def wavy_surface(north, east):
@@ -195,7 +195,8 @@ def test_the_same_surface_on_a_50_m_and_a_1_km_grid_gives_the_same_plan(average,
         drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
                                                 np.random.default_rng(1))
         policy = FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                                horizon=8, n_scenarios=10, information_average=average)
+                                solve_budget="wall", horizon=8, n_scenarios=10, information_average=average,
+                                w_eco=0.1)  # measured with w_eco = 0.1 (the constructor's default then)
         result = policy.step(posterior)
         assert result.success and result.mode == "mpc", (terrain.name, result.status)
         assert 0 < result.iterations <= 50, (terrain.name, result.iterations)
@@ -237,7 +238,7 @@ def test_fisher_drift_steers_towards_the_informative_side_and_mirrors_with_the_m
         drift = DriftConstraint.from_parameters(target, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
                                                 np.random.default_rng(1))
         policy = FisherDriftMpc(feedback, drift, TerrainMap(axis, axis, elevation, name=side), PlantModel(), 2.0,
-                                0.1, np.random.default_rng(2), horizon=8, n_scenarios=10)
+                                0.1, np.random.default_rng(2), solve_budget="wall", horizon=8, n_scenarios=10)
         posterior = Posterior.from_particles(0.0, mirrored if side == "west" else cloud)
         result = policy.step(posterior)
         assert result.success and result.mode == "mpc", (side, result.status)

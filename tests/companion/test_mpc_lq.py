@@ -19,7 +19,7 @@ def posterior_at(x):
 def policy():
     # r = 5 m: a small target set, so states 150 m away are outside C.
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 5.0)
-    return LqMpc(feedback, horizon=10)
+    return LqMpc(feedback, horizon=10, solve_budget="wall")
 
 
 def test_unconstrained_first_control_is_the_lqr_law(policy):
@@ -53,6 +53,6 @@ def test_inside_the_target_set_it_applies_alpha(policy):
 def test_a_solve_past_its_wall_clock_deadline_reports_failure():
     """Ipopt's max_wall_time is the mission's solve deadline: a solve that cannot finish in it fails."""
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 5.0)
-    hurried = LqMpc(feedback, horizon=30, solve_deadline_s=1e-6)
+    hurried = LqMpc(feedback, horizon=30, solve_deadline_s=1e-6, solve_budget="wall")
     result = hurried.step(posterior_at(np.concatenate([TARGET + [3000.0, -2000.0, 0.0], [5.0, 0.0, 0.0]])))
     assert not result.success and result.status == "Maximum_WallTime_Exceeded"

@@ -122,7 +122,7 @@ def run_filter(measurements, seed: int, n_particles: int, **settings) -> tuple[P
         PRIOR_STD,
         np.random.default_rng(seed),
         sigma_alt_m=SIGMA_ALT,
-        **settings,
+        **{"marginalise_down": False, **settings}
     )
     for time_s, control, altimeter, velocity in measurements:
         pf.update_altitude(time_s, altimeter, control)
@@ -192,7 +192,8 @@ def test_ensemble_velocity_update_matches_kalman(measurements, kalman):
 
 
 def test_ensemble_velocity_update_keeps_weights_and_ess():
-    pf = ParticleFilter(MODEL, PlaneTerrain(), 3000, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(6))
+    pf = ParticleFilter(MODEL, PlaneTerrain(), 3000, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(6),
+                        marginalise_down=False)
     pf.predict(0.5, np.zeros(3))
     weights = pf.weights.copy()
     before = pf.posterior().mean[3:].copy()
@@ -221,7 +222,7 @@ def test_first_readings_at_the_prior_time_match_kalman():
     measurements = simulate_measurements(321, schedule)
     mean, cov = kalman_reference(measurements)
     pf = ParticleFilter(MODEL, PlaneTerrain(), 20_000, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(4),
-                        sigma_alt_m=SIGMA_ALT, regularise=False)
+                        sigma_alt_m=SIGMA_ALT, regularise=False, marginalise_down=False)
     t0, u0, alt0, vel0 = measurements[0]
     before = pf.particles[:, :2].copy()
     first_velocity = pf.update_velocity(t0, vel0, VELOCITY_COV, u0)
@@ -267,7 +268,7 @@ def test_jitter_never_outruns_the_process_noise():
     for cap, bound in ((4.0, 1.0), (1e12, None)):
         pf = ParticleFilter(MODEL, terrain, 4000, PRIOR_MEAN, np.array([300.0, 300.0, 5.0, 0.3, 0.3, 0.3]),
                             np.random.default_rng(9), sigma_alt_m=SIGMA_ALT, resample_threshold=1.0,
-                            jitter_cap=cap)
+                            jitter_cap=cap, marginalise_down=False)
         spread0 = np.sqrt(pf.posterior().cov[0, 0])
         for k in range(1, 51):
             pf.update_altitude(0.1 * k, -PRIOR_MEAN[2], np.zeros(3))
@@ -282,7 +283,8 @@ def test_jitter_never_outruns_the_process_noise():
 def test_prediction_matches_the_linear_gaussian_moments():
     # Pure prediction over 2.5 s: the cloud is N independent draws from N(A m + B u, A P A^T + Q).
     n = 40_000
-    pf = ParticleFilter(MODEL, PlaneTerrain(), n, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(4))
+    pf = ParticleFilter(MODEL, PlaneTerrain(), n, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(4),
+                        marginalise_down=False)
     control = np.array([1.0, -0.5, 0.2])
     pf.predict(2.5, control)
     transition, gain = MODEL.transition(2.5)
@@ -302,7 +304,8 @@ def test_prediction_matches_the_linear_gaussian_moments():
 def make_filter(terrain, n=4000, seed=0, **settings) -> ParticleFilter:
     prior_mean = np.array([0.0, 0.0, -400.0, 0.0, 0.0, 0.0])
     rng = np.random.default_rng(seed)
-    return ParticleFilter(MODEL, terrain, n, prior_mean, PRIOR_STD, rng, sigma_alt_m=SIGMA_ALT, **settings)
+    return ParticleFilter(MODEL, terrain, n, prior_mean, PRIOR_STD, rng, sigma_alt_m=SIGMA_ALT,
+                          **{"marginalise_down": False, **settings})
 
 
 def test_off_map_particles_get_zero_weight():
@@ -590,7 +593,7 @@ def test_bad_readings_raise():
 def test_acquisition_cloud_is_cut_down_once_compact_or_late(prior_std_m, max_s, shrinks):
     std = np.array([prior_std_m, prior_std_m, 5.0, 0.3, 0.3, 0.3])
     pf = ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, std, np.random.default_rng(2), sigma_alt_m=0.5,
-                        n_acquisition=4000, acquisition_radius_m=30.0, acquisition_max_s=max_s)
+                        n_acquisition=4000, acquisition_radius_m=30.0, acquisition_max_s=max_s, marginalise_down=False)
     assert pf.n_particles == 4000 and pf.particles.shape == (4000, 6)
     truth_reading = float(-PRIOR_MEAN[2] - (GRADIENT_N * PRIOR_MEAN[0] + GRADIENT_E * PRIOR_MEAN[1] + TERRAIN_H0))
     for k in range(1, 40):
@@ -604,7 +607,8 @@ def test_acquisition_cloud_is_cut_down_once_compact_or_late(prior_std_m, max_s, 
 
 def test_acquisition_count_below_the_target_is_refused():
     with pytest.raises(ParticleFilterError, match="n_acquisition"):
-        ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(0), n_acquisition=100)
+        ParticleFilter(MODEL, PlaneTerrain(), 500, PRIOR_MEAN, PRIOR_STD, np.random.default_rng(0), n_acquisition=100,
+                       marginalise_down=False)
 
 
 def _drift_over_flat_ground() -> float:
@@ -614,7 +618,7 @@ def _drift_over_flat_ground() -> float:
     prior_mean = np.array([0.0, 0.0, -500.0, 5.0, 0.0, 0.0])
     prior_std = np.array([300.0, 300.0, 5.0, 1.0, 1.0, 1.0])
     pf = ParticleFilter(MODEL, FlatTerrain(), 2000, prior_mean, prior_std, np.random.default_rng(3),
-                        resample_threshold=0.0)
+                        resample_threshold=0.0, marginalise_down=False)
     cov = np.eye(3) * 0.01
     start = None
     for k in range(1, 601):

@@ -100,6 +100,16 @@ def test_a_removed_key_is_refused_in_one_line_saying_so(tmp_path, key, value):
         with_settings(load_mission("detour"), [f"{key}={value}"])
 
 
+def test_g_fish_is_refused_where_it_would_be_ignored():
+    data = _base()
+    data["policy"]["g_fish"] = "D"
+    with pytest.raises(MissionError, match="m.toml: policy.g_fish: is used only with policy.information_average = "
+                                           "'information'.*got 'D' with 'criterion'"):
+        parse_mission(data, source="m.toml")
+    data["policy"]["information_average"] = "information"
+    assert parse_mission(data, source="m.toml").policy.g_fish == "D"
+
+
 def test_missing_required_section():
     data = _base()
     del data["target"]
