@@ -20,7 +20,7 @@ thread, like the companion. ``lq`` has no scenarios: it runs over ``T`` only. A 
 (``success`` False) or is late (over the mission's ``solve_deadline_s``) is a failure, as in the
 service. Iterations are the solver's, averaged over the steps that solved.
 
-Variants (``--variants``): :data:`companion.mpc_fisher.SOLVER_VARIANTS` of ``fisher-drift`` at one
+Variants (``--variants``): :data:`mpc_solver_variants.SOLVER_VARIANTS` of ``fisher-drift`` at one
 setting (default ``N_s = 20, T = 10``; ``NAME+codegen``: the same with ``codegen_dir``, compiled once
 into ``--codegen-dir``), each timed over the same states with the same random draws (the policy's
 stream is seeded by the mission), and each one's ``u0`` compared with the reference variant's (the
@@ -74,6 +74,7 @@ from dualnav.companion.estimator import build_filter  # noqa: E402
 from dualnav.companion.service import build_feedback  # noqa: E402
 from dualnav.missions import load_mission  # noqa: E402
 from dualnav.terrain import load_map  # noqa: E402
+from mpc_solver_variants import FLOWN_VARIANT, SOLVER_VARIANTS, variant_class  # noqa: E402
 
 logger = logging.getLogger("bench_mpc")
 
@@ -200,22 +201,16 @@ class _RecordingSolver:
 
 
 def build_policy(name: str, mission, feedback, terrain, variant: str | None = None, codegen_dir: Path | None = None):
-    """``make_policy`` as the companion calls it; ``variant`` picks ``FisherDriftMpc``'s solver variant,
-    ``NAME+codegen`` the same with the NLP compiled to C (cached in ``codegen_dir``). The factory stays
-    the one source of the mission-to-constructor mapping."""
+    """``make_policy`` as the companion calls it; ``variant`` builds ``FisherDriftMpc`` with a solver variant of
+    :mod:`mpc_solver_variants`, ``NAME+codegen`` the same with the NLP compiled to C (cached in ``codegen_dir``).
+    The factory stays the one source of the mission-to-constructor mapping."""
     if variant is None:
         return make_policy(name, mission, feedback, terrain)
     import dualnav.companion.mpc_fisher as mpc_fisher
 
     original = mpc_fisher.FisherDriftMpc
     solver_variant, _, suffix = variant.partition("+")
-    extra = {"codegen_dir": codegen_dir} if suffix == "codegen" else {}
-
-    class WithVariant(original):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, solver_variant=solver_variant, **extra, **kwargs)
-
-    mpc_fisher.FisherDriftMpc = WithVariant
+    mpc_fisher.FisherDriftMpc = variant_class(original, solver_variant, codegen_dir if suffix == "codegen" else None)
     try:
         return make_policy(name, mission, feedback, terrain)
     finally:
@@ -356,7 +351,7 @@ def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--n-scenarios", type=int, nargs="+", default=[10, 20, 50], help="N_s grid (default: 10 20 50)")
     parser.add_argument("--horizons", type=int, nargs="+", default=[5, 10, 15], help="T grid (default: 5 10 15)")
     parser.add_argument("--variants", nargs="*", default=None,
-                        help="compare these companion.mpc_fisher.SOLVER_VARIANTS of fisher-drift (the first is the "
+                        help="compare these mpc_solver_variants.SOLVER_VARIANTS of fisher-drift (the first is the "
                              "reference; no names: all); the policy grid is skipped unless --grid is given too")
     parser.add_argument("--grid", action="store_true", help="run the policy grid as well as --variants")
     parser.add_argument("--variant-setting", type=int, nargs=2, default=[20, 10], metavar=("N_S", "T"),
@@ -402,9 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     report["load_at_start"] = wait_for_quiet(arguments.max_load, arguments.max_wait)
     report["waited_for_load_s"] = round(time.perf_counter() - started, 1)
-    import dualnav.companion.mpc_fisher as mpc_fisher
-
-    report["default_solver_variant"] = mpc_fisher.DEFAULT_SOLVER_VARIANT
+    report["default_solver_variant"] = FLOWN_VARIANT
     if arguments.variants is None or arguments.grid:
         rows = []
         plan = []
@@ -430,11 +423,11 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write(format_grid(rows, arguments.mission, len(states)))
         report["grid"] = rows
     if arguments.variants is not None:
-        names = arguments.variants or list(mpc_fisher.SOLVER_VARIANTS)
-        unknown = [name for name in names if name.partition("+")[0] not in mpc_fisher.SOLVER_VARIANTS
+        names = arguments.variants or list(SOLVER_VARIANTS)
+        unknown = [name for name in names if name.partition("+")[0] not in SOLVER_VARIANTS
                    or name.partition("+")[2] not in ("", "codegen")]
         if unknown:
-            raise SystemExit(f"bench_mpc: unknown variants {unknown} (known: {', '.join(mpc_fisher.SOLVER_VARIANTS)})")
+            raise SystemExit(f"bench_mpc: unknown variants {unknown} (known: {', '.join(SOLVER_VARIANTS)})")
         n_s, horizon = arguments.variant_setting
         mission = base_mission.with_overrides(policy__n_scenarios=n_s, policy__horizon=horizon)
         rows, reference_run = [], None

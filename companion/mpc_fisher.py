@@ -58,46 +58,16 @@ warm-started from the previous plan shifted by one step. A solve that fails, run
 returns a ``u0`` that violates the drift constraint (checked again in numpy) is reported as a failure,
 and the service applies ``α(x̂)``.
 
-Solver variants (``solver_variant``, :data:`SOLVER_VARIANTS`; measured with ``benchmarks/bench_mpc.py``
-over 475 posteriors of a recorded jacksboro flight, ``N_s = 20``, ``T = 10``, ``N_dr = 50``, one core).
-Most of a solve is the map's B-spline (200 points per evaluation) and Ipopt's own L-BFGS algebra, in
-about equal parts, at ~50 iterations. ``ipopt-lbfgs-mx-extended`` is the same algorithm as before
-(``ipopt-lbfgs-mx-wrapped``, still selectable) with three changes that leave the solutions alone; the
-default, ``ipopt-lbfgs-mx`` (:data:`DEFAULT_SOLVER_VARIANT`), has the first two only (bit for bit):
-
-- the B-spline is mapped over the scenarios directly, the clamping to the map done on whole rows,
-  instead of calling the field's wrapper function once per point (bit-identical when measured; to
-  rounding, 1e-16, since the seek set's constraints joined the graph; ~0.8x the time);
-- ``calc_lam_p = False``: the parameters' multipliers were computed after every solve and never used;
-- ``ipopt.limited_memory_aug_solver = "extended"``: the L-BFGS step from one factorisation of the
-  augmented system instead of Sherman-Morrison updates (the same step up to rounding; ~0.85x).
-
-Median 64 -> 43 ms, p95 146 -> 95 ms (``-extended``; the default: 50 / 113 ms, docs/results.md). From
-the same start, ``u0`` agrees with the old path to ~1e-13 (median) wherever both solve; along a
-flight's warm-start chain, rounding differences grow into another local minimum at a quarter to a third
-of the states, as they do for any rounding-level change (an SX
-graph of the same expressions: 25 %). ``codegen_dir`` compiles the NLP's
-functions to C once and caches the library (bit-identical, another ~0.75x; the C file carries the
-B-spline tables: minutes and ~5.5 GB to compile, per problem, since the drift samples and the target
-are constants of the code). An exact Hessian (Ipopt or ``sqpmethod``) cuts the iterations by half but
-costs ~10 ms per Hessian and lands in other local minima; ``sqpmethod`` stops early on many of these
-problems.
-
-These figures predate the field window (:mod:`companion.field_window`): the field is no longer a
-B-spline of the map baked into the NLP but a gather from its parameters, ``wrapped`` evaluates it point
-by point instead of on whole rows (bit-identical), and the generated C code holds no tables.
+The solver is Ipopt (MUMPS) with a limited-memory Hessian on an MX graph, the field evaluated on whole
+rows, ``calc_lam_p = False``. Other graphs, Hessians, solvers and C code generation were measured
+(``benchmarks/mpc_solver_variants.py``, timed by ``benchmarks/bench_mpc.py --variants``) and are kept
+there: none is both faster and the same solutions along a flight's warm-start chain.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
-import shutil
-import subprocess
-import tempfile
 import time
-from pathlib import Path
 
 import casadi
 import numpy as np
@@ -118,55 +88,13 @@ from dualnav.missions.schema import PolicySpec
 
 _POLICY = PolicySpec  # the settings' defaults (class attributes of the schema's dataclass)
 
-__all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "SOLVER_VARIANTS", "DEFAULT_SOLVER_VARIANT",
-           "scenario_horizontal_criterion", "scenario_position_criterion"]
+__all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "scenario_horizontal_criterion", "scenario_position_criterion"]
 
 #: How the scenarios enter the information term: ``"information"`` (the paper: one
 #: recursion on the scenario-averaged information, cost ``g_fish(J_i)``), ``"criterion"`` (each
 #: scenario its own recursion on ``(n, e, d)``, cost the scenarios' mean ``tr([J_l⁻¹]_ne)``) or
 #: ``"criterion-horizontal"`` (the same on ``(n, e)`` alone, which credits a constant slope).
 INFORMATION_AVERAGES = ("information", "criterion", "criterion-horizontal")
-
-#: How the NLP is built and solved, by name (measured by ``benchmarks/bench_mpc.py``):
-#:
-#: - ``graph``: ``MX``, or ``SX`` (the field window stays a call node: its symbolic index is MX only);
-#: - ``wrapped``: the field window evaluated once per scenario point (a call node each), as the map's
-#:   B-spline was before; otherwise the same spline is evaluated on whole rows, the clamping too
-#:   done on whole rows (the same values, bit for bit);
-#: - ``solver``: ``ipopt`` (MUMPS: the only linear solver this build has) or ``sqpmethod`` with
-#:   ``qpsol`` (``max_iter_ls = 10``, ``convexify_strategy = "eigen-reflect"``);
-#: - ``hessian``: ``limited-memory`` (L-BFGS) or ``exact``;
-#: - ``options``: further nlpsol options (``calc_lam_p = False``: the parameters' multipliers are never
-#:   used, so do not compute them after each solve);
-#: - ``warm_multipliers``: also warm-start the constraint multipliers (Ipopt's warm-start point).
-_LEAN = {"calc_lam_p": False}
-SOLVER_VARIANTS = {
-    "ipopt-lbfgs-mx-wrapped": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "wrapped": True},
-    "ipopt-lbfgs-mx": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "options": _LEAN},
-    "ipopt-lbfgs-mx-extended": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory",
-                                "options": {**_LEAN, "ipopt.limited_memory_aug_solver": "extended"}},
-    "ipopt-lbfgs-sx": {"graph": "SX", "solver": "ipopt", "hessian": "limited-memory", "options": _LEAN},
-    "ipopt-lbfgs-sx-wrapped": {"graph": "SX", "solver": "ipopt", "hessian": "limited-memory", "wrapped": True,
-                               "options": _LEAN},
-    "ipopt-lbfgs-mx-history20": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory",
-                                 "options": {**_LEAN, "ipopt.limited_memory_max_history": 20}},
-    "ipopt-lbfgs-mx-warm": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "warm_multipliers": True,
-                            "options": {**_LEAN, "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
-                                        "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6}},
-    "ipopt-exact-mx": {"graph": "MX", "solver": "ipopt", "hessian": "exact", "options": _LEAN},
-    "ipopt-exact-sx": {"graph": "SX", "solver": "ipopt", "hessian": "exact", "options": _LEAN},
-    "sqp-qrqp-mx": {"graph": "MX", "solver": "sqpmethod", "qpsol": "qrqp", "hessian": "exact", "options": _LEAN},
-    "sqp-qrqp-sx": {"graph": "SX", "solver": "sqpmethod", "qpsol": "qrqp", "hessian": "exact", "options": _LEAN},
-    "sqp-osqp-sx": {"graph": "SX", "solver": "sqpmethod", "qpsol": "osqp", "hessian": "exact", "options": _LEAN},
-    "sqp-qrqp-lbfgs-mx": {"graph": "MX", "solver": "sqpmethod", "qpsol": "qrqp", "hessian": "limited-memory",
-                          "options": _LEAN},
-}
-#: The variant the policy flies (see the module docstring): the fastest that gives the previous path's
-#: solutions bit for bit ("ipopt-lbfgs-mx-extended" is faster, 43 against 50 ms median, but takes the
-#: same steps only up to rounding, which along a flight leads to other local minima at a third of the
-#: states; code generation is bit-identical and faster still, but compiles for minutes per mission).
-DEFAULT_SOLVER_VARIANT = "ipopt-lbfgs-mx"
-
 
 def scenario_horizontal_criterion(j_nn, j_ne, j_ee, q, k, m_nn, m_ne, m_ee):
     """One stage of the per-scenario horizontal information recursion (arrays, numpy or CasADi rows):
@@ -228,10 +156,6 @@ class FisherDriftMpc:
 
     The settings' defaults are the mission schema's (:class:`missions.schema.PolicySpec`), defined there once;
     ``solve_budget`` is the resolved one (``"wall"`` or ``"iterations"``, :meth:`PolicySpec.resolved_solve_budget`).
-
-    ``solver_variant`` names an entry of :data:`SOLVER_VARIANTS` (None: :data:`DEFAULT_SOLVER_VARIANT`;
-    ``"ipopt-lbfgs-mx-wrapped"`` is the solver as it was); ``solver_options`` are nlpsol options applied
-    last; ``codegen_dir`` (a folder) compiles the NLP to C there once and reuses the library.
     """
 
     name = "fisher-drift"
@@ -243,8 +167,7 @@ class FisherDriftMpc:
                  solve_deadline_s: float = _POLICY.solve_deadline_s, stage_periods: int = _POLICY.stage_periods,
                  fisher_weight: float = _POLICY.fisher_weight, fisher_decay_s: float = _POLICY.fisher_decay_s,
                  information_blur: float = _POLICY.information_blur, information_field: InformationWindow | None = None,
-                 information_average: str = _POLICY.information_average, solver_variant: str | None = None,
-                 solver_options: dict | None = None, codegen_dir: str | os.PathLike | None = None,
+                 information_average: str = _POLICY.information_average,
                  seek_radius_m: float = _POLICY.seek_radius_m, localised_feedback: bool = _POLICY.localised_feedback,
                  seek_set: SeekSet | None = None, seek_radius_max_m: float = _POLICY.seek_radius_max_m,
                  seek_speed_weight: float = _POLICY.seek_speed_weight):
@@ -291,20 +214,15 @@ class FisherDriftMpc:
         self.information_average = information_average
         self._field = information_field if information_field is not None else self._window(terrain)
         self._parameters = None  # the NLP's parameter vector (casadi.DM), built at the first step
-        self.solver_variant = DEFAULT_SOLVER_VARIANT if solver_variant is None else solver_variant
-        if self.solver_variant not in SOLVER_VARIANTS:
-            raise ValueError(f"solver_variant: must be one of {tuple(SOLVER_VARIANTS)} (got {solver_variant!r})")
-        self.solver_options = dict(solver_options or {})
-        self.codegen_dir = None if codegen_dir is None else Path(codegen_dir)
         self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
         #: The last successful plan ``u_0 .. u_{T-1}`` (T, 3), m/s² (None before one).
         self.last_plan: np.ndarray | None = None
-        self._warm_lam_g: np.ndarray | None = None
 
-    def _problem(self, w_eco: float, sym, wrapped: bool = False):
-        """The NLP ``{x, p, f, g}`` on ``sym`` symbols (``casadi.MX`` or ``casadi.SX``; in SX the map's
-        B-spline stays a call node, since a B-spline cannot be expanded)."""
+    def _problem(self, w_eco: float, sym=casadi.MX, moments_of=None):
+        """The NLP ``{x, p, f, g}`` on ``sym`` symbols; ``moments_of(north (1, S), east (1, S), field) -> (5, S)``
+        evaluates the information field at the scenarios from the field's parameters (None: the window's
+        B-spline on whole rows, as flown; ``benchmarks/mpc_solver_variants.py`` passes others)."""
         T, S = self.horizon, self.n_scenarios
         u = sym.sym("u", 3, T)
         x_hat = sym.sym("x_hat", 6)
@@ -323,7 +241,13 @@ class FisherDriftMpc:
         target = casadi.DM(self.feedback.target)
         A, B = casadi.DM(self.A), casadi.DM(self.B)
         Q = casadi.DM(self.Q)
-        moments_of = self._moments_of(S, field, sym, wrapped)
+        window = self._field
+        if moments_of is None:
+            def field_at(north, east):
+                return window.casadi_moments(north, east, *field)
+        else:
+            def field_at(north, east):
+                return moments_of(north, east, field)
         seek_offsets = []
         x = x0
         J = j0
@@ -333,7 +257,7 @@ class FisherDriftMpc:
         cost = 0
         for i in range(T):
             x = casadi.mtimes(A, x) + casadi.repmat(casadi.mtimes(B, u[:, i]), 1, S) + noise[:, i * S:(i + 1) * S]
-            per_scenario = moments_of(x[0, :], x[1, :])  # (5, S)
+            per_scenario = field_at(x[0, :], x[1, :])  # (5, S)
             if self.information_average == "information":
                 moments = casadi.sum2(per_scenario) / S
                 info = self.stage_periods * casadi_moment_measurement_information(moments, self.R)
@@ -380,27 +304,6 @@ class FisherDriftMpc:
         reach = self.horizon * stage
         n_cells = window_cells(reach, reach, levels.blur_m[0], self.information_blur)
         return InformationWindow(terrain, levels, n_cells, reach)
-
-    def _moments_of(self, S: int, field, sym, wrapped: bool):
-        """``moments_of(north (1, S), east (1, S)) -> (5, S)``: the information field at the scenarios, from the
-        field's parameters ``field`` (slot parameters, two coefficient blocks).
-
-        The window's B-spline is evaluated on whole rows; ``wrapped`` evaluates it point by point (the same
-        operations, one call per scenario). In an SX graph the window is a call node (its symbolic index
-        into the coefficients exists only in MX).
-        """
-        window = self._field
-        if sym is casadi.SX or wrapped:
-            points = 1 if wrapped else S
-            rows = [casadi.MX.sym(label, 1, points) for label in ("north", "east")]
-            parameters = [casadi.MX.sym(f"p{i}", f.shape[0]) for i, f in enumerate(field)]
-            function = casadi.Function("information_window", rows + parameters,
-                                       [window.casadi_moments(*rows, *parameters)], {"never_inline": True})
-            if wrapped:
-                return lambda north, east: casadi.horzcat(*[function(north[:, j], east[:, j], *field)
-                                                            for j in range(S)])
-            return lambda north, east: function(north, east, *field)
-        return lambda north, east: window.casadi_moments(north, east, *field)
 
     def relocalise_blur_m(self, localisation: Localisation | None) -> float:
         """The least blur of the field while the filter *re*-localises (it was localised once, or the
@@ -505,38 +408,15 @@ class FisherDriftMpc:
 
     def _build(self, w_eco: float, solve_deadline_s: float):
         T, S = self.horizon, self.n_scenarios
-        variant = SOLVER_VARIANTS[self.solver_variant]
-        nlp = self._problem(w_eco, casadi.SX if variant["graph"] == "SX" else casadi.MX,
-                            wrapped=variant.get("wrapped", False))
-        options = {"print_time": False}
-        if variant["solver"] == "ipopt":
-            options.update({"ipopt.print_level": 0, "ipopt.sb": "yes",
-                            "ipopt.hessian_approximation": variant["hessian"], "ipopt.tol": 1e-6,
-                            "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 100,
-                            **ipopt_budget_options(self.solve_budget, solve_deadline_s)})
-        else:  # sqpmethod (eigen-reflect convexification and a 10-step line search)
-            qp_options = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False,
-                                   "error_on_fail": False},
-                          "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 4000},
-                                   "error_on_fail": False}}[variant["qpsol"]]
-            options.update({"qpsol": variant["qpsol"], "qpsol_options": qp_options,
-                            "hessian_approximation": variant["hessian"], "max_iter_ls": 10, "max_iter": 100,
-                            "tol_pr": 1e-6, "tol_du": 1e-6,
-                            "print_header": False, "print_iteration": False, "print_status": False,
-                            "error_on_fail": False})
-            if variant["hessian"] == "exact":
-                options["convexify_strategy"] = "eigen-reflect"
-        options.update(variant.get("options", {}))
-        options.update(self.solver_options)
+        nlp = self._problem(w_eco)
+        options = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                   "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4,
+                   "ipopt.max_iter": 100, **ipopt_budget_options(self.solve_budget, solve_deadline_s),
+                   "calc_lam_p": False}  # the parameters' multipliers are never used
         started = time.perf_counter()
-        name = self.name.replace("-", "_") + "_mpc"
-        solver = None
-        if self.codegen_dir is not None:
-            solver = self._compiled_solver(name, variant, nlp, options)
-        if solver is None:
-            solver = casadi.nlpsol(name, variant["solver"], nlp, options)
-        log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d, %s)", self.name, time.perf_counter() - started,
-                 T, self.stage_periods, S, self.solver_variant)
+        solver = self._nlp_solver(self.name.replace("-", "_") + "_mpc", nlp, options)
+        log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d)", self.name, time.perf_counter() - started,
+                 T, self.stage_periods, S)
         self._ubg = np.full(T, self.feedback.u_max**2 * (1 - 1e-6))
         if self.drift is not None:
             # Margin on the drift bound: the smoothed CasADi form differs from the exact one by at most
@@ -545,44 +425,9 @@ class FisherDriftMpc:
             self._ubg = np.concatenate([self._ubg, [self.drift.log_lambda - margin], np.full(T, np.inf)])
         return solver
 
-    def _compiled_solver(self, name: str, variant: dict, nlp: dict, options: dict):
-        """The solver on C code of the NLP's functions, compiled once and cached in ``codegen_dir``.
-
-        The cache key is a SHA-256 of the CasADi version, the Hessian choice and the serialised NLP
-        (every constant in it included: the map's B-spline, the drift samples, the target), so a
-        cached library is used only for the very problem it was generated from. The C file holds the
-        B-spline tables: on the jacksboro map about 600 MB of C, 2-3 minutes and 5.5 GB of memory for
-        ``gcc -O1``, a 200 MB library. Returns None (the caller builds the usual solver) when no
-        compiler works.
-        """
-        key = hashlib.sha256()
-        key.update(f"{casadi.__version__} {variant['solver']} {variant['hessian']}".encode())
-        key.update(casadi.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize().encode())
-        library = self.codegen_dir / f"{name}_{key.hexdigest()[:24]}.so"
-        if not library.exists():
-            compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-            if compiler is None:
-                log.warning("codegen_dir given but no C compiler found: solving without code generation")
-                return None
-            self.codegen_dir.mkdir(parents=True, exist_ok=True)
-            symbolic = casadi.nlpsol(name, variant["solver"], nlp, options)
-            started = time.perf_counter()
-            with tempfile.TemporaryDirectory(dir=self.codegen_dir) as scratch:
-                generator = casadi.CodeGenerator(f"{name}.c")
-                generator.add(symbolic.oracle())  # "nlp": nlpsol loads it first, then its derivatives
-                for function in symbolic.get_function():
-                    generator.add(symbolic.get_function(function))
-                source = Path(generator.generate(scratch + os.sep))
-                built = Path(scratch) / library.name
-                try:
-                    subprocess.run([compiler, "-O1", "-fPIC", "-shared", str(source), "-o", str(built)], check=True,
-                                   capture_output=True)
-                except (OSError, subprocess.CalledProcessError) as exc:
-                    log.warning("compiling the MPC's C code failed (%s): solving without code generation", exc)
-                    return None
-                os.replace(built, library)  # atomic: a concurrent build never loads half a library
-            log.info("%s MPC: C code compiled in %.0f s -> %s", self.name, time.perf_counter() - started, library)
-        return casadi.nlpsol(name, variant["solver"], str(library), options)
+    def _nlp_solver(self, name: str, nlp: dict, options: dict):
+        """Ipopt on ``nlp`` with ``options`` (``benchmarks/mpc_solver_variants.py`` builds others)."""
+        return casadi.nlpsol(name, "ipopt", nlp, options)
 
     def fisher_weight_at(self, t_s: float) -> float:
         """``fisher-distance``'s information weight ``w(t) = w_0 exp(-t/τ)`` (the 2017 paper needed a
@@ -653,11 +498,9 @@ class FisherDriftMpc:
             if seek_radius < NO_SEEK_SET_M:
                 ubg[T + 1:] = (seek_radius + 0.5 * self.stage_m) ** 2
         arguments = {"x0": guess, "p": params, "lbg": -np.inf, "ubg": ubg}
-        if self._warm_lam_g is not None and self._warm is not None:
-            arguments["lam_g0"] = self._warm_lam_g
         try:
             solution = self._solver(**arguments)
-            stats = self._solver.stats()  # sqpmethod's can raise (a null status string) after a failed QP
+            stats = self._solver.stats()  # can raise (a null status string: the benchmarks' sqpmethod, failed QP)
         except RuntimeError as exc:
             return PolicyResult(alpha, "fallback", success=False, status=str(exc),
                                 solve_time_s=time.perf_counter() - start, cause="solver_error")
@@ -676,15 +519,8 @@ class FisherDriftMpc:
             self.last_plan = plan.reshape(T, 3)
             self._track_pinning(x_hat, plan, seek_radius, seeking)
             self._warm = np.concatenate([plan[3:], plan[-3:]])
-            if SOLVER_VARIANTS[self.solver_variant].get("warm_multipliers"):
-                lam = np.asarray(solution["lam_g"]).reshape(-1)
-                shifted = [lam[1:T], lam[T - 1:T]]  # the bounds on u_i, shifted as the plan
-                if lam.size > T:  # the drift constraint, then the seek set's T stages, shifted too
-                    shifted += [lam[T:T + 1], lam[T + 2:], lam[-1:]]
-                self._warm_lam_g = np.concatenate(shifted)
         else:
             self._warm = None
-            self._warm_lam_g = None
         return PolicyResult(u0 if success else alpha, "mpc" if success else "fallback", success=success, status=status,
                             iterations=int(stats.get("iter_count", 0)), solve_time_s=time.perf_counter() - start,
                             cause=cause)

@@ -134,35 +134,6 @@ def test_criterion_average_solves_and_respects_the_drift_constraint():
                        solve_budget="wall", horizon=3, n_scenarios=2, information_average="median")
 
 
-def test_the_default_solver_gives_the_wrapped_paths_solutions_to_rounding():
-    """The mapped B-spline (the default) against the field's own function per point (the previous path)."""
-    terrain = load_map("jacksboro")
-    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
-
-    def build(variant):
-        drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
-                                                np.random.default_rng(1))
-        return FisherDriftMpc(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
-                              solve_budget="wall", horizon=6, n_scenarios=8, solver_variant=variant)
-
-    default, wrapped = build(None), build("ipopt-lbfgs-mx-wrapped")
-    for seed, offset in ((3, [-4000.0, -3000.0, 0.0]), (4, [-2500.0, 1500.0, 0.0])):
-        posterior = cloud_posterior(np.concatenate([TARGET + offset, [2.0, 1.0, 0.0]]),
-                                    np.array([150.0, 150.0, 10.0, 0.5, 0.5, 0.2]), seed=seed)
-        a, b = default.step(posterior), wrapped.step(posterior)
-        # Bit for bit until the seek-set constraints joined the graph; since then to rounding (measured 1.1e-16).
-        assert a.success == b.success and a.iterations == b.iterations
-        np.testing.assert_allclose(a.u_ned, b.u_ned, rtol=0, atol=1e-12)
-
-
-def test_an_unknown_solver_variant_is_refused():
-    terrain = load_map("jacksboro")
-    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
-    with pytest.raises(ValueError, match="solver_variant"):
-        FisherDriftMpc(feedback, None, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2), solve_budget="wall",
-                       horizon=4, n_scenarios=4, solver_variant="fastest-please")
-
-
 def wavy_surface(north, east):
     """A smooth surface of 8-10 km wavelengths (relief ±90 m, slopes up to ~0.05)."""
     return (300.0 + 60.0 * np.sin(2 * np.pi * north / 10000.0) * np.cos(2 * np.pi * east / 8000.0)

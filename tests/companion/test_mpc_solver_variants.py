@@ -1,0 +1,51 @@
+"""The benchmarks' solver variants of ``fisher-drift`` (``benchmarks/mpc_solver_variants.py``) against the flown
+solver: the per-point field evaluation (the previous path) gives the flown solutions, and a bad name is refused."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dualnav.companion.drift import DriftConstraint
+from dualnav.companion.lyapunov import StabilisingFeedback
+from dualnav.companion.mpc_fisher import FisherDriftMpc
+from dualnav.companion.particle_filter import Posterior
+from dualnav.companion.plant_model import PlantModel
+from dualnav.terrain import load_map
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from mpc_solver_variants import FLOWN_VARIANT, SOLVER_VARIANTS, variant_class  # noqa: E402
+
+TARGET = np.array([11000.0, 9000.0, -1150.0])
+
+
+def build(cls, terrain, feedback):
+    drift = DriftConstraint.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0, None, 0.2, 0.3, 1.0, 0.1, 50,
+                                            np.random.default_rng(1))
+    return cls(feedback, drift, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(2),
+               solve_budget="iterations", horizon=6, n_scenarios=8)
+
+
+def test_the_flown_solver_gives_the_wrapped_paths_solutions_to_rounding():
+    """The mapped B-spline (flown) against the field's own function per point (the previous path)."""
+    terrain = load_map("jacksboro")
+    feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
+    flown = build(FisherDriftMpc, terrain, feedback)
+    wrapped = build(variant_class(FisherDriftMpc, "ipopt-lbfgs-mx-wrapped"), terrain, feedback)
+    for seed, offset in ((3, [-4000.0, -3000.0, 0.0]), (4, [-2500.0, 1500.0, 0.0])):
+        rng = np.random.default_rng(seed)
+        mean = np.concatenate([TARGET + offset, [2.0, 1.0, 0.0]])
+        cloud = mean + np.array([150.0, 150.0, 10.0, 0.5, 0.5, 0.2]) * rng.standard_normal((2000, 6))
+        posterior = Posterior.from_particles(0.0, cloud)
+        a, b = flown.step(posterior), wrapped.step(posterior)
+        # Bit for bit until the seek-set constraints joined the graph; since then to rounding (measured 1.1e-16).
+        assert a.success and a.success == b.success and a.iterations == b.iterations
+        np.testing.assert_allclose(a.u_ned, b.u_ned, rtol=0, atol=1e-12)
+
+
+def test_the_flown_variant_is_listed_and_an_unknown_one_is_refused():
+    assert SOLVER_VARIANTS[FLOWN_VARIANT] == {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory",
+                                              "options": {"calc_lam_p": False}}
+    with pytest.raises(ValueError, match="solver variant"):
+        variant_class(FisherDriftMpc, "fastest-please")
