@@ -389,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     deadline_s = base_mission.policy.solve_deadline_s
     report = {"benchmark": "mpc_policy_step", "mission": arguments.mission, "states": len(states),
               "stride": arguments.stride, "state_source": source, "cpu": cpu, "threads": 1,
-              "n_drift_samples": base_mission.policy.n_drift_samples, "solve_deadline_s": deadline_s,
+              "n_drift_samples": base_mission.policy.fisher_drift.n_drift_samples, "solve_deadline_s": deadline_s,
               "casadi": __import__("casadi").__version__, "numpy": np.__version__,
               "python": platform.python_version(), "machine": platform.machine()}
     # Once, before any timing: our own runs raise the load average too, so it is not re-checked per block

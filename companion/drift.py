@@ -137,11 +137,12 @@ class DriftConstraint:
         """Validate the settings, estimate ``M(θ)`` and ``λ_min``, draw ``ξ̃``; raises
         :class:`DriftConstraintError` (a ``ValueError``) naming the mission key to change."""
         if not (math.isfinite(theta) and theta > 0):
-            raise DriftConstraintError(f"policy.theta = {theta!r} must be a finite number > 0 (1/m)")
+            raise DriftConstraintError(f"policy.fisher-drift.theta = {theta!r} must be a finite number > 0 (1/m)")
         if not (math.isfinite(sigma_p) and sigma_p >= 0 and math.isfinite(sigma_v) and sigma_v >= 0):
             raise DriftConstraintError(f"plant.sigma_p / plant.sigma_v = {sigma_p!r}, {sigma_v!r} must be >= 0")
         if int(n_drift_samples) != n_drift_samples or n_drift_samples < 1:
-            raise DriftConstraintError(f"policy.n_drift_samples = {n_drift_samples!r} must be an integer >= 1")
+            raise DriftConstraintError(f"policy.fisher-drift.n_drift_samples = {n_drift_samples!r} must be an "
+                                       f"integer >= 1")
         if not (damping_c > 0):
             raise DriftConstraintError(f"plant.damping_c = {damping_c!r} must be > 0 (stopping point p + v/c)")
         feedback = StabilisingFeedback.from_parameters(target, damping_c, period_s, u_max, radius_m, kappa_s)
@@ -150,12 +151,12 @@ class DriftConstraint:
         if lam_min >= 1.0:
             needed_r = math.log(moment) / (theta * feedback.rho)
             raise DriftConstraintError(
-                f"λ_min = {lam_min:.4g} >= 1 at policy.theta = {theta:g}, policy.r_m = {radius_m:g}: raise "
-                f"policy.r_m above log M(θ)/(θ ρ) = {needed_r:.4g} (<= b_z U_max = {feedback.b_z * u_max:g}) "
-                f"or lower policy.theta")
+                f"λ_min = {lam_min:.4g} >= 1 at policy.fisher-drift.theta = {theta:g}, policy.r_m = {radius_m:g}: "
+                f"raise policy.r_m above log M(θ)/(θ ρ) = {needed_r:.4g} (<= b_z U_max = {feedback.b_z * u_max:g}) "
+                f"or lower policy.fisher-drift.theta")
         if not (lam_min <= lam < 1.0):
             raise DriftConstraintError(
-                f"policy.drift_lambda = {lam!r} must be in [λ_min, 1) = [{lam_min:.4g}, 1)")
+                f"policy.fisher-drift.drift_lambda = {lam!r} must be in [λ_min, 1) = [{lam_min:.4g}, 1)")
         transition, control = discretise(damping_c, period_s)
         sigmas = np.array([sigma_p] * 3 + [sigma_v] * 3)
         noise = rng.standard_normal((int(n_drift_samples), 6)) * sigmas

@@ -84,9 +84,10 @@ from dualnav.companion.ipopt_budget import ipopt_budget_options, ipopt_failure_c
 from dualnav.companion.policy_result import PolicyResult
 from dualnav.companion.seek_set import SeekSet
 from dualnav.companion.resampling import systematic_resample
-from dualnav.missions.schema import PolicySpec
+from dualnav.missions.schema import FisherDistanceSpec, FisherDriftSpec, PolicySpec
 
-_POLICY = PolicySpec  # the settings' defaults (class attributes of the schema's dataclass)
+# The settings' defaults: class attributes of the schema's dataclasses.
+_POLICY, _DRIFT, _DISTANCE = PolicySpec, FisherDriftSpec, FisherDistanceSpec
 
 __all__ = ["FisherDriftMpc", "INFORMATION_AVERAGES", "scenario_horizontal_criterion", "scenario_position_criterion"]
 
@@ -154,7 +155,8 @@ GUIDE_WEIGHT = 1.0
 class FisherDriftMpc:
     """The ``fisher-drift`` policy: ``result = policy.step(posterior)``.
 
-    The settings' defaults are the mission schema's (:class:`missions.schema.PolicySpec`), defined there once;
+    The settings' defaults are the mission schema's (:class:`missions.schema.PolicySpec` and its sub-tables),
+    defined there once;
     ``solve_budget`` is the resolved one (``"wall"`` or ``"iterations"``, :meth:`PolicySpec.resolved_solve_budget`).
     """
 
@@ -165,12 +167,12 @@ class FisherDriftMpc:
                  horizon: int = _POLICY.horizon, n_scenarios: int = _POLICY.n_scenarios,
                  fisher_kind: str = _POLICY.g_fish, w_eco: float = _POLICY.w_eco,
                  solve_deadline_s: float = _POLICY.solve_deadline_s, stage_periods: int = _POLICY.stage_periods,
-                 fisher_weight: float = _POLICY.fisher_weight, fisher_decay_s: float = _POLICY.fisher_decay_s,
+                 fisher_weight: float = _DISTANCE.fisher_weight, fisher_decay_s: float = _DISTANCE.fisher_decay_s,
                  information_blur: float = _POLICY.information_blur, information_field: InformationWindow | None = None,
                  information_average: str = _POLICY.information_average,
-                 seek_radius_m: float = _POLICY.seek_radius_m, localised_feedback: bool = _POLICY.localised_feedback,
-                 seek_set: SeekSet | None = None, seek_radius_max_m: float = _POLICY.seek_radius_max_m,
-                 seek_speed_weight: float = _POLICY.seek_speed_weight):
+                 seek_radius_m: float = _DRIFT.seek_radius_m, localised_feedback: bool = _DRIFT.localised_feedback,
+                 seek_set: SeekSet | None = None, seek_radius_max_m: float = _DRIFT.seek_radius_max_m,
+                 seek_speed_weight: float = _DRIFT.seek_speed_weight):
         self.feedback = feedback
         self.solve_budget = solve_budget
         # With a localisation verdict (step's ``localisation``): while seeking, the drift constraint

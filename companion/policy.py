@@ -58,38 +58,38 @@ def _fisher_drift(mission, feedback, terrain) -> Policy:
     from dualnav.companion.plant_model import PlantModel
     from dualnav.missions import seed_streams
 
-    p, pol = mission.plant, mission.policy
+    p, pol, fd = mission.plant, mission.policy, mission.policy.fisher_drift
     rng = seed_streams(mission.seed)["policy"]
     drift = DriftConstraint.from_parameters(mission.target.position_ned_m, p.damping_c, p.control_period_s,
-                                            p.u_max_m_s2, pol.r_m, pol.kappa_s, pol.theta, pol.drift_lambda,
-                                            p.sigma_p_m, p.sigma_v_m_s, pol.n_drift_samples, rng)
+                                            p.u_max_m_s2, pol.r_m, pol.kappa_s, fd.theta, fd.drift_lambda,
+                                            p.sigma_p_m, p.sigma_v_m_s, fd.n_drift_samples, rng)
     model = PlantModel.from_spec(p)
     return FisherDriftMpc(feedback, drift, terrain, model, mission.sensors.altimeter_sigma_m,
                           mission.sensors.velocity_sigma_m_s, rng, horizon=pol.horizon, n_scenarios=pol.n_scenarios,
                           fisher_kind=pol.g_fish, w_eco=pol.w_eco, stage_periods=pol.stage_periods,
                           information_blur=pol.information_blur, information_average=pol.information_average,
                           solve_deadline_s=pol.solve_deadline_s,
-                          solve_budget=pol.resolved_solve_budget(mission.sim.mode), seek_radius_m=pol.seek_radius_m,
-                          localised_feedback=pol.localised_feedback, seek_set=_seek_set(mission, terrain),
-                          seek_radius_max_m=pol.seek_radius_max_m, seek_speed_weight=pol.seek_speed_weight)
+                          solve_budget=pol.resolved_solve_budget(mission.sim.mode), seek_radius_m=fd.seek_radius_m,
+                          localised_feedback=fd.localised_feedback, seek_set=_seek_set(mission, terrain),
+                          seek_radius_max_m=fd.seek_radius_max_m, seek_speed_weight=fd.seek_speed_weight)
 
 
 def _seek_set(mission, terrain):
     """fisher-drift's seek set (:mod:`companion.seek_set`): localising terrain is what one MPC horizon of
     altimeter readings localises to ``target.localised_2sigma_m``, mapped at the field's finest blur
-    (the distance one stage flies) within ``policy.seek_radius_max_m`` of the target (0: none)."""
+    (the distance one stage flies) within ``policy.fisher-drift.seek_radius_max_m`` of the target (0: none)."""
     from dualnav.companion.information_field import stage_distance_m
     from dualnav.companion.seek_set import SeekSet, localising_trace_bound
 
-    p, pol = mission.plant, mission.policy
-    if pol.seek_radius_max_m <= 0:
+    p, pol, fd = mission.plant, mission.policy, mission.policy.fisher_drift
+    if fd.seek_radius_max_m <= 0:
         return None
     horizon_s = pol.horizon * pol.stage_periods * p.control_period_s
     bound = localising_trace_bound(mission.sensors.altimeter_sigma_m, mission.sensors.altimeter_rate_hz * horizon_s,
                                    mission.target.localised_2sigma_m)
     blur = stage_distance_m(pol.stage_periods, p.control_period_s, p.u_max_m_s2, p.damping_c)
-    seek = SeekSet.around(terrain, mission.target.position_ned_m[:2], pol.seek_radius_m,
-                          max(pol.seek_radius_max_m, pol.seek_radius_m), blur, bound)
+    seek = SeekSet.around(terrain, mission.target.position_ned_m[:2], fd.seek_radius_m,
+                          max(fd.seek_radius_max_m, fd.seek_radius_m), blur, bound)
     (log.info if np.isfinite(seek.localising_distance_m) else log.warning)("fisher-drift: %s", seek.describe())
     return seek
 
@@ -104,8 +104,8 @@ def _fisher_distance(mission, feedback, terrain) -> Policy:
     return FisherDriftMpc(feedback, None, terrain, model, mission.sensors.altimeter_sigma_m,
                           mission.sensors.velocity_sigma_m_s, seed_streams(mission.seed)["policy"],
                           horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,
-                          stage_periods=pol.stage_periods, fisher_weight=pol.fisher_weight,
-                          fisher_decay_s=pol.fisher_decay_s, information_blur=pol.information_blur,
+                          stage_periods=pol.stage_periods, fisher_weight=pol.fisher_distance.fisher_weight,
+                          fisher_decay_s=pol.fisher_distance.fisher_decay_s, information_blur=pol.information_blur,
                           information_average=pol.information_average, solve_deadline_s=pol.solve_deadline_s,
                           solve_budget=pol.resolved_solve_budget(mission.sim.mode))
 

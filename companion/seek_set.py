@@ -30,7 +30,7 @@ linearised and optimistic: the particle filter needs more than it says, which is
 only where the search is allowed, not a promise of a fix.)
 
 **Seek radius.** ``R_seek = max(R_0, d_loc + 3 b)``, ``d_loc`` the distance from the target to the nearest
-localising node within ``R_max`` (``policy.seek_radius_m`` and ``policy.seek_radius_max_m``): the set holds
+localising node within ``R_max`` (``policy.fisher-drift.seek_radius_m`` and ``seek_radius_max_m``): the set holds
 localising terrain at least one blur deep beyond the guide's erosion (below). None within ``R_max``: ``R_seek = R_0``,
 with a warning.
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from dualnav.missions.mission import Mission
-from dualnav.missions.schema import FAULT_DIRECTIONS, SECTIONS, LinkFaultSpec
+from dualnav.missions.schema import FAULT_DIRECTIONS, POLICY_TABLES, SECTIONS, LinkFaultSpec
 
 __all__ = ["dump_mission", "toml_value"]
 
@@ -52,12 +52,17 @@ def dump_mission(mission: Mission) -> str:
             value = getattr(spec, fld.name)
             if section == "map" and fld.name == "file" and value is not None:
                 value = str(Path(mission.resolve_map_path()).resolve())
-            if isinstance(value, LinkFaultSpec):
+            if dataclasses.is_dataclass(value):  # a sub-table: [link.faults] below, [policy.<name>] next
                 continue
             if section == "link" and fld.name == "signing_key_file" and value is not None:
                 value = mission.resolve_signing_key_path()
             if value is not None:
                 lines.append(f"{fld.name} = {toml_value(value)}")
+        if section == "policy":
+            for table, (attribute, _) in POLICY_TABLES.items():
+                sub = getattr(spec, attribute)
+                lines += ["", f"[policy.{table}]"]
+                lines += [f"{fld.name} = {toml_value(getattr(sub, fld.name))}" for fld in dataclasses.fields(sub)]
     faults = mission.link.faults
     if faults != LinkFaultSpec():
         lines += ["", "[link.faults]"]

@@ -58,24 +58,22 @@ class Mission:
         return origin if origin is not None else GeodeticOrigin(45.0, 6.0, 0.0)
 
     def with_overrides(self, **changes: Any) -> Mission:
-        """A copy with top-level fields or ``section__field`` entries replaced, validated again.
+        """A copy with top-level fields or ``section__field`` entries replaced (``section__table__field`` for
+        a sub-table's, e.g. ``policy__fisher_drift__theta``), validated again.
 
         ``mission.with_overrides(seed=3, policy__name="alpha", sim__mode="realtime")``; a value of
         ``None`` means "keep" (so command-line options that were not given can be passed as they are).
         """
-        top: dict[str, Any] = {}
-        sections: dict[str, dict[str, Any]] = {}
+        nested: dict[str, Any] = {}
         for key, value in changes.items():
             if value is None:
                 continue
-            if "__" in key:
-                sec, fld = key.split("__", 1)
-                sections.setdefault(sec, {})[fld] = value
-            else:
-                top[key] = value
-        for sec, fields in sections.items():
-            top[sec] = dataclasses.replace(getattr(self, sec), **fields)
-        new = dataclasses.replace(self, **top)
+            *path, last = key.split("__")
+            table = nested
+            for part in path:
+                table = table.setdefault(part, {})
+            table[last] = value
+        new = _replaced(self, nested)
         validate_mission(new, self.source)
         return new
 
@@ -121,3 +119,8 @@ class Mission:
                          sea_level_m=self.map.sea_level_m, crop_north_m=self.map.crop_north_m,
                          crop_east_m=self.map.crop_east_m, cell_m=self.map.cell_m)
 
+
+def _replaced(spec, changes: dict[str, Any]):
+    """``dataclasses.replace`` of ``spec`` with ``changes``, a dict's value replacing inside that field's dataclass."""
+    return dataclasses.replace(spec, **{key: _replaced(getattr(spec, key), value) if isinstance(value, dict) else value
+                                        for key, value in changes.items()})

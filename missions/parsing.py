@@ -12,8 +12,8 @@ from typing import Any
 from dualnav.missions.errors import mission_error as _err
 from dualnav.missions.mission import Mission
 from dualnav.missions.retired_keys import retired_key_problem
-from dualnav.missions.schema import (FAULT_DIRECTIONS, SECTIONS, TOP_LEVEL_KEYS, ChannelFaultSpec, LinkFaultSpec,
-                                     LinkSpec, WaypointSpec)
+from dualnav.missions.schema import (FAULT_DIRECTIONS, POLICY_TABLES, SECTIONS, TOP_LEVEL_KEYS, ChannelFaultSpec,
+                                     LinkFaultSpec, LinkSpec, PolicySpec, WaypointSpec)
 from dualnav.missions.validation import validate_mission
 
 __all__ = ["parse_mission", "link_faults"]
@@ -120,14 +120,20 @@ def link_faults(source: str, table: Any) -> LinkFaultSpec:
 def _section(source: str, name: str, cls: type, table: Any) -> Any:
     if not isinstance(table, dict):
         raise _err(source, name, "must be a table")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    subtables = POLICY_TABLES if cls is PolicySpec else {}  # TOML name -> (attribute, dataclass)
+    attributes = {attribute for attribute, _ in subtables.values()}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in attributes}
     kwargs = {}
     for key, value in table.items():
+        if key in subtables:
+            attribute, sub_cls = subtables[key]
+            kwargs[attribute] = _section(source, f"{name}.{key}", sub_cls, value)
+            continue
         if key not in fields:
             retired = retired_key_problem(f"{name}.{key}")
             if retired is not None:
                 raise _err(source, f"{name}.{key}", retired)
-            known = ", ".join(sorted(fields))
+            known = ", ".join(sorted([*fields, *(f"[{name}.{sub}]" for sub in subtables)]))
             raise _err(source, f"{name}.{key}", f"unknown key (known: {known})")
         if cls is LinkSpec and key == "faults":
             kwargs[key] = link_faults(source, value)

@@ -15,7 +15,12 @@ REMOVED_KEYS: dict[str, str] = {
 }
 
 #: Moved settings, by old dotted key: the new dotted key.
-MOVED_KEYS: dict[str, str] = {}
+MOVED_KEYS: dict[str, str] = {
+    **{f"policy.{key}": f"policy.fisher-drift.{key}" for key in (
+        "theta", "drift_lambda", "n_drift_samples", "seek_radius_m", "seek_radius_max_m", "seek_speed_weight",
+        "localised_feedback")},
+    **{f"policy.{key}": f"policy.fisher-distance.{key}" for key in ("fisher_weight", "fisher_decay_s")},
+}
 
 
 def retired_key_problem(key: str) -> str | None:
@@ -23,5 +28,6 @@ def retired_key_problem(key: str) -> str | None:
     if key in REMOVED_KEYS:
         return REMOVED_KEYS[key]
     if key in MOVED_KEYS:
-        return f"moved to {MOVED_KEYS[key]}"
+        table, _, name = MOVED_KEYS[key].rpartition(".")
+        return f"moved to [{table}] {name} (--set {MOVED_KEYS[key]}=...)"
     return None

@@ -24,6 +24,9 @@ __all__ = [
     "SensorSpec",
     "FilterSpec",
     "PolicySpec",
+    "FisherDriftSpec",
+    "FisherDistanceSpec",
+    "POLICY_TABLES",
     "LinkSpec",
     "ChannelFaultSpec",
     "LinkFaultSpec",
@@ -189,35 +192,16 @@ class FilterSpec:
 
 
 @dataclass(frozen=True)
-class PolicySpec:
-    """``[policy]``: which policy flies and the stabilising feedback's parameters.
+class FisherDriftSpec:
+    """``[policy.fisher-drift]``: the dual controller's own settings. ``theta`` (1/m) and ``drift_lambda`` (``λ``)
+    set the drift constraint ``mean V(x⁺) <= λ V(x)``, ``V = exp(θ s)``, on ``n_drift_samples`` (``N_dr``) fixed
+    samples; the seek set and the localised feedback are :mod:`companion.localisation` and
+    :mod:`companion.seek_set`."""
 
-    ``r_m`` is the saturation radius of ``alpha(x) = -(1/b_z) sat_r(z)`` (needs ``r <= b_z U_max``);
-    ``kappa_s`` weighs the velocity in ``s(x) = ||z|| + kappa ||v||`` (default ``0.5/c``);
-    ``horizon`` is the MPC horizon ``T`` in control periods (``lq``, ``fisher-drift``); ``theta``
-    (1/m), ``drift_lambda`` (``λ``), ``n_scenarios`` (``N_s``), ``n_drift_samples`` (``N_dr``),
-    ``g_fish`` (``A``, ``D`` or ``T``) and ``w_eco`` (control-energy weight) set ``fisher-drift``.
-    """
-
-    name: str = "alpha"
-    r_m: float = 20.0
-    kappa_s: float | None = None
-    horizon: int = 10
     theta: float = 0.2
     drift_lambda: float = 0.3
-    n_scenarios: int = 20
     n_drift_samples: int = 50
-    g_fish: str = "A"
-    w_eco: float = 0.01
-    stage_periods: int = 5
-    fisher_weight: float = 1.0
-    fisher_decay_s: float = 300.0
-    information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
-    # or "criterion-horizontal", "information" (the paper): companion/mpc_fisher.py
-    information_average: str = "criterion"
-    solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
-    solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
-    seek_radius_m: float = 2000.0  # fisher-drift, not localised: no drift constraint while |p̂ - p*| <= this
+    seek_radius_m: float = 2000.0  # not localised: no drift constraint while |p̂ - p*| <= this
     seek_radius_max_m: float = 8000.0  # ... or farther, to reach localising terrain within this (0: fixed radius)
     # Reward w Σ_i |v̄_i|² / v_max² for the plan's speed while seeking in the seek set. A hovering vehicle's
     # altimeter informs one direction only (its slope's), which the field, blurred by at least one stage's
@@ -225,13 +209,57 @@ class PolicySpec:
     # one slope while their 2σ grew (lake-front seed 2: 50 to 140 m in 1000 s). At 0.2 a cruise at half the top
     # speed outweighs its control cost (w_eco 0.1) twice over.
     seek_speed_weight: float = 0.2
-    localised_feedback: bool = True  # fisher-drift, localised: apply alpha (progress) instead of the MPC
+    localised_feedback: bool = True  # localised: apply alpha (progress) instead of the MPC
+
+
+@dataclass(frozen=True)
+class FisherDistanceSpec:
+    """``[policy.fisher-distance]``: the 2017 baseline's information weight ``w(t) = w_0 exp(-t/τ)``."""
+
+    fisher_weight: float = 1.0
+    fisher_decay_s: float = 300.0
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """``[policy]``: which policy flies, the settings the policies share, and one sub-table per policy with its own.
+
+    ``r_m`` is the saturation radius of ``alpha(x) = -(1/b_z) sat_r(z)`` (needs ``r <= b_z U_max``);
+    ``kappa_s`` weighs the velocity in ``s(x) = ||z|| + kappa ||v||`` (default ``0.5/c``), which also bounds
+    the target set ``C``; ``horizon`` is the MPC horizon ``T`` in stages (``lq``, ``fisher-drift``,
+    ``fisher-distance``); ``n_scenarios`` (``N_s``), ``g_fish`` (``A``, ``D`` or ``T``), ``w_eco``
+    (control-energy weight), ``stage_periods``, ``information_blur`` and ``information_average`` set the
+    scenario MPC of ``fisher-drift`` and ``fisher-distance``.
+    """
+
+    name: str = "alpha"
+    r_m: float = 20.0
+    kappa_s: float | None = None
+    horizon: int = 10
+    n_scenarios: int = 20
+    g_fish: str = "A"
+    w_eco: float = 0.01
+    stage_periods: int = 5
+    information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
+    # or "criterion-horizontal", "information" (the paper): companion/mpc_fisher.py
+    information_average: str = "criterion"
+    solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
+    solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
+    fisher_drift: FisherDriftSpec = field(default_factory=FisherDriftSpec)  # [policy.fisher-drift]
+    fisher_distance: FisherDistanceSpec = field(default_factory=FisherDistanceSpec)  # [policy.fisher-distance]
 
     def resolved_solve_budget(self, sim_mode: str) -> str:
         """``"iterations"`` in lockstep, ``"wall"`` in real time, unless ``solve_budget`` names one."""
         if self.solve_budget != "auto":
             return self.solve_budget
         return "iterations" if sim_mode == "lockstep" else "wall"
+
+
+#: The per-policy sub-tables of ``[policy]``: TOML name (the policy's) -> (PolicySpec attribute, dataclass).
+POLICY_TABLES: dict[str, tuple[str, type]] = {
+    "fisher-drift": ("fisher_drift", FisherDriftSpec),
+    "fisher-distance": ("fisher_distance", FisherDistanceSpec),
+}
 
 
 @dataclass(frozen=True)

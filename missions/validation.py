@@ -8,8 +8,8 @@ import math
 
 from dualnav.missions.errors import check as _check
 from dualnav.missions.errors import mission_error as _err
-from dualnav.missions.schema import (FAULT_DIRECTIONS, POLICY_NAMES, SECTIONS, SOLVE_BUDGETS, WAYPOINT_KINDS,
-                                     ChannelFaultSpec, LinkFaultSpec, PolicySpec)
+from dualnav.missions.schema import (FAULT_DIRECTIONS, POLICY_NAMES, POLICY_TABLES, SECTIONS, SOLVE_BUDGETS,
+                                     WAYPOINT_KINDS, ChannelFaultSpec, LinkFaultSpec, PolicySpec)
 
 __all__ = ["validate_mission"]
 
@@ -18,12 +18,7 @@ def validate_mission(m, source: str) -> None:
     """Check the :class:`~missions.mission.Mission` ``m`` read from ``source``; raise :class:`MissionError` naming
     the first offending key."""
     for name in SECTIONS:  # overrides bypass the TOML coercion: check finiteness again
-        spec = getattr(m, name)
-        for fld in dataclasses.fields(spec):
-            value = getattr(spec, fld.name)
-            values = value if isinstance(value, tuple) else (value,)
-            if any(isinstance(v, float) and not math.isfinite(v) for v in values):
-                raise _err(source, f"{name}.{fld.name}", f"must be finite (got {value!r})")
+        _check_finite(getattr(m, name), name, source)
     _check(math.isfinite(m.time_limit_s), source, "time_limit_s", f"must be finite (got {m.time_limit_s})")
     for i, w in enumerate(m.waypoints):
         key = f"waypoints[{i}]"
@@ -105,24 +100,28 @@ def validate_mission(m, source: str) -> None:
                           ("health_widen_factor", f.health_widen_factor >= 0, ">= 0")):
         _check(ok, source, f"filter.{key}", f"must be {rule} (got {getattr(f, key)})")
     pol = m.policy
+    fd, fdist = pol.fisher_drift, pol.fisher_distance
     _check(pol.name in POLICY_NAMES, source, "policy.name",
            f"unknown policy {pol.name!r} (known: {', '.join(POLICY_NAMES)})")
     b_z = p.control_period_s / p.damping_c
     _check(pol.r_m > 0, source, "policy.r_m", f"must be > 0 (got {pol.r_m})")
     _check(1 <= pol.horizon <= 100, source, "policy.horizon", f"must be in 1..100 (got {pol.horizon})")
-    _check(pol.theta > 0, source, "policy.theta", f"must be > 0 (got {pol.theta})")
-    _check(0 < pol.drift_lambda < 1, source, "policy.drift_lambda", f"must be in (0, 1) (got {pol.drift_lambda})")
+    _check(fd.theta > 0, source, "policy.fisher-drift.theta", f"must be > 0 (got {fd.theta})")
+    _check(0 < fd.drift_lambda < 1, source, "policy.fisher-drift.drift_lambda",
+           f"must be in (0, 1) (got {fd.drift_lambda})")
     _check(1 <= pol.n_scenarios <= 500, source, "policy.n_scenarios", f"must be in 1..500 (got {pol.n_scenarios})")
-    _check(1 <= pol.n_drift_samples <= 5000, source, "policy.n_drift_samples",
-           f"must be in 1..5000 (got {pol.n_drift_samples})")
+    _check(1 <= fd.n_drift_samples <= 5000, source, "policy.fisher-drift.n_drift_samples",
+           f"must be in 1..5000 (got {fd.n_drift_samples})")
     _check(pol.g_fish in ("A", "D", "T"), source, "policy.g_fish", f"must be 'A', 'D' or 'T' (got {pol.g_fish!r})")
     _check(pol.g_fish == PolicySpec.g_fish or pol.information_average == "information", source, "policy.g_fish",
            f"is used only with policy.information_average = 'information'; the criterion averages are "
            f"tr([J⁻¹]_ne) (got {pol.g_fish!r} with {pol.information_average!r})")
     _check(pol.w_eco >= 0, source, "policy.w_eco", f"must be >= 0 (got {pol.w_eco})")
     _check(1 <= pol.stage_periods <= 60, source, "policy.stage_periods", f"must be in 1..60 (got {pol.stage_periods})")
-    _check(pol.fisher_weight >= 0, source, "policy.fisher_weight", f"must be >= 0 (got {pol.fisher_weight})")
-    _check(pol.fisher_decay_s > 0, source, "policy.fisher_decay_s", f"must be > 0 (got {pol.fisher_decay_s})")
+    _check(fdist.fisher_weight >= 0, source, "policy.fisher-distance.fisher_weight",
+           f"must be >= 0 (got {fdist.fisher_weight})")
+    _check(fdist.fisher_decay_s > 0, source, "policy.fisher-distance.fisher_decay_s",
+           f"must be > 0 (got {fdist.fisher_decay_s})")
     _check(pol.information_average in ("information", "criterion", "criterion-horizontal"), source,
            "policy.information_average",
            f"must be 'information', 'criterion' or 'criterion-horizontal' (got {pol.information_average!r})")
@@ -130,11 +129,12 @@ def validate_mission(m, source: str) -> None:
            f"must be in (0, plant.control_period_s = {p.control_period_s:g}) (got {pol.solve_deadline_s})")
     _check(pol.solve_budget in SOLVE_BUDGETS, source, "policy.solve_budget",
            f"must be one of {', '.join(repr(b) for b in SOLVE_BUDGETS)} (got {pol.solve_budget!r})")
-    _check(pol.seek_radius_m >= 0, source, "policy.seek_radius_m", f"must be >= 0 (got {pol.seek_radius_m})")
-    _check(pol.seek_speed_weight >= 0, source, "policy.seek_speed_weight",
-           f"must be >= 0 (got {pol.seek_speed_weight})")
-    _check(pol.seek_radius_max_m >= 0, source, "policy.seek_radius_max_m",
-           f"must be >= 0 (got {pol.seek_radius_max_m})")
+    _check(fd.seek_radius_m >= 0, source, "policy.fisher-drift.seek_radius_m",
+           f"must be >= 0 (got {fd.seek_radius_m})")
+    _check(fd.seek_speed_weight >= 0, source, "policy.fisher-drift.seek_speed_weight",
+           f"must be >= 0 (got {fd.seek_speed_weight})")
+    _check(fd.seek_radius_max_m >= 0, source, "policy.fisher-drift.seek_radius_max_m",
+           f"must be >= 0 (got {fd.seek_radius_max_m})")
     t = m.target
     _check(t.localised_2sigma_m > 0, source, "target.localised_2sigma_m",
            f"must be > 0 (got {t.localised_2sigma_m})")
@@ -183,6 +183,20 @@ def validate_mission(m, source: str) -> None:
            "give both origin_lat_deg and origin_lon_deg or neither")
     if m.sim.origin_lat_deg is not None:
         _check(-89 <= m.sim.origin_lat_deg <= 89, source, "sim.origin_lat_deg", "must be in [-89, 89]")
+
+
+def _check_finite(spec, key: str, source: str) -> None:
+    """Every float of the section ``spec`` (at dotted ``key``) and of its sub-tables is finite."""
+    tables = {attribute: table for table, (attribute, _) in POLICY_TABLES.items()}
+    for fld in dataclasses.fields(spec):
+        value = getattr(spec, fld.name)
+        if dataclasses.is_dataclass(value):
+            if fld.name in tables:
+                _check_finite(value, f"{key}.{tables[fld.name]}", source)
+            continue
+        values = value if isinstance(value, tuple) else (value,)
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise _err(source, f"{key}.{fld.name}", f"must be finite (got {value!r})")
 
 
 def _validate_faults(faults: LinkFaultSpec, source: str) -> None:

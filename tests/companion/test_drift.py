@@ -148,14 +148,14 @@ def test_alpha_satisfies_constraint_and_outward_push_violates(drift):
 @pytest.mark.parametrize(
     ("changes", "named"),
     [
-        ({"lam": 1.0}, "policy.drift_lambda"),
-        ({"lam": 1.5}, "policy.drift_lambda"),
-        ({"lam": 0.1}, "policy.drift_lambda"),  # below λ_min ≈ 0.233
+        ({"lam": 1.0}, "policy.fisher-drift.drift_lambda"),
+        ({"lam": 1.5}, "policy.fisher-drift.drift_lambda"),
+        ({"lam": 0.1}, "policy.fisher-drift.drift_lambda"),  # below λ_min ≈ 0.233
         ({"radius_m": 3.0}, "policy.r_m"),  # r < E[||w_z|| + κ||w_v||]/ρ ≈ 6 m: λ_min >= 1 for any θ
-        ({"radius_m": 8.0, "theta": 5.0}, "policy.theta"),  # at r = 8 m, θ = 0.2 works but θ = 5 does not
-        ({"theta": 0.0}, "policy.theta"),
+        ({"radius_m": 8.0, "theta": 5.0}, "policy.fisher-drift.theta"),  # at r = 8 m, θ = 0.2 works but θ = 5 does not
+        ({"theta": 0.0}, "policy.fisher-drift.theta"),
         ({"radius_m": 25.0}, "policy.r_m"),  # r > b_z U_max: α not admissible
-        ({"n_drift_samples": 0}, "policy.n_drift_samples"),
+        ({"n_drift_samples": 0}, "policy.fisher-drift.n_drift_samples"),
     ],
 )
 def test_invalid_settings_name_the_parameter(changes, named):
@@ -168,7 +168,7 @@ def test_invalid_settings_name_the_parameter(changes, named):
 
 
 def test_lambda_min_at_or_above_one_names_both_remedies():
-    with pytest.raises(DriftConstraintError, match=r"λ_min = .* >= 1.*policy\.r_m.*policy\.theta"):
+    with pytest.raises(DriftConstraintError, match=r"λ_min = .* >= 1.*policy\.r_m.*policy\.fisher-drift\.theta"):
         DriftConstraint.from_parameters(TARGET, C, DT, UMAX, 3.0, None, THETA, LAM, SIGMA_P, SIGMA_V, N_DR,
                                         np.random.default_rng(0), n_moment_samples=20_000)
 

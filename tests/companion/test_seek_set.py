@@ -242,6 +242,6 @@ def test_a_mission_builds_fisher_drift_with_its_seek_set_and_the_gate_with_its_m
     assert policy.seek_radius_max_m == 8000.0
     gate = build_localisation_gate(mission, policy.seek_radius_m)
     assert gate.growth_m2_s == 8.0 and gate.margin_within_s == pytest.approx(2000.0 * 0.1 / 2.0 + 10.0)
-    fixed = with_settings(mission, ["policy.seek_radius_max_m=0", "target.return_margin=false"])
+    fixed = with_settings(mission, ["policy.fisher-drift.seek_radius_max_m=0", "target.return_margin=false"])
     assert make_policy("fisher-drift", fixed, build_feedback(fixed), terrain).seek_set is None
     assert build_localisation_gate(fixed).growth_m2_s == 0.0

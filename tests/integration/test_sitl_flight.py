@@ -316,8 +316,9 @@ def test_invalid_drift_setting_is_named_by_the_sim(tmp_path):
     """λ below λ_min (0.233 at the defaults) is caught when the companion builds its policy."""
     mission = tmp_path / "m.toml"
     text = (Path(__file__).resolve().parents[2] / "missions" / "jacksboro.toml").read_text()
-    mission.write_text(text.replace('name = "alpha"', 'name = "fisher-drift"\ndrift_lambda = 0.1'))
+    text = text.replace('name = "alpha"', 'name = "fisher-drift"')
+    mission.write_text(text + '\n[policy.fisher-drift]\ndrift_lambda = 0.1\n')
     proc = run_sim("fly", mission, "--out", tmp_path / "o", timeout=120)
     assert proc.returncode == 2
     lines = [line for line in proc.stderr.strip().splitlines() if " ERROR " in line]
-    assert len(lines) == 1 and "policy.drift_lambda" in lines[0], proc.stderr[-2000:]
+    assert len(lines) == 1 and "policy.fisher-drift.drift_lambda" in lines[0], proc.stderr[-2000:]

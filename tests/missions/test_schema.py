@@ -29,13 +29,15 @@ def test_default_mission_is_detour_with_the_dual_controller():
 
 
 def test_arrival_and_budget_keys_are_checked():
-    base = tomllib.loads(dump_mission(load_mission("detour")))
     for section, key, value, message in (("target", "localised_2sigma_m", 0.0, "must be > 0"),
                                          ("target", "relocalise_2sigma_m", 10.0, "must be >= target.localised"),
                                          ("policy", "solve_budget", "cpu", "must be one of"),
-                                         ("policy", "seek_radius_m", -1.0, "must be >= 0")):
-        data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
-        data[section][key] = value
+                                         ("policy.fisher-drift", "seek_radius_m", -1.0, "must be >= 0")):
+        data = tomllib.loads(dump_mission(load_mission("detour")))
+        table = data
+        for part in section.split("."):
+            table = table[part]
+        table[key] = value
         with pytest.raises(MissionError, match=f"{section}.{key}: {message}"):
             parse_mission(data, source="m.toml")
 
@@ -98,6 +100,42 @@ def test_a_removed_key_is_refused_in_one_line_saying_so(tmp_path, key, value):
     assert message.startswith(f"{path}: {key}: removed: ") and "measured worse" in message and "\n" not in message
     with pytest.raises(MissionError, match=f"{key}: removed: "):
         with_settings(load_mission("detour"), [f"{key}={value}"])
+
+
+@pytest.mark.parametrize("key, table", [("theta", "fisher-drift"), ("seek_radius_m", "fisher-drift"),
+                                        ("localised_feedback", "fisher-drift"), ("fisher_weight", "fisher-distance")])
+def test_a_moved_key_is_refused_in_one_line_naming_its_new_place(tmp_path, key, table):
+    from dualnav.missions import with_settings
+
+    mission = load_mission("detour")
+    value = getattr(getattr(mission.policy, table.replace("-", "_")), key)
+    path = tmp_path / "old.toml"
+    path.write_text(dump_mission(mission).replace("[policy]\n", f"[policy]\n{key} = {str(value).lower()}\n"))
+    with pytest.raises(MissionError) as info:
+        load_mission(path)
+    assert str(info.value) == (f"{path}: policy.{key}: moved to [policy.{table}] {key} "
+                               f"(--set policy.{table}.{key}=...)")
+    with pytest.raises(MissionError, match=f"policy.{key}: moved to \\[policy.{table}\\]"):
+        with_settings(mission, [f"policy.{key}={str(value).lower()}"])
+
+
+def test_policy_sub_tables_parse_set_and_round_trip():
+    from dualnav.missions import with_settings
+
+    mission = with_settings(load_mission("detour"), ["policy.fisher-drift.theta=0.25",
+                                                     "policy.fisher-distance.fisher_decay_s=120"])
+    assert mission.policy.fisher_drift.theta == 0.25 and mission.policy.fisher_distance.fisher_decay_s == 120.0
+    text = dump_mission(mission)
+    assert "[policy.fisher-drift]\ntheta = 0.25\n" in text
+    assert parse_mission(tomllib.loads(text), source=mission.source) == mission
+    assert mission.with_overrides(policy__fisher_drift__theta=0.3).policy.fisher_drift.theta == 0.3
+    for setting, message in (("policy.fisher-drift.thetaa=1", "policy.fisher-drift.thetaa: unknown key (known: "),
+                             ("policy.fisher_drift.theta=1", "policy.fisher_drift: unknown key (known: "
+                                                             "[policy.fisher-distance], [policy.fisher-drift], "),
+                             ("policy.fisher-drift.theta=-1", "policy.fisher-drift.theta: must be > 0")):
+        with pytest.raises(MissionError) as info:
+            with_settings(mission, [setting])
+        assert message in str(info.value)
 
 
 def test_g_fish_is_refused_where_it_would_be_ignored():
