@@ -95,19 +95,19 @@ def _seek_set(mission, terrain):
 
 
 def _fisher_distance(mission, feedback, terrain) -> Policy:
-    from dualnav.companion.mpc_fisher import FisherDriftMpc
+    from dualnav.companion.mpc_fisher_distance import FisherDistanceMpc
     from dualnav.companion.plant_model import PlantModel
     from dualnav.missions import seed_streams
 
     p, pol = mission.plant, mission.policy
     model = PlantModel.from_spec(p)
-    return FisherDriftMpc(feedback, None, terrain, model, mission.sensors.altimeter_sigma_m,
-                          mission.sensors.velocity_sigma_m_s, seed_streams(mission.seed)["policy"],
-                          horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,
-                          stage_periods=pol.stage_periods, fisher_weight=pol.fisher_distance.fisher_weight,
-                          fisher_decay_s=pol.fisher_distance.fisher_decay_s, information_blur=pol.information_blur,
-                          information_average=pol.information_average, solve_deadline_s=pol.solve_deadline_s,
-                          solve_budget=pol.resolved_solve_budget(mission.sim.mode))
+    return FisherDistanceMpc(feedback, terrain, model, mission.sensors.altimeter_sigma_m,
+                             mission.sensors.velocity_sigma_m_s, seed_streams(mission.seed)["policy"],
+                             horizon=pol.horizon, n_scenarios=pol.n_scenarios, fisher_kind=pol.g_fish, w_eco=pol.w_eco,
+                             stage_periods=pol.stage_periods, fisher_weight=pol.fisher_distance.fisher_weight,
+                             fisher_decay_s=pol.fisher_distance.fisher_decay_s, information_blur=pol.information_blur,
+                             information_average=pol.information_average, solve_deadline_s=pol.solve_deadline_s,
+                             solve_budget=pol.resolved_solve_budget(mission.sim.mode))
 
 
 POLICIES: dict[str, Callable[..., Policy]] = {

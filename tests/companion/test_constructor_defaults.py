@@ -61,24 +61,34 @@ def constructor_calls():
 CALLS = list(constructor_calls())
 
 
+def parameter(cls: type, keyword: str) -> inspect.Parameter:
+    """The constructor parameter ``keyword`` of ``cls``, or of the first base that takes it (``**settings``
+    passed on to ``super().__init__``)."""
+    for klass in cls.__mro__:
+        parameters = inspect.signature(klass.__init__).parameters
+        if keyword in parameters:
+            return parameters[keyword]
+    raise AssertionError(f"{cls.__name__} takes no {keyword!r}")
+
+
 def test_the_factories_are_found():
     classes = {cls.__name__ for _, cls, _, _ in CALLS}
-    assert {"ParticleFilter", "LqMpc", "FisherDriftMpc"} <= classes, classes
+    assert {"ParticleFilter", "LqMpc", "FisherDriftMpc", "FisherDistanceMpc", "LocalisationGate"} <= classes, classes
 
 
 @pytest.mark.parametrize("source, cls, keyword, value", CALLS,
                          ids=[f"{cls.__name__}.{keyword}" for _, cls, keyword, _ in CALLS])
 def test_a_constructor_default_is_the_schemas_or_absent(source, cls, keyword, value):
-    parameter = inspect.signature(cls).parameters[keyword]
-    if parameter.default is inspect.Parameter.empty:
+    default = parameter(cls, keyword).default
+    if default is inspect.Parameter.empty:
         return
     if (cls.__name__, keyword) in OWN_DEFAULTS:
         return
     assert isinstance(value, ast.Attribute), (
         f"{source}: {cls.__name__}({keyword}=...) derives the value but the constructor has its own default "
-        f"{parameter.default!r}: remove it, or say in OWN_DEFAULTS why it is not a mission setting")
+        f"{default!r}: remove it, or say in OWN_DEFAULTS why it is not a mission setting")
     candidates = schema_fields().get(value.attr, [])
     assert len(candidates) == 1, f"{source}: {keyword}=...{value.attr}: not one schema field ({candidates})"
     owner, fld = candidates[0]
-    assert parameter.default == fld.default, (
-        f"{cls.__name__}({keyword}={parameter.default!r}) but {owner.__name__}.{fld.name} = {fld.default!r}")
+    assert default == fld.default, (
+        f"{cls.__name__}({keyword}={default!r}) but {owner.__name__}.{fld.name} = {fld.default!r}")

@@ -6,6 +6,7 @@ import pytest
 from dualnav.companion.drift import DriftConstraint
 from dualnav.companion.lyapunov import StabilisingFeedback
 from dualnav.companion.mpc_fisher import FisherDriftMpc
+from dualnav.companion.mpc_fisher_distance import FisherDistanceMpc
 from dualnav.companion.particle_filter import Posterior
 from dualnav.companion.plant_model import PlantModel
 from dualnav.terrain import load_map
@@ -57,8 +58,8 @@ def test_a_failed_solve_falls_back_to_alpha(policy, monkeypatch):
 def test_fisher_distance_solves_without_a_drift_constraint():
     terrain = load_map("jacksboro")
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
-    policy = FisherDriftMpc(feedback, None, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(4),
-                            solve_budget="wall", horizon=6, n_scenarios=8, fisher_weight=2.0, fisher_decay_s=100.0)
+    policy = FisherDistanceMpc(feedback, terrain, PlantModel(), 2.0, 0.1, np.random.default_rng(4),
+                               solve_budget="wall", horizon=6, n_scenarios=8, fisher_weight=2.0, fisher_decay_s=100.0)
     assert policy.name == "fisher-distance"
     assert policy.fisher_weight_at(0.0) == pytest.approx(2.0)
     assert policy.fisher_weight_at(100.0) == pytest.approx(2.0 / np.e)
@@ -72,7 +73,7 @@ def test_fisher_distance_solves_without_a_drift_constraint():
 
 
 def test_scenario_horizontal_criterion_matches_the_matrix_recursion():
-    from dualnav.companion.mpc_fisher import scenario_horizontal_criterion
+    from dualnav.companion.scenario_mpc import scenario_horizontal_criterion
 
     j = np.array([[2e-4, 3e-5], [3e-5, 1e-4]])
     m = np.array([[0.02, -0.004], [-0.004, 0.01]])
@@ -84,7 +85,7 @@ def test_scenario_horizontal_criterion_matches_the_matrix_recursion():
 
 
 def test_scenario_position_criterion_matches_the_matrix_recursion():
-    from dualnav.companion.mpc_fisher import scenario_position_criterion
+    from dualnav.companion.scenario_mpc import scenario_position_criterion
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(3, 3))
@@ -103,7 +104,7 @@ def test_scenario_position_criterion_matches_the_matrix_recursion():
 def test_scenario_position_criterion_gives_a_constant_slope_no_horizontal_information():
     """With the height unknown, a constant slope (``M = m mᵀ``) tells only ``d + ∇h·p``: the horizontal bound
     is the prior's grown by ``q``, while the horizontal-only recursion credits the slope."""
-    from dualnav.companion.mpc_fisher import scenario_horizontal_criterion, scenario_position_criterion
+    from dualnav.companion.scenario_mpc import scenario_horizontal_criterion, scenario_position_criterion
 
     slope = np.array([0.05, 0.02])
     m = np.outer(slope, slope) + 1e-12 * np.eye(2)
