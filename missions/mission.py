@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dualnav.missions.schema import (FilterSpec, LinkSpec, MapSpec, PlantSpec, PolicySpec, PriorSpec, SensorSpec,
-                                     SimSpec, StartSpec, TargetSpec)
+                                     SimSpec, StartSpec, TargetSpec, setting)
 from dualnav.missions.validation import validate_mission
 
 if TYPE_CHECKING:  # terrain is imported when a map is resolved, not with the schema
@@ -29,7 +29,7 @@ __all__ = ["Mission"]
 class Mission:
     """A whole mission, validated."""
 
-    name: str
+    name: str = setting(doc="label (none: the file's name)")
     map: MapSpec
     start: StartSpec
     prior: PriorSpec
@@ -40,10 +40,12 @@ class Mission:
     policy: PolicySpec = field(default_factory=PolicySpec)
     link: LinkSpec = field(default_factory=LinkSpec)
     sim: SimSpec = field(default_factory=SimSpec)
-    description: str = ""
-    seed: int = 0
-    time_limit_s: float = 900.0
-    waypoints: tuple = ()  # WaypointSpec, in order ([[waypoints]])
+    description: str = setting("", "label")
+    seed: int = setting(
+        0, "one seed for every random draw (truth start, process noise, each sensor, the companion's filter), split "
+        "with `numpy.random.SeedSequence.spawn`")
+    time_limit_s: float = setting(900.0, "sim seconds before the flight ends")
+    waypoints: tuple = setting((), "`[[waypoints]]`: the mission the vehicle starts with, in order")
     source: str = "<memory>"  # where it was read from; not a TOML key
 
     def geodetic_origin(self, terrain=None):

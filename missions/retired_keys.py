@@ -6,12 +6,18 @@ and saying what became of it, rather than being silently ignored or refused as u
 
 from __future__ import annotations
 
-__all__ = ["REMOVED_KEYS", "MOVED_KEYS", "retired_key_problem"]
+__all__ = ["REMOVED_KEYS", "REMOVED_VALUES", "MOVED_KEYS", "retired_key_problem"]
 
 #: Removed settings, by dotted key: why (a few words).
 REMOVED_KEYS: dict[str, str] = {
     "filter.velocity_update": "removed: velocity readings always move the particles' velocities by an ensemble Kalman "
                               "update ('ensemble', positions too, and 'weights', reweighting, were measured worse)",
+}
+
+#: Removed values of a key that stays, by ``key = value``: why (the check is in :mod:`missions.validation`).
+REMOVED_VALUES: dict[str, str] = {
+    "filter.jitter_cap = 0": "removed: the uncapped kernel random-walked the cloud faster than the dynamics allow "
+                             "(jitter_cap must be > 0)",
 }
 
 #: Moved settings, by old dotted key: the new dotted key.

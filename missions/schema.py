@@ -10,7 +10,8 @@ reading, checking and writing it are :mod:`missions.parsing`, :mod:`missions.val
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -32,12 +33,21 @@ __all__ = [
     "LinkFaultSpec",
     "SimSpec",
     "SECTIONS",
+    "setting",
     "TOP_LEVEL_KEYS",
     "FAULT_DIRECTIONS",
     "POLICY_NAMES",
     "SOLVE_BUDGETS",
     "WAYPOINT_KINDS",
 ]
+
+
+def setting(default: Any = MISSING, doc: str = "", *, factory: Any = MISSING) -> Any:
+    """A mission setting: a dataclass field with its default (or ``factory``) and its one-line ``doc``, from which
+    ``docs/missions.md`` is generated (:mod:`missions.reference`)."""
+    if factory is not MISSING:
+        return field(default_factory=factory, metadata={"doc": doc})
+    return field(default=default, metadata={"doc": doc})
 
 
 #: Policies a mission may name; the companion's registry (``companion.policy``) implements each.
@@ -66,13 +76,20 @@ class MapSpec:
     the water surface the altimeter sees (None: no water).
     """
 
-    name: str | None = None
-    file: str | None = None
-    max_void_fraction: float | None = None
-    sea_level_m: float | None = None
-    crop_north_m: tuple[float, float] | None = None  # keep the samples in [lo, hi] (local metres)
-    crop_east_m: tuple[float, float] | None = None
-    cell_m: float | None = None  # resample to square cells of this size (terrain.resample)
+    name: str | None = setting(
+        None, "a built-in map (`detour`, `jacksboro`, ...); give exactly one of `name` and `file`")
+    file: str | None = setting(
+        None, "a map file (`.npz`, `.asc`, `.hgt`, `.hgt.zip`, `.tif` or any raster GDAL reads), a folder of `.hgt` "
+        "tiles or a glob of them (a mosaic), relative to the mission file")
+    max_void_fraction: float | None = setting(
+        None, "refuse a map with more void cells than this fraction (smaller voids are filled, with a WARNING; none: "
+        "0.5)")
+    sea_level_m: float | None = setting(
+        None, "water surface: the altimeter sees `max(terrain, sea level)` (none: no water)")
+    crop_north_m: tuple[float, float] | None = setting(None, "keep the samples with north in `[low, high]` (local m)")
+    crop_east_m: tuple[float, float] | None = setting(None, "keep the samples with east in `[low, high]` (local m)")
+    cell_m: float | None = setting(
+        None, "resample to square cells of this size (area means when coarser, the spline when finer)")
 
     @property
     def spec(self) -> str:
@@ -84,19 +101,21 @@ class MapSpec:
 class StartSpec:
     """``[start]``: the true initial state (sim only). Either explicit, or drawn from the prior."""
 
-    position_ned_m: tuple[float, float, float] | None = None
-    velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    sample_from_prior: bool = False
+    position_ned_m: tuple[float, float, float] | None = setting(
+        None, "the true initial position (read by the sim only); on the map, at least 10 m above the terrain")
+    velocity_ned_m_s: tuple[float, float, float] = setting((0.0, 0.0, 0.0), "the true initial velocity")
+    sample_from_prior: bool = setting(False, "draw the true start from the prior instead of `position_ned_m`")
 
 
 @dataclass(frozen=True)
 class PriorSpec:
     """``[prior]``: the companion's initial belief, an independent Gaussian on the 6-D state."""
 
-    position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    velocity_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    position_std_m: tuple[float, float, float] = (300.0, 300.0, 20.0)
-    velocity_std_m_s: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    position_ned_m: tuple[float, float, float] = setting((0.0, 0.0, 0.0), "the companion's prior mean position")
+    velocity_ned_m_s: tuple[float, float, float] = setting((0.0, 0.0, 0.0), "the companion's prior mean velocity")
+    position_std_m: tuple[float, float, float] = setting(
+        (300.0, 300.0, 20.0), "prior standard deviations of the position")
+    velocity_std_m_s: tuple[float, float, float] = setting((1.0, 1.0, 1.0), "prior standard deviations of the velocity")
 
     @property
     def mean(self) -> np.ndarray:
@@ -121,12 +140,18 @@ class TargetSpec:
     for good once the time left, ``time_limit_s - t``, is the time to the target plus ``return_reserve_s``.
     """
 
-    position_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    require_localised: bool = True
-    localised_2sigma_m: float = 50.0
-    relocalise_2sigma_m: float = 100.0
-    return_margin: bool = True  # localised only with room for the way back over flat ground (companion.localisation)
-    return_reserve_s: float = 120.0  # stop seeking at time_limit_s - time to go - this (companion.localisation)
+    position_ned_m: tuple[float, float, float] = setting((0.0, 0.0, 0.0), "the target `p*`, on the map")
+    require_localised: bool = setting(
+        True, "arriving needs the estimate in `C` and the filter's horizontal 2σ, `2 sqrt(P_nn + P_ee)`, at most "
+        "`localised_2sigma_m`")
+    localised_2sigma_m: float = setting(50.0, "the 2σ at which the filter counts as localised (m)")
+    relocalise_2sigma_m: float = setting(
+        100.0, "a localised filter counts as lost again above this 2σ (m; the dual policy then seeks again)")
+    return_margin: bool = setting(
+        True, "the dual policy counts as localised only with room for the flat way back, `σ₂² ≤ L² − 8 σ_p² t_go/Δ`")
+    return_reserve_s: float = setting(
+        120.0, "the return deadline: the dual policy stops seeking for good at "
+        "`time_limit_s − t_go − return_reserve_s`")
 
 
 @dataclass(frozen=True)
@@ -137,10 +162,11 @@ class WaypointSpec:
     (``hold_s``), ``"land"`` or ``"return"`` (no position). Positions in the map's NED frame; on the link
     they are latitude, longitude and altitude from the map's geodetic origin (:meth:`Mission.geodetic_origin`)."""
 
-    position_ned_m: tuple[float, float, float] | None = None
-    kind: str = "waypoint"
-    hold_s: float = 0.0
-    acceptance_m: float = 0.0
+    position_ned_m: tuple[float, float, float] | None = setting(
+        None, "the item's position (local NED, m; none for `return`)")
+    kind: str = setting("waypoint", "`\"waypoint\"`, `\"loiter\"`, `\"land\"` or `\"return\"`")
+    hold_s: float = setting(0.0, "time to hold there once reached (s)")
+    acceptance_m: float = setting(0.0, "the radius Mission mode uses (0: the default, 10 m)")
 
 
 WAYPOINT_KINDS = ("waypoint", "loiter", "land", "return")
@@ -150,45 +176,52 @@ WAYPOINT_KINDS = ("waypoint", "loiter", "land", "return")
 class PlantSpec:
     """``[plant]``: the plant model (docs/design.md, 'Plant': ``p' = v``, ``v' = u - c v + w``)."""
 
-    control_period_s: float = 1.0
-    damping_c: float = 0.1
-    u_max_m_s2: float = 2.0
-    sigma_p_m: float = 1.0
-    sigma_v_m_s: float = 0.1
+    control_period_s: float = setting(1.0, "`Δ`, the control period (s)")
+    damping_c: float = setting(0.1, "`c` in `v' = u - c v + w` (1/s)")
+    u_max_m_s2: float = setting(2.0, "`U_max`, the bound on `‖u‖` (m/s²)")
+    sigma_p_m: float = setting(1.0, "position process noise per control period (m)")
+    sigma_v_m_s: float = setting(0.1, "velocity process noise per control period (m/s)")
 
 
 @dataclass(frozen=True)
 class SensorSpec:
     """``[sensors]``: radar altimeter and velocity sensor noise and rates."""
 
-    altimeter_sigma_m: float = 2.0
-    altimeter_rate_hz: float = 10.0
-    velocity_sigma_m_s: float = 0.1
-    velocity_rate_hz: float = 10.0
+    altimeter_sigma_m: float = setting(2.0, "radar altimeter noise standard deviation (m)")
+    altimeter_rate_hz: float = setting(10.0, "radar altimeter rate; its period must divide the control period")
+    velocity_sigma_m_s: float = setting(0.1, "velocity sensor noise standard deviation (m/s)")
+    velocity_rate_hz: float = setting(10.0, "velocity sensor rate; its period must divide the control period")
 
 
 @dataclass(frozen=True)
 class FilterSpec:
     """``[filter]``: particle filter settings (docs/design.md, 'Particle filter')."""
 
-    n_particles: int = 5000
-    resample_threshold: float = 0.5
-    regularise: bool = True
-    resampling: str = "systematic"
-    jitter_cap: float = 16.0
-    n_particles_acquisition: int = 50000
-    acquisition_radius_m: float = 30.0
-    acquisition_max_s: float = 60.0
-    marginalise_down: bool = True
-    health_check: bool = True  # declare the filter lost and re-initialise it (companion/filter_health.py)
-    health_degenerate_s: float = 3.0
-    health_ess_floor: float = 0.002
-    health_ess_collapse_s: float = 5.0
-    health_nis_window_s: float = 10.0
-    health_nis_threshold: float = 4.0
-    health_nis_clip: float = 25.0
-    health_cooldown_s: float = 10.0
-    health_widen_factor: float = 3.0
+    n_particles: int = setting(
+        5000, "particles (about 400 B each at the peak; more than the memory available is refused)")
+    resample_threshold: float = setting(0.5, "resample when ESS < threshold · N")
+    regularise: bool = setting(True, "jitter the positions after each resampling")
+    resampling: str = setting("systematic", "`\"systematic\"`, `\"multinomial\"` or `\"stratified\"`")
+    jitter_cap: float = setting(
+        16.0, "the jitter's variance is at most this many times the position process noise since the last resampling "
+        "(> 0)")
+    n_particles_acquisition: int = setting(50000, "start with this many particles (at least `n_particles`) ...")
+    acquisition_radius_m: float = setting(
+        30.0, "... and cut down to `n_particles` once the horizontal spread is under this radius (m) ...")
+    acquisition_max_s: float = setting(60.0, "... or after this time (s)")
+    marginalise_down: bool = setting(
+        True, "carry the down position as a per-particle Gaussian (Rao-Blackwellised) instead of sampling it")
+    health_check: bool = setting(True, "declare the filter lost and redraw its cloud (companion/filter_health.py)")
+    health_degenerate_s: float = setting(3.0, "lost: every update skipped for this long (s)")
+    health_ess_floor: float = setting(0.002, "lost: ESS/N under this for `health_ess_collapse_s`")
+    health_ess_collapse_s: float = setting(5.0, "... this long (s)")
+    health_nis_window_s: float = setting(10.0, "lost: the mean altimeter NIS over this window (s) ...")
+    health_nis_threshold: float = setting(4.0, "... above this")
+    health_nis_clip: float = setting(25.0, "each NIS clipped at this in the mean")
+    health_cooldown_s: float = setting(10.0, "no new verdict for this long after one (s)")
+    health_widen_factor: float = setting(
+        3.0, "the redraw's std is this times the posterior's (at least the prior's; down at least the terrain's "
+        "relief)")
 
 
 @dataclass(frozen=True)
@@ -198,26 +231,30 @@ class FisherDriftSpec:
     samples; the seek set and the localised feedback are :mod:`companion.localisation` and
     :mod:`companion.seek_set`."""
 
-    theta: float = 0.2
-    drift_lambda: float = 0.3
-    n_drift_samples: int = 50
-    seek_radius_m: float = 2000.0  # not localised: no drift constraint while |p̂ - p*| <= this
-    seek_radius_max_m: float = 8000.0  # ... or farther, to reach localising terrain within this (0: fixed radius)
+    theta: float = setting(0.2, "`θ` (1/m) of `V = exp(θ s)`")
+    drift_lambda: float = setting(0.3, "`λ` of the drift constraint `mean V(x⁺) ≤ λ V(x)` (must be in `[λ_min, 1)`)")
+    n_drift_samples: int = setting(50, "`N_dr`, the drift constraint's fixed noise samples")
+    seek_radius_m: float = setting(
+        2000.0, "not localised: no drift constraint in the seek set `|p̂ - p*| ≤ R_seek` and the plan held in it (m)")
+    seek_radius_max_m: float = setting(
+        8000.0, "... `R_seek` grown to take in localising terrain found within this of the target (m; 0: a fixed "
+        "radius)")
     # Reward w Σ_i |v̄_i|² / v_max² for the plan's speed while seeking in the seek set. A hovering vehicle's
     # altimeter informs one direction only (its slope's), which the field, blurred by at least one stage's
     # distance, cannot show: it credited hovering with information in both axes, and seeking vehicles hovered on
     # one slope while their 2σ grew (lake-front seed 2: 50 to 140 m in 1000 s). At 0.2 a cruise at half the top
     # speed outweighs its control cost (w_eco 0.1) twice over.
-    seek_speed_weight: float = 0.2
-    localised_feedback: bool = True  # localised: apply alpha (progress) instead of the MPC
+    seek_speed_weight: float = setting(
+        0.2, "reward for the plan's speed while seeking in the seek set, `w Σ|v̄_i|²/v_max²`")
+    localised_feedback: bool = setting(True, "once localised, fly `α(x̂)` (progress) instead of the MPC")
 
 
 @dataclass(frozen=True)
 class FisherDistanceSpec:
     """``[policy.fisher-distance]``: the 2017 baseline's information weight ``w(t) = w_0 exp(-t/τ)``."""
 
-    fisher_weight: float = 1.0
-    fisher_decay_s: float = 300.0
+    fisher_weight: float = setting(1.0, "`w_0` of the information weight `w(t) = w_0 exp(−t/τ)`")
+    fisher_decay_s: float = setting(300.0, "`τ` of the information weight (s)")
 
 
 @dataclass(frozen=True)
@@ -232,21 +269,30 @@ class PolicySpec:
     scenario MPC of ``fisher-drift`` and ``fisher-distance``.
     """
 
-    name: str = "alpha"
-    r_m: float = 20.0
-    kappa_s: float | None = None
-    horizon: int = 10
-    n_scenarios: int = 20
-    g_fish: str = "A"
-    w_eco: float = 0.01
-    stage_periods: int = 5
-    information_blur: float = 1.0  # MPC information smoothing, in units of the cloud's horizontal std
-    # or "criterion-horizontal", "information" (the paper): companion/mpc_fisher.py
-    information_average: str = "criterion"
-    solve_deadline_s: float = 0.5  # wall-clock budget of one MPC solve; a late solve applies alpha
-    solve_budget: str = "auto"  # "wall" (the deadline), "iterations" (Ipopt's max_iter only); auto: by sim.mode
-    fisher_drift: FisherDriftSpec = field(default_factory=FisherDriftSpec)  # [policy.fisher-drift]
-    fisher_distance: FisherDistanceSpec = field(default_factory=FisherDistanceSpec)  # [policy.fisher-distance]
+    name: str = setting("alpha", "the control policy: `alpha`, `lq`, `fisher-drift` or `fisher-distance`")
+    r_m: float = setting(20.0, "saturation radius of `α` (needs `r ≤ b_z U_max`, m)")
+    kappa_s: float | None = setting(None, "the velocity weight in `s(x) = ‖z‖ + κ‖v‖` (none: `0.5/c`)")
+    horizon: int = setting(10, "MPC horizon `T` in stages (`lq`, `fisher-drift`, `fisher-distance`)")
+    n_scenarios: int = setting(20, "`N_s`, the scenarios of `fisher-drift` and `fisher-distance`")
+    g_fish: str = setting(
+        "A", "information criterion (`A`, `D`, `T`); only with `information_average = \"information\"`")
+    w_eco: float = setting(0.01, "control-energy weight of the scenario MPC")
+    stage_periods: int = setting(
+        5, "control periods per MPC stage: the plan looks `horizon × stage_periods` periods ahead")
+    information_blur: float = setting(
+        1.0, "smoothing of the MPC's terrain information, in units of the cloud's horizontal standard deviation")
+    # companion/scenario_mpc.py (measured there)
+    information_average: str = setting(
+        "criterion", "`criterion` (each scenario's recursion on `(n, e, d)`), `criterion-horizontal` (on `(n, e)`) or "
+        "`information` (the paper's)")
+    solve_deadline_s: float = setting(
+        0.5, "wall-clock budget of one MPC solve (Ipopt `max_wall_time`) in real time; a late or failed solve applies "
+        "`α(x̂)`")
+    solve_budget: str = setting(
+        "auto", "`wall` (the deadline), `iterations` (Ipopt's 100-iteration limit only, load-independent) or `auto` "
+        "(iterations in lockstep, wall in real time)")
+    fisher_drift: FisherDriftSpec = setting(factory=FisherDriftSpec, doc="`fisher-drift`'s own settings")
+    fisher_distance: FisherDistanceSpec = setting(factory=FisherDistanceSpec, doc="`fisher-distance`'s own settings")
 
     def resolved_solve_budget(self, sim_mode: str) -> str:
         """``"iterations"`` in lockstep, ``"wall"`` in real time, unless ``solve_budget`` names one."""
@@ -267,16 +313,16 @@ class ChannelFaultSpec:
     """Faults of one direction of the link (``[link.faults]`` for both, ``[link.faults.to_vehicle]`` or
     ``[link.faults.to_companion]`` for one); all zero: a perfect link. See :mod:`sim.link_faults`."""
 
-    loss_pct: float = 0.0  # independent loss, % of packets
-    burst_loss_pct: float = 0.0  # Gilbert-Elliott in time: % of the time the link is in a burst (all lost)
-    burst_ms: float = 200.0  # mean burst duration
-    latency_ms: float = 0.0  # one-way delay
-    jitter_ms: float = 0.0  # delay uniform in latency ± jitter (order kept)
-    duplicate_pct: float = 0.0  # % of packets delivered twice
-    reorder_pct: float = 0.0  # % of packets held back reorder_ms so that later ones overtake them
-    reorder_ms: float = 150.0
-    corrupt_pct: float = 0.0  # % of packets with one bit flipped
-    outages: tuple = ()  # ((start_s, duration_s), ...): nothing gets through
+    loss_pct: float = setting(0.0, "independent loss, % of packets")
+    burst_loss_pct: float = setting(0.0, "Gilbert-Elliott bursts: % of the time the link is in a burst (all lost)")
+    burst_ms: float = setting(200.0, "mean burst duration (ms)")
+    latency_ms: float = setting(0.0, "one-way delay (ms)")
+    jitter_ms: float = setting(0.0, "delay uniform in latency ± jitter, order kept (ms)")
+    duplicate_pct: float = setting(0.0, "% of packets delivered twice")
+    reorder_pct: float = setting(0.0, "% of packets held back `reorder_ms` so that later ones overtake them")
+    reorder_ms: float = setting(150.0, "how long a reordered packet is held back (ms)")
+    corrupt_pct: float = setting(0.0, "% of packets with one bit flipped")
+    outages: tuple = setting((), "`[[start_s, duration_s], ...]`: nothing gets through")
 
     @property
     def active(self) -> bool:
@@ -288,11 +334,13 @@ class ChannelFaultSpec:
 class LinkFaultSpec:
     """``[link.faults]``: what the fault layer does to each direction, and scheduled companion crashes."""
 
-    to_vehicle: ChannelFaultSpec = field(default_factory=ChannelFaultSpec)  # companion -> vehicle
-    to_companion: ChannelFaultSpec = field(default_factory=ChannelFaultSpec)  # vehicle -> companion
-    companion_kill_at_s: tuple = ()  # sim times at which the runner kills the companion (SIGKILL)
-    companion_restart: bool = True  # restart a killed companion ...
-    companion_restart_after_s: float = 3.0  # ... this much sim time later
+    to_vehicle: ChannelFaultSpec = setting(
+        factory=ChannelFaultSpec, doc="faults of the companion → vehicle direction only")
+    to_companion: ChannelFaultSpec = setting(
+        factory=ChannelFaultSpec, doc="faults of the vehicle → companion direction only")
+    companion_kill_at_s: tuple = setting((), "sim times at which the runner kills the companion (SIGKILL)")
+    companion_restart: bool = setting(True, "restart a killed companion ...")
+    companion_restart_after_s: float = setting(3.0, "... this much sim time later (s)")
 
     @property
     def active(self) -> bool:
@@ -303,33 +351,40 @@ class LinkFaultSpec:
 class LinkSpec:
     """``[link]``: the vehicle-companion MAVLink link, the vehicle's failsafes, faults and signing."""
 
-    port: int = 0  # 0: the runner picks a free port on 127.0.0.1
-    vehicle_system_id: int = 1
-    vehicle_component_id: int = 1
-    companion_system_id: int = 1
-    companion_component_id: int = 191
-    setpoint_timeout_s: float = 1.0
-    heartbeat_timeout_s: float = 5.0  # companion-heartbeat loss: hold
-    land_on_companion_loss: bool = True  # ... then land
-    land_after_s: float = 60.0  # ... this long after the heartbeat loss
-    land_speed_m_s: float = 1.0
-    failsafe_recovery: bool = True  # leave a failsafe when setpoints and heartbeats return
-    telemetry_timeout_s: float = 2.0  # companion: warn after this much wall time without telemetry
-    lockstep_timeout_s: float = 5.0
-    connect_timeout_s: float = 60.0
-    signing_key_file: str | None = None  # MAVLink 2 signing: 32-byte key, 64 hex digits or a passphrase
-    faults: LinkFaultSpec = field(default_factory=LinkFaultSpec)
+    port: int = setting(0, "vehicle UDP port on 127.0.0.1 (0: any free port)")
+    vehicle_system_id: int = setting(1, "the vehicle's MAVLink system id")
+    vehicle_component_id: int = setting(1, "the vehicle's MAVLink component id")
+    companion_system_id: int = setting(
+        1, "the companion's MAVLink system id (the vehicle acts only on the companion's)")
+    companion_component_id: int = setting(191, "the companion's MAVLink component id")
+    setpoint_timeout_s: float = setting(1.0, "setpoint-loss failsafe (PX4's `COM_OF_LOSS_T`): brake and hold (s)")
+    heartbeat_timeout_s: float = setting(5.0, "companion-heartbeat loss: hold (s)")
+    land_on_companion_loss: bool = setting(True, "then land ...")
+    land_after_s: float = setting(60.0, "... this long after the heartbeat loss (s) ...")
+    land_speed_m_s: float = setting(1.0, "... descending at this speed (m/s)")
+    failsafe_recovery: bool = setting(
+        True, "leave a failsafe when setpoints and heartbeats return (false: a failsafe is final)")
+    telemetry_timeout_s: float = setting(
+        2.0, "the companion warns (STATUSTEXT) after this much wall time without readings (s)")
+    lockstep_timeout_s: float = setting(5.0, "wall-clock wait for the companion's decision in lockstep (s)")
+    connect_timeout_s: float = setting(60.0, "wall-clock wait for the companion to connect (s)")
+    signing_key_file: str | None = setting(
+        None, "MAVLink 2 signing key: 32 raw bytes, 64 hex digits, or a passphrase (SHA-256, as MAVProxy)")
+    faults: LinkFaultSpec = setting(
+        factory=LinkFaultSpec, doc="the link-fault layer: `[link.faults]` for both directions")
 
 
 @dataclass(frozen=True)
 class SimSpec:
     """``[sim]``: how the vehicle side runs."""
 
-    mode: str = "lockstep"  # or "realtime"
-    realtime_factor: float = 1.0
-    jsbsim_dt_s: float = 0.01
-    origin_lat_deg: float | None = None  # geodetic origin override for maps without one
-    origin_lon_deg: float | None = None
+    mode: str = setting("lockstep", "`lockstep` or `realtime`")
+    realtime_factor: float = setting(1.0, "sim seconds per wall second in real time")
+    jsbsim_dt_s: float = setting(0.01, "JSBSim step (s); sensor and control periods must be whole multiples")
+    origin_lat_deg: float | None = setting(
+        None, "geodetic origin of the local NED frame, latitude (none: the map's, else 45° N)")
+    origin_lon_deg: float | None = setting(
+        None, "geodetic origin of the local NED frame, longitude (none: the map's, else 6° E)")
 
 
 

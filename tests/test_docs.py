@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sim", "companion", "terrain", "missions", "link", "campaign")
 #: Pages another branch generates (``docs/missions.md``, from the mission dataclasses): a link to one
 #: may precede it. Remove an entry once the page is in the tree.
-PENDING = {"docs/missions.md"}
+PENDING: set[str] = set()  # docs/missions.md is generated now (missions/reference.py)
 README_MAX_LINES = 200
 
 #: Citations of documents outside the repository (built by concatenation so that this file does not
