@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Any
 
 import casadi
 import numpy as np
@@ -79,7 +80,7 @@ class LqMpc:
         u = casadi.SX.sym("u", 3, T)
         x0 = casadi.SX.sym("x0", 6)  # error state x̂ - x*
         A, B, Q, R, P = (casadi.DM(m) for m in (self.A, self.B, self.Q, self.R, self.P))
-        cost = 0
+        cost: Any = 0  # an SX from the first stage on
         e = x0
         constraints = []
         for i in range(T):
@@ -88,7 +89,7 @@ class LqMpc:
             e = A @ e + B @ u[:, i]
         cost += casadi.bilin(P, e, e)
         nlp = {"x": casadi.vec(u), "p": x0, "f": cost, "g": casadi.vertcat(*constraints)}
-        options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
+        options: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
                    **ipopt_budget_options(self.solve_budget, solve_deadline_s)}
         return casadi.nlpsol("lq_mpc", "ipopt", nlp, options)
 

@@ -158,7 +158,7 @@ class ScenarioMpc:
                              f"(got {information_average!r})")
         self.information_average = information_average
         self._field = information_field if information_field is not None else self._window(terrain)
-        self._parameters = None  # the NLP's parameter vector (casadi.DM), built at the first step
+        self._parameters: casadi.DM | None = None  # the NLP's parameter vector, built at the first step
         self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
         #: The last successful plan ``u_0 .. u_{T-1}`` (T, 3), m/s² (None before one).
@@ -252,13 +252,13 @@ class ScenarioMpc:
                 J = casadi_information_step(J, A, Q, info)
                 information_term = casadi_g_fish(J, self.fisher_kind) / scale
             elif self.information_average == "criterion":
-                *jp, trace = scenario_position_criterion(*jp, self.Q[0, 0], k_alt, per_scenario[0, :],
-                                                         per_scenario[1, :], per_scenario[2, :],
-                                                         per_scenario[3, :], per_scenario[4, :])
+                *jp, trace = scenario_position_criterion(jp[0], jp[1], jp[2], jp[3], jp[4], jp[5], self.Q[0, 0],
+                                                         k_alt, per_scenario[0, :], per_scenario[1, :],
+                                                         per_scenario[2, :], per_scenario[3, :], per_scenario[4, :])
                 information_term = casadi.sum2(trace) / (S * scale_h)
             else:
-                *jl, trace = scenario_horizontal_criterion(*jl, self.Q[0, 0], k_alt, per_scenario[2, :],
-                                                           per_scenario[3, :], per_scenario[4, :])
+                *jl, trace = scenario_horizontal_criterion(jl[0], jl[1], jl[2], self.Q[0, 0], k_alt,
+                                                           per_scenario[2, :], per_scenario[3, :], per_scenario[4, :])
                 information_term = casadi.sum2(trace) / (S * scale_h)
             cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2
             cost, constraints = self._stage_cost(cost, i, x, information_term, own)
@@ -303,15 +303,16 @@ class ScenarioMpc:
         changed = self._field.update(np.asarray(posterior.mean, dtype=float)[:2], sigma_h,
                                      max(self.information_blur * sigma_h, blur_floor_m))
         n_step, n_coefficients = step_parameters.size, self._field.coefficients_per_slot
-        if self._parameters is None:
-            self._parameters = casadi.DM.zeros(n_step + self._field.n_parameters, 1)
+        parameters = self._parameters
+        if parameters is None:
+            parameters = self._parameters = casadi.DM.zeros(n_step + self._field.n_parameters, 1)
             changed = [0, 1]
         slots = np.concatenate([step_parameters, self._field.slot_parameters()])
-        self._parameters[:slots.size] = slots
+        parameters[:slots.size] = slots
         for slot in changed:
             first = slots.size + slot * n_coefficients
-            self._parameters[first:first + n_coefficients] = self._field.slot_coefficients(slot)
-        return self._parameters
+            parameters[first:first + n_coefficients] = self._field.slot_coefficients(slot)
+        return parameters
 
     def _build(self, w_eco: float, solve_deadline_s: float):
         T, S = self.horizon, self.n_scenarios

@@ -29,7 +29,7 @@ __all__ = ["Mission"]
 class Mission:
     """A whole mission, validated."""
 
-    name: str = setting(doc="label (none: the file's name)")
+    name: str = field(metadata={"doc": "label (none: the file's name)"})  # no default: parsing gives the file's
     map: MapSpec
     start: StartSpec
     prior: PriorSpec
@@ -54,7 +54,7 @@ class Mission:
         The vehicle and the companion both use it (the companion with the map it loaded)."""
         from dualnav.terrain import GeodeticOrigin
 
-        if self.sim.origin_lat_deg is not None:
+        if self.sim.origin_lat_deg is not None and self.sim.origin_lon_deg is not None:  # both or neither
             return GeodeticOrigin(self.sim.origin_lat_deg, self.sim.origin_lon_deg, 0.0)
         origin = getattr(terrain, "origin", None)
         return origin if origin is not None else GeodeticOrigin(45.0, 6.0, 0.0)
@@ -115,7 +115,7 @@ class Mission:
                 path = Path(self.source).parent / path
             spec = str(path)
         origin = None
-        if self.sim.origin_lat_deg is not None:
+        if self.sim.origin_lat_deg is not None and self.sim.origin_lon_deg is not None:  # both or neither
             origin = GeodeticOrigin(self.sim.origin_lat_deg, self.sim.origin_lon_deg, 0.0)
         return MapSource(spec, origin=origin, max_void_fraction=self.map.max_void_fraction,
                          sea_level_m=self.map.sea_level_m, crop_north_m=self.map.crop_north_m,

@@ -51,6 +51,7 @@ def flight_plan_positions(mission: Mission) -> list[tuple[str, tuple[float, floa
         start = ("prior.position_ned_m (the start's mean, start.sample_from_prior = true)",
                  mission.prior.position_ned_m)
     else:
+        assert mission.start.position_ned_m is not None  # validated: given unless drawn from the prior
         start = ("start.position_ned_m", mission.start.position_ned_m)
     points = [start]
     points += [(f"waypoints[{i}].position_ned_m", w.position_ned_m)
