@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from dualnav.companion.control_ticker import ControlTicker
+from dualnav.companion.cpu_share import CpuBudget, CpuMeter
 from dualnav.companion.estimator import Estimator
 from dualnav.companion.fallback_guard import FallbackGuard
 from dualnav.companion.localisation import LocalisationGate, flat_ground_growth_m2_s, time_to_go_s
@@ -138,6 +139,10 @@ class CompanionService:
         self.leg: tuple[int, int] | None = None
         self.legs_flown = 0
         self.offboard = OffboardControl()
+        #: the CPU share of every control period (companion.cpu_share), published as cpu_pct; in real time a
+        #: period over companion.cpu_budget_pct is warned about, once per excursion
+        self.cpu_meter = CpuMeter()
+        self.cpu_budget = CpuBudget(mission.companion.cpu_budget_pct)
         self.u_cmd = np.zeros(3)  # the command in force, as on the wire
         self.u_in_force = np.zeros(3)  # what the vehicle applies, as its echo says
         self.last_meas_ms = -1  # the newest reading time
@@ -483,7 +488,12 @@ class CompanionService:
         return diagnostics
 
     def _publish(self, t_ms: int, posterior: Posterior, diagnostics: list[tuple[str, float]]) -> None:
-        """The estimate (ODOMETRY), the tick's diagnostics, the checkpoint and, when due, a snapshot."""
+        """The estimate (ODOMETRY), the tick's diagnostics with the period's CPU share, the checkpoint and, when
+        due, a snapshot."""
+        share = self.cpu_meter.tick()
+        if share is not None:
+            diagnostics = [*diagnostics, ("cpu_pct", share)]
+            self._check_cpu_budget(t_ms, share)
         self.link.send_odometry(posterior.time_s, posterior.mean, posterior.cov)
         for name, value in diagnostics:
             self.link.send_named_float(t_ms, name, value)
@@ -493,6 +503,19 @@ class CompanionService:
         if t_ms >= self._next_snapshot_ms:
             self.write_snapshot(posterior)
             self._next_snapshot_ms = t_ms + self.snapshot_every_ms
+
+    def _check_cpu_budget(self, t_ms: int, share: float) -> None:
+        """In real time, warn when a period's CPU share goes over ``companion.cpu_budget_pct``: a log line per
+        excursion (the first ten, then every hundredth) and a STATUSTEXT for the first."""
+        if self.mission.sim.mode != "realtime" or not self.cpu_budget.observe(share):
+            return
+        n = self.cpu_budget.excursions
+        if n <= 10 or n % 100 == 0:
+            log.warning("t=%.1f s: the companion used %.0f %% of a core over the last control period (budget %.0f %%; "
+                        "%d periods over so far)", t_ms / 1000, share, self.cpu_budget.budget_pct, self.cpu_budget.over)
+        if n == 1:
+            self.link.send_statustext(f"companion CPU {share:.0f}% > budget {self.cpu_budget.budget_pct:.0f}%",
+                                      mavlink.MAV_SEVERITY_WARNING)
 
     def write_snapshot(self, posterior: Posterior | None = None) -> None:
         """Save a weighted resample of the cloud (for plots) to ``log_dir/particles/t_XXXXXXXXX.npz`` (ms)."""

@@ -21,9 +21,9 @@ from dualnav.missions.mission import Mission
 from dualnav.missions.overrides import with_fault_settings, with_settings
 from dualnav.missions.parsing import parse_mission
 from dualnav.missions.random_streams import STREAMS, seed_streams
-from dualnav.missions.schema import (POLICY_NAMES, SOLVE_BUDGETS, ChannelFaultSpec, FilterSpec, LinkFaultSpec, LinkSpec,
-                                     MapSpec, PlantSpec, PolicySpec, PriorSpec, SensorSpec, SimSpec, StartSpec,
-                                     TargetSpec, WaypointSpec)
+from dualnav.missions.schema import (POLICY_NAMES, SOLVE_BUDGETS, ChannelFaultSpec, CompanionSpec, FilterSpec,
+                                     LinkFaultSpec, LinkSpec, MapSpec, PlantSpec, PolicySpec, PriorSpec, SensorSpec,
+                                     SimSpec, StartSpec, TargetSpec, WaypointSpec)
 
 __all__ = [
     "POLICY_NAMES",
@@ -41,6 +41,7 @@ __all__ = [
     "PriorSpec",
     "SensorSpec",
     "SimSpec",
+    "CompanionSpec",
     "StartSpec",
     "TargetSpec",
     "WaypointSpec",

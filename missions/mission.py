@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from dualnav.missions.schema import (FilterSpec, LinkSpec, MapSpec, PlantSpec, PolicySpec, PriorSpec, SensorSpec,
-                                     SimSpec, StartSpec, TargetSpec, setting)
+from dualnav.missions.schema import (CompanionSpec, FilterSpec, LinkSpec, MapSpec, PlantSpec, PolicySpec, PriorSpec,
+                                     SensorSpec, SimSpec, StartSpec, TargetSpec, setting)
 from dualnav.missions.validation import validate_mission
 
 if TYPE_CHECKING:  # terrain is imported when a map is resolved, not with the schema
@@ -40,6 +40,7 @@ class Mission:
     policy: PolicySpec = field(default_factory=PolicySpec)
     link: LinkSpec = field(default_factory=LinkSpec)
     sim: SimSpec = field(default_factory=SimSpec)
+    companion: CompanionSpec = field(default_factory=CompanionSpec)
     description: str = setting("", "label")
     seed: int = setting(
         0, "one seed for every random draw (truth start, process noise, each sensor, the companion's filter), split "

@@ -32,6 +32,7 @@ __all__ = [
     "ChannelFaultSpec",
     "LinkFaultSpec",
     "SimSpec",
+    "CompanionSpec",
     "SECTIONS",
     "setting",
     "TOP_LEVEL_KEYS",
@@ -388,6 +389,15 @@ class SimSpec:
 
 
 
+@dataclass(frozen=True)
+class CompanionSpec:
+    """``[companion]``: the companion computer's own budget."""
+
+    cpu_budget_pct: float = setting(
+        80.0, "in real time the companion warns (log and STATUSTEXT) when its CPU time over a control period is "
+        "above this % of the period's wall time (100: one whole core); every period's share is published as "
+        "`cpu_pct` and summarised in summary.json")
+
 
 #: The mission's sections: TOML table name -> dataclass.
 SECTIONS: dict[str, type] = {
@@ -401,6 +411,7 @@ SECTIONS: dict[str, type] = {
     "policy": PolicySpec,
     "link": LinkSpec,
     "sim": SimSpec,
+    "companion": CompanionSpec,
 }
 #: Keys outside the sections.
 TOP_LEVEL_KEYS = ("name", "description", "seed", "time_limit_s", "waypoints")

@@ -45,6 +45,8 @@ def validate_mission(m, source: str) -> None:
         _check(m.start.position_ned_m is not None, source, "start.position_ned_m",
                "must be given (or set sample_from_prior = true)")
     _check(0 <= m.seed < 2**63, source, "seed", f"must be a non-negative integer (got {m.seed})")
+    _check(m.companion.cpu_budget_pct > 0, source, "companion.cpu_budget_pct",
+           f"must be > 0 (got {m.companion.cpu_budget_pct})")
     _check(m.time_limit_s > 0, source, "time_limit_s", f"must be > 0 (got {m.time_limit_s})")
     for key, value in (("prior.position_std_m", m.prior.position_std_m),
                        ("prior.velocity_std_m_s", m.prior.velocity_std_m_s)):

@@ -464,6 +464,17 @@ def counter_total(values) -> int:
     return int(round(total))
 
 
+def companion_cpu(diag_log, budget_pct: float) -> dict | None:
+    """``summary.json`` ``companion_cpu_pct``: the companion's CPU share per control period (its ``cpu_pct``
+    diagnostic, % of one core): median, p95, max, and the periods over ``companion.cpu_budget_pct``."""
+    shares = np.array([v for _, name, v in diag_log if name == "cpu_pct"])
+    if not shares.size:
+        return None
+    return {"median": round(float(np.median(shares)), 1), "p95": round(float(np.percentile(shares, 95)), 1),
+            "max": round(float(np.max(shares)), 1), "periods": int(shares.size), "budget": budget_pct,
+            "periods_over_budget": int(np.count_nonzero(shares > budget_pct))}
+
+
 def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int | None,
                   companion: CompanionProcess | None = None) -> dict:
     """The ``summary.json`` fields (figures of merit named as in docs/design.md, 'Figures of merit')."""
@@ -514,6 +525,7 @@ def build_summary(mission: Mission, flight: Flight, outcome, companion_exit: int
         "solve_time_ms": ({"median": round(float(np.median(solve_ms)), 3),
                            "p95": round(float(np.percentile(solve_ms, 95)), 3),
                            "max": round(float(np.max(solve_ms)), 3)} if solve_ms.size else None),
+        "companion_cpu_pct": companion_cpu(diag_log, mission.companion.cpu_budget_pct),
         "lockstep_timeouts": outcome.lockstep_timeouts,
         "mission_items": len(flight.vehicle.mission),
         "mission_items_reached": [{"t_s": round(t, 3), "seq": seq} for t, seq in flight.vehicle.items_reached],

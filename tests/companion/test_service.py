@@ -282,3 +282,19 @@ def test_resume_without_a_checkpoint_widens_the_prior(tmp_path):
     assert service.resumed_from == "widened prior"
     std = np.sqrt(np.diag(service.posterior.cov))
     assert std[0] > 0.5 * 0.5 * 20.0 * 100.0  # the prior widened by v_max t / 2 = 1000 m
+
+
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_every_control_period_publishes_its_cpu_share_and_real_time_warns_over_the_budget(mode):
+    """cpu_pct from the second tick on; in real time a share over companion.cpu_budget_pct gives one STATUSTEXT
+    per excursion (a budget of 1e-9 % is exceeded by any period that did any work); lockstep never warns."""
+    mission = load_mission("jacksboro").with_overrides(filter__n_particles=500, filter__n_particles_acquisition=500,
+                                                       sim__mode=mode, companion__cpu_budget_pct=1e-9)
+    service = with_empty_mission(CompanionService(mission, load_map("jacksboro"), FakeLink()))
+    for k in range(0, 31):
+        _tick(service, k * 0.1, 400.0)
+    shares = [a[2] for n, a in service.link.sent if n == "send_named_float" and a[1] == "cpu_pct"]
+    assert len(shares) == 3 and all(s > 0 for s in shares)  # ticks at 0, 1, 2, 3 s: a share at each after the first
+    warned = [a[0] for n, a in service.link.sent if n == "send_statustext" and a[0].startswith("companion CPU")]
+    assert warned == ([f"companion CPU {shares[0]:.0f}% > budget 0%"] if mode == "realtime" else [])
+    assert service.cpu_budget.excursions == (1 if mode == "realtime" else 0)
