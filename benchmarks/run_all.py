@@ -1,6 +1,6 @@
 """Run every benchmark, one after the other, and keep their JSON in ``benchmarks/results/``.
 
-    python benchmarks/run_all.py                 # all of them (about 30-40 min on a 2-core machine)
+    python benchmarks/run_all.py                 # all of them (about 40-50 min on a 2-core machine)
     python benchmarks/run_all.py --only terrain particle_filter startup
     python benchmarks/run_all.py --quick         # smaller settings, to check that they run
 
@@ -33,6 +33,8 @@ BENCHMARKS = {
             ["--flight", "{mpc_flight}", "--stride", "10", "--n-scenarios", "20", "--horizons", "10"]),
     "flight": ("bench_flight.py", [], ["--time-limit", "120"]),
     "startup": ("bench_startup.py", [], ["--sizes", "200", "1201", "--policies", "alpha", "fisher-drift"]),
+    "realtime": ("bench_realtime.py", [], ["--factors", "1", "10", "--seeds", "3", "--acquisition-s", "20",
+                                           "--cpu-s", "20"]),
 }
 
 log = logging.getLogger("run_all")
