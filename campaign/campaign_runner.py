@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import resource
 import sys
 import threading
 import time
@@ -20,9 +21,34 @@ from dualnav.campaign.flights import (FlightResult, FlightTask, RunningFlights, 
                                       fly_task, is_complete, plan_tasks)
 from dualnav.missions import Mission
 
-__all__ = ["run_campaign", "ProgressBar"]
+__all__ = ["run_campaign", "ProgressBar", "flights_per_hour"]
 
 log = logging.getLogger(__name__)
+
+
+def flights_per_hour(flights: int, hours: float) -> float | None:
+    """Throughput ``n / h`` (flights per core-hour with ``h`` = wall hours x cores in use, per CPU-hour with ``h`` =
+    the flights' CPU time); None when no time passed."""
+    return flights / hours if hours > 0.0 else None
+
+
+def _children_cpu_s() -> float:
+    """CPU time (user + system) of every finished child process and their finished children, s."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _log_throughput(flown: int, wall_s: float, cores: int, cpu_s: float) -> None:
+    """The campaign's pace: flights per core-hour (wall time x the cores its flights could use) and per
+    CPU-hour (the CPU time the flights' processes, sims and companions, actually took)."""
+    if flown == 0:
+        return
+    per_core_hour = flights_per_hour(flown, wall_s * cores / 3600.0)
+    per_cpu_hour = flights_per_hour(flown, cpu_s / 3600.0)
+    log.info("flew %d flights in %.0f s of wall time on %d cores: %s flights per core-hour; their processes took "
+             "%.0f s of CPU time: %s flights per CPU-hour", flown, wall_s, cores,
+             "-" if per_core_hour is None else f"{per_core_hour:.0f}", cpu_s,
+             "-" if per_cpu_hour is None else f"{per_cpu_hour:.0f}")
 
 
 class ProgressBar:
@@ -118,6 +144,7 @@ def run_campaign(mission: Mission, out_dir: Path, runs: int, policies: list[str]
         fly_on_cluster(scheduler, todo, mission, plots, wall_limit_s, on_result)
         return [results[task] for task in tasks]
     remaining = len(todo)
+    started, cpu_before = time.monotonic(), _children_cpu_s()
     running = RunningFlights()
     pool = ThreadPoolExecutor(max_workers=jobs)
     futures: dict[Future, FlightTask] = {
@@ -140,4 +167,7 @@ def run_campaign(mission: Mission, out_dir: Path, runs: int, policies: list[str]
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
+    flown = sum(results[task].status == "done" for task in todo)
+    _log_throughput(flown, time.monotonic() - started, min(jobs, os.cpu_count() or jobs),
+                    _children_cpu_s() - cpu_before)
     return [results[task] for task in tasks]

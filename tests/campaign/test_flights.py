@@ -142,3 +142,12 @@ def test_campaign_shape_is_read_from_the_folder(tmp_path, mission):
     assert campaign_shape(tmp_path) == (3, ["lq", "fisher-drift"])
     with pytest.raises(CampaignError, match="no campaign flights"):
         campaign_shape(tmp_path / "elsewhere")
+
+
+def test_flights_per_hour_is_flights_over_hours():
+    from dualnav.campaign.campaign_runner import _children_cpu_s, flights_per_hour
+
+    # the figure of campaign/cluster.py's docstring: 90 flights in 23 min 52 s on 2 cores
+    assert flights_per_hour(90, (23 * 60 + 52) * 2 / 3600) == pytest.approx(113.1, abs=0.1)
+    assert flights_per_hour(3, 0.0) is None
+    assert _children_cpu_s() >= 0.0
