@@ -16,8 +16,12 @@ __all__ = ["height_above_terrain", "altimeter_reading", "velocity_reading"]
 
 
 def height_above_terrain(state: np.ndarray, terrain) -> float:
-    """True height above the map, ``-d - h_m(n, e)`` (NaN outside the map). state: (6,)."""
-    h = float(terrain.elevation(np.array([state[0]]), np.array([state[1]]))[0])
+    """True height above the map, ``-d - h_m(n, e)`` (NaN outside the map). state: (6,). A map with
+    ``elevation_at`` (one point, a float: :meth:`terrain.TerrainMap.elevation_at`) is asked that way."""
+    if hasattr(terrain, "elevation_at"):
+        h = terrain.elevation_at(float(state[0]), float(state[1]))
+    else:
+        h = float(terrain.elevation(np.array([state[0]]), np.array([state[1]]))[0])
     return -float(state[2]) - h
 
 

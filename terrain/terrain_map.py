@@ -222,6 +222,19 @@ def _dot4(x, w, out: np.ndarray, scratch: tuple[np.ndarray, np.ndarray]) -> np.n
     return out
 
 
+def _dot4_scalar(x: list[float], w: list[float]) -> float:
+    """:func:`_dot4` on Python floats: ``(x0 w0 + x2 w2) + (x1 w1 + x3 w3)``, the same operations in the same order."""
+    return (x[0] * w[0] + x[2] * w[2]) + (x[1] * w[1] + x[3] * w[3])
+
+
+def _cell_coordinate(x: float, x0: float, spacing: float, n_points: int) -> tuple[int, float]:
+    """:meth:`TerrainMap._cell_coordinates` for one point: ``i = clip(floor(s), 0, n - 2)``,
+    ``u = clip(s - i, 0, 1)``, ``s = (x - x0)/h``."""
+    s = (x - x0) / spacing
+    i = float(min(max(math.floor(s), 0), n_points - 2))
+    return int(i), min(max(s - i, 0.0), 1.0)
+
+
 def uniform_knots(x0: float, spacing: float, n_points: int) -> np.ndarray:
     """Knots ``t_k = x0 + (k - 3) spacing``, ``k = 0 .. n_points + 5``: ``(n_points + 6,)``.
 
@@ -335,6 +348,7 @@ class TerrainMap:
         self.sea_level_m = None if sea_level_m is None else float(sea_level_m)
         self.north_m, self._d_north = _check_axis(north_m, "north_m", label)
         self.east_m, self._d_east = _check_axis(east_m, "east_m", label)
+        self._extent = (float(self.north_m[0]), float(self.north_m[-1]), float(self.east_m[0]), float(self.east_m[-1]))
         elevation = np.array(elevation_m, dtype=float)
         expected = (self.north_m.size, self.east_m.size)
         if elevation.shape != expected:
@@ -363,7 +377,7 @@ class TerrainMap:
     @property
     def extent(self) -> tuple[float, float, float, float]:
         """``(north_min, north_max, east_min, east_max)`` in metres: where the map is defined."""
-        return float(self.north_m[0]), float(self.north_m[-1]), float(self.east_m[0]), float(self.east_m[-1])
+        return self._extent
 
     @property
     def bspline_coefficients(self) -> np.ndarray:
@@ -398,6 +412,26 @@ class TerrainMap:
         Scalar inputs give a numpy float.
         """
         return self._evaluate(north, east, with_gradient=False)[0]
+
+    def elevation_at(self, north: float, east: float) -> float:
+        """:meth:`elevation` at one point, as a Python float (NaN outside): the same operations in the same
+        order on Python floats (the weights by the same numpy call on one point), so the value of
+        ``elevation`` called on that one point, bit for bit, about eight times faster (the array path's fixed
+        cost; the sim asks for the terrain under the vehicle twice per frame). Within a batch, ``elevation``'s
+        weights come from one matrix product over all its points and may differ in the last bit."""
+        n0, n1, e0, e1 = self._extent
+        if not (n0 <= north <= n1 and e0 <= east <= e1):  # also False for NaN
+            return math.nan
+        i, u = _cell_coordinate(north, n0, self._d_north, self.north_m.size)
+        j, v = _cell_coordinate(east, e0, self._d_east, self.east_m.size)
+        wu = cubic_bspline_weights(np.array([u]))[0].tolist()
+        wv = cubic_bspline_weights(np.array([v]))[0].tolist()
+        patch = self._coefficients[i:i + 4, j:j + 4].tolist()
+        along_east = [_dot4_scalar(row, wv) for row in patch]  # Σ_b C[i+a, j+b] wv_b
+        value = _dot4_scalar(along_east, wu)
+        if self.sea_level_m is not None and value < self.sea_level_m:
+            return float(self.sea_level_m)
+        return value
 
     def elevation_and_gradient(self, north, east) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(h, dh/dnorth, dh/deast)`` at the points, each the broadcast shape of the inputs; NaN outside."""

@@ -356,3 +356,25 @@ def test_sea_level_survives_npz_pickle_and_origin_change(tmp_path):
     assert "sea level -2.5 m" in repr(coast)
     with pytest.raises(TerrainError, match="sea_level_m must be finite"):
         TerrainMap(coast.north_m, coast.east_m, coast.elevation_m, sea_level_m=float("nan"))
+
+
+@pytest.mark.parametrize("sea_level_m", [None, 0.0])
+def test_elevation_at_one_point_is_the_one_point_array_value_bit_for_bit(sea_level_m):
+    terrain, _ = steep_coast(sea_level_m)
+    n0, n1, e0, e1 = terrain.extent
+    rng = np.random.default_rng(7)
+    points = np.column_stack([rng.uniform(n0 - 300, n1 + 300, 3000), rng.uniform(e0 - 300, e1 + 300, 3000)])
+    # the corners, the edges, the last cell's far side, a NaN
+    points[:6] = [[n0, e0], [n1, e1], [n0, e1], [n1, e0], [0.5 * (n0 + n1), e1], [np.nan, e0]]
+    batch = terrain.elevation(points[:, 0], points[:, 1])
+    # a batch's weights come from one matrix product over all its points, whose rounding may differ from a
+    # one-point product in the last bit: the value is a convex combination of 16 coefficients, so the two
+    # differ by at most a few ulp of max|C| (8 eps max|C| bounds it)
+    bound = 8 * np.finfo(float).eps * np.abs(terrain.bspline_coefficients).max()
+    for (north, east), in_batch in zip(points, batch):
+        got = terrain.elevation_at(float(north), float(east))
+        alone = terrain.elevation(np.array([north]), np.array([east]))[0]
+        assert isinstance(got, float)
+        assert got == alone or (np.isnan(got) and np.isnan(alone)), (north, east, got, alone)
+        assert abs(got - in_batch) <= bound or (np.isnan(got) and np.isnan(in_batch))
+    assert np.isnan(batch).sum() > 100 and (sea_level_m is None or (batch == sea_level_m).sum() > 100)
