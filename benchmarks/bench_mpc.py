@@ -224,14 +224,17 @@ def run_steps(policy, states: list[Posterior], deadline_s: float, reference: dic
     recorder = None
     if hasattr(policy, "_solver") and not isinstance(policy._solver, _RecordingSolver):
         recorder = policy._solver = _RecordingSolver(policy._solver)
-    times, success, late, iterations, modes, controls, costs, warm = [], [], [], [], [], [], [], []
+    times, success, late, iterations, modes, controls, costs, warm, causes = [], [], [], [], [], [], [], [], []
+    cpu_times = []
     for k, posterior in enumerate(states):
         if reference is not None:
             policy._warm = None if reference["warm"][k] is None else reference["warm"][k].copy()
         warm.append(None if getattr(policy, "_warm", None) is None else np.array(policy._warm))
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         result = policy.step(posterior)
         times.append(time.perf_counter() - started)
+        cpu_times.append(time.process_time() - cpu_started)
+        causes.append(getattr(result, "cause", "") or "")
         success.append(bool(result.success))
         late.append(result.solve_time_s > deadline_s)
         iterations.append(int(result.iterations))
@@ -240,19 +243,24 @@ def run_steps(policy, states: list[Posterior], deadline_s: float, reference: dic
         costs.append(recorder.last_cost if recorder is not None and result.mode in ("mpc", "fallback") else np.nan)
     return {"time_s": np.array(times), "success": np.array(success), "late": np.array(late),
             "iterations": np.array(iterations), "mode": modes, "u0": np.array(controls), "cost": np.array(costs),
-            "warm": warm}
+            "warm": warm, "cause": causes, "cpu_time_s": np.array(cpu_times)}
 
 
 def summarise(run: dict) -> dict:
-    """Median, p95, max (ms) over the steps that solved; failure rate (not successful, or late) and
-    mean iterations over them."""
+    """Median, p95, max (ms) over the steps that solved, wall and CPU time (``process_time``, less sensitive to
+    a shared machine); failure rate (not successful, or late), the share that ended at Ipopt's iteration
+    limit (``cause == "iteration_limit"``) and mean iterations over them."""
     solved = np.array([mode in ("mpc", "fallback") for mode in run["mode"]])
     ms = 1e3 * run["time_s"][solved]
     failed = (~run["success"] | run["late"])[solved]
     if ms.size == 0:
         return {"steps": 0}
+    cpu_ms = 1e3 * run["cpu_time_s"][solved]
+    iteration_limit = np.array([cause == "iteration_limit" for cause in run["cause"]])[solved]
     return {"steps": int(ms.size), "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
             "max_ms": float(ms.max()), "mean_ms": float(ms.mean()), "failure_rate": float(failed.mean()),
+            "cpu_median_ms": float(np.median(cpu_ms)), "cpu_p95_ms": float(np.percentile(cpu_ms, 95)),
+            "iteration_limit_rate": float(iteration_limit.mean()),
             "late_rate": float(run["late"][solved].mean()),
             "mean_iterations": float(run["iterations"][solved].mean()),
             "inside_target_steps": int((~solved).sum())}
@@ -300,12 +308,15 @@ def wait_for_quiet(limit: float, max_wait_s: float) -> float:
 def format_grid(rows: list[dict], map_name: str, n_states: int) -> str:
     lines = [f"MPC policy.step over {n_states} recorded posteriors, map {map_name!r}, one core, one thread",
              f"{'policy':<16} {'N_s':>4} {'T':>3} {'build s':>8} {'steps':>6} {'median ms':>10} {'p95 ms':>8} "
-             f"{'max ms':>8} {'fail %':>7} {'late %':>7} {'iters':>6} {'load':>5}"]
+             f"{'max ms':>8} {'cpu med':>8} {'cpu p95':>8} {'fail %':>7} {'itlim %':>7} {'late %':>7} {'iters':>6} "
+             f"{'load':>5}"]
     for row in rows:
         n_s = "-" if row["n_scenarios"] is None else str(row["n_scenarios"])
         lines.append(f"{row['policy']:<16} {n_s:>4} {row['horizon']:>3} {row['build_s']:>8.1f} {row['steps']:>6} "
                      f"{row['median_ms']:>10.1f} {row['p95_ms']:>8.1f} {row['max_ms']:>8.1f} "
-                     f"{100 * row['failure_rate']:>7.1f} {100 * row['late_rate']:>7.1f} "
+                     f"{row['cpu_median_ms']:>8.1f} {row['cpu_p95_ms']:>8.1f} "
+                     f"{100 * row['failure_rate']:>7.1f} {100 * row['iteration_limit_rate']:>7.1f} "
+                     f"{100 * row['late_rate']:>7.1f} "
                      f"{row['mean_iterations']:>6.1f} {row['load_before']:>5.2f}")
     return "\n".join(lines) + "\n"
 
@@ -415,9 +426,9 @@ def main(argv: list[str] | None = None) -> int:
             run = run_steps(policy, states, deadline_s)
             row = {"policy": name, "n_scenarios": n_s, "horizon": horizon, "build_s": build_s,
                    "load_before": load, "load_after": load_average(), **summarise(run)}
-            logger.info("%s N_s=%s T=%d: median %.1f ms, p95 %.1f ms, max %.1f ms, %.1f %% failed (load %.2f)",
-                        name, n_s, horizon, row["median_ms"], row["p95_ms"], row["max_ms"],
-                        100 * row["failure_rate"], load)
+            logger.info("%s N_s=%s T=%d: median %.1f ms, p95 %.1f ms, max %.1f ms, %.1f %% failed, %.1f %% at the "
+                        "iteration limit (load %.2f)", name, n_s, horizon, row["median_ms"], row["p95_ms"],
+                        row["max_ms"], 100 * row["failure_rate"], 100 * row["iteration_limit_rate"], load)
             rows.append(row)
             del policy
         sys.stdout.write(format_grid(rows, arguments.mission, len(states)))
