@@ -108,10 +108,11 @@ def variant_class(base: type[FisherDriftMpc], variant: str, codegen_dir: Path | 
     class WithVariant(base):
         solver_variant = variant
 
-        def _problem(self, w_eco: float, sym=casadi.MX, moments_of=None):
+        def _problem(self, w_eco: float, sym=casadi.MX, moments_of=None, slots=(0, 1)):
             sym = casadi.SX if spec["graph"] == "SX" else casadi.MX
             wrapped = spec.get("wrapped", False)
-            return super()._problem(w_eco, sym, moments_of=window_moments(self._field, self.n_scenarios, sym, wrapped))
+            return super()._problem(w_eco, sym, moments_of=window_moments(self._field, self.n_scenarios, sym, wrapped),
+                                    slots=slots)
 
         def _nlp_solver(self, name: str, nlp: dict, ipopt_options: dict):
             options = variant_options(spec, ipopt_options)
@@ -158,13 +159,13 @@ def window_moments(window, n_scenarios: int, sym, wrapped: bool):
         return None
 
     def moments_of(north, east, field):
-        points = 1 if wrapped else n_scenarios
+        points = 1 if wrapped else north.shape[1]
         rows = [casadi.MX.sym(label, 1, points) for label in ("north", "east")]
         parameters = [casadi.MX.sym(f"p{i}", f.shape[0]) for i, f in enumerate(field)]
         function = casadi.Function("information_window", rows + parameters,
                                    [window.casadi_moments(*rows, *parameters)], {"never_inline": True})
         if wrapped:
-            return casadi.horzcat(*[function(north[:, j], east[:, j], *field) for j in range(n_scenarios)])
+            return casadi.horzcat(*[function(north[:, j], east[:, j], *field) for j in range(north.shape[1])])
         return function(north, east, *field)
 
     return moments_of

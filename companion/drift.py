@@ -188,6 +188,14 @@ class DriftConstraint:
         """``log_drift_ratio(x̂, u0) <= log λ``."""
         return self.log_drift_ratio(x_hat, u0) <= self.log_lambda
 
+    def casadi_function(self, eps_m: float = 1e-3):
+        """:meth:`casadi_expression` as an SX ``Function`` ``(x̂ (6), u0 (3)) -> drift``: one call node in an MX
+        graph (and inlined in an SX one) instead of ~1500 MX instructions for the ``N_dr`` samples' norms."""
+        import casadi
+
+        x_hat, u0 = casadi.SX.sym("x_hat", 6), casadi.SX.sym("u0", 3)
+        return casadi.Function("drift", [x_hat, u0], [self.casadi_expression(x_hat, u0, eps_m)])
+
     def casadi_expression(self, x_hat_sym, u0_sym, eps_m: float = 1e-3):
         """The left-hand side of the constraint as a CasADi expression (SX or MX).
 

@@ -147,7 +147,7 @@ def casadi_window_spline(xi_n, xi_e, coefficients, n_cells: int):
     index = casadi.repmat(casadi.DM(offsets), 1, n_points) + casadi.repmat(row * k + col, offsets.size, 1)
     weights = casadi.vertcat(*[wu[a, :] * wv[b, :] for a in range(4) for b in range(4)])
     products = coefficients[index] * casadi.repmat(weights, N_MOMENTS, 1)
-    return casadi.mtimes(casadi.DM(np.kron(np.eye(N_MOMENTS), np.ones((1, 16)))), products)
+    return casadi.mtimes(casadi.sparsify(casadi.DM(np.kron(np.eye(N_MOMENTS), np.ones((1, 16))))), products)
 
 
 class InformationWindow:
@@ -225,10 +225,13 @@ class InformationWindow:
                 total += self.weights[slot] * level.values(north, east)
         return total
 
-    def casadi_moments(self, north, east, slot_parameters, coefficients_a, coefficients_b):
-        """CasADi ``E[m]`` (5, S) at rows ``north``, ``east`` (1, S) from the field's NLP parameters (MX)."""
+    def casadi_moments(self, north, east, slot_parameters, coefficients_a, coefficients_b, slots=(0, 1)):
+        """CasADi ``E[m]`` (5, S) at rows ``north``, ``east`` (1, S) from the field's NLP parameters (MX), summed
+        over ``slots`` (the others left out: right when their weight is 0)."""
         total = 0
         for slot, coefficients in enumerate((coefficients_a, coefficients_b)):
+            if slot not in slots:
+                continue
             origin_n, origin_e, inverse_spacing, weight = (slot_parameters[slot * SLOT_PARAMETERS + i]
                                                            for i in range(4))
             total += weight * casadi_window_spline((north - origin_n) * inverse_spacing,

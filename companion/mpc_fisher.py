@@ -111,7 +111,7 @@ class FisherDriftMpc(ScenarioMpc):
         return cost, [casadi.sumsqr(offset)]
 
     def _own_constraints(self, x_hat, u, stage_constraints: list) -> list:
-        return [self.drift.casadi_expression(x_hat, u[:, 0]), *stage_constraints]
+        return [self.drift.casadi_function()(x_hat, u[:, 0]), *stage_constraints]
 
     def _own_upper_bounds(self) -> np.ndarray:
         # Margin on the drift bound: the smoothed CasADi form differs from the exact one by at most

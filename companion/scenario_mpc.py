@@ -35,10 +35,14 @@ warm-started from the previous plan shifted by one step. A solve that fails, run
 (Ipopt's 100 iterations; in real time also the wall-clock ``solve_deadline_s``, ``solve_budget``) or
 returns a ``u0`` the policy's own check refuses is reported as a failure, and the service applies ``α(x̂)``.
 
-The solver is Ipopt (MUMPS) with a limited-memory Hessian on an MX graph, the field evaluated on whole
-rows, ``calc_lam_p = False``. Other graphs, Hessians, solvers and C code generation were measured
-(``benchmarks/mpc_solver_variants.py``, timed by ``benchmarks/bench_mpc.py --variants``) and are kept
-there: none is both faster and the same solutions along a flight's warm-start chain.
+The solver is Ipopt (MUMPS) with a limited-memory Hessian (20 pairs, the extended augmented system) on an
+MX graph that uses the scenarios' independence (:meth:`ScenarioMpc._problem`: the controls' common effect
+added to parameter free trajectories, the field read once on all ``N_s T`` points, each scenario's
+recursion one SX function mapped over the scenarios, the drift constraint one SX call), with one NLP per
+set of field slots in use (:class:`SlotSolvers`), ``calc_lam_p = False``. Other graphs, Hessians, solvers
+and C code generation were measured (``benchmarks/mpc_solver_variants.py``, timed by
+``benchmarks/bench_mpc.py --variants``) and are kept there. C code of this graph was measured no faster
+(its evaluations are the field's gathers and products, not the virtual machine's dispatch).
 """
 
 from __future__ import annotations
@@ -109,6 +113,67 @@ def scenario_position_criterion(j_nn, j_ne, j_nd, j_ee, j_ed, j_dd, q, k, m_n, m
     d, e, f = w[3] + k * m_ee, w[4] + k * m_e, w[5] + k
     inv = inverse(a, b, c, d, e, f)
     return a, b, c, d, e, f, inv[0] + inv[3]
+
+
+def _symmetric_inverse_3(a, b, c, d, e, f):
+    """``[[a, b, c], [b, d, e], [c, e, f]]⁻¹`` as its 6 entries ``(nn, ne, nd, ee, ed, dd)``, by cofactors."""
+    c_aa, c_ab, c_ac = d * f - e * e, c * e - b * f, b * e - c * d
+    c_dd, c_de, c_ff = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c_aa + b * c_ab + c * c_ac
+    return c_aa / det, c_ab / det, c_ac / det, c_dd / det, c_de / det, c_ff / det
+
+
+def scenario_position_covariance_step(p_nn, p_ne, p_nd, p_ee, p_ed, p_dd, q, k, m_n, m_e, m_nn, m_ne, m_ee):
+    """:func:`scenario_position_criterion` carried on the covariance ``P = J⁻¹`` (arrays, numpy or CasADi):
+    ``P⁺ = ((P + q I₃)⁻¹ + k [[M, m], [mᵀ, 1]])⁻¹``; returns ``(P⁺ entries, tr([P⁺]_ne))``.
+
+    Two 3×3 inverses per stage instead of three: the J form inverts ``J`` at the start of a stage, which is
+    the inverse the previous stage ended with."""
+    w = _symmetric_inverse_3(p_nn + q, p_ne, p_nd, p_ee + q, p_ed, p_dd + q)
+    inv = _symmetric_inverse_3(w[0] + k * m_nn, w[1] + k * m_ne, w[2] + k * m_n, w[3] + k * m_ee, w[4] + k * m_e,
+                               w[5] + k)
+    return (*inv, inv[0] + inv[3])
+
+
+def scenario_horizontal_covariance_step(p_nn, p_ne, p_ee, q, k, m_nn, m_ne, m_ee):
+    """:func:`scenario_horizontal_criterion` carried on ``P = J⁻¹``: ``P⁺ = ((P + q I)⁻¹ + k M)⁻¹``; returns
+    ``(P⁺ entries, tr(P⁺))``. Closed-form 2×2 inverses."""
+    det_p = (p_nn + q) * (p_ee + q) - p_ne * p_ne
+    a = (p_ee + q) / det_p + k * m_nn
+    b = -p_ne / det_p + k * m_ne
+    c = (p_nn + q) / det_p + k * m_ee
+    det = a * c - b * b
+    return c / det, -b / det, a / det, (a + c) / det
+
+
+class SlotSolvers:
+    """The scenario MPC's solver, as a CasADi solver is called: ``solver(**arguments)``, ``solver.stats()``.
+
+    One NLP per set of the field's slots in use (:class:`companion.field_window.InformationWindow`: the blend
+    ``(1 - w) S_k + w S_{k+1}``): both, or one when the other's weight is exactly 0, which is whenever the blur
+    is at the floor ``b_min`` (a localised cloud) or on a level. The field is most of an evaluation's cost,
+    and a slot of weight 0 adds exactly 0, so the one-slot NLP gives the same solutions at about half the
+    field's cost. Each is built at its first use (``build(slots)``)."""
+
+    def __init__(self, build, field: InformationWindow):
+        self._build, self._field = build, field
+        self.solvers: dict[tuple[int, ...], casadi.Function] = {(0, 1): build((0, 1))}
+        self._last: casadi.Function = self.solvers[(0, 1)]
+
+    def active_slots(self) -> tuple[int, ...]:
+        """The slots of nonzero weight now (both if neither is, as before the first window)."""
+        return tuple(slot for slot in (0, 1) if self._field.weights[slot] != 0.0) or (0, 1)
+
+    def __call__(self, **arguments):
+        slots = self.active_slots()
+        if slots not in self.solvers:
+            self.solvers[slots] = self._build(slots)
+        self._last = self.solvers[slots]
+        return self._last(**arguments)
+
+    def stats(self) -> dict:
+        """The stats of the solver called last."""
+        return self._last.stats()
 
 
 class ScenarioMpc:
@@ -210,63 +275,116 @@ class ScenarioMpc:
 
     # -- the shared machinery ---------------------------------------------------------------------
 
-    def _problem(self, w_eco: float, sym=casadi.MX, moments_of=None):
-        """The NLP ``{x, p, f, g}`` on ``sym`` symbols; ``moments_of(north (1, S), east (1, S), field) -> (5, S)``
-        evaluates the information field at the scenarios from the field's parameters (None: the window's
-        B-spline on whole rows, as flown; ``benchmarks/mpc_solver_variants.py`` passes others)."""
+    def _problem(self, w_eco: float, sym=casadi.MX, moments_of=None, slots: tuple[int, ...] = (0, 1)):
+        """The NLP ``{x, p, f, g}`` on ``sym`` symbols; ``moments_of(north (1, P), east (1, P), field) -> (5, P)``
+        evaluates the information field at ``P`` points from the field's parameters (None: the window's
+        B-spline on whole rows of the field ``slots``, as flown; ``benchmarks/mpc_solver_variants.py`` passes
+        others).
+
+        The structure uses that the scenarios differ only by their start and noise, not by their controls.
+        The dynamics are affine, so scenario ``l``'s state after stage ``i`` splits into a free part and
+        a common controlled part,
+
+        ``X_{i+1}^l = F_{i+1}^l + C_{i+1}``,  ``F_{i+1}^l = A F_i^l + ξ_i^l`` (``F_0^l = X_0^l``),
+        ``C_{i+1} = Σ_{j≤i} A^{i-j} B u_j = Γ_{i+1} vec(u)``.
+
+        The free parts are parameters (computed in numpy per step, :meth:`free_states`), so the graph adds
+        one ``(6T × 3T)`` product to them. The field is read once, on all ``S T`` points in a row
+        (scenario-major, column ``l T + i``), and each scenario's information recursion over the
+        ``T`` stages is one small SX function mapped over the scenarios (:meth:`_scenario_recursion`),
+        which sums their criteria per stage. The earlier graph held the same operations per stage on rows
+        of ``S``: 5700 MX instructions for the cost against a few hundred now."""
         T, S = self.horizon, self.n_scenarios
         u = sym.sym("u", 3, T)
         x_hat = sym.sym("x_hat", 6)
-        x0 = sym.sym("x0", 6, S)
-        noise = sym.sym("noise", 6, S * T)
+        free = sym.sym("free", 6, S * T)  # F_{i+1}^l in column l T + i
         j0 = sym.sym("j0", 6, 6)
         scale = sym.sym("scale")
         field = [sym.sym("field_slots", 2 * SLOT_PARAMETERS)] + [
             sym.sym(f"field_{label}", self._field.coefficients_per_slot) for label in ("a", "b")]
-        jh0 = sym.sym("jh0", 3)  # horizontal information of the posterior: (J_nn, J_ne, J_ee)
-        jp0 = sym.sym("jp0", 6)  # position information of the posterior: (J_nn, J_ne, J_nd, J_ee, J_ed, J_dd)
+        ph0 = sym.sym("ph0", 3)  # horizontal covariance of the posterior: (P_nn, P_ne, P_ee)
+        pp0 = sym.sym("pp0", 6)  # position covariance of the posterior: (P_nn, P_ne, P_nd, P_ee, P_ed, P_dd)
         scale_h = sym.sym("scale_h")  # tr of the posterior's horizontal covariance
         own = self._own_symbols(sym)
-        A, B = casadi.DM(self.A), casadi.DM(self.B)
-        Q = casadi.DM(self.Q)
+        A, Q = casadi.DM(self.A), casadi.DM(self.Q)
         window = self._field
+        response = casadi.sparsify(casadi.DM(self.control_response()))
+        common = casadi.reshape(casadi.mtimes(response, casadi.vec(u)), 6, T)  # C_1..C_T
+        points = free[0:2, :] + casadi.repmat(common[0:2, :], 1, S)
         if moments_of is None:
-            def field_at(north, east):
-                return window.casadi_moments(north, east, *field)
+            moments = window.casadi_moments(points[0, :], points[1, :], *field, slots=slots)
         else:
-            def field_at(north, east):
-                return moments_of(north, east, field)
+            moments = moments_of(points[0, :], points[1, :], field)
+        if self.information_average == "information":
+            means = casadi.mtimes(moments, casadi.sparsify(casadi.DM(np.kron(np.ones((S, 1)), np.eye(T)) / S)))
+            J = j0
+            terms = []
+            for i in range(T):
+                info = self.stage_periods * casadi_moment_measurement_information(means[:, i], self.R)
+                J = casadi_information_step(J, A, Q, info)
+                terms.append(casadi_g_fish(J, self.fisher_kind) / scale)
+        else:
+            position = self.information_average == "criterion"
+            recursion = self._scenario_recursion(position).map("scenario_information", "serial", S, [0], [0])
+            traces = recursion(pp0 if position else ph0, moments)  # (1, T): Σ_l tr([J_{i+1}^l]⁻¹_ne)
+            terms = [traces[0, i] / (S * scale_h) for i in range(T)]
         stage_constraints = []
-        x = x0
-        J = j0
-        jl = [casadi.repmat(jh0[k], 1, S) for k in range(3)]
-        jp = [casadi.repmat(jp0[k], 1, S) for k in range(6)]
-        k_alt = self.stage_periods / self.R[0, 0]
         cost = 0
         for i in range(T):
-            x = casadi.mtimes(A, x) + casadi.repmat(casadi.mtimes(B, u[:, i]), 1, S) + noise[:, i * S:(i + 1) * S]
-            per_scenario = field_at(x[0, :], x[1, :])  # (5, S)
-            if self.information_average == "information":
-                moments = casadi.sum2(per_scenario) / S
-                info = self.stage_periods * casadi_moment_measurement_information(moments, self.R)
-                J = casadi_information_step(J, A, Q, info)
-                information_term = casadi_g_fish(J, self.fisher_kind) / scale
-            elif self.information_average == "criterion":
-                *jp, trace = scenario_position_criterion(jp[0], jp[1], jp[2], jp[3], jp[4], jp[5], self.Q[0, 0],
-                                                         k_alt, per_scenario[0, :], per_scenario[1, :],
-                                                         per_scenario[2, :], per_scenario[3, :], per_scenario[4, :])
-                information_term = casadi.sum2(trace) / (S * scale_h)
-            else:
-                *jl, trace = scenario_horizontal_criterion(jl[0], jl[1], jl[2], self.Q[0, 0], k_alt,
-                                                           per_scenario[2, :], per_scenario[3, :], per_scenario[4, :])
-                information_term = casadi.sum2(trace) / (S * scale_h)
+            x = free[:, i::T] + casadi.repmat(common[:, i], 1, S)  # the scenarios after stage i: (6, S)
             cost += w_eco * casadi.sumsqr(u[:, i]) / self.feedback.u_max**2
-            cost, constraints = self._stage_cost(cost, i, x, information_term, own)
+            cost, constraints = self._stage_cost(cost, i, x, terms[i], own)
             stage_constraints.extend(constraints)
         constraints = [casadi.sumsqr(u[:, i]) for i in range(T)] + self._own_constraints(x_hat, u, stage_constraints)
-        params = casadi.vertcat(x_hat, casadi.vec(x0), casadi.vec(noise), casadi.vec(j0), scale, jh0, jp0, scale_h,
-                                *own, *field)
+        params = casadi.vertcat(x_hat, casadi.vec(free), casadi.vec(j0), scale, ph0, pp0, scale_h, *own, *field)
         return {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
+
+    def _scenario_recursion(self, position: bool) -> casadi.Function:
+        """One scenario's information recursion along the plan, an SX function
+        ``(P_0 entries, moments (5, T)) -> (1, T)`` of ``tr([J_{i+1}⁻¹]_ne)``, ``i = 0..T-1``, on the covariance
+        ``P = J⁻¹``: :func:`scenario_position_covariance_step` on ``(n, e, d)`` (``position``) or
+        :func:`scenario_horizontal_covariance_step` on ``(n, e)``, with ``q`` the position process noise over a
+        stage and ``k = stage_periods/σ_alt²``."""
+        T = self.horizon
+        moments = casadi.SX.sym("moments", 5, T)
+        q, k_alt = float(self.Q[0, 0]), self.stage_periods / self.R[0, 0]
+        p0 = casadi.SX.sym("p0", 6 if position else 3)
+        entries = [p0[i] for i in range(p0.shape[0])]
+        traces = []
+        for i in range(T):
+            m = [moments[r, i] for r in range(5)]
+            if position:
+                *entries, trace = scenario_position_covariance_step(*entries, q, k_alt, *m)
+            else:
+                *entries, trace = scenario_horizontal_covariance_step(*entries, q, k_alt, m[2], m[3], m[4])
+            traces.append(trace)
+        return casadi.Function("scenario_recursion", [p0, moments], [casadi.horzcat(*traces)])
+
+    def control_response(self) -> np.ndarray:
+        """``Γ`` (6T, 3T): ``C_{i+1} = Σ_{j≤i} A^{i-j} B u_j`` stacked for ``i = 0..T-1`` from ``vec(u)`` (column-major
+        ``(3, T)``: ``u_j`` at rows ``3j..3j+2``)."""
+        T = self.horizon
+        gamma = np.zeros((6 * T, 3 * T))
+        power = np.eye(6)
+        blocks = []
+        for _ in range(T):
+            blocks.append(power @ self.B)
+            power = self.A @ power
+        for i in range(T):
+            for j in range(i + 1):
+                gamma[6 * i:6 * i + 6, 3 * j:3 * j + 3] = blocks[i - j]
+        return gamma
+
+    def free_states(self, x0: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """The scenarios' free states ``F_{i+1}^l = A F_i^l + ξ_i^l`` from ``F_0 = x0`` (6, S) and the stage noises
+        (6, S T; stage ``i`` in columns ``i S .. i S + S - 1``): (6, S T), scenario-major (column ``l T + i``)."""
+        T, S = self.horizon, self.n_scenarios
+        free = np.empty((6, S, T))
+        x = np.asarray(x0, dtype=float)
+        for i in range(T):
+            x = self.A @ x + noise[:, i * S:(i + 1) * S]
+            free[:, :, i] = x
+        return free.reshape(6, S * T)
 
     def _window(self, terrain) -> InformationWindow:
         """The field's window, sized by the physics of the plan (:mod:`companion.information_field`): the blur
@@ -314,19 +432,31 @@ class ScenarioMpc:
             parameters[first:first + n_coefficients] = self._field.slot_coefficients(slot)
         return parameters
 
-    def _build(self, w_eco: float, solve_deadline_s: float):
+    def _build(self, w_eco: float, solve_deadline_s: float) -> SlotSolvers:
+        """The solvers, one per set of field slots in use (:class:`SlotSolvers`); the two-slot one now, the
+        one-slot ones at their first use. Ipopt's options (measured, ``benchmarks/bench_mpc.py``): an L-BFGS
+        history of 20 pairs instead of 6 (14.9 instead of 18.5 iterations on average, p95 25 instead of 33)
+        and the step from one factorisation of the extended augmented system instead of Sherman-Morrison
+        updates over the history (``limited_memory_aug_solver = "extended"``: Ipopt's own time per
+        iteration 0.8 instead of 1.2 ms)."""
         T, S = self.horizon, self.n_scenarios
-        nlp = self._problem(w_eco)
         options = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
-                   "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4,
+                   "ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_max_history": 20,
+                   "ipopt.limited_memory_aug_solver": "extended", "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4,
                    "ipopt.max_iter": 100, **ipopt_budget_options(self.solve_budget, solve_deadline_s),
                    "calc_lam_p": False}  # the parameters' multipliers are never used
-        started = time.perf_counter()
-        solver = self._nlp_solver(self.name.replace("-", "_") + "_mpc", nlp, options)
-        log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d)", self.name, time.perf_counter() - started,
-                 T, self.stage_periods, S)
+        name = self.name.replace("-", "_") + "_mpc"
+
+        def build(slots: tuple[int, ...]):
+            started = time.perf_counter()
+            solver = self._nlp_solver(name if slots == (0, 1) else f"{name}_slot{slots[0]}",
+                                      self._problem(w_eco, slots=slots), options)
+            log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d, field slots %s)", self.name,
+                     time.perf_counter() - started, T, self.stage_periods, S, slots)
+            return solver
+
         self._ubg = np.concatenate([np.full(T, self.feedback.u_max**2 * (1 - 1e-6)), self._own_upper_bounds()])
-        return solver
+        return SlotSolvers(build, self._field)
 
     def _nlp_solver(self, name: str, nlp: dict, options: dict):
         """Ipopt on ``nlp`` with ``options`` (``benchmarks/mpc_solver_variants.py`` builds others)."""
@@ -350,11 +480,11 @@ class ScenarioMpc:
         scale = max(g_fish(j0, self.fisher_kind), 1e-9) if self.fisher_kind == "A" else 1.0
         cov = np.asarray(posterior.cov, dtype=float)
         horizontal = cov[:2, :2] + 1e-6 * np.eye(2)
-        jh = np.linalg.inv(horizontal)
-        jp = np.linalg.inv(cov[:3, :3] + 1e-6 * np.eye(3))
+        position = cov[:3, :3] + 1e-6 * np.eye(3)
         params = self._field_parameters(posterior, np.concatenate([
-            x_hat, x0.ravel(order="F"), noise.ravel(order="F"), j0.ravel(order="F"),
-            [scale, jh[0, 0], jh[0, 1], jh[1, 1], jp[0, 0], jp[0, 1], jp[0, 2], jp[1, 1], jp[1, 2], jp[2, 2],
+            x_hat, self.free_states(x0, noise).ravel(order="F"), j0.ravel(order="F"),
+            [scale, horizontal[0, 0], horizontal[0, 1], horizontal[1, 1], position[0, 0], position[0, 1],
+             position[0, 2], position[1, 1], position[1, 2], position[2, 2],
              float(np.trace(horizontal)), *self._own_parameter_values(posterior, x_hat, localisation)]]),
             blur_floor_m=self._blur_floor_m(localisation))
         guess = self._warm if self._warm is not None else np.tile(alpha, T)

@@ -221,3 +221,50 @@ def test_fisher_drift_steers_towards_the_informative_side_and_mirrors_with_the_m
     assert abs(u["east"][1] + u["west"][1]) < 0.02  # the mirror image
     assert abs(u["flat"][1]) < 0.03  # nothing to seek on flat ground
     assert all(v[0] > 0.5 for v in u.values())  # and still on the way north
+
+
+def test_the_covariance_form_of_the_scenario_recursions_matches_the_information_form():
+    from dualnav.companion.scenario_mpc import (scenario_horizontal_covariance_step, scenario_horizontal_criterion,
+                                                scenario_position_covariance_step, scenario_position_criterion)
+
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(3, 3))
+    p = a @ a.T * 1e4 + np.eye(3)
+    j = np.linalg.inv(p)
+    q, k = 5.0, 1.25
+    moments = (0.03, -0.02, 0.02, -0.004, 0.01)
+    *p_next, trace = scenario_position_covariance_step(*p[np.triu_indices(3)], q, k, *moments)
+    *j_next, trace_j = scenario_position_criterion(*j[np.triu_indices(3)], q, k, *moments)
+    j_matrix = np.zeros((3, 3))
+    j_matrix[np.triu_indices(3)] = j_next
+    j_matrix = j_matrix + np.triu(j_matrix, 1).T
+    assert np.allclose(p_next, np.linalg.inv(j_matrix)[np.triu_indices(3)], rtol=1e-9)
+    assert trace == pytest.approx(trace_j, rel=1e-9)
+    *_, trace_h = scenario_horizontal_covariance_step(p[0, 0], p[0, 1], p[1, 1], q, k, *moments[2:])
+    jh = np.linalg.inv(p[:2, :2])
+    *_, trace_hj = scenario_horizontal_criterion(jh[0, 0], jh[0, 1], jh[1, 1], q, k, *moments[2:])
+    assert trace_h == pytest.approx(trace_hj, rel=1e-9)
+
+
+def test_free_states_and_the_control_response_give_the_scenarios_recursion(policy):
+    rng = np.random.default_rng(2)
+    T, S = policy.horizon, policy.n_scenarios
+    x0, noise, u = rng.normal(size=(6, S)), rng.normal(size=(6, S * T)), rng.normal(size=(3, T))
+    free = policy.free_states(x0, noise).reshape(6, S, T)
+    common = (policy.control_response() @ u.ravel(order="F")).reshape(T, 6).T
+    x = x0
+    for i in range(T):
+        x = policy.A @ x + (policy.B @ u[:, i])[:, None] + noise[:, i * S:(i + 1) * S]
+        np.testing.assert_allclose(free[:, :, i] + common[:, i:i + 1], x, rtol=1e-12, atol=1e-9)
+
+
+def test_the_one_slot_solver_gives_the_two_slot_solvers_plan_when_a_weight_is_zero(fisher_drift_factory):
+    mean = np.array([6000.0, 5000.0, -1150.0, 3.0, 2.0, 0.0])
+    posterior = cloud_posterior(mean, np.array([30.0, 30.0, 20.0, 1.0, 1.0, 1.0]))  # blur at the floor
+    one, two = fisher_drift_factory(), fisher_drift_factory()
+    one_result = one.step(posterior)
+    assert one._solver.active_slots() in ((0,), (1,))
+    two._solver.active_slots = lambda: (0, 1)  # the two-slot NLP on the same instance
+    two_result = two.step(posterior)
+    assert one_result.success and two_result.success
+    np.testing.assert_allclose(one_result.u_ned, two_result.u_ned, atol=1e-9)
