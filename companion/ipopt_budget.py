@@ -18,12 +18,17 @@ _IPOPT_CAUSES = {
 }
 
 
-def ipopt_budget_options(solve_budget: str, solve_deadline_s: float) -> dict:
-    """Ipopt options of a solve budget (``policy.solve_budget``, resolved): ``"wall"`` sets
-    ``max_wall_time`` to the deadline; ``"iterations"`` leaves only ``max_iter`` (set by the caller),
-    so that the solution does not depend on how busy the machine is."""
+def ipopt_budget_options(solve_budget: str, solve_deadline_s: float, reserve_s: float = 0.0) -> dict:
+    """Ipopt options of a solve budget (``policy.solve_budget``, resolved).
+
+    ``"wall"``: ``max_wall_time = max(D - r, D/2)`` with ``D`` the deadline and ``r`` = ``reserve_s`` the
+    policy's own work around the solve (drawing the scenarios, recomputing the field's window), so that the
+    whole step, and with it the tick's setpoint (the plan's, or ``α(x̂)`` when Ipopt stops at its wall
+    time), is done within ``D`` of wall-clock time from the tick. ``"iterations"`` leaves only ``max_iter``
+    (set by the caller), so that the solution does not depend on how busy the machine is (lockstep)."""
     if solve_budget == "wall":
-        return {"ipopt.max_wall_time": float(solve_deadline_s)}
+        deadline = float(solve_deadline_s)
+        return {"ipopt.max_wall_time": max(deadline - float(reserve_s), 0.5 * deadline)}
     if solve_budget == "iterations":
         return {}
     raise ValueError(f"solve_budget: must be 'wall' or 'iterations' (got {solve_budget!r})")

@@ -65,7 +65,9 @@ from dualnav.companion.policy_result import PolicyResult
 from dualnav.companion.resampling import systematic_resample
 from dualnav.missions.schema import PolicySpec
 
-__all__ = ["ScenarioMpc", "INFORMATION_AVERAGES", "scenario_horizontal_criterion", "scenario_position_criterion"]
+__all__ = ["ScenarioMpc", "SlotSolvers", "PREPARATION_RESERVE_S", "INFORMATION_AVERAGES",
+           "scenario_horizontal_criterion", "scenario_position_criterion", "scenario_horizontal_covariance_step",
+           "scenario_position_covariance_step"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +76,11 @@ log = logging.getLogger(__name__)
 #: scenario its own recursion on ``(n, e, d)``, cost the scenarios' mean ``tr([J_l⁻¹]_ne)``) or
 #: ``"criterion-horizontal"`` (the same on ``(n, e)`` alone, which credits a constant slope).
 INFORMATION_AVERAGES = ("information", "criterion", "criterion-horizontal")
+
+#: Wall time kept for a step's work outside Ipopt under the ``"wall"`` budget (s): at most two of the field's
+#: window levels recomputed (~35 ms each, measured on jacksboro) and the scenarios drawn (<1 ms), with margin.
+PREPARATION_RESERVE_S = 0.1
+
 
 def scenario_horizontal_criterion(j_nn, j_ne, j_ee, q, k, m_nn, m_ne, m_ee):
     """One stage of the per-scenario horizontal information recursion (arrays, numpy or CasADi rows):
@@ -443,7 +450,8 @@ class ScenarioMpc:
         options = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
                    "ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_max_history": 20,
                    "ipopt.limited_memory_aug_solver": "extended", "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4,
-                   "ipopt.max_iter": 100, **ipopt_budget_options(self.solve_budget, solve_deadline_s),
+                   "ipopt.max_iter": 100,
+                   **ipopt_budget_options(self.solve_budget, solve_deadline_s, PREPARATION_RESERVE_S),
                    "calc_lam_p": False}  # the parameters' multipliers are never used
         name = self.name.replace("-", "_") + "_mpc"
 

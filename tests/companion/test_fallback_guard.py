@@ -66,3 +66,11 @@ def test_the_wire_bound_holds_after_float32_rounding():
     u = wire_setpoint(np.array([3.0, 4.0, 0.0]), 2.0)
     assert np.linalg.norm(u) <= 2.0 and np.linalg.norm(u) == pytest.approx(2.0, rel=1e-5)
     assert fallback_cause(PolicyResult(np.zeros(3), "x"), False, np.zeros(3)) is None
+
+
+def test_the_wall_budget_keeps_the_reserve_for_the_policys_own_work():
+    from dualnav.companion.ipopt_budget import ipopt_budget_options
+
+    assert ipopt_budget_options("wall", 0.5, 0.1) == {"ipopt.max_wall_time": pytest.approx(0.4)}
+    assert ipopt_budget_options("wall", 0.1, 0.08) == {"ipopt.max_wall_time": pytest.approx(0.05)}
+    assert ipopt_budget_options("iterations", 0.5, 0.1) == {}
