@@ -319,7 +319,7 @@ class ScenarioMpc:
         common = casadi.reshape(casadi.mtimes(response, casadi.vec(u)), 6, T)  # C_1..C_T
         points = free[0:2, :] + casadi.repmat(common[0:2, :], 1, S)
         if moments_of is None:
-            moments = window.casadi_moments(points[0, :], points[1, :], *field, slots=slots)
+            moments = window.casadi_moments(points[0, :], points[1, :], field[0], field[1], field[2], slots=slots)
         else:
             moments = moments_of(points[0, :], points[1, :], field)
         if self.information_average == "information":
@@ -361,9 +361,12 @@ class ScenarioMpc:
         for i in range(T):
             m = [moments[r, i] for r in range(5)]
             if position:
-                *entries, trace = scenario_position_covariance_step(*entries, q, k_alt, *m)
+                e = entries
+                *entries, trace = scenario_position_covariance_step(e[0], e[1], e[2], e[3], e[4], e[5], q, k_alt,
+                                                                    m[0], m[1], m[2], m[3], m[4])
             else:
-                *entries, trace = scenario_horizontal_covariance_step(*entries, q, k_alt, m[2], m[3], m[4])
+                e = entries
+                *entries, trace = scenario_horizontal_covariance_step(e[0], e[1], e[2], q, k_alt, m[2], m[3], m[4])
             traces.append(trace)
         return casadi.Function("scenario_recursion", [p0, moments], [casadi.horzcat(*traces)])
 
