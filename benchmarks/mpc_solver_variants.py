@@ -89,11 +89,10 @@ SOLVER_VARIANTS = {
     "sqp-qrqp-lbfgs-mx": {"graph": "MX", "solver": "sqpmethod", "qpsol": "qrqp", "hessian": "limited-memory",
                           "options": _LEAN},
 }
-#: The variant the policy flies (:class:`companion.mpc_fisher.FisherDriftMpc` builds only this one): the fastest
-#: that gives the previous path's
-#: solutions bit for bit ("ipopt-lbfgs-mx-extended" is faster, 43 against 50 ms median, but takes the
-#: same steps only up to rounding, which along a flight leads to other local minima at a third of the
-#: states; code generation is bit-identical and faster still, but compiles for minutes per mission).
+#: The variant the policy flies (:class:`companion.mpc_fisher.FisherDriftMpc` builds only this one). Since issue 14
+#: the flown class itself has the L-BFGS history of 20 and the extended augmented system (they are in the
+#: options every variant starts from) and the scenario structure of :meth:`ScenarioMpc._problem`; the
+#: figures above predate both.
 FLOWN_VARIANT = "ipopt-lbfgs-mx"
 
 
