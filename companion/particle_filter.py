@@ -103,10 +103,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dualnav.companion import filter_kernels
 from dualnav.companion.observation_models import AltimeterModel, TerrainLike
 from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 from dualnav.missions.schema import FilterSpec, SensorSpec
+from dualnav.terrain.spline_kernels import grid_parameters
 
 __all__ = [
     "ParticleFilterError",
@@ -126,6 +128,9 @@ LOG_WEIGHT_UNDERFLOW = math.log(np.finfo(float).tiny)
 
 #: Dimension jittered by the regularisation: position (n, e, d).
 _JITTERED_DIM = 3
+
+#: The implementations of the cycle: compiled kernels (:mod:`companion.filter_kernels`) or the numpy reference.
+KERNELS = ("numba", "numpy")
 
 
 class ParticleFilterError(ValueError):
@@ -344,6 +349,13 @@ class ParticleFilter:
             ``acquisition_radius_m``, or at the first resampling after ``acquisition_max_s``.
         marginalise_down: carry the down position as a per-particle Gaussian (see the module
             docstring) instead of sampling it.
+        kernels: ``"numba"`` (default): the cycle runs in the compiled kernels of
+            :mod:`companion.filter_kernels` (the terrain lookup too when ``terrain`` is a
+            :class:`terrain.TerrainMap`; any other terrain is called through ``elevation``);
+            ``"numpy"``: the numpy reference. Same equations and the same distribution; the random
+            streams differ (the kernels' normals are drawn by their own ziggurat from the same generator,
+            and with ``marginalise_down`` the overwritten down noise is not drawn), so the two paths give
+            different clouds for one seed, each reproducible.
 
     Attributes:
         time_s: time of the current cloud, s.
@@ -370,6 +382,7 @@ class ParticleFilter:
         acquisition_radius_m: float = FilterSpec.acquisition_radius_m,
         acquisition_max_s: float = FilterSpec.acquisition_max_s,
         marginalise_down: bool = FilterSpec.marginalise_down,
+        kernels: str = "numba",
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
@@ -393,6 +406,8 @@ class ParticleFilter:
             known = ", ".join(RESAMPLING_SCHEMES)
             raise ParticleFilterError(f"resampling: unknown scheme {resampling!r} (known: {known})")
 
+        if kernels not in KERNELS:
+            raise ParticleFilterError(f"kernels: expected one of {', '.join(KERNELS)} (got {kernels!r})")
         if n_acquisition is not None and (not _is_integer(n_acquisition) or n_acquisition < n_particles):
             raise ParticleFilterError(f"n_acquisition: expected an integer >= n_particles (got {n_acquisition!r})")
         self.model = model
@@ -411,6 +426,16 @@ class ParticleFilter:
             raise ParticleFilterError(f"jitter_cap: must be > 0 (got {jitter_cap!r})")
         self.resampling = resampling
         self._resample_scheme = RESAMPLING_SCHEMES[resampling]
+        self.kernels = kernels
+        self._compiled = kernels == "numba"
+        # The compiled path's map: the B-spline itself when the terrain is a TerrainMap, else None (then it
+        # calls terrain.elevation between the prediction and the weighting kernels).
+        self._spline = None
+        if self._compiled and hasattr(terrain, "bspline_coefficients") and hasattr(terrain, "spacing_m"):
+            self._spline = (np.ascontiguousarray(terrain.bspline_coefficients), grid_parameters(terrain))
+        # Rows that get process noise in the compiled prediction: all, or all but d with the marginalised down.
+        self._noise_rows = (np.array([0, 1, 3, 4, 5], dtype=np.int64) if self.marginalise_down
+                            else np.arange(STATE_DIM, dtype=np.int64))
         self.bandwidth = regularisation_bandwidth(self.n_particles, self._jitter_dim)
         self.time_s = _as_finite(time_s, "time_s")
         self._start_time_s = self.time_s
@@ -567,8 +592,16 @@ class ParticleFilter:
                     np.array2string(std, precision=3))
         return self._posterior
 
+    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted mean (6,) and covariance (6, 6) of the cloud (the kernel or the numpy reference)."""
+        if self._compiled:
+            mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
+            filter_kernels.weighted_moments(self._state, self._weights, STATE_DIM, mean, cov)
+            return mean, cov
+        return weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+
     def _summarise(self, resampled: bool, ess: float) -> Posterior:
-        mean, cov = weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+        mean, cov = self._moments()
         if self._down_var:
             cov = np.array(cov)
             cov[2, 2] += self._down_var
@@ -600,6 +633,11 @@ class ParticleFilter:
             return
         self._velocity_from_prior = False
         self._down_from_prior = False
+        if self._compiled:
+            self._state = _read_only(self._predict_compiled(dt, u))
+            self.time_s = to_time
+            self._posterior = None
+            return
         transition, control = self.model.transition(dt)
         process_cov = self.model.process_noise_cov(dt)
         noise_factor = psd_factor(process_cov)
@@ -616,6 +654,81 @@ class ParticleFilter:
         self._state = _read_only(predicted)
         self.time_s = to_time
         self._posterior = None
+
+    def _prediction_terms(self, dt: float, u: np.ndarray) -> tuple:
+        """The compiled prediction's inputs over ``dt > 0``: ``A``, ``B u``, ``L`` with ``L Lᵀ = Q`` on the noise rows,
+        the ratio ``Q_dv/Q_vv`` and its column (-1 without the marginalised down), the standard normals
+        (rows, N), and the increment of the shared down variance ``Q_dd - Q_dv²/Q_vv`` (0 without it)."""
+        transition, control = self.model.transition(dt)
+        process_cov = self.model.process_noise_cov(dt)
+        rows = self._noise_rows
+        factor = psd_factor(process_cov[np.ix_(rows, rows)])
+        ratio, column, down_increment = 0.0, -1, 0.0
+        if self.marginalise_down:
+            q_dd, q_dv, q_vv = process_cov[2, 2], process_cov[2, 5], process_cov[5, 5]
+            ratio = q_dv / q_vv if q_vv > 0.0 else 0.0
+            column = int(np.flatnonzero(rows == 5)[0])
+            down_increment = max(q_dd - ratio * q_dv, 0.0)
+        normals = filter_kernels.standard_normals(self.rng, np.empty((rows.size, self.n_particles)))
+        return (np.ascontiguousarray(transition), np.ascontiguousarray(control @ u), factor, ratio, column, normals,
+                down_increment)
+
+    def _predict_compiled(self, dt: float, u: np.ndarray) -> np.ndarray:
+        """The prediction by :func:`companion.filter_kernels.predict` into a new (6, N) array (the shared down
+        variance grows as in :meth:`predict`)."""
+        transition, drift, factor, ratio, column, normals, increment = self._prediction_terms(dt, u)
+        out = np.empty((STATE_DIM, self.n_particles))
+        filter_kernels.predict(self._state, transition, drift, factor, self._noise_rows, ratio, column, normals, out)
+        self._down_var += increment
+        return out
+
+    def _update_altitude_compiled(self, time_s: float, reading: float, sigma: float, u_ned) -> Posterior:
+        """:meth:`update_altitude` by the compiled kernels: prediction, terrain lookup, log weights and their
+        maximum in one pass (:func:`companion.filter_kernels.predict_and_weigh_altitude`), then the
+        normalisation and ESS (:func:`companion.filter_kernels.normalise`); the same degenerate-update rule."""
+        to_time = _as_finite(time_s, "time_s")
+        u = _as_vector(u_ned, CONTROL_DIM, "u_ned")
+        dt = to_time - self.time_s
+        if dt < 0.0:
+            raise ParticleFilterError(f"to_time_s: {to_time} s is before the filter's time {self.time_s} s")
+        n = self.n_particles
+        out = np.empty((STATE_DIM, n))
+        candidate, means = np.empty(n), np.empty(n)
+        marginal = self.marginalise_down
+        if dt > 0.0:
+            transition, drift, factor, ratio, column, normals, increment = self._prediction_terms(dt, u)
+            self._velocity_from_prior = False
+            self._down_from_prior = False
+        else:
+            transition, drift, factor = np.eye(STATE_DIM), np.zeros(STATE_DIM), np.eye(self._noise_rows.size)
+            ratio, column, normals, increment = 0.0, -1, np.empty((self._noise_rows.size, 0)), 0.0
+            np.copyto(out, self._state)
+        predicted_var = self._down_var + increment
+        if self._spline is not None:
+            peak = filter_kernels.predict_and_weigh_altitude(
+                self._state, transition, drift, factor, self._noise_rows, ratio, column, dt > 0.0, normals,
+                self._spline[0], self._spline[1], reading, sigma, predicted_var, marginal, self._log_weights, out,
+                candidate, means)
+        else:
+            if dt > 0.0:
+                filter_kernels.predict(self._state, transition, drift, factor, self._noise_rows, ratio, column,
+                                       normals, out)
+            heights = np.ascontiguousarray(self.altimeter.terrain_height(out[0], out[1]))
+            peak = filter_kernels.weigh_altitude(out, heights, reading, sigma, predicted_var, marginal,
+                                                 self._log_weights, candidate, means)
+        self.time_s = to_time
+        self._down_var = predicted_var
+        self.n_updates += 1
+        if not peak >= LOG_WEIGHT_UNDERFLOW:  # the prediction stands (the down means without the Kalman step)
+            self._state = _read_only(out)
+            return self._skip_update("altitude", peak)
+        if marginal:
+            out[2] = means
+            self._down_var = predicted_var * sigma * sigma / (predicted_var + sigma * sigma)
+        self._state = _read_only(out)
+        weights, log_weights = np.empty(n), np.empty(n)
+        ess = filter_kernels.normalise(candidate, peak, weights, log_weights)
+        return self._accept(weights, log_weights, ess)
 
     # -- corrections -----------------------------------------------------------------------------
 
@@ -637,6 +750,8 @@ class ParticleFilter:
         sigma = self.sigma_alt_m if sigma_m is None else _as_finite(sigma_m, "sigma_m")
         if sigma <= 0.0:
             raise ParticleFilterError(f"sigma_m: must be > 0 (got {sigma_m!r})")
+        if self._compiled and not (self._down_from_prior and time_s == self.time_s):
+            return self._update_altitude_compiled(time_s, reading, sigma, u_ned)
         self.predict(time_s, u_ned)
         before = (self._state, self._down_var, self.n_degenerate_updates)
         if self.marginalise_down:
@@ -709,8 +824,17 @@ class ParticleFilter:
         full update was ``velocity_update = "ensemble"``, the reweighting ``"weights"``; both removed).
         """
         weights = self._weights
-        mean, cov = weighted_mean_and_covariance(self.particles, weights, self._workspace)
+        mean, cov = self._moments()
         gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3); its velocity rows are applied
+        if self._compiled:
+            normals = filter_kernels.standard_normals(self.rng, np.empty((3, self.n_particles)))
+            out = np.empty((STATE_DIM, self.n_particles))
+            filter_kernels.velocity_update(self._state, np.ascontiguousarray(gain[3:]), reading,
+                                           np.ascontiguousarray(noise_factor), normals, out)
+            self._state = _read_only(out)
+            self.n_updates += 1
+            self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
+            return self._posterior
         perturbation = noise_factor @ self.rng.standard_normal((3, self.n_particles))
         innovation = reading[:, None] + perturbation - self._state[3:]
         state = np.array(self._state)
@@ -775,19 +899,29 @@ class ParticleFilter:
         candidate = self._log_weights + log_likelihood
         peak = float(np.max(candidate))
         if not peak >= LOG_WEIGHT_UNDERFLOW:
-            self.n_degenerate_updates += 1
-            reason = "every particle is off the map" if peak == -np.inf else "the reading is far from every particle"
-            logger.warning(
-                "%s update at t=%.3f s skipped (%s); keeping the previous weights (%d skipped so far)",
-                label,
-                self.time_s,
-                reason,
-                self.n_degenerate_updates,
-            )
-            self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
-            return self._posterior
+            return self._skip_update(label, peak)
         weights, log_weights = normalise_log_weights(candidate)
-        ess = effective_sample_size(weights)
+        return self._accept(weights, log_weights, effective_sample_size(weights))
+
+    def _skip_update(self, label: str, peak: float) -> Posterior:
+        """A degenerate correction (module docstring): count it, warn, keep the previous weights."""
+        self.n_degenerate_updates += 1
+        reason = "every particle is off the map" if peak == -np.inf else "the reading is far from every particle"
+        logger.warning(
+            "%s update at t=%.3f s skipped (%s); keeping the previous weights (%d skipped so far)",
+            label,
+            self.time_s,
+            reason,
+            self.n_degenerate_updates,
+        )
+        self._posterior = self._summarise(resampled=False, ess=self._current_ess())
+        return self._posterior
+
+    def _current_ess(self) -> float:
+        return effective_sample_size(self._weights)
+
+    def _accept(self, weights: np.ndarray, log_weights: np.ndarray, ess: float) -> Posterior:
+        """New normalised weights with their ESS: resample if ``ESS < threshold · N``, else keep them; summarise."""
         resampled = ess < self.resample_threshold * self.n_particles
         if resampled:
             self._resample(weights)
@@ -804,7 +938,11 @@ class ParticleFilter:
         if self.regularise or acquiring:
             jd = self._jitter_dim
             workspace = (self._workspace[0][:jd], self._workspace[1][:jd])
-            _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)
+            if self._compiled:
+                position_cov = np.empty((jd, jd))
+                filter_kernels.weighted_moments(self._state, weights, jd, np.empty(jd), position_cov)
+            else:
+                _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)
         if acquiring:
             spread = math.sqrt(max(float(np.max(np.linalg.eigvalsh(position_cov[:2, :2]))), 0.0))
             if spread < self.acquisition_radius_m or self.time_s - self._start_time_s >= self.acquisition_max_s:
@@ -815,6 +953,9 @@ class ParticleFilter:
             elapsed = self.time_s - self._last_resample_time
             cap = self.jitter_cap * self.model.process_noise_cov(elapsed)[0, 0]
             kernel_factor = psd_factor(capped_kernel_covariance(position_cov, self.bandwidth, cap))
+        if self._compiled:
+            self._resample_compiled(weights, n_out, kernel_factor if self.regularise else None)
+            return
         ancestors = self._resample_scheme(weights, self.rng, n_out)
         resampled = np.take(self._state, ancestors, axis=1)  # (6, N)
         if n_out != self.n_particles:
@@ -822,6 +963,28 @@ class ParticleFilter:
         if self.regularise:
             jitter = self.rng.standard_normal((self._jitter_dim, self.n_particles))
             resampled[:self._jitter_dim] += kernel_factor @ jitter
+        self._state = _read_only(resampled)
+        self._set_uniform_weights()
+        self._last_resample_time = self.time_s
+        self.n_resamples += 1
+        logger.debug("t=%.3f s: resampled (%d so far)", self.time_s, self.n_resamples)
+
+    def _resample_compiled(self, weights: np.ndarray, n_out: int, kernel_factor: np.ndarray | None) -> None:
+        """The end of :meth:`_resample` by the kernels: systematic ancestors
+        (:func:`companion.filter_kernels.systematic_ancestors`, one ``rng.random()`` as the numpy scheme; the other
+        schemes by :mod:`companion.resampling`), then the gather and the jitter in one pass."""
+        if self.resampling == "systematic":
+            ancestors = np.empty(n_out, dtype=np.int64)
+            filter_kernels.systematic_ancestors(weights, self.rng.random(), ancestors)
+        else:
+            ancestors = np.ascontiguousarray(self._resample_scheme(weights, self.rng, n_out), dtype=np.int64)
+        if n_out != self.n_particles:
+            self._resize(n_out)
+        jd = self._jitter_dim if kernel_factor is not None else 0
+        normals = filter_kernels.standard_normals(self.rng, np.empty((jd, n_out)))
+        factor = np.ascontiguousarray(kernel_factor) if kernel_factor is not None else np.eye(1)
+        resampled = np.empty((STATE_DIM, n_out))
+        filter_kernels.gather_and_jitter(self._state, ancestors, factor, normals, resampled)
         self._state = _read_only(resampled)
         self._set_uniform_weights()
         self._last_resample_time = self.time_s

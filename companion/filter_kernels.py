@@ -1,0 +1,466 @@
+"""Compiled (numba) kernels of the particle filters: one pass over the cloud per step of the cycle.
+
+The numpy code of :mod:`companion.particle_filter` and :mod:`companion.bootstrap_filter` is the reference;
+these functions compute the same equations over the same state-major (6, N) float64 cloud, particle by
+particle, without temporaries:
+
+- :func:`predict`: ``x_l <- A x_l + B u + ξ_l`` with ``ξ_l = L ε_l`` on the rows that get noise (all six,
+  or, with the marginalised down position, the five other than ``d``: ``L Lᵀ = Q`` restricted to them,
+  and ``m_l <- m_l + (Q_dv/Q_vv) ξ_vd,l``: the down noise the numpy path draws and then overwrites is not
+  drawn at all);
+- :func:`weigh_altitude` / :func:`predict_and_weigh_altitude` (fused with the prediction and the terrain
+  lookup of :mod:`terrain.spline_kernels`): the altimeter's log-likelihood ``-1/2 r_l²/S`` with
+  ``r_l = y + d_l + h_m(n_l, e_l)``, ``S = σ²`` (sampled ``d``) or ``S = P + σ²`` (marginalised: ``d_l`` is the mean
+  ``m_l`` and the means get the Kalman step ``m_l - (P/S) r_l``), ``-inf`` where the terrain is NaN (off the
+  map: weight exactly 0), the candidate log weights ``log w_l + log ρ_l`` and their maximum;
+- :func:`normalise`: ``w_l = e_l / Σ e``, ``e_l = exp(c_l - max c)`` (0 below the smallest normal double,
+  as :func:`companion.resampling.normalise_log_weights`), the normalised log weights, and
+  ``ESS = (Σ e)² / Σ e²`` (= ``1/Σ w²``);
+- :func:`systematic_ancestors`: systematic resampling by merging the points ``(k + U)/M`` with the guarded
+  cumulative weights (the same indices as ``searchsorted``, :func:`companion.resampling.systematic_resample`);
+- :func:`gather_and_jitter`: ``x'_k = x_{a_k}`` plus the regularisation jitter ``K^{1/2} ε_k`` on the first rows;
+- :func:`weighted_moments`: ``m = Σ w_l x_l``, ``P = Σ w_l (x_l - m)(x_l - m)ᵀ`` (two passes);
+- :func:`velocity_update`: the ensemble Kalman step ``v_l <- v_l + G (y + R^{1/2} ε_l - v_l)``.
+
+**Random numbers.** Every draw comes from the filter's seeded ``numpy.random.Generator``: the kernels take a
+block of raw 64-bit words drawn from its bit generator (``rng.bit_generator.random_raw``, one word per two
+normals) and the generator itself, which numba calls for the rare rejections. Each 32-bit half-word is
+turned into a standard normal by the 256-layer ziggurat of Marsaglia and Tsang (2000) (:func:`ziggurat_tables`;
+8 bits choose the layer, 1 the sign, 23 the abscissa, as numpy's float32 ziggurat): ``x = j w_i``, accepted at
+once when ``j < k_i`` (98.8 %), else the wedge test ``f_i + U (f_{i-1} - f_i) < exp(-x²/2)`` or, in the base
+layer, the tail ``x = r + ξ`` with ``ξ = -log(1-U_1)/r`` accepted when ``-2 log(1-U_2) > ξ²``, each ``U`` one
+``rng.random()``; a rejected half-word is replaced by ``floor(2³² rng.random())``. The abscissa has 23
+bits: normals are multiples of ``w_i ≈ 4e-7`` (the float32 precision the issue allows where it does not
+matter; that it does not is tested against the exact moments and the Kalman reference). The same seed and the
+same calls give the same cloud; the stream differs from the numpy path's (``standard_normal``), which is not
+required to match bit for bit.
+
+All kernels are ``@njit(cache=True)`` (compiled once per install, then loaded from ``__pycache__``; see
+:func:`warm_up`), without ``fastmath`` (the off-map NaN must stay a NaN), single-threaded.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+from numba import njit
+
+from dualnav.terrain.spline_kernels import bicubic_value, grid_parameters
+
+__all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "weigh_altitude",
+           "predict_and_weigh_altitude", "normalise", "systematic_ancestors", "gather_and_jitter",
+           "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL"]
+
+logger = logging.getLogger(__name__)
+
+#: ``log(2.2e-308)``, the log of the smallest normal double.
+LOG_SMALLEST_NORMAL = math.log(np.finfo(float).tiny)
+
+#: Ziggurat layers and the base layer's right edge ``r`` and area ``v`` (Marsaglia and Tsang 2000, 256 layers).
+_LAYERS = 256
+_ZIGGURAT_R = 3.6541528853610088
+_ZIGGURAT_V = 0.00492867323399
+_ABSCISSA_BITS = 23
+
+
+def ziggurat_tables(bits: int = _ABSCISSA_BITS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ziggurat's tables for ``bits``-bit abscissae: ``k`` (int64), ``w``, ``f`` (float64), each (256,).
+
+    With the layer edges ``x_255 = r > x_254 > ... > x_1``, ``x_{i-1} = sqrt(-2 log(v/x_i + exp(-x_i²/2)))``
+    (every layer and the base with its tail has area ``v``), ``f_i = exp(-x_i²/2)``, ``w_i = x_i / 2^bits``,
+    ``k_i = floor(2^bits x_{i-1}/x_i)`` (the fraction of layer i under the curve's rectangle), and for the base
+    ``q = v/f(r)``, ``w_0 = q/2^bits``, ``k_0 = floor(2^bits r/q)``, ``f_0 = 1``.
+    """
+    scale = float(2**bits)
+    k = np.zeros(_LAYERS, dtype=np.int64)
+    w = np.zeros(_LAYERS)
+    f = np.zeros(_LAYERS)
+    edge = previous = _ZIGGURAT_R
+    q = _ZIGGURAT_V / math.exp(-0.5 * edge * edge)
+    k[0] = int(edge / q * scale)
+    w[0] = q / scale
+    w[_LAYERS - 1] = edge / scale
+    f[0] = 1.0
+    f[_LAYERS - 1] = math.exp(-0.5 * edge * edge)
+    for i in range(_LAYERS - 2, 0, -1):
+        edge = math.sqrt(-2.0 * math.log(_ZIGGURAT_V / edge + math.exp(-0.5 * edge * edge)))
+        k[i + 1] = int(edge / previous * scale)
+        previous = edge
+        f[i] = math.exp(-0.5 * edge * edge)
+        w[i] = edge / scale
+    return k, w, f
+
+
+#: The tables for 23-bit abscissae (``k``, ``w``, ``f``).
+ZIGGURAT = ziggurat_tables()
+
+
+def spare_half_words(n_normals: int) -> int:
+    """Half-words drawn beyond one per normal for the ziggurat's rejections: ``n/16 + 256`` (a rejection,
+    1.5 % of the candidates, takes 1 to 3 more: about ``0.03 n`` are used, and the margin is 100 standard
+    deviations at N = 10⁵; past it the rare rejection falls back to ``rng.random()``)."""
+    return n_normals // 16 + 256
+
+
+def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
+    """Fill ``out`` (any shape, C-contiguous float64) with standard normals from ``rng`` (module docstring):
+    one block of ``ceil((n + spare)/2)`` raw words from its bit generator, turned into normals by
+    :func:`fill_standard_normals`. Returns ``out``."""
+    n = out.size
+    words = rng.bit_generator.random_raw((n + spare_half_words(n) + 1) // 2)
+    k, w, f = ZIGGURAT
+    fill_standard_normals(words, n, rng, k, w, f, out.reshape(-1))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Standard normals
+# ----------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _half_word(words: np.ndarray, index: int) -> int:
+    """32-bit half ``index`` of the word block: the low half of word ``index // 2`` first, then its high half."""
+    word = words[index >> 1]
+    if index & 1:
+        return np.int64(word >> np.uint64(32))
+    return np.int64(word & np.uint64(0xFFFFFFFF))
+
+
+@njit(cache=True, inline="always")
+def _next_uniform(words: np.ndarray, cursor: int, rng) -> tuple[float, int]:
+    """A uniform in [0, 1): ``(bits >> 8) 2⁻²⁴`` from the next spare half-word, or ``rng.random()`` once they
+    are used up; returns it and the advanced cursor."""
+    if cursor < 2 * words.size:
+        return (_half_word(words, cursor) >> 8) * (1.0 / 16777216.0), cursor + 1
+    return rng.random(), cursor
+
+
+@njit(cache=True, inline="always")
+def _next_bits(words: np.ndarray, cursor: int, rng) -> tuple[int, int]:
+    """The next spare half-word (32 bits), or ``floor(2³² rng.random())`` once they are used up."""
+    if cursor < 2 * words.size:
+        return _half_word(words, cursor), cursor + 1
+    return np.int64(rng.random() * 4294967296.0), cursor
+
+
+@njit(cache=True)
+def _normal_slow(bits: int, words: np.ndarray, cursor: int, rng, k: np.ndarray, w: np.ndarray,
+                 f: np.ndarray) -> tuple[float, int]:
+    """The ziggurat's rare path for a half-word not accepted at once (module docstring); the uniforms and
+    replacement half-words come from the spare ones at ``cursor``. Returns the normal and the new cursor."""
+    while True:
+        layer = bits & 0xFF
+        negative = (bits >> 8) & 1
+        abscissa = bits >> 9
+        x = abscissa * w[layer]
+        if abscissa < k[layer]:
+            return (-x if negative else x), cursor
+        if layer == 0:  # the tail beyond r
+            while True:
+                u1, cursor = _next_uniform(words, cursor, rng)
+                u2, cursor = _next_uniform(words, cursor, rng)
+                xi = -math.log1p(-u1) / _ZIGGURAT_R
+                if -2.0 * math.log1p(-u2) > xi * xi:
+                    x = _ZIGGURAT_R + xi
+                    return (-x if negative else x), cursor
+        u, cursor = _next_uniform(words, cursor, rng)
+        if f[layer] + u * (f[layer - 1] - f[layer]) < math.exp(-0.5 * x * x):
+            return (-x if negative else x), cursor
+        bits, cursor = _next_bits(words, cursor, rng)
+
+
+@njit(cache=True)
+def fill_standard_normals(words: np.ndarray, n: int, rng, k: np.ndarray, w: np.ndarray, f: np.ndarray,
+                          out: np.ndarray) -> None:
+    """``out[i]`` (1-D, ``n`` entries) = the ziggurat normal of half-word ``i`` of ``words``; the half-words from
+    ``n`` on are the spare ones the rejections use. Two passes: the branch-free fast path over every entry
+    (layer ``bits & 255``, sign bit 8, abscissa ``bits >> 9``: ``x = ± abscissa w_layer``), then the rejected
+    entries (``abscissa >= k_layer``) again by :func:`_normal_slow`."""
+    rejected = np.empty(n, dtype=np.uint8)
+    for i in range(n):
+        bits = _half_word(words, i)
+        layer = bits & 0xFF
+        abscissa = bits >> 9
+        sign = 1.0 - 2.0 * ((bits >> 8) & 1)
+        out[i] = sign * (abscissa * w[layer])
+        rejected[i] = abscissa >= k[layer]
+    cursor = n
+    for i in range(n):
+        if rejected[i]:
+            out[i], cursor = _normal_slow(_half_word(words, i), words, cursor, rng, k, w, f)
+
+
+# ----------------------------------------------------------------------------------------------
+# Prediction and the altimeter
+# ----------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _predict_particle(state: np.ndarray, out: np.ndarray, l: int, transition: np.ndarray, drift: np.ndarray,  # noqa: E741
+                      factor: np.ndarray, noise_rows: np.ndarray, down_ratio: float, ratio_column: int,
+                      normals: np.ndarray) -> None:
+    """``out[:, l] = A x_l + B u + ξ_l``: ``ξ_l[noise_rows[r]] = Σ_{c<=r} L[r, c] E[c, l]`` and, if
+    ``ratio_column >= 0``, ``ξ_l[2] = down_ratio · ξ_l[noise_rows[ratio_column]]``."""
+    for r in range(6):
+        total = drift[r]
+        for c in range(6):
+            total += transition[r, c] * state[c, l]
+        out[r, l] = total
+    for r in range(noise_rows.size):
+        xi = 0.0
+        for c in range(r + 1):  # L is lower triangular
+            xi += factor[r, c] * normals[c, l]
+        out[noise_rows[r], l] += xi
+        if r == ratio_column:
+            out[2, l] += down_ratio * xi
+
+
+@njit(cache=True)
+def predict(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, factor: np.ndarray,
+            noise_rows: np.ndarray, down_ratio: float, ratio_column: int, normals: np.ndarray,
+            out: np.ndarray) -> None:
+    """``out = A state + B u 1ᵀ + Ξ`` on the (6, N) cloud: ``Ξ[noise_rows] = L E`` with ``E`` (len(noise_rows), N)
+    standard normal and ``L`` lower triangular (``L Lᵀ = Q[noise_rows][:, noise_rows]``), the other rows 0, except,
+    if ``ratio_column >= 0``, ``Ξ[2] = down_ratio · Ξ[noise_rows[ratio_column]]`` (the marginalised down mean's
+    ``E[w_d | w_vd]``)."""
+    for l in range(state.shape[1]):  # noqa: E741
+        _predict_particle(state, out, l, transition, drift, factor, noise_rows, down_ratio, ratio_column, normals)
+
+
+@njit(cache=True, inline="always")
+def _weigh_particle(state: np.ndarray, l: int, height: float, reading: float, innovation_var: float,  # noqa: E741
+                    gain: float, marginal: bool, log_weights: np.ndarray, candidate: np.ndarray,
+                    means: np.ndarray) -> float:
+    """Candidate log weight ``c_l = log w_l - r²/(2S)``, ``r = y + d_l + h_l`` (``-inf`` for a NaN ``h_l``); with
+    ``marginal`` also ``means[l] = m_l - gain r`` (``m_l`` unchanged off the map). Returns ``c_l``."""
+    down = state[2, l]
+    residual = reading + down + height
+    if residual != residual:  # NaN terrain: off the map
+        value = -math.inf
+        if marginal:
+            means[l] = down
+    else:
+        value = log_weights[l] - 0.5 * residual * residual / innovation_var
+        if marginal:
+            means[l] = down - gain * residual
+    candidate[l] = value
+    return value
+
+
+@njit(cache=True)
+def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma: float, down_var: float,
+                   marginal: bool, log_weights: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
+    """The altimeter correction on given terrain heights ``h_l`` (NaN off the map); see :func:`_weigh_particle`,
+    with ``S = σ²`` (sampled ``d``) or ``S = P + σ²``, gain ``P/S`` (marginalised). Returns ``max_l c_l``."""
+    innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
+    gain = down_var / innovation_var if marginal else 0.0
+    peak = -math.inf
+    for l in range(state.shape[1]):  # noqa: E741
+        value = _weigh_particle(state, l, heights[l], reading, innovation_var, gain, marginal, log_weights,
+                                candidate, means)
+        if value > peak:
+            peak = value
+    return peak
+
+
+@njit(cache=True)
+def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, factor: np.ndarray,
+                               noise_rows: np.ndarray, down_ratio: float, ratio_column: int, do_predict: bool,
+                               normals: np.ndarray, coefficients: np.ndarray, grid: np.ndarray, reading: float,
+                               sigma: float, down_var: float, marginal: bool, log_weights: np.ndarray,
+                               out: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
+    """Fused :func:`predict` into ``out`` (if ``do_predict``; else ``out`` must already hold the cloud), the bicubic
+    terrain lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_value`) and
+    :func:`weigh_altitude`, one particle at a time. ``down_var`` is ``P`` after the prediction.
+    Returns ``max_l c_l``."""
+    innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
+    gain = down_var / innovation_var if marginal else 0.0
+    peak = -math.inf
+    for l in range(out.shape[1]):  # noqa: E741
+        if do_predict:
+            _predict_particle(state, out, l, transition, drift, factor, noise_rows, down_ratio, ratio_column,
+                              normals)
+        height = bicubic_value(coefficients, grid, out[0, l], out[1, l])
+        value = _weigh_particle(out, l, height, reading, innovation_var, gain, marginal, log_weights,
+                                candidate, means)
+        if value > peak:
+            peak = value
+    return peak
+
+
+# ----------------------------------------------------------------------------------------------
+# Weights, resampling, regularisation, moments, velocity
+# ----------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weights: np.ndarray) -> float:
+    """``e_l = exp(c_l - peak)`` (0 where ``c_l - peak < log(tiny) + log N``), ``w = e/Σe``,
+    ``log w_l = c_l - peak - log Σe``; returns ``ESS = (Σe)²/Σe²``."""
+    n = candidate.size
+    flush_below = LOG_SMALLEST_NORMAL + math.log(n)
+    total = 0.0
+    squares = 0.0
+    for l in range(n):  # noqa: E741
+        shifted = candidate[l] - peak
+        e = math.exp(shifted) if shifted >= flush_below else 0.0
+        weights[l] = e
+        total += e
+        squares += e * e
+    log_total = math.log(total)
+    for l in range(n):  # noqa: E741
+        weights[l] /= total
+        log_weights[l] = candidate[l] - peak - log_total
+    return total * total / squares
+
+
+@njit(cache=True)
+def systematic_ancestors(weights: np.ndarray, uniform: float, out: np.ndarray) -> None:
+    """Systematic resampling: ``out[k]`` = the ``i`` with ``C_{i-1} <= (k + U)/M < C_i``, ``M = out.size``,
+    ``C`` the cumulative weights divided by their sum, ``C_i = +inf`` from the last positive weight on (so no
+    zero-weight particle and no index ``>= N`` is ever chosen); the points are increasing, so one merge."""
+    n = weights.size
+    cumulative = np.empty(n)
+    running = 0.0
+    last_positive = 0
+    for i in range(n):
+        running += weights[i]
+        cumulative[i] = running
+        if weights[i] > 0.0:
+            last_positive = i
+    for i in range(n):
+        cumulative[i] /= running
+    for i in range(last_positive, n):
+        cumulative[i] = math.inf
+    m = out.size
+    i = 0
+    for j in range(m):
+        point = (j + uniform) / m
+        while cumulative[i] <= point:
+            i += 1
+        out[j] = i
+
+
+@njit(cache=True)
+def gather_and_jitter(state: np.ndarray, ancestors: np.ndarray, factor: np.ndarray, normals: np.ndarray,
+                      out: np.ndarray) -> None:
+    """``out[:, j] = state[:, a_j]``, then ``out[r, j] += Σ_c F[r, c] E[c, j]`` for ``r < q``, ``F`` (q, q) and ``E``
+    (q, M) standard normal (``q = 0``: a plain gather)."""
+    q = normals.shape[0]
+    for j in range(ancestors.size):
+        a = ancestors[j]
+        for r in range(6):
+            out[r, j] = state[r, a]
+        for r in range(q):
+            total = 0.0
+            for c in range(q):
+                total += factor[r, c] * normals[c, j]
+            out[r, j] += total
+
+
+@njit(cache=True)
+def weighted_moments(state: np.ndarray, weights: np.ndarray, rows: int, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``mean = Σ_l w_l x_l`` and ``cov = Σ_l w_l (x_l - mean)(x_l - mean)ᵀ`` over the first ``rows`` rows of the
+    (6, N) cloud (weights normalised); ``cov`` is exactly symmetric."""
+    n = state.shape[1]
+    for r in range(rows):
+        mean[r] = 0.0
+        for s in range(rows):
+            cov[r, s] = 0.0
+    for r in range(rows):
+        total = 0.0
+        for l in range(n):  # noqa: E741
+            total += weights[l] * state[r, l]
+        mean[r] = total
+    centred = np.empty(rows)
+    for l in range(n):  # noqa: E741
+        wl = weights[l]
+        for r in range(rows):
+            centred[r] = state[r, l] - mean[r]
+        for r in range(rows):
+            scaled = wl * centred[r]
+            for s in range(r + 1):
+                cov[r, s] += scaled * centred[s]
+    for r in range(rows):
+        for s in range(r):
+            cov[s, r] = cov[r, s]
+
+
+@njit(cache=True)
+def velocity_update(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
+                    normals: np.ndarray, out: np.ndarray) -> None:
+    """Ensemble Kalman step on the velocities: ``out = state`` except ``out[3 + r, l] = v_r,l + Σ_c G[r, c]
+    (y_c + (R^{1/2} ε_l)_c - v_c,l)``, ``G`` (3, 3) the gain's velocity rows, ``R^{1/2}`` the lower triangular
+    ``factor``, ``ε_l = normals[:, l]``."""
+    innovation = np.empty(3)
+    for l in range(state.shape[1]):  # noqa: E741
+        for c in range(3):
+            perturbation = 0.0
+            for j in range(c + 1):
+                perturbation += factor[c, j] * normals[j, l]
+            innovation[c] = reading[c] + perturbation - state[3 + c, l]
+        for r in range(3):
+            out[r, l] = state[r, l]
+            total = 0.0
+            for c in range(3):
+                total += gain[r, c] * innovation[c]
+            out[3 + r, l] = state[3 + r, l] + total
+
+
+# ----------------------------------------------------------------------------------------------
+# Compile (or load from the cache) before the first reading
+# ----------------------------------------------------------------------------------------------
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def warm_up(terrain=None) -> float:
+    """Run every kernel once on a few particles with the argument types the filters pass (the published cloud
+    and log weights read-only, the map's coefficients read-only), so that a flight's first reading never waits
+    for a compile; returns the wall time, s (a first start compiles, seconds; later starts load the cache)."""
+    start = time.perf_counter()
+    rng = np.random.default_rng(0)
+    n = 8
+    state = np.zeros((6, n))
+    state[0] = state[1] = np.linspace(0.0, 30.0, n)
+    state = _read_only(state)
+    out = np.empty((6, n))
+    log_w = _read_only(np.full(n, -math.log(n)))
+    weights = _read_only(np.full(n, 1.0 / n))
+    candidate, means, new_weights, new_log_w = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    if terrain is not None and hasattr(terrain, "bspline_coefficients"):
+        coefficients, grid = terrain.bspline_coefficients, grid_parameters(terrain)
+    else:
+        coefficients = _read_only(np.zeros((6, 6)))
+        grid = np.array([0.0, 30.0, 0.0, 30.0, 10.0, 10.0, 4.0, 4.0, math.nan])
+    transition, drift = np.eye(6), np.zeros(6)
+    for rows in (np.arange(6, dtype=np.int64), np.array([0, 1, 3, 4, 5], dtype=np.int64)):
+        normals = standard_normals(rng, np.empty((rows.size, n)))
+        predict(state, transition, drift, np.eye(rows.size), rows, 0.0, -1, normals, out)
+        for do_predict in (True, False):
+            predict_and_weigh_altitude(state, transition, drift, np.eye(rows.size), rows, 0.0, -1, do_predict,
+                                       normals, coefficients, grid, 100.0, 2.0, 1.0, rows.size == 5, log_w, out,
+                                       candidate, means)
+    peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
+    weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
+    ess = normalise(candidate, peak, new_weights, new_log_w)
+    ancestors = np.empty(n, dtype=np.int64)
+    systematic_ancestors(weights, 0.5, ancestors)
+    systematic_ancestors(new_weights, 0.5, ancestors)
+    for q in (0, 2, 3):
+        gather_and_jitter(state, ancestors, np.eye(max(q, 1)), standard_normals(rng, np.empty((q, n))), out)
+    mean, cov = np.empty(6), np.empty((6, 6))
+    for rows_used in (6, 2, 3):
+        weighted_moments(state, weights, rows_used, mean, cov)
+        weighted_moments(state, new_weights, rows_used, mean, cov)
+    velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)
+    elapsed = time.perf_counter() - start
+    logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)
+    return elapsed

@@ -1,0 +1,140 @@
+"""Compiled (numba) evaluation of the map's bicubic B-spline on structure-of-arrays points.
+
+The same surface as :meth:`terrain.TerrainMap.elevation` and :meth:`~terrain.TerrainMap.elevation_and_gradient`
+(module docstring of :mod:`terrain.terrain_map`): on the grid cell ``[x_i, x_{i+1}] x [y_j, y_{j+1}]`` with
+local coordinates ``u = (n - n_i)/h_n``, ``v = (e - e_j)/h_e``,
+
+.. math::
+
+    h_m(n, e) = \\sum_{a=0}^{3} \\sum_{b=0}^{3} w_a(u)\\, C_{i+a, j+b}\\, w_b(v),\\qquad
+    \\partial_n h_m = \\frac{1}{h_n} \\sum_{a,b} w'_a(u) C_{i+a,j+b} w_b(v),\\quad
+    \\partial_e h_m = \\frac{1}{h_e} \\sum_{a,b} w_a(u) C_{i+a,j+b} w'_b(v),
+
+``w(u) = ((1-u)³, 3u³ - 6u² + 4, -3u³ + 3u² + 3u + 1, u³)/6``, ``w'(u) = (-(1-u)², 3u² - 4u, -3u² + 2u + 1, u²)/2``,
+the cell index ``i = clip(floor((n - n_0)/h_n), 0, n_r - 2)`` and ``u = clip((n - n_0)/h_n - i, 0, 1)`` (and the
+same for the east axis). With a sea level ``s`` the value is ``max(h_m, s)`` and the gradient is 0 where
+``h_m < s``; outside the closed extent every output is NaN (so the filter gives such a particle weight 0).
+
+The arithmetic is the numpy path's up to the order of the sums (numpy contracts four-term rows pairwise,
+here each row is a left-to-right sum), so values agree to rounding: the weights are non-negative and sum
+to 1, so the value is a convex combination of 16 coefficients and each path's rounding error is below
+about ``8 ε max|C|`` (ε = 2.2e-16: 1e-12 m for coefficients of 500 m); see tests/terrain/test_spline_kernels.py.
+
+The map is passed as its coefficient array ``C`` (n_r + 2, n_c + 2) and a float64 vector of 9 grid
+parameters from :func:`grid_parameters`: ``(n_0, n_1, e_0, e_1, h_n, h_e, n_r, n_c, s)`` with ``s = NaN``
+for no sea level.
+
+Compiled with ``cache=True`` (once per install, loaded from ``__pycache__`` afterwards) and without
+``fastmath`` (which would let LLVM assume no NaN, and the off-map NaN is the contract).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["grid_parameters", "bicubic_value", "bicubic_value_and_gradient", "elevation", "elevation_and_gradient"]
+
+
+def grid_parameters(terrain) -> np.ndarray:
+    """``(n_0, n_1, e_0, e_1, h_n, h_e, n_r, n_c, s)`` (9,) float64 for a :class:`terrain.TerrainMap` (``s`` NaN
+    without a sea level): the map as the kernels take it, beside ``terrain.bspline_coefficients``."""
+    n0, n1, e0, e1 = terrain.extent
+    d_north, d_east = terrain.spacing_m
+    rows, cols = terrain.elevation_m.shape
+    sea = math.nan if terrain.sea_level_m is None else float(terrain.sea_level_m)
+    return np.array([n0, n1, e0, e1, d_north, d_east, rows, cols, sea], dtype=np.float64)
+
+
+@njit(cache=True, inline="always")
+def _weights(u: float) -> tuple[float, float, float, float]:
+    """``w(u) = ((1-u)³, 3u³ - 6u² + 4, -3u³ + 3u² + 3u + 1, u³)/6``."""
+    u2 = u * u
+    u3 = u2 * u
+    v = 1.0 - u
+    return v * v * v / 6.0, (3.0 * u3 - 6.0 * u2 + 4.0) / 6.0, (-3.0 * u3 + 3.0 * u2 + 3.0 * u + 1.0) / 6.0, u3 / 6.0
+
+
+@njit(cache=True, inline="always")
+def _weight_derivatives(u: float) -> tuple[float, float, float, float]:
+    """``w'(u) = (-(1-u)², 3u² - 4u, -3u² + 2u + 1, u²)/2``."""
+    u2 = u * u
+    v = 1.0 - u
+    return -v * v / 2.0, (3.0 * u2 - 4.0 * u) / 2.0, (-3.0 * u2 + 2.0 * u + 1.0) / 2.0, u2 / 2.0
+
+
+@njit(cache=True, inline="always")
+def _cell(x: float, x0: float, spacing: float, n_points: float) -> tuple[int, float]:
+    """Cell index ``i = clip(floor((x - x0)/h), 0, n - 2)`` and ``u = clip((x - x0)/h - i, 0, 1)``."""
+    s = (x - x0) / spacing
+    i = min(max(math.floor(s), 0.0), n_points - 2.0)
+    return int(i), min(max(s - i, 0.0), 1.0)
+
+
+@njit(cache=True)
+def bicubic_value(coefficients: np.ndarray, grid: np.ndarray, north: float, east: float) -> float:
+    """``h(n, e) = Σ_ab w_a(u) C[i+a, j+b] w_b(v)`` (``max(h, s)`` with a sea level), NaN outside the extent."""
+    if not (grid[0] <= north <= grid[1] and grid[2] <= east <= grid[3]):
+        return math.nan
+    i, u = _cell(north, grid[0], grid[4], grid[6])
+    j, v = _cell(east, grid[2], grid[5], grid[7])
+    wu = _weights(u)
+    wv = _weights(v)
+    value = 0.0
+    for a in range(4):
+        row = (coefficients[i + a, j] * wv[0] + coefficients[i + a, j + 1] * wv[1]
+               + coefficients[i + a, j + 2] * wv[2] + coefficients[i + a, j + 3] * wv[3])
+        value += wu[a] * row
+    sea = grid[8]
+    if sea == sea and value < sea:  # a sea level (not NaN) above the spline: the water surface
+        return sea
+    return value
+
+
+@njit(cache=True)
+def bicubic_value_and_gradient(coefficients: np.ndarray, grid: np.ndarray, north: float,
+                               east: float) -> tuple[float, float, float]:
+    """``(h, ∂h/∂n, ∂h/∂e)`` at one point (module docstring); NaN outside, gradient 0 over water."""
+    if not (grid[0] <= north <= grid[1] and grid[2] <= east <= grid[3]):
+        return math.nan, math.nan, math.nan
+    i, u = _cell(north, grid[0], grid[4], grid[6])
+    j, v = _cell(east, grid[2], grid[5], grid[7])
+    wu = _weights(u)
+    wv = _weights(v)
+    du = _weight_derivatives(u)
+    dv = _weight_derivatives(v)
+    value = 0.0
+    d_north = 0.0
+    d_east = 0.0
+    for a in range(4):
+        c0 = coefficients[i + a, j]
+        c1 = coefficients[i + a, j + 1]
+        c2 = coefficients[i + a, j + 2]
+        c3 = coefficients[i + a, j + 3]
+        row = c0 * wv[0] + c1 * wv[1] + c2 * wv[2] + c3 * wv[3]
+        row_east = c0 * dv[0] + c1 * dv[1] + c2 * dv[2] + c3 * dv[3]
+        value += wu[a] * row
+        d_north += du[a] * row
+        d_east += wu[a] * row_east
+    sea = grid[8]
+    if sea == sea and value < sea:
+        return sea, 0.0, 0.0
+    return value, d_north / grid[4], d_east / grid[5]
+
+
+@njit(cache=True)
+def elevation(coefficients: np.ndarray, grid: np.ndarray, north: np.ndarray, east: np.ndarray,
+              out: np.ndarray) -> None:
+    """``out[k] = h(north[k], east[k])`` (:func:`bicubic_value`) for 1-D arrays of one length."""
+    for k in range(north.size):
+        out[k] = bicubic_value(coefficients, grid, north[k], east[k])
+
+
+@njit(cache=True)
+def elevation_and_gradient(coefficients: np.ndarray, grid: np.ndarray, north: np.ndarray, east: np.ndarray,
+                           out: np.ndarray) -> None:
+    """``out[:, k] = (h, ∂h/∂n, ∂h/∂e)`` at ``(north[k], east[k])``; ``out`` is (3, K), one row per output."""
+    for k in range(north.size):
+        out[0, k], out[1, k], out[2, k] = bicubic_value_and_gradient(coefficients, grid, north[k], east[k])
