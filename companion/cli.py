@@ -100,6 +100,11 @@ def main(argv: list[str] | None = None) -> int:
             announce.say(f"loading map {mission.map.spec}")
             terrain = load_map(mission.resolve_map_path())
             rows, cols = terrain.elevation_m.shape
+            # Compile the filter's numba kernels now (the first start after an install, seconds; later starts load
+            # numba's cache), so that the first reading never waits for a compile under the lockstep timeout.
+            announce.say("compiling particle-filter kernels")
+            from dualnav.companion.filter_kernels import warm_up
+            warm_up(terrain)
             policy = args.policy or mission.policy.name
             announce.say(f"building {policy} for a {rows}x{cols} map")
             service = CompanionService(mission, terrain, link, log_dir=args.log_dir, resume=args.resume,

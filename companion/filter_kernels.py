@@ -50,7 +50,8 @@ from numba import njit
 
 from dualnav.terrain.spline_kernels import bicubic_value, grid_parameters
 
-__all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "weigh_altitude",
+__all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "noise_map",
+           "weigh_altitude",
            "predict_and_weigh_altitude", "normalise", "systematic_ancestors", "gather_and_jitter",
            "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL"]
 
@@ -122,7 +123,7 @@ def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, inline="always")
-def _half_word(words: np.ndarray, index: int) -> int:
+def _half_word(words: np.ndarray, index: int) -> np.int64:
     """32-bit half ``index`` of the word block: the low half of word ``index // 2`` first, then its high half."""
     word = words[index >> 1]
     if index & 1:
@@ -140,7 +141,7 @@ def _next_uniform(words: np.ndarray, cursor: int, rng) -> tuple[float, int]:
 
 
 @njit(cache=True, inline="always")
-def _next_bits(words: np.ndarray, cursor: int, rng) -> tuple[int, int]:
+def _next_bits(words: np.ndarray, cursor: int, rng) -> tuple[np.int64, int]:
     """The next spare half-word (32 bits), or ``floor(2³² rng.random())`` once they are used up."""
     if cursor < 2 * words.size:
         return _half_word(words, cursor), cursor + 1
@@ -148,7 +149,7 @@ def _next_bits(words: np.ndarray, cursor: int, rng) -> tuple[int, int]:
 
 
 @njit(cache=True)
-def _normal_slow(bits: int, words: np.ndarray, cursor: int, rng, k: np.ndarray, w: np.ndarray,
+def _normal_slow(bits: int | np.int64, words: np.ndarray, cursor: int, rng, k: np.ndarray, w: np.ndarray,
                  f: np.ndarray) -> tuple[float, int]:
     """The ziggurat's rare path for a half-word not accepted at once (module docstring); the uniforms and
     replacement half-words come from the spare ones at ``cursor``. Returns the normal and the new cursor."""
@@ -201,52 +202,54 @@ def fill_standard_normals(words: np.ndarray, n: int, rng, k: np.ndarray, w: np.n
 
 @njit(cache=True, inline="always")
 def _predict_particle(state: np.ndarray, out: np.ndarray, l: int, transition: np.ndarray, drift: np.ndarray,  # noqa: E741
-                      factor: np.ndarray, noise_rows: np.ndarray, down_ratio: float, ratio_column: int,
-                      normals: np.ndarray) -> None:
-    """``out[:, l] = A x_l + B u + ξ_l``: ``ξ_l[noise_rows[r]] = Σ_{c<=r} L[r, c] E[c, l]`` and, if
-    ``ratio_column >= 0``, ``ξ_l[2] = down_ratio · ξ_l[noise_rows[ratio_column]]``."""
+                      noise_map: np.ndarray, normals: np.ndarray) -> None:
+    """``out[:, l] = A x_l + B u + G ε_l`` with ``G`` = ``noise_map`` (6, q) and ``ε_l = normals[:, l]`` (q,)."""
+    x0, x1, x2, x3, x4, x5 = state[0, l], state[1, l], state[2, l], state[3, l], state[4, l], state[5, l]
+    q = normals.shape[0]
     for r in range(6):
-        total = drift[r]
-        for c in range(6):
-            total += transition[r, c] * state[c, l]
+        total = (drift[r] + transition[r, 0] * x0 + transition[r, 1] * x1 + transition[r, 2] * x2
+                 + transition[r, 3] * x3 + transition[r, 4] * x4 + transition[r, 5] * x5)
+        for c in range(q):
+            total += noise_map[r, c] * normals[c, l]
         out[r, l] = total
-    for r in range(noise_rows.size):
-        xi = 0.0
-        for c in range(r + 1):  # L is lower triangular
-            xi += factor[r, c] * normals[c, l]
-        out[noise_rows[r], l] += xi
-        if r == ratio_column:
-            out[2, l] += down_ratio * xi
 
 
 @njit(cache=True)
-def predict(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, factor: np.ndarray,
-            noise_rows: np.ndarray, down_ratio: float, ratio_column: int, normals: np.ndarray,
-            out: np.ndarray) -> None:
-    """``out = A state + B u 1ᵀ + Ξ`` on the (6, N) cloud: ``Ξ[noise_rows] = L E`` with ``E`` (len(noise_rows), N)
-    standard normal and ``L`` lower triangular (``L Lᵀ = Q[noise_rows][:, noise_rows]``), the other rows 0, except,
-    if ``ratio_column >= 0``, ``Ξ[2] = down_ratio · Ξ[noise_rows[ratio_column]]`` (the marginalised down mean's
-    ``E[w_d | w_vd]``)."""
+def predict(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
+            normals: np.ndarray, out: np.ndarray) -> None:
+    """``out = A state + B u 1ᵀ + G E`` on the (6, N) cloud, ``E`` (q, N) standard normal. ``G`` (6, q) places the
+    process-noise factor: ``G = S L`` with ``L Lᵀ = Q`` on the q rows that get noise and ``S`` the (6, q) selection of
+    those rows, plus, with the marginalised down position (``d`` not among them), the row
+    ``G[2] = (Q_dv/Q_vv) G[5]`` (the down mean's ``E[w_d | w_vd]``); see :func:`noise_map`."""
     for l in range(state.shape[1]):  # noqa: E741
-        _predict_particle(state, out, l, transition, drift, factor, noise_rows, down_ratio, ratio_column, normals)
+        _predict_particle(state, out, l, transition, drift, noise_map, normals)
+
+
+def noise_map(factor: np.ndarray, noise_rows: np.ndarray, down_ratio: float) -> np.ndarray:
+    """``G`` (6, q) of :func:`predict`: row ``noise_rows[i]`` is ``factor[i]`` (L, q x q); with ``2`` not a noise row,
+    row 2 is ``down_ratio`` times row 5 (0 for ``down_ratio = 0``)."""
+    g = np.zeros((6, noise_rows.size))
+    g[noise_rows] = factor
+    if 2 not in noise_rows:
+        g[2] = down_ratio * g[5]
+    return g
 
 
 @njit(cache=True, inline="always")
 def _weigh_particle(state: np.ndarray, l: int, height: float, reading: float, innovation_var: float,  # noqa: E741
                     gain: float, marginal: bool, log_weights: np.ndarray, candidate: np.ndarray,
                     means: np.ndarray) -> float:
-    """Candidate log weight ``c_l = log w_l - r²/(2S)``, ``r = y + d_l + h_l`` (``-inf`` for a NaN ``h_l``); with
-    ``marginal`` also ``means[l] = m_l - gain r`` (``m_l`` unchanged off the map). Returns ``c_l``."""
+    """Candidate log weight ``c_l = log w_l - r²/(2S)``, ``r = y + d_l + h_l`` (``-inf`` for a NaN ``h_l``), and
+    ``means[l] = m_l - gain r`` (``m_l`` unchanged off the map; the caller uses it only with the marginalised down,
+    and passes gain 0 otherwise: a flag tested inside the loop made it ten times slower, measured). Returns ``c_l``."""
     down = state[2, l]
     residual = reading + down + height
     if residual != residual:  # NaN terrain: off the map
         value = -math.inf
-        if marginal:
-            means[l] = down
+        means[l] = down
     else:
         value = log_weights[l] - 0.5 * residual * residual / innovation_var
-        if marginal:
-            means[l] = down - gain * residual
+        means[l] = down - gain * residual
     candidate[l] = value
     return value
 
@@ -268,12 +271,11 @@ def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma
 
 
 @njit(cache=True)
-def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, factor: np.ndarray,
-                               noise_rows: np.ndarray, down_ratio: float, ratio_column: int, do_predict: bool,
+def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
                                normals: np.ndarray, coefficients: np.ndarray, grid: np.ndarray, reading: float,
                                sigma: float, down_var: float, marginal: bool, log_weights: np.ndarray,
                                out: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
-    """Fused :func:`predict` into ``out`` (if ``do_predict``; else ``out`` must already hold the cloud), the bicubic
+    """Fused :func:`predict` into ``out`` (``A = I``, ``B u = 0``, ``G = 0`` copy the cloud exactly), the bicubic
     terrain lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_value`) and
     :func:`weigh_altitude`, one particle at a time. ``down_var`` is ``P`` after the prediction.
     Returns ``max_l c_l``."""
@@ -281,9 +283,7 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
     gain = down_var / innovation_var if marginal else 0.0
     peak = -math.inf
     for l in range(out.shape[1]):  # noqa: E741
-        if do_predict:
-            _predict_particle(state, out, l, transition, drift, factor, noise_rows, down_ratio, ratio_column,
-                              normals)
+        _predict_particle(state, out, l, transition, drift, noise_map, normals)
         height = bicubic_value(coefficients, grid, out[0, l], out[1, l])
         value = _weigh_particle(out, l, height, reading, innovation_var, gain, marginal, log_weights,
                                 candidate, means)
@@ -363,31 +363,54 @@ def gather_and_jitter(state: np.ndarray, ancestors: np.ndarray, factor: np.ndarr
 
 
 @njit(cache=True)
-def weighted_moments(state: np.ndarray, weights: np.ndarray, rows: int, mean: np.ndarray, cov: np.ndarray) -> None:
-    """``mean = Σ_l w_l x_l`` and ``cov = Σ_l w_l (x_l - mean)(x_l - mean)ᵀ`` over the first ``rows`` rows of the
-    (6, N) cloud (weights normalised); ``cov`` is exactly symmetric."""
+def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``mean = Σ_l w_l x_l`` (6,) and ``cov = Σ_l w_l (x_l - mean)(x_l - mean)ᵀ`` (6, 6) of the (6, N) cloud (weights
+    normalised), in two passes; the 21 sums are scalars (accumulating into ``cov`` itself, memory the compiler
+    cannot keep in registers, was three times slower, measured)."""
     n = state.shape[1]
-    for r in range(rows):
-        mean[r] = 0.0
-        for s in range(rows):
-            cov[r, s] = 0.0
-    for r in range(rows):
-        total = 0.0
-        for l in range(n):  # noqa: E741
-            total += weights[l] * state[r, l]
-        mean[r] = total
-    centred = np.empty(rows)
+    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
     for l in range(n):  # noqa: E741
         wl = weights[l]
-        for r in range(rows):
-            centred[r] = state[r, l] - mean[r]
-        for r in range(rows):
-            scaled = wl * centred[r]
-            for s in range(r + 1):
-                cov[r, s] += scaled * centred[s]
-    for r in range(rows):
-        for s in range(r):
-            cov[s, r] = cov[r, s]
+        m0 += wl * state[0, l]
+        m1 += wl * state[1, l]
+        m2 += wl * state[2, l]
+        m3 += wl * state[3, l]
+        m4 += wl * state[4, l]
+        m5 += wl * state[5, l]
+    c00 = c10 = c11 = c20 = c21 = c22 = c30 = c31 = c32 = c33 = 0.0
+    c40 = c41 = c42 = c43 = c44 = c50 = c51 = c52 = c53 = c54 = c55 = 0.0
+    for l in range(n):  # noqa: E741
+        wl = weights[l]
+        x0, x1, x2 = state[0, l] - m0, state[1, l] - m1, state[2, l] - m2
+        x3, x4, x5 = state[3, l] - m3, state[4, l] - m4, state[5, l] - m5
+        y0, y1, y2, y3, y4, y5 = wl * x0, wl * x1, wl * x2, wl * x3, wl * x4, wl * x5
+        c00 += y0 * x0
+        c10 += y1 * x0
+        c11 += y1 * x1
+        c20 += y2 * x0
+        c21 += y2 * x1
+        c22 += y2 * x2
+        c30 += y3 * x0
+        c31 += y3 * x1
+        c32 += y3 * x2
+        c33 += y3 * x3
+        c40 += y4 * x0
+        c41 += y4 * x1
+        c42 += y4 * x2
+        c43 += y4 * x3
+        c44 += y4 * x4
+        c50 += y5 * x0
+        c51 += y5 * x1
+        c52 += y5 * x2
+        c53 += y5 * x3
+        c54 += y5 * x4
+        c55 += y5 * x5
+    mean[0], mean[1], mean[2], mean[3], mean[4], mean[5] = m0, m1, m2, m3, m4, m5
+    lower = (c00, c10, c11, c20, c21, c22, c30, c31, c32, c33, c40, c41, c42, c43, c44,
+             c50, c51, c52, c53, c54, c55)  # row by row: (r, c) is entry r (r + 1)/2 + c
+    for r in range(6):
+        for c in range(r + 1):
+            cov[r, c] = cov[c, r] = lower[r * (r + 1) // 2 + c]
 
 
 @njit(cache=True)
@@ -443,11 +466,10 @@ def warm_up(terrain=None) -> float:
     transition, drift = np.eye(6), np.zeros(6)
     for rows in (np.arange(6, dtype=np.int64), np.array([0, 1, 3, 4, 5], dtype=np.int64)):
         normals = standard_normals(rng, np.empty((rows.size, n)))
-        predict(state, transition, drift, np.eye(rows.size), rows, 0.0, -1, normals, out)
-        for do_predict in (True, False):
-            predict_and_weigh_altitude(state, transition, drift, np.eye(rows.size), rows, 0.0, -1, do_predict,
-                                       normals, coefficients, grid, 100.0, 2.0, 1.0, rows.size == 5, log_w, out,
-                                       candidate, means)
+        g = noise_map(np.eye(rows.size), rows, 0.0)
+        predict(state, transition, drift, g, normals, out)
+        predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
+                                   rows.size == 5, log_w, out, candidate, means)
     peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
     weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
     ess = normalise(candidate, peak, new_weights, new_log_w)
@@ -457,9 +479,8 @@ def warm_up(terrain=None) -> float:
     for q in (0, 2, 3):
         gather_and_jitter(state, ancestors, np.eye(max(q, 1)), standard_normals(rng, np.empty((q, n))), out)
     mean, cov = np.empty(6), np.empty((6, 6))
-    for rows_used in (6, 2, 3):
-        weighted_moments(state, weights, rows_used, mean, cov)
-        weighted_moments(state, new_weights, rows_used, mean, cov)
+    weighted_moments(state, weights, mean, cov)
+    weighted_moments(state, new_weights, mean, cov)
     velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)
     elapsed = time.perf_counter() - start
     logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)

@@ -596,7 +596,7 @@ class ParticleFilter:
         """Weighted mean (6,) and covariance (6, 6) of the cloud (the kernel or the numpy reference)."""
         if self._compiled:
             mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
-            filter_kernels.weighted_moments(self._state, self._weights, STATE_DIM, mean, cov)
+            filter_kernels.weighted_moments(self._state, self._weights, mean, cov)
             return mean, cov
         return weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
 
@@ -656,29 +656,29 @@ class ParticleFilter:
         self._posterior = None
 
     def _prediction_terms(self, dt: float, u: np.ndarray) -> tuple:
-        """The compiled prediction's inputs over ``dt > 0``: ``A``, ``B u``, ``L`` with ``L Lᵀ = Q`` on the noise rows,
-        the ratio ``Q_dv/Q_vv`` and its column (-1 without the marginalised down), the standard normals
-        (rows, N), and the increment of the shared down variance ``Q_dd - Q_dv²/Q_vv`` (0 without it)."""
+        """The compiled prediction's inputs over ``dt > 0``: ``A``, ``B u``, the noise map ``G``
+        (:func:`companion.filter_kernels.noise_map`: ``L Lᵀ = Q`` on the noise rows and, with the marginalised down,
+        the down mean's ``Q_dv/Q_vv`` row), the standard normals (rows, N), and the increment
+        ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0 without it)."""
         transition, control = self.model.transition(dt)
         process_cov = self.model.process_noise_cov(dt)
         rows = self._noise_rows
         factor = psd_factor(process_cov[np.ix_(rows, rows)])
-        ratio, column, down_increment = 0.0, -1, 0.0
+        ratio, down_increment = 0.0, 0.0
         if self.marginalise_down:
             q_dd, q_dv, q_vv = process_cov[2, 2], process_cov[2, 5], process_cov[5, 5]
             ratio = q_dv / q_vv if q_vv > 0.0 else 0.0
-            column = int(np.flatnonzero(rows == 5)[0])
             down_increment = max(q_dd - ratio * q_dv, 0.0)
         normals = filter_kernels.standard_normals(self.rng, np.empty((rows.size, self.n_particles)))
-        return (np.ascontiguousarray(transition), np.ascontiguousarray(control @ u), factor, ratio, column, normals,
-                down_increment)
+        return (np.ascontiguousarray(transition), np.ascontiguousarray(control @ u),
+                filter_kernels.noise_map(factor, rows, ratio), normals, down_increment)
 
     def _predict_compiled(self, dt: float, u: np.ndarray) -> np.ndarray:
         """The prediction by :func:`companion.filter_kernels.predict` into a new (6, N) array (the shared down
         variance grows as in :meth:`predict`)."""
-        transition, drift, factor, ratio, column, normals, increment = self._prediction_terms(dt, u)
+        transition, drift, noise_map, normals, increment = self._prediction_terms(dt, u)
         out = np.empty((STATE_DIM, self.n_particles))
-        filter_kernels.predict(self._state, transition, drift, factor, self._noise_rows, ratio, column, normals, out)
+        filter_kernels.predict(self._state, transition, drift, noise_map, normals, out)
         self._down_var += increment
         return out
 
@@ -696,23 +696,19 @@ class ParticleFilter:
         candidate, means = np.empty(n), np.empty(n)
         marginal = self.marginalise_down
         if dt > 0.0:
-            transition, drift, factor, ratio, column, normals, increment = self._prediction_terms(dt, u)
+            transition, drift, noise_map, normals, increment = self._prediction_terms(dt, u)
             self._velocity_from_prior = False
             self._down_from_prior = False
-        else:
-            transition, drift, factor = np.eye(STATE_DIM), np.zeros(STATE_DIM), np.eye(self._noise_rows.size)
-            ratio, column, normals, increment = 0.0, -1, np.empty((self._noise_rows.size, 0)), 0.0
-            np.copyto(out, self._state)
+        else:  # no prediction: A = I, B u = 0, G = 0 reproduce the cloud exactly
+            transition, drift, increment = np.eye(STATE_DIM), np.zeros(STATE_DIM), 0.0
+            noise_map, normals = np.zeros((STATE_DIM, 1)), np.zeros((1, n))
         predicted_var = self._down_var + increment
         if self._spline is not None:
             peak = filter_kernels.predict_and_weigh_altitude(
-                self._state, transition, drift, factor, self._noise_rows, ratio, column, dt > 0.0, normals,
-                self._spline[0], self._spline[1], reading, sigma, predicted_var, marginal, self._log_weights, out,
-                candidate, means)
+                self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
+                sigma, predicted_var, marginal, self._log_weights, out, candidate, means)
         else:
-            if dt > 0.0:
-                filter_kernels.predict(self._state, transition, drift, factor, self._noise_rows, ratio, column,
-                                       normals, out)
+            filter_kernels.predict(self._state, transition, drift, noise_map, normals, out)
             heights = np.ascontiguousarray(self.altimeter.terrain_height(out[0], out[1]))
             peak = filter_kernels.weigh_altitude(out, heights, reading, sigma, predicted_var, marginal,
                                                  self._log_weights, candidate, means)
@@ -939,8 +935,9 @@ class ParticleFilter:
             jd = self._jitter_dim
             workspace = (self._workspace[0][:jd], self._workspace[1][:jd])
             if self._compiled:
-                position_cov = np.empty((jd, jd))
-                filter_kernels.weighted_moments(self._state, weights, jd, np.empty(jd), position_cov)
+                full_cov = np.empty((STATE_DIM, STATE_DIM))
+                filter_kernels.weighted_moments(self._state, weights, np.empty(STATE_DIM), full_cov)
+                position_cov = full_cov[:jd, :jd]
             else:
                 _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)
         if acquiring:

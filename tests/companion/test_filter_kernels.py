@@ -1,0 +1,136 @@
+"""The compiled filter kernels (companion/filter_kernels.py) against the numpy reference.
+
+Exact where the arithmetic is the same (the systematic ancestors: the same cumulative sums and points), to rounding
+where only the order of operations differs (weights and ESS: a handful of roundings per entry, so a relative
+``16 ε`` bound), statistically where the random stream differs (the ziggurat normals: moments of 10⁶ draws within
+5 standard errors, so a false failure has probability below 1e-6 per moment), and the whole filter against the
+Kalman reference in tests/companion/test_particle_filter.py (which runs the default, compiled path).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from dualnav.companion import filter_kernels as fk
+from dualnav.companion.particle_filter import ParticleFilter, weighted_mean_and_covariance
+from dualnav.companion.plant_model import PlantModel
+from dualnav.companion.resampling import effective_sample_size, normalise_log_weights, systematic_resample
+from dualnav.terrain import load_map
+
+EPS = np.finfo(float).eps
+
+
+def test_ziggurat_normals_have_standard_moments():
+    """Mean 0, variance 1, skewness 0, kurtosis 3 of 10⁶ draws, each within 5 standard errors
+    (``sqrt(m_2k - m_k²)/sqrt(n)``: 1, sqrt(2), sqrt(15), sqrt(96) over sqrt(n)), and the tail beyond 4."""
+    n = 1_000_000
+    x = fk.standard_normals(np.random.default_rng(1), np.empty(n))
+    se = 1.0 / math.sqrt(n)
+    assert abs(x.mean()) < 5 * se
+    assert abs(np.mean(x**2) - 1.0) < 5 * math.sqrt(2.0) * se
+    assert abs(np.mean(x**3)) < 5 * math.sqrt(15.0) * se
+    assert abs(np.mean(x**4) - 3.0) < 5 * math.sqrt(96.0) * se
+    tail = np.mean(np.abs(x) > 4.0)  # 6.33e-5: 63 expected, Poisson sd 8
+    assert abs(tail - 6.334e-5) < 5 * math.sqrt(6.334e-5 / n)
+
+
+def test_same_seed_gives_the_same_normals_and_the_generator_moves_on():
+    a = fk.standard_normals(np.random.default_rng(7), np.empty((5, 1000)))
+    b = fk.standard_normals(np.random.default_rng(7), np.empty((5, 1000)))
+    np.testing.assert_array_equal(a, b)
+    rng = np.random.default_rng(7)
+    first = fk.standard_normals(rng, np.empty(1000)).copy()
+    assert not np.array_equal(first, fk.standard_normals(rng, np.empty(1000)))
+
+
+def test_normalise_matches_the_numpy_weights_and_ess():
+    rng = np.random.default_rng(2)
+    candidate = -0.5 * rng.standard_normal(5000) ** 2 * 40.0
+    candidate[::7] = -np.inf  # off the map
+    peak = float(np.max(candidate))
+    weights, log_weights = np.empty(5000), np.empty(5000)
+    ess = fk.normalise(candidate, peak, weights, log_weights)
+    want_w, want_log = normalise_log_weights(candidate)
+    np.testing.assert_allclose(weights, want_w, rtol=16 * EPS, atol=0.0)
+    np.testing.assert_allclose(log_weights[np.isfinite(want_log)], want_log[np.isfinite(want_log)],
+                               rtol=16 * EPS, atol=16 * EPS)
+    assert np.all(weights[::7] == 0.0) and np.all(log_weights[::7] == -np.inf)
+    assert ess == pytest.approx(effective_sample_size(want_w), rel=16 * EPS * 5000)
+
+
+@pytest.mark.parametrize("n_out", [3000, 5000, 8000])
+def test_systematic_ancestors_are_the_numpy_ones_exactly(n_out):
+    rng = np.random.default_rng(3)
+    weights = rng.random(5000) ** 8
+    weights[-10:] = 0.0  # trailing zeros are never chosen
+    weights /= weights.sum()
+    ancestors = np.empty(n_out, dtype=np.int64)
+    fk.systematic_ancestors(weights, np.random.default_rng(4).random(), ancestors)
+    np.testing.assert_array_equal(ancestors, systematic_resample(weights, np.random.default_rng(4), n_out))
+    assert ancestors.max() < 4990
+
+
+def test_weighted_moments_match_numpy():
+    """The two-pass sums against numpy's; relative ``N ε`` is the classic bound for a sum of N terms."""
+    rng = np.random.default_rng(5)
+    state = np.ascontiguousarray(rng.standard_normal((6, 2000)) * [[300], [300], [20], [1], [1], [1]] + 1e4)
+    weights = rng.random(2000)
+    weights /= weights.sum()
+    mean, cov = np.empty(6), np.empty((6, 6))
+    fk.weighted_moments(state, weights, mean, cov)
+    want_mean, want_cov = weighted_mean_and_covariance(state.T, weights)
+    np.testing.assert_allclose(mean, want_mean, rtol=2000 * EPS)
+    np.testing.assert_allclose(cov, want_cov, rtol=1e-10, atol=2000 * EPS * np.abs(want_cov).max())
+    np.testing.assert_array_equal(cov, cov.T)
+
+
+def test_off_map_particles_get_weight_exactly_zero_on_the_spline_path():
+    terrain = load_map("jacksboro")
+    n0, n1, e0, e1 = terrain.extent
+    mean = np.array([n1 - 50.0, 0.5 * (e0 + e1), -float(terrain.elevation(n1 - 50.0, 0.5 * (e0 + e1))) - 300.0,
+                     0, 0, 0])
+    pf = ParticleFilter(PlantModel(), terrain, 4000, mean, [200.0, 50.0, 5.0, 0.1, 0.1, 0.1],
+                        np.random.default_rng(0), resample_threshold=0.0)
+    posterior = pf.update_altitude(0.1, 300.0, np.zeros(3))
+    off = ~terrain.contains(posterior.particles[:, 0], posterior.particles[:, 1])
+    assert off.sum() > 100
+    assert np.all(posterior.weights[off] == 0.0) and np.all(posterior.weights[~off] > 0.0)
+    assert np.isfinite(posterior.mean).all()
+
+
+def _run(kernels: str, seed: int, terrain, n=3000):
+    n0, n1, e0, e1 = terrain.extent
+    centre = (0.5 * (n0 + n1), 0.5 * (e0 + e1))
+    truth = np.array([*centre, -float(terrain.elevation(*centre)) - 500.0, 5.0, 5.0, 0.0])
+    pf = ParticleFilter(PlantModel(), terrain, n, truth, [300.0, 300.0, 20.0, 1.0, 1.0, 1.0],
+                        np.random.default_rng(seed), sigma_alt_m=2.0, kernels=kernels, n_acquisition=2 * n)
+    model = PlantModel()
+    state = truth.copy()
+    for k in range(1, 41):
+        state = model.predict_mean(state, np.zeros(3), 0.1)
+        reading = -state[2] - float(terrain.elevation(state[0], state[1]))
+        pf.update_altitude(0.1 * k, reading, np.zeros(3))
+        posterior = pf.update_velocity(0.1 * k, state[3:], 0.01 * np.eye(3), np.zeros(3))
+    return pf, posterior, state
+
+
+def test_compiled_filter_is_reproducible_and_agrees_with_the_numpy_one():
+    """Same seed, same cloud (bit for bit) on the compiled path; and both paths localise on the real map: their
+    estimates agree within the posterior spread (the streams differ, so only statistically)."""
+    terrain = load_map("jacksboro")
+    a, pa, truth = _run("numba", 11, terrain)
+    b, _, _ = _run("numba", 11, terrain)
+    np.testing.assert_array_equal(a.particles, b.particles)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    assert a.n_resamples > 0
+    _, pn, _ = _run("numpy", 11, terrain)
+    for posterior in (pa, pn):
+        spread = np.sqrt(np.diag(posterior.cov)[:2])
+        assert np.all(np.abs(posterior.mean[:2] - truth[:2]) < 5 * spread + 5.0)
+
+
+def test_unknown_kernels_are_refused():
+    with pytest.raises(ValueError, match="kernels"):
+        ParticleFilter(PlantModel(), load_map("jacksboro"), 10, np.zeros(6), np.ones(6), np.random.default_rng(0),
+                       kernels="fortran")
