@@ -40,7 +40,10 @@ The three filters, exactly:
     always-computed summary, still less work than our full covariance). Its ``numba``-compiled
     resampler is compiled before timing starts.
 ``ours-as-flown`` (for information; not comparable with ``particles``):
-    the mission defaults (``missions/schema.py`` ``FilterSpec``): ``marginalise_down=True``,
+    the flown ``ParticleFilter`` on its default compiled kernels (``kernels="numba"``,
+    ``companion/filter_kernels.py``), compiled before the timing starts; ``ours-as-flown-numpy`` is the
+    same filter on its numpy reference path (``kernels="numpy"``), for the kernels' speed-up.
+    Both: the mission defaults (``missions/schema.py`` ``FilterSpec``): ``marginalise_down=True``,
     ``regularise=True``, ``jitter_cap=16``, systematic resampling at
     ``ESS < N/2``, and per step ``update_altitude(t, ...)`` then ``update_velocity(t, ...)`` (same
     time stamp, as ``sim/flight.py`` sends them; the second prediction is a no-op).
@@ -92,6 +95,7 @@ import numpy as np  # noqa: E402
 from cpu_pinning import pin_to_cpu  # noqa: E402
 
 from dualnav.companion.bootstrap_filter import BootstrapFilter  # noqa: E402
+from dualnav.companion.filter_kernels import warm_up  # noqa: E402
 from dualnav.companion.observation_models import AltimeterModel  # noqa: E402
 from dualnav.companion.particle_filter import ParticleFilter  # noqa: E402
 from dualnav.companion.plant_model import PlantModel  # noqa: E402
@@ -220,14 +224,15 @@ def _summary(label: str, n_particles: int, step_ms, cpu_ms, resampled, mean, tru
 class OurFilter:
     """``BootstrapFilter`` or the flown ``ParticleFilter``; ``step(k)`` is one cycle (see the module docstring)."""
 
-    def __init__(self, terrain, model: PlantModel, flight: dict, n_particles: int, seed: int, as_flown: bool):
-        self.label = "ours-as-flown" if as_flown else "ours-bootstrap"
+    def __init__(self, terrain, model: PlantModel, flight: dict, n_particles: int, seed: int, as_flown: bool,
+                 kernels: str = "numba"):
+        self.label = ("ours-as-flown" + ("" if kernels == "numba" else f"-{kernels}")) if as_flown else "ours-bootstrap"
         self.terrain, self.flight, self.n_particles = terrain, flight, n_particles
         self.seed, self.as_flown = seed, as_flown
         rng = np.random.default_rng(seed)
         if as_flown:
             self.pf = ParticleFilter(model, terrain, n_particles, flight["truth"][0], PRIOR_STD, rng,
-                                     sigma_alt_m=SIGMA_ALT_M, marginalise_down=True)
+                                     sigma_alt_m=SIGMA_ALT_M, marginalise_down=True, kernels=kernels)
         else:
             self.pf = BootstrapFilter(model, AltimeterModel(terrain, SIGMA_ALT_M), n_particles, flight["truth"][0],
                                       PRIOR_STD, rng, resample_threshold=0.5, resampling="systematic")
@@ -428,7 +433,7 @@ def format_tables(rows: list[dict], ratios: list[dict], map_name: str, setup: st
 
 def _targets(rows: list[dict], ratios: list[dict]) -> str:
     lines = ["targets:"]
-    for label in ("ours-bootstrap", "ours-as-flown"):
+    for label in ("ours-bootstrap", "ours-as-flown", "ours-as-flown-numpy"):
         row = next((r for r in rows if r["filter"] == label and r["n_particles"] == TARGET_N), None)
         if row is not None:
             verdict = "met" if row["median_ms"] <= TARGET_MS else "NOT met"
@@ -460,6 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     load_start = load_average()
     terrain = load_map(arguments.map)
     model = PlantModel()
+    logger.info("filter kernels compiled or loaded in %.2f s", warm_up(terrain))
     counts = list(arguments.n)
     if arguments.million and LARGE_N not in counts:
         counts.append(LARGE_N)
@@ -477,7 +483,8 @@ def main(argv: list[str] | None = None) -> int:
             filters += [ParticlesFilter(terrain, model, flight, n_particles, moments=False),
                         ParticlesFilter(terrain, model, flight, n_particles, moments=True)]
         if not arguments.no_as_flown:
-            filters.append(OurFilter(terrain, model, flight, n_particles, arguments.seed, as_flown=True))
+            filters += [OurFilter(terrain, model, flight, n_particles, arguments.seed, as_flown=True),
+                        OurFilter(terrain, model, flight, n_particles, arguments.seed, as_flown=True, kernels="numpy")]
         these = run_interleaved(filters, flight, arguments.warmup)
         rows += these
         by_label = {row["filter"]: row for row in these}
