@@ -48,11 +48,11 @@ import time
 import numpy as np
 from numba import njit
 
-from dualnav.terrain.spline_kernels import bicubic_value, grid_parameters
+from dualnav.terrain.spline_kernels import bicubic_point, grid_parameters
 
 __all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "noise_map",
-           "weigh_altitude",
-           "predict_and_weigh_altitude", "normalise", "systematic_ancestors", "gather_and_jitter",
+           "weigh_altitude", "BLOCK", "signed_tables", "ZIGGURAT_SIGNED",
+           "predict_and_weigh_altitude", "normalise", "normalise_and_moments", "systematic_ancestors", "gather_and_jitter",
            "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL"]
 
 logger = logging.getLogger(__name__)
@@ -106,6 +106,17 @@ def spare_half_words(n_normals: int) -> int:
     return n_normals // 16 + 256
 
 
+def signed_tables(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fast path's tables indexed by the low 9 bits of a half-word (layer ``b & 255``, sign bit 8):
+    ``k_s[b & 511] = k_{b & 255}`` and ``w_s[b & 511] = ±w_{b & 255}`` (minus with the sign bit set), so that
+    ``x = (b >> 9) w_s[b & 511]`` is the signed normal in one look-up and one product."""
+    return np.concatenate([k, k]), np.concatenate([w, -w])
+
+
+#: :func:`signed_tables` of :data:`ZIGGURAT` (``k_s``, ``w_s``).
+ZIGGURAT_SIGNED = signed_tables(ZIGGURAT[0], ZIGGURAT[1])
+
+
 def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
     """Fill ``out`` (any shape, C-contiguous float64) with standard normals from ``rng`` (module docstring):
     one block of ``ceil((n + spare)/2)`` raw words from its bit generator, turned into normals by
@@ -113,7 +124,7 @@ def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
     n = out.size
     words = rng.bit_generator.random_raw((n + spare_half_words(n) + 1) // 2)
     k, w, f = ZIGGURAT
-    fill_standard_normals(words, n, rng, k, w, f, out.reshape(-1))
+    fill_standard_normals(words, n, rng, k, w, f, ZIGGURAT_SIGNED[0], ZIGGURAT_SIGNED[1], out.reshape(-1))
     return out
 
 
@@ -174,25 +185,42 @@ def _normal_slow(bits: int | np.int64, words: np.ndarray, cursor: int, rng, k: n
         bits, cursor = _next_bits(words, cursor, rng)
 
 
+@njit(cache=True, inline="always")
+def _fast_normal(bits: np.int64, signed_k: np.ndarray, signed_w: np.ndarray) -> tuple[float, bool]:
+    """The ziggurat's fast path for one half-word: ``(± (b >> 9) w_layer, accepted)``, accepted when the
+    abscissa ``b >> 9`` is below ``k_layer`` (:func:`signed_tables`)."""
+    abscissa = bits >> 9
+    return abscissa * signed_w[bits & 0x1FF], abscissa < signed_k[bits & 0x1FF]
+
+
 @njit(cache=True)
 def fill_standard_normals(words: np.ndarray, n: int, rng, k: np.ndarray, w: np.ndarray, f: np.ndarray,
-                          out: np.ndarray) -> None:
-    """``out[i]`` (1-D, ``n`` entries) = the ziggurat normal of half-word ``i`` of ``words``; the half-words from
-    ``n`` on are the spare ones the rejections use. Two passes: the branch-free fast path over every entry
-    (layer ``bits & 255``, sign bit 8, abscissa ``bits >> 9``: ``x = ± abscissa w_layer``), then the rejected
-    entries (``abscissa >= k_layer``) again by :func:`_normal_slow`."""
-    rejected = np.empty(n, dtype=np.uint8)
-    for i in range(n):
-        bits = _half_word(words, i)
-        layer = bits & 0xFF
-        abscissa = bits >> 9
-        sign = 1.0 - 2.0 * ((bits >> 8) & 1)
-        out[i] = sign * (abscissa * w[layer])
-        rejected[i] = abscissa >= k[layer]
+                          signed_k: np.ndarray, signed_w: np.ndarray, out: np.ndarray) -> None:
+    """``out[i]`` (1-D, ``n`` entries) = the ziggurat normal of half-word ``i`` of ``words`` (half-word ``2m`` the
+    low half of word ``m``, ``2m + 1`` its high half); the half-words from ``n`` on are the spare ones the
+    rejections use, in the order of the rejected entries. One pass over the words, two normals each: the fast
+    path (:func:`_fast_normal`) and, for the 1.2 % not accepted at once, :func:`_normal_slow` in place (a
+    per-half-word branch on ``i & 1`` and a second pass over a byte mask of the rejections, as before, took
+    twice as long, measured)."""
     cursor = n
-    for i in range(n):
-        if rejected[i]:
-            out[i], cursor = _normal_slow(_half_word(words, i), words, cursor, rng, k, w, f)
+    for m in range(n >> 1):
+        word = words[m]
+        low = np.int64(word & np.uint64(0xFFFFFFFF))
+        high = np.int64(word >> np.uint64(32))
+        x, accepted = _fast_normal(low, signed_k, signed_w)
+        if not accepted:
+            x, cursor = _normal_slow(low, words, cursor, rng, k, w, f)
+        out[2 * m] = x
+        x, accepted = _fast_normal(high, signed_k, signed_w)
+        if not accepted:
+            x, cursor = _normal_slow(high, words, cursor, rng, k, w, f)
+        out[2 * m + 1] = x
+    if n & 1:
+        low = np.int64(words[n >> 1] & np.uint64(0xFFFFFFFF))
+        x, accepted = _fast_normal(low, signed_k, signed_w)
+        if not accepted:
+            x, cursor = _normal_slow(low, words, cursor, rng, k, w, f)
+        out[n - 1] = x
 
 
 # ----------------------------------------------------------------------------------------------
@@ -200,18 +228,38 @@ def fill_standard_normals(words: np.ndarray, n: int, rng, k: np.ndarray, w: np.n
 # ----------------------------------------------------------------------------------------------
 
 
+#: Particles per block of the blocked kernels: the block's rows (the cloud's six, the prediction's six, the
+#: normals') stay in the 32 KiB level-1 cache between the steps that read them.
+BLOCK = 256
+
+
 @njit(cache=True, inline="always")
-def _predict_particle(state: np.ndarray, out: np.ndarray, l: int, transition: np.ndarray, drift: np.ndarray,  # noqa: E741
-                      noise_map: np.ndarray, normals: np.ndarray) -> None:
-    """``out[:, l] = A x_l + B u + G ε_l`` with ``G`` = ``noise_map`` (6, q) and ``ε_l = normals[:, l]`` (q,)."""
-    x0, x1, x2, x3, x4, x5 = state[0, l], state[1, l], state[2, l], state[3, l], state[4, l], state[5, l]
-    q = normals.shape[0]
+def _predict_block(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
+                   normals: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
+    """``out[r, l] = (B u)_r + Σ_c A[r, c] x_c,l + Σ_c G[r, c] ε_c,l`` for ``start <= l < stop``, row by row, one
+    term at a time over the block (``out[r] += a x_c``: a loop over the block's row slices, which LLVM vectorises;
+    indexed as ``out[r, l]`` on the whole arrays it did not, measured),
+    skipping the terms whose coefficient is exactly 0 (the plant's ``A`` has 9 of 36, its ``G`` 5 or 6 of
+    30 or 36: skipping ``0 · x`` changes no value, the cloud and the normals being finite). The terms are added
+    in the order ``B u``, ``A`` by column, ``G`` by column."""
+    m = stop - start
     for r in range(6):
-        total = (drift[r] + transition[r, 0] * x0 + transition[r, 1] * x1 + transition[r, 2] * x2
-                 + transition[r, 3] * x3 + transition[r, 4] * x4 + transition[r, 5] * x5)
-        for c in range(q):
-            total += noise_map[r, c] * normals[c, l]
-        out[r, l] = total
+        row = out[r, start:stop]
+        d = drift[r]
+        for l in range(m):  # noqa: E741
+            row[l] = d
+        for c in range(6):
+            a = transition[r, c]
+            if a != 0.0:
+                x = state[c, start:stop]
+                for l in range(m):  # noqa: E741
+                    row[l] += a * x[l]
+        for c in range(normals.shape[0]):
+            g = noise_map[r, c]
+            if g != 0.0:
+                e = normals[c, start:stop]
+                for l in range(m):  # noqa: E741
+                    row[l] += g * e[l]
 
 
 @njit(cache=True)
@@ -220,9 +268,11 @@ def predict(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_
     """``out = A state + B u 1ᵀ + G E`` on the (6, N) cloud, ``E`` (q, N) standard normal. ``G`` (6, q) places the
     process-noise factor: ``G = S L`` with ``L Lᵀ = Q`` on the q rows that get noise and ``S`` the (6, q) selection of
     those rows, plus, with the marginalised down position (``d`` not among them), the row
-    ``G[2] = (Q_dv/Q_vv) G[5]`` (the down mean's ``E[w_d | w_vd]``); see :func:`noise_map`."""
-    for l in range(state.shape[1]):  # noqa: E741
-        _predict_particle(state, out, l, transition, drift, noise_map, normals)
+    ``G[2] = (Q_dv/Q_vv) G[5]`` (the down mean's ``E[w_d | w_vd]``); see :func:`noise_map`. By blocks of
+    :data:`BLOCK` particles (:func:`_predict_block`)."""
+    n = state.shape[1]
+    for start in range(0, n, BLOCK):
+        _predict_block(state, transition, drift, noise_map, normals, out, start, min(start + BLOCK, n))
 
 
 def noise_map(factor: np.ndarray, noise_rows: np.ndarray, down_ratio: float) -> np.ndarray:
@@ -237,8 +287,7 @@ def noise_map(factor: np.ndarray, noise_rows: np.ndarray, down_ratio: float) -> 
 
 @njit(cache=True, inline="always")
 def _weigh_particle(state: np.ndarray, l: int, height: float, reading: float, innovation_var: float,  # noqa: E741
-                    gain: float, marginal: bool, log_weights: np.ndarray, candidate: np.ndarray,
-                    means: np.ndarray) -> float:
+                    gain: float, log_weights: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
     """Candidate log weight ``c_l = log w_l - r²/(2S)``, ``r = y + d_l + h_l`` (``-inf`` for a NaN ``h_l``), and
     ``means[l] = m_l - gain r`` (``m_l`` unchanged off the map; the caller uses it only with the marginalised down,
     and passes gain 0 otherwise: a flag tested inside the loop made it ten times slower, measured). Returns ``c_l``."""
@@ -263,8 +312,7 @@ def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma
     gain = down_var / innovation_var if marginal else 0.0
     peak = -math.inf
     for l in range(state.shape[1]):  # noqa: E741
-        value = _weigh_particle(state, l, heights[l], reading, innovation_var, gain, marginal, log_weights,
-                                candidate, means)
+        value = _weigh_particle(state, l, heights[l], reading, innovation_var, gain, log_weights, candidate, means)
         if value > peak:
             peak = value
     return peak
@@ -275,20 +323,31 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
                                normals: np.ndarray, coefficients: np.ndarray, grid: np.ndarray, reading: float,
                                sigma: float, down_var: float, marginal: bool, log_weights: np.ndarray,
                                out: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
-    """Fused :func:`predict` into ``out`` (``A = I``, ``B u = 0``, ``G = 0`` copy the cloud exactly), the bicubic
-    terrain lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_value`) and
-    :func:`weigh_altitude`, one particle at a time. ``down_var`` is ``P`` after the prediction.
-    Returns ``max_l c_l``."""
+    """:func:`predict` into ``out`` (``A = I``, ``B u = 0``, ``G = 0`` copy the cloud exactly), the bicubic terrain
+    lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_point`) and :func:`weigh_altitude`, block
+    by block (:data:`BLOCK` particles: the prediction of a block, vectorised, then its lookups and weights while
+    its rows are in the level-1 cache). ``down_var`` is ``P`` after the prediction. Returns ``max_l c_l``.
+
+    Fused particle by particle instead (the first version) it was slower than its three parts in sequence:
+    the prediction's inner loop over the q noise columns has a run-time trip count, so LLVM neither unrolled it
+    nor vectorised across particles (without ``fastmath`` a sum is a serial chain of adds), the bicubic was a
+    call (not inlined into the larger loop body), and the body spilled registers; measured 8 ms against
+    2.7 + 3.1 + 0.15 ms at N = 10⁵."""
     innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
     gain = down_var / innovation_var if marginal else 0.0
     peak = -math.inf
-    for l in range(out.shape[1]):  # noqa: E741
-        _predict_particle(state, out, l, transition, drift, noise_map, normals)
-        height = bicubic_value(coefficients, grid, out[0, l], out[1, l])
-        value = _weigh_particle(out, l, height, reading, innovation_var, gain, marginal, log_weights,
-                                candidate, means)
-        if value > peak:
-            peak = value
+    n = out.shape[1]
+    n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
+    last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
+    for start in range(0, n, BLOCK):
+        stop = min(start + BLOCK, n)
+        _predict_block(state, transition, drift, noise_map, normals, out, start, stop)
+        for l in range(start, stop):  # noqa: E741
+            height = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
+                                   out[0, l], out[1, l])
+            value = _weigh_particle(out, l, height, reading, innovation_var, gain, log_weights, candidate, means)
+            if value > peak:
+                peak = value
     return peak
 
 
@@ -315,6 +374,39 @@ def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weigh
     for l in range(n):  # noqa: E741
         weights[l] /= total
         log_weights[l] = candidate[l] - peak - log_total
+    return total * total / squares
+
+
+@njit(cache=True)
+def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray, weights: np.ndarray,
+                          log_weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:
+    """:func:`normalise` and :func:`weighted_moments` of ``state`` under the new weights, with the mean's sums
+    ``Σ_l e_l x_l`` taken in the pass that computes the ``e_l`` (``m = Σ e_l x_l / Σ e``: one pass over the cloud
+    fewer); the covariance is the second pass of :func:`weighted_moments`. Returns the ESS."""
+    n = candidate.size
+    flush_below = LOG_SMALLEST_NORMAL + math.log(n)
+    total = 0.0
+    squares = 0.0
+    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
+    for l in range(n):  # noqa: E741
+        shifted = candidate[l] - peak
+        e = math.exp(shifted) if shifted >= flush_below else 0.0
+        weights[l] = e
+        total += e
+        squares += e * e
+        m0 += e * state[0, l]
+        m1 += e * state[1, l]
+        m2 += e * state[2, l]
+        m3 += e * state[3, l]
+        m4 += e * state[4, l]
+        m5 += e * state[5, l]
+    log_total = math.log(total)
+    for l in range(n):  # noqa: E741
+        weights[l] /= total
+        log_weights[l] = candidate[l] - peak - log_total
+    mean[0], mean[1], mean[2] = m0 / total, m1 / total, m2 / total
+    mean[3], mean[4], mean[5] = m3 / total, m4 / total, m5 / total
+    _weighted_covariance(state, weights, mean, cov)
     return total * total / squares
 
 
@@ -362,21 +454,12 @@ def gather_and_jitter(state: np.ndarray, ancestors: np.ndarray, factor: np.ndarr
             out[r, j] += total
 
 
-@njit(cache=True)
-def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
-    """``mean = Σ_l w_l x_l`` (6,) and ``cov = Σ_l w_l (x_l - mean)(x_l - mean)ᵀ`` (6, 6) of the (6, N) cloud (weights
-    normalised), in two passes; the 21 sums are scalars (accumulating into ``cov`` itself, memory the compiler
-    cannot keep in registers, was three times slower, measured)."""
+@njit(cache=True, inline="always")
+def _weighted_covariance(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``cov = Σ_l w_l (x_l - m)(x_l - m)ᵀ`` (6, 6) about the given ``mean``; the 21 sums are scalars (accumulating
+    into ``cov`` itself, memory the compiler cannot keep in registers, was three times slower, measured)."""
     n = state.shape[1]
-    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
-    for l in range(n):  # noqa: E741
-        wl = weights[l]
-        m0 += wl * state[0, l]
-        m1 += wl * state[1, l]
-        m2 += wl * state[2, l]
-        m3 += wl * state[3, l]
-        m4 += wl * state[4, l]
-        m5 += wl * state[5, l]
+    m0, m1, m2, m3, m4, m5 = mean[0], mean[1], mean[2], mean[3], mean[4], mean[5]
     c00 = c10 = c11 = c20 = c21 = c22 = c30 = c31 = c32 = c33 = 0.0
     c40 = c41 = c42 = c43 = c44 = c50 = c51 = c52 = c53 = c54 = c55 = 0.0
     for l in range(n):  # noqa: E741
@@ -405,7 +488,6 @@ def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, c
         c53 += y5 * x3
         c54 += y5 * x4
         c55 += y5 * x5
-    mean[0], mean[1], mean[2], mean[3], mean[4], mean[5] = m0, m1, m2, m3, m4, m5
     lower = (c00, c10, c11, c20, c21, c22, c30, c31, c32, c33, c40, c41, c42, c43, c44,
              c50, c51, c52, c53, c54, c55)  # row by row: (r, c) is entry r (r + 1)/2 + c
     for r in range(6):
@@ -414,24 +496,49 @@ def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, c
 
 
 @njit(cache=True)
+def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``mean = Σ_l w_l x_l`` (6,) and ``cov = Σ_l w_l (x_l - mean)(x_l - mean)ᵀ`` (6, 6) of the (6, N) cloud (weights
+    normalised), in two passes (:func:`_weighted_covariance` the second)."""
+    n = state.shape[1]
+    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
+    for l in range(n):  # noqa: E741
+        wl = weights[l]
+        m0 += wl * state[0, l]
+        m1 += wl * state[1, l]
+        m2 += wl * state[2, l]
+        m3 += wl * state[3, l]
+        m4 += wl * state[4, l]
+        m5 += wl * state[5, l]
+    mean[0], mean[1], mean[2], mean[3], mean[4], mean[5] = m0, m1, m2, m3, m4, m5
+    _weighted_covariance(state, weights, mean, cov)
+
+
+@njit(cache=True)
 def velocity_update(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
                     normals: np.ndarray, out: np.ndarray) -> None:
     """Ensemble Kalman step on the velocities: ``out = state`` except ``out[3 + r, l] = v_r,l + Σ_c G[r, c]
     (y_c + (R^{1/2} ε_l)_c - v_c,l)``, ``G`` (3, 3) the gain's velocity rows, ``R^{1/2}`` the lower triangular
-    ``factor``, ``ε_l = normals[:, l]``."""
-    innovation = np.empty(3)
-    for l in range(state.shape[1]):  # noqa: E741
-        for c in range(3):
-            perturbation = 0.0
-            for j in range(c + 1):
-                perturbation += factor[c, j] * normals[j, l]
-            innovation[c] = reading[c] + perturbation - state[3 + c, l]
-        for r in range(3):
+    ``factor``, ``ε_l = normals[:, l]``. The 9 + 6 coefficients are scalars before the loop (read from the
+    arrays inside it, they were reloaded for every particle: the compiler cannot rule out that ``out`` is
+    one of them), so the loop over particles vectorises."""
+    g00, g01, g02 = gain[0, 0], gain[0, 1], gain[0, 2]
+    g10, g11, g12 = gain[1, 0], gain[1, 1], gain[1, 2]
+    g20, g21, g22 = gain[2, 0], gain[2, 1], gain[2, 2]
+    f00, f10, f11, f20, f21, f22 = factor[0, 0], factor[1, 0], factor[1, 1], factor[2, 0], factor[2, 1], factor[2, 2]
+    y0, y1, y2 = reading[0], reading[1], reading[2]
+    n = state.shape[1]
+    for r in range(3):
+        for l in range(n):  # noqa: E741
             out[r, l] = state[r, l]
-            total = 0.0
-            for c in range(3):
-                total += gain[r, c] * innovation[c]
-            out[3 + r, l] = state[3 + r, l] + total
+    for l in range(n):  # noqa: E741
+        e0, e1, e2 = normals[0, l], normals[1, l], normals[2, l]
+        v0, v1, v2 = state[3, l], state[4, l], state[5, l]
+        i0 = y0 + f00 * e0 - v0
+        i1 = y1 + (f10 * e0 + f11 * e1) - v1
+        i2 = y2 + (f20 * e0 + f21 * e1 + f22 * e2) - v2
+        out[3, l] = v0 + (g00 * i0 + g01 * i1 + g02 * i2)
+        out[4, l] = v1 + (g10 * i0 + g11 * i1 + g12 * i2)
+        out[5, l] = v2 + (g20 * i0 + g21 * i1 + g22 * i2)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -472,13 +579,15 @@ def warm_up(terrain=None) -> float:
                                    rows.size == 5, log_w, out, candidate, means)
     peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
     weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
+    mean, cov = np.empty(6), np.empty((6, 6))
+    for cloud in (state, out):
+        normalise_and_moments(candidate, peak, cloud, new_weights, new_log_w, mean, cov)
     ess = normalise(candidate, peak, new_weights, new_log_w)
     ancestors = np.empty(n, dtype=np.int64)
     systematic_ancestors(weights, 0.5, ancestors)
     systematic_ancestors(new_weights, 0.5, ancestors)
     for q in (0, 2, 3):
         gather_and_jitter(state, ancestors, np.eye(max(q, 1)), standard_normals(rng, np.empty((q, n))), out)
-    mean, cov = np.empty(6), np.empty((6, 6))
     weighted_moments(state, weights, mean, cov)
     weighted_moments(state, new_weights, mean, cov)
     velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)

@@ -16,9 +16,9 @@ same for the east axis). With a sea level ``s`` the value is ``max(h_m, s)`` and
 ``h_m < s``; outside the closed extent every output is NaN (so the filter gives such a particle weight 0).
 
 The arithmetic is the numpy path's up to the order of the sums (numpy contracts four-term rows pairwise,
-here each row is a left-to-right sum), so values agree to rounding: the weights are non-negative and sum
-to 1, so the value is a convex combination of 16 coefficients and each path's rounding error is below
-about ``8 ε max|C|`` (ε = 2.2e-16: 1e-12 m for coefficients of 500 m); see tests/terrain/test_spline_kernels.py.
+here each row is a left-to-right sum over the weights times 6, and the total is multiplied by ``1/36``), so
+values agree to rounding: the weights are non-negative and sum to 1, so the value is a convex combination of 16
+coefficients and each path's rounding error is below about ``8 ε max|C|`` (``+ 2 ε |h|`` for the ``1/36``) (ε = 2.2e-16: 1e-12 m for coefficients of 500 m); see tests/terrain/test_spline_kernels.py.
 
 The map is passed as its coefficient array ``C`` (n_r + 2, n_c + 2) and a float64 vector of 9 grid
 parameters from :func:`grid_parameters`: ``(n_0, n_1, e_0, e_1, h_n, h_e, n_r, n_c, s)`` with ``s = NaN``
@@ -35,7 +35,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["grid_parameters", "bicubic_value", "bicubic_value_and_gradient", "elevation", "elevation_and_gradient"]
+__all__ = ["grid_parameters", "bicubic_value", "bicubic_point", "bicubic_value_and_gradient", "elevation", "elevation_and_gradient"]
 
 
 def grid_parameters(terrain) -> np.ndarray:
@@ -73,24 +73,64 @@ def _cell(x: float, x0: float, spacing: float, n_points: float) -> tuple[int, fl
     return int(i), min(max(s - i, 0.0), 1.0)
 
 
-@njit(cache=True)
-def bicubic_value(coefficients: np.ndarray, grid: np.ndarray, north: float, east: float) -> float:
-    """``h(n, e) = Σ_ab w_a(u) C[i+a, j+b] w_b(v)`` (``max(h, s)`` with a sea level), NaN outside the extent."""
-    if not (grid[0] <= north <= grid[1] and grid[2] <= east <= grid[3]):
+@njit(cache=True, inline="always")
+def _axis(s: float, last_cell: float) -> tuple[float, float]:
+    """``(i, u)`` of :func:`_cell` as floats from the scaled coordinate ``s = (x - x0)/h``, the clips written as
+    compares: the form the inner loop of :func:`bicubic_value` uses."""
+    i = math.floor(s)
+    i = 0.0 if i < 0.0 else i
+    i = last_cell if i > last_cell else i
+    u = s - i
+    u = 0.0 if u < 0.0 else u
+    u = 1.0 if u > 1.0 else u
+    return i, u
+
+
+@njit(cache=True, inline="always")
+def bicubic_point(coefficients: np.ndarray, n0: float, n1: float, e0: float, e1: float, d_north: float,
+                  d_east: float, last_row: float, last_col: float, sea: float, north: float, east: float) -> float:
+    """:func:`bicubic_value` with the grid parameters as scalars (the loops read them once, before the loop:
+    read from ``grid`` at every point, the lookup took 40 % longer, measured: the compiler cannot rule out
+    that the output array is ``grid`` and reloads it after every store). ``last_row = n_r - 2``,
+    ``last_col = n_c - 2`` are the last cells.
+
+    Evaluated as ``(Σ_a 6w_a(u) Σ_b C[i+a, j+b] 6w_b(v)) · (1/36)``: the weights without their ``1/6``
+    (``6w(u) = ((1-u)³, 3u³ - 6u² + 4, -3u³ + 3u² + 3u + 1, u³)``; without ``fastmath`` a ``/ 6.0`` stays a
+    division, and eight per point were a third of its time, measured) and one product by the rounded
+    ``1/36`` at the end (two more roundings, relative: the bound of the module docstring grows by ``2 ε |h|``).
+    ``u`` comes from ``s = (n - n_0)/h_n`` as on the numpy path (so the same ``u``), and ``v`` alike."""
+    if not (n0 <= north <= n1 and e0 <= east <= e1):
         return math.nan
-    i, u = _cell(north, grid[0], grid[4], grid[6])
-    j, v = _cell(east, grid[2], grid[5], grid[7])
-    wu = _weights(u)
-    wv = _weights(v)
-    value = 0.0
-    for a in range(4):
-        row = (coefficients[i + a, j] * wv[0] + coefficients[i + a, j + 1] * wv[1]
-               + coefficients[i + a, j + 2] * wv[2] + coefficients[i + a, j + 3] * wv[3])
-        value += wu[a] * row
-    sea = grid[8]
-    if sea == sea and value < sea:  # a sea level (not NaN) above the spline: the water surface
+    fi, u = _axis((north - n0) / d_north, last_row)
+    fj, v = _axis((east - e0) / d_east, last_col)
+    i, j = int(fi), int(fj)
+    u2 = u * u
+    u3 = u2 * u
+    um = 1.0 - u
+    a0, a1, a2, a3 = um * um * um, 3.0 * u3 - 6.0 * u2 + 4.0, -3.0 * u3 + 3.0 * u2 + 3.0 * u + 1.0, u3
+    v2 = v * v
+    v3 = v2 * v
+    vm = 1.0 - v
+    b0, b1, b2, b3 = vm * vm * vm, 3.0 * v3 - 6.0 * v2 + 4.0, -3.0 * v3 + 3.0 * v2 + 3.0 * v + 1.0, v3
+    r0 = coefficients[i, j] * b0 + coefficients[i, j + 1] * b1 + coefficients[i, j + 2] * b2 + coefficients[i, j + 3] * b3
+    r1 = (coefficients[i + 1, j] * b0 + coefficients[i + 1, j + 1] * b1 + coefficients[i + 1, j + 2] * b2
+          + coefficients[i + 1, j + 3] * b3)
+    r2 = (coefficients[i + 2, j] * b0 + coefficients[i + 2, j + 1] * b1 + coefficients[i + 2, j + 2] * b2
+          + coefficients[i + 2, j + 3] * b3)
+    r3 = (coefficients[i + 3, j] * b0 + coefficients[i + 3, j + 1] * b1 + coefficients[i + 3, j + 2] * b2
+          + coefficients[i + 3, j + 3] * b3)
+    value = (a0 * r0 + a1 * r1 + a2 * r2 + a3 * r3) * (1.0 / 36.0)
+    if value < sea:  # a sea level above the spline: the water surface (never true for sea = NaN: no sea level)
         return sea
     return value
+
+
+@njit(cache=True, inline="always")
+def bicubic_value(coefficients: np.ndarray, grid: np.ndarray, north: float, east: float) -> float:
+    """``h(n, e) = Σ_ab w_a(u) C[i+a, j+b] w_b(v)`` (``max(h, s)`` with a sea level), NaN outside the extent;
+    :func:`bicubic_point` on the 9 grid parameters."""
+    return bicubic_point(coefficients, grid[0], grid[1], grid[2], grid[3], grid[4], grid[5], grid[6] - 2.0,
+                         grid[7] - 2.0, grid[8], north, east)
 
 
 @njit(cache=True)
@@ -128,8 +168,10 @@ def bicubic_value_and_gradient(coefficients: np.ndarray, grid: np.ndarray, north
 def elevation(coefficients: np.ndarray, grid: np.ndarray, north: np.ndarray, east: np.ndarray,
               out: np.ndarray) -> None:
     """``out[k] = h(north[k], east[k])`` (:func:`bicubic_value`) for 1-D arrays of one length."""
+    n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
+    last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
     for k in range(north.size):
-        out[k] = bicubic_value(coefficients, grid, north[k], east[k])
+        out[k] = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea, north[k], east[k])
 
 
 @njit(cache=True)
