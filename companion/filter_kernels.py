@@ -377,36 +377,85 @@ def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weigh
     return total * total / squares
 
 
+@njit(cache=True, inline="always")
+def _shifted_moments(sums: tuple, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``mean = s + δ``, ``cov = S₂/E - δ δᵀ`` with ``δ = S₁/E`` from the shifted sums ``S₁ = Σ e_l (x_l - s)`` (6) and
+    ``S₂ = Σ e_l (x_l - s)(x_l - s)ᵀ`` (21, lower triangle row by row), ``E = Σ e_l`` (see :func:`normalise_and_moments`)."""
+    d0, d1, d2, d3, d4, d5 = (sums[0] / total, sums[1] / total, sums[2] / total, sums[3] / total, sums[4] / total,
+                              sums[5] / total)
+    delta = (d0, d1, d2, d3, d4, d5)
+    for r in range(6):
+        mean[r] = shift[r] + delta[r]
+    k = 6
+    for r in range(6):
+        for c in range(r + 1):
+            cov[r, c] = cov[c, r] = sums[k] / total - delta[r] * delta[c]
+            k += 1
+
+
 @njit(cache=True)
-def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray, weights: np.ndarray,
-                          log_weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:
-    """:func:`normalise` and :func:`weighted_moments` of ``state`` under the new weights, with the mean's sums
-    ``Σ_l e_l x_l`` taken in the pass that computes the ``e_l`` (``m = Σ e_l x_l / Σ e``: one pass over the cloud
-    fewer); the covariance is the second pass of :func:`weighted_moments`. Returns the ESS."""
+def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray, shift: np.ndarray,
+                          weights: np.ndarray, log_weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:
+    """:func:`normalise` and the moments of ``state`` under the new weights in the same pass over the cloud, about a
+    shift ``s`` (6,) near the mean (the caller's predicted mean): with ``e_l = exp(c_l - peak)``, ``E = Σ e_l``,
+    ``δ = Σ e_l (x_l - s)/E``, the mean is ``s + δ`` and the covariance ``Σ e_l (x_l - s)(x_l - s)ᵀ/E - δ δᵀ``
+    (the same quantities as :func:`weighted_moments`; the shifted sums lose only ``ε |δ|²`` to the subtraction,
+    negligible while ``|δ|`` is of the order of the spread: a shift anywhere inside the cloud will do). Two passes:
+    the exponentials and their sums, then the normalisation with the 27 moment sums (one pass over the cloud
+    instead of the two of :func:`weighted_moments`). Not the exponentials in the moments' pass: ``exp`` is a
+    call, and every call spills the live sums (no vector register survives a call), measured 25 % slower.
+    Returns the ESS."""
     n = candidate.size
     flush_below = LOG_SMALLEST_NORMAL + math.log(n)
     total = 0.0
     squares = 0.0
-    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
     for l in range(n):  # noqa: E741
         shifted = candidate[l] - peak
         e = math.exp(shifted) if shifted >= flush_below else 0.0
         weights[l] = e
         total += e
         squares += e * e
-        m0 += e * state[0, l]
-        m1 += e * state[1, l]
-        m2 += e * state[2, l]
-        m3 += e * state[3, l]
-        m4 += e * state[4, l]
-        m5 += e * state[5, l]
     log_total = math.log(total)
+    s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
+    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
+    c00 = c10 = c11 = c20 = c21 = c22 = c30 = c31 = c32 = c33 = 0.0
+    c40 = c41 = c42 = c43 = c44 = c50 = c51 = c52 = c53 = c54 = c55 = 0.0
     for l in range(n):  # noqa: E741
-        weights[l] /= total
+        e = weights[l]
+        weights[l] = e / total
         log_weights[l] = candidate[l] - peak - log_total
-    mean[0], mean[1], mean[2] = m0 / total, m1 / total, m2 / total
-    mean[3], mean[4], mean[5] = m3 / total, m4 / total, m5 / total
-    _weighted_covariance(state, weights, mean, cov)
+        x0, x1, x2 = state[0, l] - s0, state[1, l] - s1, state[2, l] - s2
+        x3, x4, x5 = state[3, l] - s3, state[4, l] - s4, state[5, l] - s5
+        y0, y1, y2, y3, y4, y5 = e * x0, e * x1, e * x2, e * x3, e * x4, e * x5
+        m0 += y0
+        m1 += y1
+        m2 += y2
+        m3 += y3
+        m4 += y4
+        m5 += y5
+        c00 += y0 * x0
+        c10 += y1 * x0
+        c11 += y1 * x1
+        c20 += y2 * x0
+        c21 += y2 * x1
+        c22 += y2 * x2
+        c30 += y3 * x0
+        c31 += y3 * x1
+        c32 += y3 * x2
+        c33 += y3 * x3
+        c40 += y4 * x0
+        c41 += y4 * x1
+        c42 += y4 * x2
+        c43 += y4 * x3
+        c44 += y4 * x4
+        c50 += y5 * x0
+        c51 += y5 * x1
+        c52 += y5 * x2
+        c53 += y5 * x3
+        c54 += y5 * x4
+        c55 += y5 * x5
+    _shifted_moments((m0, m1, m2, m3, m4, m5, c00, c10, c11, c20, c21, c22, c30, c31, c32, c33, c40, c41, c42, c43,
+                      c44, c50, c51, c52, c53, c54, c55), total, shift, mean, cov)
     return total * total / squares
 
 
@@ -581,7 +630,7 @@ def warm_up(terrain=None) -> float:
     weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
     mean, cov = np.empty(6), np.empty((6, 6))
     for cloud in (state, out):
-        normalise_and_moments(candidate, peak, cloud, new_weights, new_log_w, mean, cov)
+        normalise_and_moments(candidate, peak, cloud, np.zeros(6), new_weights, new_log_w, mean, cov)
     ess = normalise(candidate, peak, new_weights, new_log_w)
     ancestors = np.empty(n, dtype=np.int64)
     systematic_ancestors(weights, 0.5, ancestors)
@@ -591,6 +640,7 @@ def warm_up(terrain=None) -> float:
     weighted_moments(state, weights, mean, cov)
     weighted_moments(state, new_weights, mean, cov)
     velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)
+
     elapsed = time.perf_counter() - start
     logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)
     return elapsed

@@ -449,6 +449,7 @@ class ParticleFilter:
         n = self.n_particles
         self._noise = np.empty((STATE_DIM, n))  # scratch: prediction noise
         self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))  # scratch: moments
+        self._moment_cache: tuple | None = None  # (state, weights, mean, cov): _remember_moments
         self._draw_from(mean, std)
         self._posterior: Posterior | None = None
 
@@ -595,10 +596,30 @@ class ParticleFilter:
     def _moments(self) -> tuple[np.ndarray, np.ndarray]:
         """Weighted mean (6,) and covariance (6, 6) of the cloud (the kernel or the numpy reference)."""
         if self._compiled:
+            cached = self._moment_cache
+            if cached is not None and cached[0] is self._state and cached[1] is self._weights:
+                return cached[2], cached[3]
             mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
             filter_kernels.weighted_moments(self._state, self._weights, mean, cov)
+            self._remember_moments(self._state, self._weights, mean, cov)
             return mean, cov
         return weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+
+    def _predicted_mean(self, transition: np.ndarray, drift: np.ndarray) -> np.ndarray:
+        """``A m + B u`` from the moments of the current cloud if they are known (the shift of
+        :func:`companion.filter_kernels.normalise_and_moments`: any point inside the cloud will do), else the first
+        particle."""
+        cached = self._moment_cache
+        if cached is not None and cached[0] is self._state:
+            return transition @ cached[2] + drift
+        return np.ascontiguousarray(self._state[:, 0])
+
+    def _remember_moments(self, state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+        """Keep the moments of the (published, never modified) ``state`` under ``weights``, keyed by the two
+        arrays themselves: a later :meth:`_moments` of the same pair (the summary after an altimeter
+        correction, then the velocity update's gain at the same time stamp) does not recompute them.
+        The arrays are made read-only (the published mean and covariance are these objects)."""
+        self._moment_cache = (state, weights, _read_only(mean), _read_only(cov))
 
     def _summarise(self, resampled: bool, ess: float) -> Posterior:
         mean, cov = self._moments()
@@ -703,6 +724,7 @@ class ParticleFilter:
             transition, drift, increment = np.eye(STATE_DIM), np.zeros(STATE_DIM), 0.0
             noise_map, normals = np.zeros((STATE_DIM, 1)), np.zeros((1, n))
         predicted_var = self._down_var + increment
+        shift = self._predicted_mean(transition, drift)
         if self._spline is not None:
             peak = filter_kernels.predict_and_weigh_altitude(
                 self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
@@ -723,7 +745,10 @@ class ParticleFilter:
             self._down_var = predicted_var * sigma * sigma / (predicted_var + sigma * sigma)
         self._state = _read_only(out)
         weights, log_weights = np.empty(n), np.empty(n)
-        ess = filter_kernels.normalise(candidate, peak, weights, log_weights)
+        mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
+        ess = filter_kernels.normalise_and_moments(candidate, peak, out, shift, weights, log_weights, mean, cov)
+        _read_only(weights)
+        self._remember_moments(self._state, weights, mean, cov)
         return self._accept(weights, log_weights, ess)
 
     # -- corrections -----------------------------------------------------------------------------
@@ -935,8 +960,12 @@ class ParticleFilter:
             jd = self._jitter_dim
             workspace = (self._workspace[0][:jd], self._workspace[1][:jd])
             if self._compiled:
-                full_cov = np.empty((STATE_DIM, STATE_DIM))
-                filter_kernels.weighted_moments(self._state, weights, np.empty(STATE_DIM), full_cov)
+                cached = self._moment_cache
+                if cached is not None and cached[0] is self._state and cached[1] is weights:
+                    full_cov = cached[3]
+                else:
+                    full_cov = np.empty((STATE_DIM, STATE_DIM))
+                    filter_kernels.weighted_moments(self._state, weights, np.empty(STATE_DIM), full_cov)
                 position_cov = full_cov[:jd, :jd]
             else:
                 _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)

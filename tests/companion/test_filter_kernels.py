@@ -134,3 +134,30 @@ def test_unknown_kernels_are_refused():
     with pytest.raises(ValueError, match="kernels"):
         ParticleFilter(PlantModel(), load_map("jacksboro"), 10, np.zeros(6), np.ones(6), np.random.default_rng(0),
                        kernels="fortran")
+
+
+def test_normalise_and_moments_match_numpy():
+    """The weights as :func:`normalise` (to rounding, the same relative ``16 ε``), and the moments about a shift
+    ``s`` 100 m and 1 m/s off the mean against numpy's two-pass ones: each shifted sum of N terms carries a relative
+    ``N ε`` of ``Σ w |x - s|²`` (the covariance plus ``δ δᵀ``, ``δ = m - s``), and the subtraction of ``δ δᵀ`` one ``ε``
+    more of it, so the bound on entry (r, c) is ``2 N ε sqrt((P_rr + δ_r²)(P_cc + δ_c²))``."""
+    rng = np.random.default_rng(6)
+    n = 5000
+    state = np.ascontiguousarray(rng.standard_normal((6, n)) * [[300], [300], [20], [1], [1], [1]] + 1e4)
+    candidate = -0.5 * rng.standard_normal(n) ** 2 * 4.0
+    candidate[::11] = -np.inf
+    peak = float(np.max(candidate))
+    want_w, want_log = normalise_log_weights(candidate)
+    want_mean, want_cov = weighted_mean_and_covariance(state.T, want_w)
+    shift = want_mean + np.array([100.0, -100.0, 30.0, 1.0, -1.0, 0.5])
+    weights, log_weights, mean, cov = np.empty(n), np.empty(n), np.empty(6), np.empty((6, 6))
+    ess = fk.normalise_and_moments(candidate, peak, state, shift, weights, log_weights, mean, cov)
+    np.testing.assert_allclose(weights, want_w, rtol=16 * EPS, atol=0.0)
+    finite = np.isfinite(want_log)
+    np.testing.assert_allclose(log_weights[finite], want_log[finite], rtol=16 * EPS, atol=16 * EPS)
+    assert ess == pytest.approx(effective_sample_size(want_w), rel=16 * EPS * n)
+    delta = want_mean - shift
+    spread = np.sqrt(np.diag(want_cov) + delta**2)
+    np.testing.assert_allclose(mean, want_mean, rtol=0.0, atol=2 * n * EPS * np.max(np.abs(state)))
+    assert np.all(np.abs(cov - want_cov) <= 2 * n * EPS * np.outer(spread, spread))
+    np.testing.assert_array_equal(cov, cov.T)
