@@ -115,9 +115,9 @@ class BootstrapFilter:
         transition, control = self.model.transition(dt)
         factor = np.linalg.cholesky(self.model.process_noise_cov(dt))
         if self._compiled:
-            terms = self._prediction_terms(transition, control, factor, u_ned)
+            a, drift, noise_map, normals = self._prediction_terms(transition, control, factor, u_ned)
             predicted = np.empty((STATE_DIM, self.n_particles))
-            filter_kernels.predict(self._cloud, *terms, predicted)
+            filter_kernels.predict(self._cloud, a, drift, noise_map, normals, predicted)
             self._cloud = predicted
             self._moments = None
             self.time_s = float(to_time_s)
@@ -162,8 +162,10 @@ class BootstrapFilter:
             terms = (np.eye(STATE_DIM), np.zeros(STATE_DIM), np.zeros((STATE_DIM, 1)), np.zeros((1, n)))
         predicted, candidate, means = np.empty((STATE_DIM, n)), np.empty(n), np.empty(n)
         sigma = float(self.altimeter.sigma_m)
+        assert self._spline is not None
+        a, drift, noise_map, normals = terms
         peak = filter_kernels.predict_and_weigh_altitude(
-            self._cloud, *terms, self._spline[0], self._spline[1], reading, sigma, 0.0, False,
+            self._cloud, a, drift, noise_map, normals, self._spline[0], self._spline[1], reading, sigma, 0.0, False,
             np.ascontiguousarray(self.log_weights), predicted, candidate, means)
         self._cloud = predicted
         self._moments = None

@@ -52,7 +52,8 @@ from dualnav.terrain.spline_kernels import bicubic_point, grid_parameters
 
 __all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "noise_map",
            "weigh_altitude", "BLOCK", "signed_tables", "ZIGGURAT_SIGNED",
-           "predict_and_weigh_altitude", "normalise", "normalise_and_moments", "systematic_ancestors", "gather_and_jitter",
+           "predict_and_weigh_altitude", "normalise", "normalise_and_moments", "systematic_ancestors",
+           "gather_and_jitter",
            "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL"]
 
 logger = logging.getLogger(__name__)
@@ -380,7 +381,8 @@ def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weigh
 @njit(cache=True, inline="always")
 def _shifted_moments(sums: tuple, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
     """``mean = s + δ``, ``cov = S₂/E - δ δᵀ`` with ``δ = S₁/E`` from the shifted sums ``S₁ = Σ e_l (x_l - s)`` (6) and
-    ``S₂ = Σ e_l (x_l - s)(x_l - s)ᵀ`` (21, lower triangle row by row), ``E = Σ e_l`` (see :func:`normalise_and_moments`)."""
+    ``S₂ = Σ e_l (x_l - s)(x_l - s)ᵀ`` (21, lower triangle row by row), ``E = Σ e_l``
+    (see :func:`normalise_and_moments`)."""
     d0, d1, d2, d3, d4, d5 = (sums[0] / total, sums[1] / total, sums[2] / total, sums[3] / total, sums[4] / total,
                               sums[5] / total)
     delta = (d0, d1, d2, d3, d4, d5)

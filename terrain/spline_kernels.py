@@ -18,7 +18,8 @@ same for the east axis). With a sea level ``s`` the value is ``max(h_m, s)`` and
 The arithmetic is the numpy path's up to the order of the sums (numpy contracts four-term rows pairwise,
 here each row is a left-to-right sum over the weights times 6, and the total is multiplied by ``1/36``), so
 values agree to rounding: the weights are non-negative and sum to 1, so the value is a convex combination of 16
-coefficients and each path's rounding error is below about ``8 ε max|C|`` (``+ 2 ε |h|`` for the ``1/36``) (ε = 2.2e-16: 1e-12 m for coefficients of 500 m); see tests/terrain/test_spline_kernels.py.
+coefficients and each path's rounding error is below about ``8 ε max|C|`` (``+ 2 ε |h|`` for the ``1/36``)
+(ε = 2.2e-16: 1e-12 m for coefficients of 500 m); see tests/terrain/test_spline_kernels.py.
 
 The map is passed as its coefficient array ``C`` (n_r + 2, n_c + 2) and a float64 vector of 9 grid
 parameters from :func:`grid_parameters`: ``(n_0, n_1, e_0, e_1, h_n, h_e, n_r, n_c, s)`` with ``s = NaN``
@@ -35,7 +36,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["grid_parameters", "bicubic_value", "bicubic_point", "bicubic_value_and_gradient", "elevation", "elevation_and_gradient"]
+__all__ = ["grid_parameters", "bicubic_value", "bicubic_point", "bicubic_value_and_gradient", "elevation",
+           "elevation_and_gradient"]
 
 
 def grid_parameters(terrain) -> np.ndarray:
@@ -77,7 +79,7 @@ def _cell(x: float, x0: float, spacing: float, n_points: float) -> tuple[int, fl
 def _axis(s: float, last_cell: float) -> tuple[float, float]:
     """``(i, u)`` of :func:`_cell` as floats from the scaled coordinate ``s = (x - x0)/h``, the clips written as
     compares: the form the inner loop of :func:`bicubic_value` uses."""
-    i = math.floor(s)
+    i = np.floor(s)  # a float (math.floor is an int: two conversions more)
     i = 0.0 if i < 0.0 else i
     i = last_cell if i > last_cell else i
     u = s - i
@@ -112,7 +114,8 @@ def bicubic_point(coefficients: np.ndarray, n0: float, n1: float, e0: float, e1:
     v3 = v2 * v
     vm = 1.0 - v
     b0, b1, b2, b3 = vm * vm * vm, 3.0 * v3 - 6.0 * v2 + 4.0, -3.0 * v3 + 3.0 * v2 + 3.0 * v + 1.0, v3
-    r0 = coefficients[i, j] * b0 + coefficients[i, j + 1] * b1 + coefficients[i, j + 2] * b2 + coefficients[i, j + 3] * b3
+    r0 = (coefficients[i, j] * b0 + coefficients[i, j + 1] * b1 + coefficients[i, j + 2] * b2
+          + coefficients[i, j + 3] * b3)
     r1 = (coefficients[i + 1, j] * b0 + coefficients[i + 1, j + 1] * b1 + coefficients[i + 1, j + 2] * b2
           + coefficients[i + 1, j + 3] * b3)
     r2 = (coefficients[i + 2, j] * b0 + coefficients[i + 2, j + 1] * b1 + coefficients[i + 2, j + 2] * b2
@@ -171,7 +174,8 @@ def elevation(coefficients: np.ndarray, grid: np.ndarray, north: np.ndarray, eas
     n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
     last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
     for k in range(north.size):
-        out[k] = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea, north[k], east[k])
+        out[k] = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea, north[k],
+                               east[k])
 
 
 @njit(cache=True)
