@@ -15,10 +15,15 @@ least when other processes share the core.
 The three filters, exactly:
 
 ``ours-bootstrap`` (like for like with ``particles``):
-    the textbook filter of ``companion/bootstrap_filter.py``,
+    the textbook filter of ``companion/bootstrap_filter.py`` on its compiled kernels (``kernels="numba"``, the
+    default, compiled before the timing starts; ``ours-bootstrap-numpy`` is the same filter on its numpy
+    reference path),
     ``BootstrapFilter(PlantModel(), AltimeterModel(map, 2), N, prior, rng, resample_threshold=0.5,
     resampling="systematic")``, and one ``update_altitude(t, y, u=0)`` per step, no velocity readings,
-    then its weighted mean *and full 6 x 6 covariance*. Each step: draw the 6-D process noise
+    then its weighted mean *and full 6 x 6 covariance*. The steps below are the numpy path's; the compiled
+    one does the same arithmetic in one blocked pass (prediction, spline, log weights), then the
+    normalisation with the moments, and draws its normals by its own ziggurat from the same generator's
+    raw words. Each step: draw the 6-D process noise
     (``numpy.random.Generator``, PCG64), ``x <- A x + B u + L xi`` (ZOH transition and process noise of
     ``companion/plant_model.py``); ``TerrainMap.elevation`` on the N particles (bicubic spline,
     vectorised); ``log w += -1/2 ((y + d + h(n, e))/sigma)^2`` (``-inf`` off the map,
@@ -54,7 +59,9 @@ ours is faster; ``speed-up`` is its inverse); the CPU-time ratio is printed besi
 Not timed, and printed as "parts" for scale: ``TerrainMap.elevation`` on the final cloud, and the
 6 x N standard normal draw of one prediction with each side's generator. Both sides do these two
 in every cycle, on the same map, so ``particles' cycle / (terrain + our noise draw)`` bounds the
-speed-up any implementation of this algorithm on top of this map call could reach.
+speed-up any implementation of this algorithm on top of this map call and numpy's normals could reach
+(``ours-bootstrap-numpy``; the compiled path evaluates the spline and draws its normals itself, so it can
+pass the bound).
 
 One core: the BLAS/OpenMP thread counts are set to 1 *before numpy is imported* (``OMP_NUM_THREADS``,
 ``OPENBLAS_NUM_THREADS``, ``MKL_NUM_THREADS``, ``VECLIB_MAXIMUM_THREADS``, ``NUMEXPR_NUM_THREADS``,
@@ -112,7 +119,9 @@ PRIOR_STD = np.array([300.0, 300.0, 20.0, 1.0, 1.0, 1.0])
 DEFAULT_N = [1_000, 10_000, 100_000, 1_000_000]
 LARGE_N = 1_000_000
 """From this N on, the number of timed steps is ``max(10, steps // 5)`` (a step takes up to seconds)."""
-TARGET_N, TARGET_MS, TARGET_SPEED_UP = 100_000, 10.0, 5.0
+TARGET_N, TARGET_SPEED_UP = 100_000, 5.0
+#: Issue 14's targets at N = 1e5, ms per update (single-threaded): the textbook filter and the flown one.
+TARGET_MS = {"ours-bootstrap": 4.0, "ours-as-flown": 6.0}
 
 
 def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
@@ -226,7 +235,7 @@ class OurFilter:
 
     def __init__(self, terrain, model: PlantModel, flight: dict, n_particles: int, seed: int, as_flown: bool,
                  kernels: str = "numba"):
-        self.label = ("ours-as-flown" + ("" if kernels == "numba" else f"-{kernels}")) if as_flown else "ours-bootstrap"
+        self.label = ("ours-as-flown" if as_flown else "ours-bootstrap") + ("" if kernels == "numba" else f"-{kernels}")
         self.terrain, self.flight, self.n_particles = terrain, flight, n_particles
         self.seed, self.as_flown = seed, as_flown
         rng = np.random.default_rng(seed)
@@ -235,7 +244,7 @@ class OurFilter:
                                      sigma_alt_m=SIGMA_ALT_M, marginalise_down=True, kernels=kernels)
         else:
             self.pf = BootstrapFilter(model, AltimeterModel(terrain, SIGMA_ALT_M), n_particles, flight["truth"][0],
-                                      PRIOR_STD, rng, resample_threshold=0.5, resampling="systematic")
+                                      PRIOR_STD, rng, resample_threshold=0.5, resampling="systematic", kernels=kernels)
         self.velocity_cov = SIGMA_VEL_M_S**2 * np.eye(3)
         self.velocity_ms: list[float] = []
         self.posterior = None
@@ -433,12 +442,12 @@ def format_tables(rows: list[dict], ratios: list[dict], map_name: str, setup: st
 
 def _targets(rows: list[dict], ratios: list[dict]) -> str:
     lines = ["targets:"]
-    for label in ("ours-bootstrap", "ours-as-flown", "ours-as-flown-numpy"):
+    for label, target in TARGET_MS.items():
         row = next((r for r in rows if r["filter"] == label and r["n_particles"] == TARGET_N), None)
         if row is not None:
-            verdict = "met" if row["median_ms"] <= TARGET_MS else "NOT met"
-            lines.append(f"  {label} N={TARGET_N}: {row['median_ms']:.2f} ms median "
-                         f"(target <= {TARGET_MS:g} ms): {verdict}")
+            verdict = "met" if row["median_ms"] <= target else "NOT met"
+            lines.append(f"  {label} N={TARGET_N}: {row['median_ms']:.2f} ms median wall, "
+                         f"{row['median_cpu_ms']:.2f} ms CPU (target <= {target:g} ms): {verdict}")
     for r in ratios:
         if r["speed_up_bare"] is not None:
             verdict = "met" if r["speed_up_bare"] >= TARGET_SPEED_UP else "NOT met"
@@ -477,7 +486,8 @@ def main(argv: list[str] | None = None) -> int:
         steps = arguments.steps if n_particles < LARGE_N else max(10, arguments.steps // 5)
         flight = make_flight(terrain, model, arguments.warmup + steps, arguments.seed)
         logger.info("N = %d: %d warm-up + %d timed steps", n_particles, arguments.warmup, steps)
-        filters = [OurFilter(terrain, model, flight, n_particles, arguments.seed, as_flown=False)]
+        filters = [OurFilter(terrain, model, flight, n_particles, arguments.seed, as_flown=False),
+                   OurFilter(terrain, model, flight, n_particles, arguments.seed, as_flown=False, kernels="numpy")]
         if version is not None:
             np.random.seed(arguments.seed)  # the particles library's only random source
             filters += [ParticlesFilter(terrain, model, flight, n_particles, moments=False),
