@@ -166,7 +166,8 @@ class BootstrapFilter:
         a, drift, noise_map, normals = terms
         peak = filter_kernels.predict_and_weigh_altitude(
             self._cloud, a, drift, noise_map, normals, self._spline[0], self._spline[1], reading, sigma, 0.0, False,
-            np.ascontiguousarray(self.log_weights), predicted, candidate, means)
+            np.ascontiguousarray(self.log_weights), np.ascontiguousarray(self.weights), predicted, candidate, means,
+            np.empty(3))
         self._cloud = predicted
         self._moments = None
         self.time_s = float(time_s)

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from dualnav.companion.filter_health import (FilterHealthMonitor, HealthSettings, altimeter_nis,
-                                              posterior_height_moments, recovery_distribution)
+                                              recovery_distribution)
 from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterError, Posterior
 from dualnav.companion.plant_model import PlantModel
 from dualnav.companion.restart import bridge_gap, save_checkpoint, widened_prior
@@ -217,10 +217,9 @@ class Estimator:
         if self.health is None:
             self.posterior = pf.update_altitude(t_s, reading, u_in_force)
             return
-        pf.predict(t_s, u_in_force)
-        y_hat, var_y = posterior_height_moments(pf.posterior(), self.terrain)
         skipped = pf.n_degenerate_updates
         self.posterior = pf.update_altitude(t_s, reading, u_in_force)
+        y_hat, var_y = pf.predicted_reading  # the predicted cloud's, from the update's own pass
         verdict = self.health.observe(t_s, altimeter_nis(reading, y_hat, var_y, pf.sigma_alt_m), self.posterior.ess,
                                       self.posterior.n_particles, pf.n_degenerate_updates > skipped)
         if verdict is None:

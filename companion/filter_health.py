@@ -50,9 +50,11 @@ Mission keys (``[filter]``; each is ``health_`` + a :class:`HealthSettings` fiel
 ``health_ess_collapse_s``, ``health_nis_window_s``, ``health_nis_threshold``, ``health_nis_clip``,
 ``health_cooldown_s``, ``health_widen_factor``.
 
-The sequence around each altimeter reading (predict, the predicted moments, the update, ``observe``, and on
-a verdict ``reinitialise`` from :func:`recovery_distribution`) is
-:meth:`dualnav.companion.estimator.Estimator._update_altitude`'s.
+The sequence around each altimeter reading (the update, which also gives the predicted cloud's ``ŷ`` and
+``var`` from its own pass, ``ParticleFilter.predicted_reading``; ``observe``; and on a verdict ``reinitialise``
+from :func:`recovery_distribution`) is :meth:`dualnav.companion.estimator.Estimator._update_altitude`'s.
+:func:`predicted_height_moments` computes the same two numbers from a cloud and a map (a second terrain lookup),
+for a cloud seen from outside the filter.
 """
 
 from __future__ import annotations

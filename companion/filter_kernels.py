@@ -288,10 +288,12 @@ def noise_map(factor: np.ndarray, noise_rows: np.ndarray, down_ratio: float) -> 
 
 @njit(cache=True, inline="always")
 def _weigh_particle(state: np.ndarray, l: int, height: float, reading: float, innovation_var: float,  # noqa: E741
-                    gain: float, log_weights: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
+                    gain: float, log_weights: np.ndarray, candidate: np.ndarray,
+                    means: np.ndarray) -> tuple[float, float]:
     """Candidate log weight ``c_l = log w_l - r²/(2S)``, ``r = y + d_l + h_l`` (``-inf`` for a NaN ``h_l``), and
     ``means[l] = m_l - gain r`` (``m_l`` unchanged off the map; the caller uses it only with the marginalised down,
-    and passes gain 0 otherwise: a flag tested inside the loop made it ten times slower, measured). Returns ``c_l``."""
+    and passes gain 0 otherwise: a flag tested inside the loop made it ten times slower, measured). Returns
+    ``(c_l, r_l)`` (``r_l`` NaN off the map)."""
     down = state[2, l]
     residual = reading + down + height
     if residual != residual:  # NaN terrain: off the map
@@ -301,21 +303,33 @@ def _weigh_particle(state: np.ndarray, l: int, height: float, reading: float, in
         value = log_weights[l] - 0.5 * residual * residual / innovation_var
         means[l] = down - gain * residual
     candidate[l] = value
-    return value
+    return value, residual
 
 
 @njit(cache=True)
 def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma: float, down_var: float,
-                   marginal: bool, log_weights: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
+                   marginal: bool, log_weights: np.ndarray, weights: np.ndarray, candidate: np.ndarray,
+                   means: np.ndarray, residual_sums: np.ndarray) -> float:
     """The altimeter correction on given terrain heights ``h_l`` (NaN off the map); see :func:`_weigh_particle`,
-    with ``S = σ²`` (sampled ``d``) or ``S = P + σ²``, gain ``P/S`` (marginalised). Returns ``max_l c_l``."""
+    with ``S = σ²`` (sampled ``d``) or ``S = P + σ²``, gain ``P/S`` (marginalised). Returns ``max_l c_l``;
+    ``residual_sums`` (3,) gets the prior-weighted sums of the residuals over the particles on the map,
+    ``(Σ w_l, Σ w_l r_l, Σ w_l r_l²)`` (the predicted reading's moments, :func:`companion.observation_models.
+    predicted_reading_moments`)."""
     innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
     gain = down_var / innovation_var if marginal else 0.0
     peak = -math.inf
+    s0 = s1 = s2 = 0.0
     for l in range(state.shape[1]):  # noqa: E741
-        value = _weigh_particle(state, l, heights[l], reading, innovation_var, gain, log_weights, candidate, means)
+        value, residual = _weigh_particle(state, l, heights[l], reading, innovation_var, gain, log_weights,
+                                          candidate, means)
         if value > peak:
             peak = value
+        if residual == residual:
+            wl = weights[l]
+            s0 += wl
+            s1 += wl * residual
+            s2 += wl * residual * residual
+    residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
     return peak
 
 
@@ -323,11 +337,13 @@ def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma
 def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
                                normals: np.ndarray, coefficients: np.ndarray, grid: np.ndarray, reading: float,
                                sigma: float, down_var: float, marginal: bool, log_weights: np.ndarray,
-                               out: np.ndarray, candidate: np.ndarray, means: np.ndarray) -> float:
+                               weights: np.ndarray, out: np.ndarray, candidate: np.ndarray, means: np.ndarray,
+                               residual_sums: np.ndarray) -> float:
     """:func:`predict` into ``out`` (``A = I``, ``B u = 0``, ``G = 0`` copy the cloud exactly), the bicubic terrain
     lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_point`) and :func:`weigh_altitude`, block
     by block (:data:`BLOCK` particles: the prediction of a block, vectorised, then its lookups and weights while
-    its rows are in the level-1 cache). ``down_var`` is ``P`` after the prediction. Returns ``max_l c_l``.
+    its rows are in the level-1 cache). ``down_var`` is ``P`` after the prediction. Returns ``max_l c_l``; the
+    residuals' prior-weighted sums go to ``residual_sums`` as in :func:`weigh_altitude`.
 
     Fused particle by particle instead (the first version) it was slower than its three parts in sequence:
     the prediction's inner loop over the q noise columns has a run-time trip count, so LLVM neither unrolled it
@@ -340,15 +356,23 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
     n = out.shape[1]
     n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
     last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
+    s0 = s1 = s2 = 0.0
     for start in range(0, n, BLOCK):
         stop = min(start + BLOCK, n)
         _predict_block(state, transition, drift, noise_map, normals, out, start, stop)
         for l in range(start, stop):  # noqa: E741
             height = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
                                    out[0, l], out[1, l])
-            value = _weigh_particle(out, l, height, reading, innovation_var, gain, log_weights, candidate, means)
+            value, residual = _weigh_particle(out, l, height, reading, innovation_var, gain, log_weights, candidate,
+                                              means)
             if value > peak:
                 peak = value
+            if residual == residual:
+                wl = weights[l]
+                s0 += wl
+                s1 += wl * residual
+                s2 += wl * residual * residual
+    residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
     return peak
 
 
@@ -615,7 +639,8 @@ def warm_up(terrain=None) -> float:
     out = np.empty((6, n))
     log_w = _read_only(np.full(n, -math.log(n)))
     weights = _read_only(np.full(n, 1.0 / n))
-    candidate, means, new_weights, new_log_w = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    candidate, means, new_weights, new_log_w = np.empty(n), np.empty(n), np.full(n, 1.0 / n), np.empty(n)
+    sums = np.empty(3)
     if terrain is not None and hasattr(terrain, "bspline_coefficients"):
         coefficients, grid = terrain.bspline_coefficients, grid_parameters(terrain)
     else:
@@ -626,10 +651,11 @@ def warm_up(terrain=None) -> float:
         normals = standard_normals(rng, np.empty((rows.size, n)))
         g = noise_map(np.eye(rows.size), rows, 0.0)
         predict(state, transition, drift, g, normals, out)
-        predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
-                                   rows.size == 5, log_w, out, candidate, means)
-    peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
-    weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, candidate, means)
+        for prior_weights in (weights, new_weights):  # the filter's read-only weights, the bootstrap's own
+            predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
+                                       rows.size == 5, log_w, prior_weights, out, candidate, means, sums)
+    peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
+    weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
     mean, cov = np.empty(6), np.empty((6, 6))
     for cloud in (state, out):
         normalise_and_moments(candidate, peak, cloud, np.zeros(6), new_weights, new_log_w, mean, cov)

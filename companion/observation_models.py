@@ -16,12 +16,14 @@ filter's, :meth:`AltimeterModel.marginal_update`). Both filters use these object
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-__all__ = ["AltimeterModel", "VelocitySensorModel", "TerrainLike"]
+__all__ = ["AltimeterModel", "VelocitySensorModel", "TerrainLike", "altimeter_residual_sums",
+           "predicted_reading_moments"]
 
 
 class TerrainLike(Protocol):
@@ -58,34 +60,68 @@ class AltimeterModel:
         return -np.asarray(down, dtype=float) - self.terrain_height(north, east)
 
     def log_likelihood(self, reading: float, north: np.ndarray, east: np.ndarray, down: np.ndarray,
-                       sigma_m: float | None = None) -> np.ndarray:
+                       sigma_m: float | None = None, heights: np.ndarray | None = None) -> np.ndarray:
         """``log p(y | x_l) = -1/2 ((y - h(x_l)) / σ)²`` per particle, ``-inf`` off the map (``sigma_m``
-        overrides ``σ`` for this reading)."""
+        overrides ``σ`` for this reading; ``heights``: ``h_m(n_l, e_l)`` if the caller has them)."""
         sigma = self.sigma_m if sigma_m is None else sigma_m
-        residual = reading - self.observe(north, east, down)
+        if heights is None:
+            heights = self.terrain_height(north, east)
+        residual = reading + np.asarray(down, dtype=float) + heights
         residual /= sigma
         log_likelihood = -0.5 * residual * residual
         log_likelihood[np.isnan(log_likelihood)] = -np.inf
         return log_likelihood
 
     def marginal_update(self, reading: float, north: np.ndarray, east: np.ndarray, down_mean: np.ndarray,
-                        down_var: float, sigma_m: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+                        down_var: float, sigma_m: float | None = None,
+                        heights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
         """The reading against a Gaussian down position ``d_l ~ N(m_l, P)`` (the same ``P`` for every particle).
 
         With the residual ``r_l = y + m_l + h_m(n_l, e_l)`` and ``S = P + σ²``: the log predictive
         likelihood ``-1/2 r_l² / S`` (NaN off the map), the Kalman-updated means
         ``m_l - (P/S) r_l`` (unchanged off the map) and variance ``P σ²/S``.
 
+        ``heights``: ``h_m(n_l, e_l)`` if the caller has them.
+
         Returns:
             (log likelihood (N,), updated means (N,), updated variance).
         """
         sigma = self.sigma_m if sigma_m is None else sigma_m
         down_mean = np.asarray(down_mean, dtype=float)
-        residual = reading + down_mean + self.terrain_height(north, east)
+        residual = reading + down_mean + (self.terrain_height(north, east) if heights is None else heights)
         innovation_var = down_var + sigma * sigma
         gain = down_var / innovation_var
         means = np.where(np.isfinite(residual), down_mean - gain * residual, down_mean)
         return -0.5 * residual * residual / innovation_var, means, down_var * sigma * sigma / innovation_var
+
+
+def altimeter_residual_sums(residual: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``(Σ w_l, Σ w_l r_l, Σ w_l r_l²)`` (3,) over the particles with a finite residual
+    ``r_l = y + d_l + h_m(n_l, e_l)`` (NaN off the map), ``w`` the weights before the reading: the sums the
+    compiled kernels accumulate in their pass (:func:`companion.filter_kernels.weigh_altitude`)."""
+    residual = np.asarray(residual, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    usable = np.isfinite(residual)
+    w = np.where(usable, weights, 0.0)
+    r = np.where(usable, residual, 0.0)
+    return np.array([w.sum(), w @ r, w @ (r * r)])
+
+
+def predicted_reading_moments(reading: float, residual_sums, down_var: float) -> tuple[float, float]:
+    """Mean and variance of the reading the cloud predicts, from the prior-weighted residual sums
+    ``(S₀, S₁, S₂)`` of :func:`altimeter_residual_sums`: with ``r̄ = S₁/S₀`` (``r_l = y - ŷ_l``, ``ŷ_l = -d_l - h_l``),
+
+    ``ŷ = y - r̄``,  ``var = P + S₂/S₀ - r̄²``
+
+    (``P`` the shared down variance of the marginalised down position, 0 for a sampled ``d``): the weighted mean and
+    variance of the particles' predicted heights above the terrain over those on the map, the same as
+    :func:`companion.filter_health.predicted_height_moments` on the predicted cloud, from sums about the reading
+    (small numbers) instead of about the heights. ``(nan, nan)`` when no particle with weight is on the map."""
+    total, first, second = (float(v) for v in residual_sums)
+    if not total > 0.0:
+        return math.nan, math.nan
+    mean = first / total
+    return reading - mean, down_var + max(second / total - mean * mean, 0.0)
 
 
 @dataclass(frozen=True)

@@ -104,7 +104,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualnav.companion import filter_kernels
-from dualnav.companion.observation_models import AltimeterModel, TerrainLike
+from dualnav.companion.observation_models import (AltimeterModel, TerrainLike, altimeter_residual_sums,
+                                                  predicted_reading_moments)
 from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 from dualnav.missions.schema import FilterSpec, SensorSpec
@@ -362,6 +363,8 @@ class ParticleFilter:
         n_resamples: number of resamplings so far.
         n_degenerate_updates: number of corrections skipped (see the module docstring).
         n_updates: number of corrections attempted (skipped ones included).
+        predicted_reading: ``(ŷ, var)`` of the reading the predicted cloud expected at the last altimeter
+            update (computed in the update's own pass over the cloud: no second terrain lookup).
     """
 
     def __init__(
@@ -443,6 +446,10 @@ class ParticleFilter:
         self._last_resample_time = self.time_s
         self.n_degenerate_updates = 0
         self.n_updates = 0
+        #: (ŷ, var): the reading the cloud predicted at the last altimeter update, before it
+        #: (:func:`companion.observation_models.predicted_reading_moments`; NaN before the first, or with no
+        #: particle on the map): what the health monitor compares the reading with
+        self.predicted_reading: tuple[float, float] = (math.nan, math.nan)
 
         # The cloud is stored state-major, shape (6, N) C-contiguous, so that every per-component
         # operation runs over a contiguous row; ``particles`` is its (N, 6) transpose view.
@@ -725,15 +732,17 @@ class ParticleFilter:
             noise_map, normals = np.zeros((STATE_DIM, 1)), np.zeros((1, n))
         predicted_var = self._down_var + increment
         shift = self._predicted_mean(transition, drift)
+        sums = np.empty(3)
         if self._spline is not None:
             peak = filter_kernels.predict_and_weigh_altitude(
                 self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
-                sigma, predicted_var, marginal, self._log_weights, out, candidate, means)
+                sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums)
         else:
             filter_kernels.predict(self._state, transition, drift, noise_map, normals, out)
             heights = np.ascontiguousarray(self.altimeter.terrain_height(out[0], out[1]))
             peak = filter_kernels.weigh_altitude(out, heights, reading, sigma, predicted_var, marginal,
-                                                 self._log_weights, candidate, means)
+                                                 self._log_weights, self._weights, candidate, means, sums)
+        self.predicted_reading = predicted_reading_moments(reading, sums, predicted_var if marginal else 0.0)
         self.time_s = to_time
         self._down_var = predicted_var
         self.n_updates += 1
@@ -775,13 +784,19 @@ class ParticleFilter:
             return self._update_altitude_compiled(time_s, reading, sigma, u_ned)
         self.predict(time_s, u_ned)
         before = (self._state, self._down_var, self.n_degenerate_updates)
+        state = self._state
+        heights = self.altimeter.terrain_height(state[0], state[1])  # h_m(n_l, e_l), once per reading
         if self.marginalise_down:
-            log_likelihood = self._marginal_altitude_update(reading, sigma)
+            down, down_var = state[2], self._down_var
+            log_likelihood = self._marginal_altitude_update(reading, sigma, heights)
         elif self._down_from_prior:
-            log_likelihood = self._first_altitude_update(reading, sigma)
+            down, down_var = float(self._prior_mean[2]), float(self._prior_std[2]) ** 2
+            log_likelihood = self._first_altitude_update(reading, sigma, heights)
         else:
-            state = self._state
-            log_likelihood = self.altimeter.log_likelihood(reading, state[0], state[1], state[2], sigma)
+            down, down_var = state[2], 0.0
+            log_likelihood = self.altimeter.log_likelihood(reading, state[0], state[1], state[2], sigma, heights)
+        self.predicted_reading = predicted_reading_moments(
+            reading, altimeter_residual_sums(reading + down + heights, self._weights), down_var)
         log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
         posterior = self._correct(log_likelihood, "altitude")
         if self.marginalise_down and self.n_degenerate_updates > before[2]:
@@ -790,11 +805,12 @@ class ParticleFilter:
             self._posterior = posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
         return posterior
 
-    def _marginal_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
+    def _marginal_altitude_update(self, reading: float, sigma: float, heights: np.ndarray) -> np.ndarray:
         """Kalman update of every particle's down mean ``m_l`` and of the shared ``P``
-        (:meth:`AltimeterModel.marginal_update`); returns the log predictive likelihood (NaN off the map)."""
+        (:meth:`AltimeterModel.marginal_update`, on the terrain ``heights`` under the particles); returns the log
+        predictive likelihood (NaN off the map)."""
         log_likelihood, means, self._down_var = self.altimeter.marginal_update(
-            reading, self._state[0], self._state[1], self._state[2], self._down_var, sigma)
+            reading, self._state[0], self._state[1], self._state[2], self._down_var, sigma, heights)
         state = np.array(self._state)
         state[2] = means
         self._state = _read_only(state)
@@ -889,7 +905,7 @@ class ParticleFilter:
         self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
         return self._posterior
 
-    def _first_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
+    def _first_altitude_update(self, reading: float, sigma: float, heights: np.ndarray) -> np.ndarray:
         """Exact assimilation of the first altimeter reading in ``d`` while ``d`` is still a prior draw.
 
         For a particle at ``(n_l, e_l)`` the reading is ``y = -d - h_m(n_l, e_l) + eps``, linear in
@@ -900,7 +916,7 @@ class ParticleFilter:
         Returns the log predictive likelihood (N,) (``-inf`` off the map).
         """
         m_d, s_d = float(self._prior_mean[2]), float(self._prior_std[2])
-        terrain_height = self.altimeter.terrain_height(self._state[0], self._state[1])
+        terrain_height = heights  # h_l under the particles
         predictive_var = s_d * s_d + sigma * sigma
         residual = reading - (-m_d - terrain_height)
         log_likelihood = -0.5 * residual * residual / predictive_var

@@ -161,3 +161,32 @@ def test_normalise_and_moments_match_numpy():
     np.testing.assert_allclose(mean, want_mean, rtol=0.0, atol=2 * n * EPS * np.max(np.abs(state)))
     assert np.all(np.abs(cov - want_cov) <= 2 * n * EPS * np.outer(spread, spread))
     np.testing.assert_array_equal(cov, cov.T)
+
+
+@pytest.mark.parametrize("kernels", ["numba", "numpy"])
+@pytest.mark.parametrize("marginalise_down", [True, False])
+def test_the_updates_predicted_reading_is_the_predicted_clouds_height_moments(kernels, marginalise_down):
+    """``predicted_reading`` (the update's own pass) against predicted_height_moments on the predicted cloud (a
+    second lookup): the same sums in another order, so equal to a few roundings of the residuals' scale."""
+    from dualnav.companion.filter_health import posterior_height_moments
+
+    terrain = load_map("jacksboro")
+    model = PlantModel()
+    mean, std = np.array([5000.0, 5000.0, -1500.0, 3.0, 1.0, 0.0]), np.array([300.0, 300.0, 20.0, 1.0, 1.0, 0.5])
+
+    def make():
+        return ParticleFilter(model, terrain, 4000, mean, std, np.random.default_rng(5), sigma_alt_m=3.0,
+                              marginalise_down=marginalise_down, kernels=kernels)
+
+    truth = mean.copy()
+    pf, twin = make(), make()
+    for k in range(1, 6):
+        t = 0.1 * k
+        truth[:3] += 0.1 * truth[3:]
+        reading = float(-truth[2] - terrain.elevation(np.array([truth[0]]), np.array([truth[1]]))[0])
+        twin.predict(t, np.zeros(3))  # the same draws as pf's update's prediction
+        want = posterior_height_moments(twin.posterior(), terrain)
+        pf.update_altitude(t, reading, np.zeros(3))
+        got = pf.predicted_reading
+        assert got[0] == pytest.approx(want[0], abs=1e-6) and got[1] == pytest.approx(want[1], rel=1e-6), (k, got, want)
+        twin.update_altitude(t, reading, np.zeros(3))
