@@ -103,10 +103,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dualnav.companion.observation_models import AltimeterModel, TerrainLike
+from dualnav.companion import filter_kernels
+from dualnav.companion.observation_models import (AltimeterModel, TerrainLike, altimeter_residual_sums,
+                                                  predicted_reading_moments)
 from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 from dualnav.missions.schema import FilterSpec, SensorSpec
+from dualnav.terrain.spline_kernels import grid_parameters
 
 __all__ = [
     "ParticleFilterError",
@@ -126,6 +129,9 @@ LOG_WEIGHT_UNDERFLOW = math.log(np.finfo(float).tiny)
 
 #: Dimension jittered by the regularisation: position (n, e, d).
 _JITTERED_DIM = 3
+
+#: The implementations of the cycle: compiled kernels (:mod:`companion.filter_kernels`) or the numpy reference.
+KERNELS = ("numba", "numpy")
 
 
 class ParticleFilterError(ValueError):
@@ -344,12 +350,21 @@ class ParticleFilter:
             ``acquisition_radius_m``, or at the first resampling after ``acquisition_max_s``.
         marginalise_down: carry the down position as a per-particle Gaussian (see the module
             docstring) instead of sampling it.
+        kernels: ``"numba"`` (default): the cycle runs in the compiled kernels of
+            :mod:`companion.filter_kernels` (the terrain lookup too when ``terrain`` is a
+            :class:`terrain.TerrainMap`; any other terrain is called through ``elevation``);
+            ``"numpy"``: the numpy reference. Same equations and the same distribution; the random
+            streams differ (the kernels' normals are drawn by their own ziggurat from the same generator,
+            and with ``marginalise_down`` the overwritten down noise is not drawn), so the two paths give
+            different clouds for one seed, each reproducible.
 
     Attributes:
         time_s: time of the current cloud, s.
         n_resamples: number of resamplings so far.
         n_degenerate_updates: number of corrections skipped (see the module docstring).
         n_updates: number of corrections attempted (skipped ones included).
+        predicted_reading: ``(ŷ, var)`` of the reading the predicted cloud expected at the last altimeter
+            update (computed in the update's own pass over the cloud: no second terrain lookup).
     """
 
     def __init__(
@@ -370,6 +385,7 @@ class ParticleFilter:
         acquisition_radius_m: float = FilterSpec.acquisition_radius_m,
         acquisition_max_s: float = FilterSpec.acquisition_max_s,
         marginalise_down: bool = FilterSpec.marginalise_down,
+        kernels: str = "numba",
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
@@ -393,6 +409,8 @@ class ParticleFilter:
             known = ", ".join(RESAMPLING_SCHEMES)
             raise ParticleFilterError(f"resampling: unknown scheme {resampling!r} (known: {known})")
 
+        if kernels not in KERNELS:
+            raise ParticleFilterError(f"kernels: expected one of {', '.join(KERNELS)} (got {kernels!r})")
         if n_acquisition is not None and (not _is_integer(n_acquisition) or n_acquisition < n_particles):
             raise ParticleFilterError(f"n_acquisition: expected an integer >= n_particles (got {n_acquisition!r})")
         self.model = model
@@ -411,6 +429,16 @@ class ParticleFilter:
             raise ParticleFilterError(f"jitter_cap: must be > 0 (got {jitter_cap!r})")
         self.resampling = resampling
         self._resample_scheme = RESAMPLING_SCHEMES[resampling]
+        self.kernels = kernels
+        self._compiled = kernels == "numba"
+        # The compiled path's map: the B-spline itself when the terrain is a TerrainMap, else None (then it
+        # calls terrain.elevation between the prediction and the weighting kernels).
+        self._spline = None
+        if self._compiled and hasattr(terrain, "bspline_coefficients") and hasattr(terrain, "spacing_m"):
+            self._spline = (np.ascontiguousarray(terrain.bspline_coefficients), grid_parameters(terrain))
+        # Rows that get process noise in the compiled prediction: all, or all but d with the marginalised down.
+        self._noise_rows = (np.array([0, 1, 3, 4, 5], dtype=np.int64) if self.marginalise_down
+                            else np.arange(STATE_DIM, dtype=np.int64))
         self.bandwidth = regularisation_bandwidth(self.n_particles, self._jitter_dim)
         self.time_s = _as_finite(time_s, "time_s")
         self._start_time_s = self.time_s
@@ -418,12 +446,17 @@ class ParticleFilter:
         self._last_resample_time = self.time_s
         self.n_degenerate_updates = 0
         self.n_updates = 0
+        #: (ŷ, var): the reading the cloud predicted at the last altimeter update, before it
+        #: (:func:`companion.observation_models.predicted_reading_moments`; NaN before the first, or with no
+        #: particle on the map): what the health monitor compares the reading with
+        self.predicted_reading: tuple[float, float] = (math.nan, math.nan)
 
         # The cloud is stored state-major, shape (6, N) C-contiguous, so that every per-component
         # operation runs over a contiguous row; ``particles`` is its (N, 6) transpose view.
         n = self.n_particles
         self._noise = np.empty((STATE_DIM, n))  # scratch: prediction noise
         self._workspace = (np.empty((STATE_DIM, n)), np.empty((STATE_DIM, n)))  # scratch: moments
+        self._moment_cache: tuple | None = None  # (state, weights, mean, cov): _remember_moments
         self._draw_from(mean, std)
         self._posterior: Posterior | None = None
 
@@ -567,8 +600,36 @@ class ParticleFilter:
                     np.array2string(std, precision=3))
         return self._posterior
 
+    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted mean (6,) and covariance (6, 6) of the cloud (the kernel or the numpy reference)."""
+        if self._compiled:
+            cached = self._moment_cache
+            if cached is not None and cached[0] is self._state and cached[1] is self._weights:
+                return cached[2], cached[3]
+            mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
+            filter_kernels.weighted_moments(self._state, self._weights, mean, cov)
+            self._remember_moments(self._state, self._weights, mean, cov)
+            return mean, cov
+        return weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+
+    def _predicted_mean(self, transition: np.ndarray, drift: np.ndarray) -> np.ndarray:
+        """``A m + B u`` from the moments of the current cloud if they are known (the shift of
+        :func:`companion.filter_kernels.normalise_and_moments`: any point inside the cloud will do), else the first
+        particle."""
+        cached = self._moment_cache
+        if cached is not None and cached[0] is self._state:
+            return transition @ cached[2] + drift
+        return np.ascontiguousarray(self._state[:, 0])
+
+    def _remember_moments(self, state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+        """Keep the moments of the (published, never modified) ``state`` under ``weights``, keyed by the two
+        arrays themselves: a later :meth:`_moments` of the same pair (the summary after an altimeter
+        correction, then the velocity update's gain at the same time stamp) does not recompute them.
+        The arrays are made read-only (the published mean and covariance are these objects)."""
+        self._moment_cache = (state, weights, _read_only(mean), _read_only(cov))
+
     def _summarise(self, resampled: bool, ess: float) -> Posterior:
-        mean, cov = weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+        mean, cov = self._moments()
         if self._down_var:
             cov = np.array(cov)
             cov[2, 2] += self._down_var
@@ -600,6 +661,11 @@ class ParticleFilter:
             return
         self._velocity_from_prior = False
         self._down_from_prior = False
+        if self._compiled:
+            self._state = _read_only(self._predict_compiled(dt, u))
+            self.time_s = to_time
+            self._posterior = None
+            return
         transition, control = self.model.transition(dt)
         process_cov = self.model.process_noise_cov(dt)
         noise_factor = psd_factor(process_cov)
@@ -616,6 +682,83 @@ class ParticleFilter:
         self._state = _read_only(predicted)
         self.time_s = to_time
         self._posterior = None
+
+    def _prediction_terms(self, dt: float, u: np.ndarray) -> tuple:
+        """The compiled prediction's inputs over ``dt > 0``: ``A``, ``B u``, the noise map ``G``
+        (:func:`companion.filter_kernels.noise_map`: ``L Lᵀ = Q`` on the noise rows and, with the marginalised down,
+        the down mean's ``Q_dv/Q_vv`` row), the standard normals (rows, N), and the increment
+        ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0 without it)."""
+        transition, control = self.model.transition(dt)
+        process_cov = self.model.process_noise_cov(dt)
+        rows = self._noise_rows
+        factor = psd_factor(process_cov[np.ix_(rows, rows)])
+        ratio, down_increment = 0.0, 0.0
+        if self.marginalise_down:
+            q_dd, q_dv, q_vv = process_cov[2, 2], process_cov[2, 5], process_cov[5, 5]
+            ratio = q_dv / q_vv if q_vv > 0.0 else 0.0
+            down_increment = max(q_dd - ratio * q_dv, 0.0)
+        normals = filter_kernels.standard_normals(self.rng, np.empty((rows.size, self.n_particles)))
+        return (np.ascontiguousarray(transition), np.ascontiguousarray(control @ u),
+                filter_kernels.noise_map(factor, rows, ratio), normals, down_increment)
+
+    def _predict_compiled(self, dt: float, u: np.ndarray) -> np.ndarray:
+        """The prediction by :func:`companion.filter_kernels.predict` into a new (6, N) array (the shared down
+        variance grows as in :meth:`predict`)."""
+        transition, drift, noise_map, normals, increment = self._prediction_terms(dt, u)
+        out = np.empty((STATE_DIM, self.n_particles))
+        filter_kernels.predict(self._state, transition, drift, noise_map, normals, out)
+        self._down_var += increment
+        return out
+
+    def _update_altitude_compiled(self, time_s: float, reading: float, sigma: float, u_ned) -> Posterior:
+        """:meth:`update_altitude` by the compiled kernels: prediction, terrain lookup, log weights and their
+        maximum in one pass (:func:`companion.filter_kernels.predict_and_weigh_altitude`), then the
+        normalisation and ESS (:func:`companion.filter_kernels.normalise`); the same degenerate-update rule."""
+        to_time = _as_finite(time_s, "time_s")
+        u = _as_vector(u_ned, CONTROL_DIM, "u_ned")
+        dt = to_time - self.time_s
+        if dt < 0.0:
+            raise ParticleFilterError(f"to_time_s: {to_time} s is before the filter's time {self.time_s} s")
+        n = self.n_particles
+        out = np.empty((STATE_DIM, n))
+        candidate, means = np.empty(n), np.empty(n)
+        marginal = self.marginalise_down
+        if dt > 0.0:
+            transition, drift, noise_map, normals, increment = self._prediction_terms(dt, u)
+            self._velocity_from_prior = False
+            self._down_from_prior = False
+        else:  # no prediction: A = I, B u = 0, G = 0 reproduce the cloud exactly
+            transition, drift, increment = np.eye(STATE_DIM), np.zeros(STATE_DIM), 0.0
+            noise_map, normals = np.zeros((STATE_DIM, 1)), np.zeros((1, n))
+        predicted_var = self._down_var + increment
+        shift = self._predicted_mean(transition, drift)
+        sums = np.empty(3)
+        if self._spline is not None:
+            peak = filter_kernels.predict_and_weigh_altitude(
+                self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
+                sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums)
+        else:
+            filter_kernels.predict(self._state, transition, drift, noise_map, normals, out)
+            heights = np.ascontiguousarray(self.altimeter.terrain_height(out[0], out[1]))
+            peak = filter_kernels.weigh_altitude(out, heights, reading, sigma, predicted_var, marginal,
+                                                 self._log_weights, self._weights, candidate, means, sums)
+        self.predicted_reading = predicted_reading_moments(reading, sums, predicted_var if marginal else 0.0)
+        self.time_s = to_time
+        self._down_var = predicted_var
+        self.n_updates += 1
+        if not peak >= LOG_WEIGHT_UNDERFLOW:  # the prediction stands (the down means without the Kalman step)
+            self._state = _read_only(out)
+            return self._skip_update("altitude", peak)
+        if marginal:
+            out[2] = means
+            self._down_var = predicted_var * sigma * sigma / (predicted_var + sigma * sigma)
+        self._state = _read_only(out)
+        weights, log_weights = np.empty(n), np.empty(n)
+        mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
+        ess = filter_kernels.normalise_and_moments(candidate, peak, out, shift, weights, log_weights, mean, cov)
+        _read_only(weights)
+        self._remember_moments(self._state, weights, mean, cov)
+        return self._accept(weights, log_weights, ess)
 
     # -- corrections -----------------------------------------------------------------------------
 
@@ -637,15 +780,23 @@ class ParticleFilter:
         sigma = self.sigma_alt_m if sigma_m is None else _as_finite(sigma_m, "sigma_m")
         if sigma <= 0.0:
             raise ParticleFilterError(f"sigma_m: must be > 0 (got {sigma_m!r})")
+        if self._compiled and not (self._down_from_prior and time_s == self.time_s):
+            return self._update_altitude_compiled(time_s, reading, sigma, u_ned)
         self.predict(time_s, u_ned)
         before = (self._state, self._down_var, self.n_degenerate_updates)
+        state = self._state
+        heights = self.altimeter.terrain_height(state[0], state[1])  # h_m(n_l, e_l), once per reading
         if self.marginalise_down:
-            log_likelihood = self._marginal_altitude_update(reading, sigma)
+            down, down_var = state[2], self._down_var
+            log_likelihood = self._marginal_altitude_update(reading, sigma, heights)
         elif self._down_from_prior:
-            log_likelihood = self._first_altitude_update(reading, sigma)
+            down, down_var = float(self._prior_mean[2]), float(self._prior_std[2]) ** 2
+            log_likelihood = self._first_altitude_update(reading, sigma, heights)
         else:
-            state = self._state
-            log_likelihood = self.altimeter.log_likelihood(reading, state[0], state[1], state[2], sigma)
+            down, down_var = state[2], 0.0
+            log_likelihood = self.altimeter.log_likelihood(reading, state[0], state[1], state[2], sigma, heights)
+        self.predicted_reading = predicted_reading_moments(
+            reading, altimeter_residual_sums(reading + down + heights, self._weights), down_var)
         log_likelihood[np.isnan(log_likelihood)] = -np.inf  # off the map: cannot explain the reading
         posterior = self._correct(log_likelihood, "altitude")
         if self.marginalise_down and self.n_degenerate_updates > before[2]:
@@ -654,11 +805,12 @@ class ParticleFilter:
             self._posterior = posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
         return posterior
 
-    def _marginal_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
+    def _marginal_altitude_update(self, reading: float, sigma: float, heights: np.ndarray) -> np.ndarray:
         """Kalman update of every particle's down mean ``m_l`` and of the shared ``P``
-        (:meth:`AltimeterModel.marginal_update`); returns the log predictive likelihood (NaN off the map)."""
+        (:meth:`AltimeterModel.marginal_update`, on the terrain ``heights`` under the particles); returns the log
+        predictive likelihood (NaN off the map)."""
         log_likelihood, means, self._down_var = self.altimeter.marginal_update(
-            reading, self._state[0], self._state[1], self._state[2], self._down_var, sigma)
+            reading, self._state[0], self._state[1], self._state[2], self._down_var, sigma, heights)
         state = np.array(self._state)
         state[2] = means
         self._state = _read_only(state)
@@ -709,8 +861,17 @@ class ParticleFilter:
         full update was ``velocity_update = "ensemble"``, the reweighting ``"weights"``; both removed).
         """
         weights = self._weights
-        mean, cov = weighted_mean_and_covariance(self.particles, weights, self._workspace)
+        mean, cov = self._moments()
         gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3); its velocity rows are applied
+        if self._compiled:
+            normals = filter_kernels.standard_normals(self.rng, np.empty((3, self.n_particles)))
+            out = np.empty((STATE_DIM, self.n_particles))
+            filter_kernels.velocity_update(self._state, np.ascontiguousarray(gain[3:]), reading,
+                                           np.ascontiguousarray(noise_factor), normals, out)
+            self._state = _read_only(out)
+            self.n_updates += 1
+            self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
+            return self._posterior
         perturbation = noise_factor @ self.rng.standard_normal((3, self.n_particles))
         innovation = reading[:, None] + perturbation - self._state[3:]
         state = np.array(self._state)
@@ -744,7 +905,7 @@ class ParticleFilter:
         self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
         return self._posterior
 
-    def _first_altitude_update(self, reading: float, sigma: float) -> np.ndarray:
+    def _first_altitude_update(self, reading: float, sigma: float, heights: np.ndarray) -> np.ndarray:
         """Exact assimilation of the first altimeter reading in ``d`` while ``d`` is still a prior draw.
 
         For a particle at ``(n_l, e_l)`` the reading is ``y = -d - h_m(n_l, e_l) + eps``, linear in
@@ -755,7 +916,7 @@ class ParticleFilter:
         Returns the log predictive likelihood (N,) (``-inf`` off the map).
         """
         m_d, s_d = float(self._prior_mean[2]), float(self._prior_std[2])
-        terrain_height = self.altimeter.terrain_height(self._state[0], self._state[1])
+        terrain_height = heights  # h_l under the particles
         predictive_var = s_d * s_d + sigma * sigma
         residual = reading - (-m_d - terrain_height)
         log_likelihood = -0.5 * residual * residual / predictive_var
@@ -775,19 +936,29 @@ class ParticleFilter:
         candidate = self._log_weights + log_likelihood
         peak = float(np.max(candidate))
         if not peak >= LOG_WEIGHT_UNDERFLOW:
-            self.n_degenerate_updates += 1
-            reason = "every particle is off the map" if peak == -np.inf else "the reading is far from every particle"
-            logger.warning(
-                "%s update at t=%.3f s skipped (%s); keeping the previous weights (%d skipped so far)",
-                label,
-                self.time_s,
-                reason,
-                self.n_degenerate_updates,
-            )
-            self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
-            return self._posterior
+            return self._skip_update(label, peak)
         weights, log_weights = normalise_log_weights(candidate)
-        ess = effective_sample_size(weights)
+        return self._accept(weights, log_weights, effective_sample_size(weights))
+
+    def _skip_update(self, label: str, peak: float) -> Posterior:
+        """A degenerate correction (module docstring): count it, warn, keep the previous weights."""
+        self.n_degenerate_updates += 1
+        reason = "every particle is off the map" if peak == -np.inf else "the reading is far from every particle"
+        logger.warning(
+            "%s update at t=%.3f s skipped (%s); keeping the previous weights (%d skipped so far)",
+            label,
+            self.time_s,
+            reason,
+            self.n_degenerate_updates,
+        )
+        self._posterior = self._summarise(resampled=False, ess=self._current_ess())
+        return self._posterior
+
+    def _current_ess(self) -> float:
+        return effective_sample_size(self._weights)
+
+    def _accept(self, weights: np.ndarray, log_weights: np.ndarray, ess: float) -> Posterior:
+        """New normalised weights with their ESS: resample if ``ESS < threshold · N``, else keep them; summarise."""
         resampled = ess < self.resample_threshold * self.n_particles
         if resampled:
             self._resample(weights)
@@ -804,7 +975,16 @@ class ParticleFilter:
         if self.regularise or acquiring:
             jd = self._jitter_dim
             workspace = (self._workspace[0][:jd], self._workspace[1][:jd])
-            _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)
+            if self._compiled:
+                cached = self._moment_cache
+                if cached is not None and cached[0] is self._state and cached[1] is weights:
+                    full_cov = cached[3]
+                else:
+                    full_cov = np.empty((STATE_DIM, STATE_DIM))
+                    filter_kernels.weighted_moments(self._state, weights, np.empty(STATE_DIM), full_cov)
+                position_cov = full_cov[:jd, :jd]
+            else:
+                _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)
         if acquiring:
             spread = math.sqrt(max(float(np.max(np.linalg.eigvalsh(position_cov[:2, :2]))), 0.0))
             if spread < self.acquisition_radius_m or self.time_s - self._start_time_s >= self.acquisition_max_s:
@@ -815,6 +995,9 @@ class ParticleFilter:
             elapsed = self.time_s - self._last_resample_time
             cap = self.jitter_cap * self.model.process_noise_cov(elapsed)[0, 0]
             kernel_factor = psd_factor(capped_kernel_covariance(position_cov, self.bandwidth, cap))
+        if self._compiled:
+            self._resample_compiled(weights, n_out, kernel_factor if self.regularise else None)
+            return
         ancestors = self._resample_scheme(weights, self.rng, n_out)
         resampled = np.take(self._state, ancestors, axis=1)  # (6, N)
         if n_out != self.n_particles:
@@ -822,6 +1005,28 @@ class ParticleFilter:
         if self.regularise:
             jitter = self.rng.standard_normal((self._jitter_dim, self.n_particles))
             resampled[:self._jitter_dim] += kernel_factor @ jitter
+        self._state = _read_only(resampled)
+        self._set_uniform_weights()
+        self._last_resample_time = self.time_s
+        self.n_resamples += 1
+        logger.debug("t=%.3f s: resampled (%d so far)", self.time_s, self.n_resamples)
+
+    def _resample_compiled(self, weights: np.ndarray, n_out: int, kernel_factor: np.ndarray | None) -> None:
+        """The end of :meth:`_resample` by the kernels: systematic ancestors
+        (:func:`companion.filter_kernels.systematic_ancestors`, one ``rng.random()`` as the numpy scheme; the other
+        schemes by :mod:`companion.resampling`), then the gather and the jitter in one pass."""
+        if self.resampling == "systematic":
+            ancestors = np.empty(n_out, dtype=np.int64)
+            filter_kernels.systematic_ancestors(weights, self.rng.random(), ancestors)
+        else:
+            ancestors = np.ascontiguousarray(self._resample_scheme(weights, self.rng, n_out), dtype=np.int64)
+        if n_out != self.n_particles:
+            self._resize(n_out)
+        jd = self._jitter_dim if kernel_factor is not None else 0
+        normals = filter_kernels.standard_normals(self.rng, np.empty((jd, n_out)))
+        factor = np.ascontiguousarray(kernel_factor) if kernel_factor is not None else np.eye(1)
+        resampled = np.empty((STATE_DIM, n_out))
+        filter_kernels.gather_and_jitter(self._state, ancestors, factor, normals, resampled)
         self._state = _read_only(resampled)
         self._set_uniform_weights()
         self._last_resample_time = self.time_s

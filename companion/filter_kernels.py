@@ -1,0 +1,674 @@
+"""Compiled (numba) kernels of the particle filters: one pass over the cloud per step of the cycle.
+
+The numpy code of :mod:`companion.particle_filter` and :mod:`companion.bootstrap_filter` is the reference;
+these functions compute the same equations over the same state-major (6, N) float64 cloud, particle by
+particle, without temporaries:
+
+- :func:`predict`: ``x_l <- A x_l + B u + ξ_l`` with ``ξ_l = L ε_l`` on the rows that get noise (all six,
+  or, with the marginalised down position, the five other than ``d``: ``L Lᵀ = Q`` restricted to them,
+  and ``m_l <- m_l + (Q_dv/Q_vv) ξ_vd,l``: the down noise the numpy path draws and then overwrites is not
+  drawn at all);
+- :func:`weigh_altitude` / :func:`predict_and_weigh_altitude` (fused with the prediction and the terrain
+  lookup of :mod:`terrain.spline_kernels`): the altimeter's log-likelihood ``-1/2 r_l²/S`` with
+  ``r_l = y + d_l + h_m(n_l, e_l)``, ``S = σ²`` (sampled ``d``) or ``S = P + σ²`` (marginalised: ``d_l`` is the mean
+  ``m_l`` and the means get the Kalman step ``m_l - (P/S) r_l``), ``-inf`` where the terrain is NaN (off the
+  map: weight exactly 0), the candidate log weights ``log w_l + log ρ_l`` and their maximum;
+- :func:`normalise`: ``w_l = e_l / Σ e``, ``e_l = exp(c_l - max c)`` (0 below the smallest normal double,
+  as :func:`companion.resampling.normalise_log_weights`), the normalised log weights, and
+  ``ESS = (Σ e)² / Σ e²`` (= ``1/Σ w²``);
+- :func:`systematic_ancestors`: systematic resampling by merging the points ``(k + U)/M`` with the guarded
+  cumulative weights (the same indices as ``searchsorted``, :func:`companion.resampling.systematic_resample`);
+- :func:`gather_and_jitter`: ``x'_k = x_{a_k}`` plus the regularisation jitter ``K^{1/2} ε_k`` on the first rows;
+- :func:`weighted_moments`: ``m = Σ w_l x_l``, ``P = Σ w_l (x_l - m)(x_l - m)ᵀ`` (two passes);
+- :func:`velocity_update`: the ensemble Kalman step ``v_l <- v_l + G (y + R^{1/2} ε_l - v_l)``.
+
+**Random numbers.** Every draw comes from the filter's seeded ``numpy.random.Generator``: the kernels take a
+block of raw 64-bit words drawn from its bit generator (``rng.bit_generator.random_raw``, one word per two
+normals) and the generator itself, which numba calls for the rare rejections. Each 32-bit half-word is
+turned into a standard normal by the 256-layer ziggurat of Marsaglia and Tsang (2000) (:func:`ziggurat_tables`;
+8 bits choose the layer, 1 the sign, 23 the abscissa, as numpy's float32 ziggurat): ``x = j w_i``, accepted at
+once when ``j < k_i`` (98.8 %), else the wedge test ``f_i + U (f_{i-1} - f_i) < exp(-x²/2)`` or, in the base
+layer, the tail ``x = r + ξ`` with ``ξ = -log(1-U_1)/r`` accepted when ``-2 log(1-U_2) > ξ²``, each ``U`` one
+``rng.random()``; a rejected half-word is replaced by ``floor(2³² rng.random())``. The abscissa has 23
+bits: normals are multiples of ``w_i ≈ 4e-7`` (the float32 precision the issue allows where it does not
+matter; that it does not is tested against the exact moments and the Kalman reference). The same seed and the
+same calls give the same cloud; the stream differs from the numpy path's (``standard_normal``), which is not
+required to match bit for bit.
+
+All kernels are ``@njit(cache=True)`` (compiled once per install, then loaded from ``__pycache__``; see
+:func:`warm_up`), without ``fastmath`` (the off-map NaN must stay a NaN), single-threaded.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+from numba import njit
+
+from dualnav.terrain.spline_kernels import bicubic_point, grid_parameters
+
+__all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "noise_map",
+           "weigh_altitude", "BLOCK", "signed_tables", "ZIGGURAT_SIGNED",
+           "predict_and_weigh_altitude", "normalise", "normalise_and_moments", "systematic_ancestors",
+           "gather_and_jitter",
+           "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL"]
+
+logger = logging.getLogger(__name__)
+
+#: ``log(2.2e-308)``, the log of the smallest normal double.
+LOG_SMALLEST_NORMAL = math.log(np.finfo(float).tiny)
+
+#: Ziggurat layers and the base layer's right edge ``r`` and area ``v`` (Marsaglia and Tsang 2000, 256 layers).
+_LAYERS = 256
+_ZIGGURAT_R = 3.6541528853610088
+_ZIGGURAT_V = 0.00492867323399
+_ABSCISSA_BITS = 23
+
+
+def ziggurat_tables(bits: int = _ABSCISSA_BITS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ziggurat's tables for ``bits``-bit abscissae: ``k`` (int64), ``w``, ``f`` (float64), each (256,).
+
+    With the layer edges ``x_255 = r > x_254 > ... > x_1``, ``x_{i-1} = sqrt(-2 log(v/x_i + exp(-x_i²/2)))``
+    (every layer and the base with its tail has area ``v``), ``f_i = exp(-x_i²/2)``, ``w_i = x_i / 2^bits``,
+    ``k_i = floor(2^bits x_{i-1}/x_i)`` (the fraction of layer i under the curve's rectangle), and for the base
+    ``q = v/f(r)``, ``w_0 = q/2^bits``, ``k_0 = floor(2^bits r/q)``, ``f_0 = 1``.
+    """
+    scale = float(2**bits)
+    k = np.zeros(_LAYERS, dtype=np.int64)
+    w = np.zeros(_LAYERS)
+    f = np.zeros(_LAYERS)
+    edge = previous = _ZIGGURAT_R
+    q = _ZIGGURAT_V / math.exp(-0.5 * edge * edge)
+    k[0] = int(edge / q * scale)
+    w[0] = q / scale
+    w[_LAYERS - 1] = edge / scale
+    f[0] = 1.0
+    f[_LAYERS - 1] = math.exp(-0.5 * edge * edge)
+    for i in range(_LAYERS - 2, 0, -1):
+        edge = math.sqrt(-2.0 * math.log(_ZIGGURAT_V / edge + math.exp(-0.5 * edge * edge)))
+        k[i + 1] = int(edge / previous * scale)
+        previous = edge
+        f[i] = math.exp(-0.5 * edge * edge)
+        w[i] = edge / scale
+    return k, w, f
+
+
+#: The tables for 23-bit abscissae (``k``, ``w``, ``f``).
+ZIGGURAT = ziggurat_tables()
+
+
+def spare_half_words(n_normals: int) -> int:
+    """Half-words drawn beyond one per normal for the ziggurat's rejections: ``n/16 + 256`` (a rejection,
+    1.5 % of the candidates, takes 1 to 3 more: about ``0.03 n`` are used, and the margin is 100 standard
+    deviations at N = 10⁵; past it the rare rejection falls back to ``rng.random()``)."""
+    return n_normals // 16 + 256
+
+
+def signed_tables(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fast path's tables indexed by the low 9 bits of a half-word (layer ``b & 255``, sign bit 8):
+    ``k_s[b & 511] = k_{b & 255}`` and ``w_s[b & 511] = ±w_{b & 255}`` (minus with the sign bit set), so that
+    ``x = (b >> 9) w_s[b & 511]`` is the signed normal in one look-up and one product."""
+    return np.concatenate([k, k]), np.concatenate([w, -w])
+
+
+#: :func:`signed_tables` of :data:`ZIGGURAT` (``k_s``, ``w_s``).
+ZIGGURAT_SIGNED = signed_tables(ZIGGURAT[0], ZIGGURAT[1])
+
+
+def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
+    """Fill ``out`` (any shape, C-contiguous float64) with standard normals from ``rng`` (module docstring):
+    one block of ``ceil((n + spare)/2)`` raw words from its bit generator, turned into normals by
+    :func:`fill_standard_normals`. Returns ``out``."""
+    n = out.size
+    words = rng.bit_generator.random_raw((n + spare_half_words(n) + 1) // 2)
+    k, w, f = ZIGGURAT
+    fill_standard_normals(words, n, rng, k, w, f, ZIGGURAT_SIGNED[0], ZIGGURAT_SIGNED[1], out.reshape(-1))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Standard normals
+# ----------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _half_word(words: np.ndarray, index: int) -> np.int64:
+    """32-bit half ``index`` of the word block: the low half of word ``index // 2`` first, then its high half."""
+    word = words[index >> 1]
+    if index & 1:
+        return np.int64(word >> np.uint64(32))
+    return np.int64(word & np.uint64(0xFFFFFFFF))
+
+
+@njit(cache=True, inline="always")
+def _next_uniform(words: np.ndarray, cursor: int, rng) -> tuple[float, int]:
+    """A uniform in [0, 1): ``(bits >> 8) 2⁻²⁴`` from the next spare half-word, or ``rng.random()`` once they
+    are used up; returns it and the advanced cursor."""
+    if cursor < 2 * words.size:
+        return (_half_word(words, cursor) >> 8) * (1.0 / 16777216.0), cursor + 1
+    return rng.random(), cursor
+
+
+@njit(cache=True, inline="always")
+def _next_bits(words: np.ndarray, cursor: int, rng) -> tuple[np.int64, int]:
+    """The next spare half-word (32 bits), or ``floor(2³² rng.random())`` once they are used up."""
+    if cursor < 2 * words.size:
+        return _half_word(words, cursor), cursor + 1
+    return np.int64(rng.random() * 4294967296.0), cursor
+
+
+@njit(cache=True)
+def _normal_slow(bits: int | np.int64, words: np.ndarray, cursor: int, rng, k: np.ndarray, w: np.ndarray,
+                 f: np.ndarray) -> tuple[float, int]:
+    """The ziggurat's rare path for a half-word not accepted at once (module docstring); the uniforms and
+    replacement half-words come from the spare ones at ``cursor``. Returns the normal and the new cursor."""
+    while True:
+        layer = bits & 0xFF
+        negative = (bits >> 8) & 1
+        abscissa = bits >> 9
+        x = abscissa * w[layer]
+        if abscissa < k[layer]:
+            return (-x if negative else x), cursor
+        if layer == 0:  # the tail beyond r
+            while True:
+                u1, cursor = _next_uniform(words, cursor, rng)
+                u2, cursor = _next_uniform(words, cursor, rng)
+                xi = -math.log1p(-u1) / _ZIGGURAT_R
+                if -2.0 * math.log1p(-u2) > xi * xi:
+                    x = _ZIGGURAT_R + xi
+                    return (-x if negative else x), cursor
+        u, cursor = _next_uniform(words, cursor, rng)
+        if f[layer] + u * (f[layer - 1] - f[layer]) < math.exp(-0.5 * x * x):
+            return (-x if negative else x), cursor
+        bits, cursor = _next_bits(words, cursor, rng)
+
+
+@njit(cache=True, inline="always")
+def _fast_normal(bits: np.int64, signed_k: np.ndarray, signed_w: np.ndarray) -> tuple[float, bool]:
+    """The ziggurat's fast path for one half-word: ``(± (b >> 9) w_layer, accepted)``, accepted when the
+    abscissa ``b >> 9`` is below ``k_layer`` (:func:`signed_tables`)."""
+    abscissa = bits >> 9
+    return abscissa * signed_w[bits & 0x1FF], abscissa < signed_k[bits & 0x1FF]
+
+
+@njit(cache=True)
+def fill_standard_normals(words: np.ndarray, n: int, rng, k: np.ndarray, w: np.ndarray, f: np.ndarray,
+                          signed_k: np.ndarray, signed_w: np.ndarray, out: np.ndarray) -> None:
+    """``out[i]`` (1-D, ``n`` entries) = the ziggurat normal of half-word ``i`` of ``words`` (half-word ``2m`` the
+    low half of word ``m``, ``2m + 1`` its high half); the half-words from ``n`` on are the spare ones the
+    rejections use, in the order of the rejected entries. One pass over the words, two normals each: the fast
+    path (:func:`_fast_normal`) and, for the 1.2 % not accepted at once, :func:`_normal_slow` in place (a
+    per-half-word branch on ``i & 1`` and a second pass over a byte mask of the rejections, as before, took
+    twice as long, measured)."""
+    cursor = n
+    for m in range(n >> 1):
+        word = words[m]
+        low = np.int64(word & np.uint64(0xFFFFFFFF))
+        high = np.int64(word >> np.uint64(32))
+        x, accepted = _fast_normal(low, signed_k, signed_w)
+        if not accepted:
+            x, cursor = _normal_slow(low, words, cursor, rng, k, w, f)
+        out[2 * m] = x
+        x, accepted = _fast_normal(high, signed_k, signed_w)
+        if not accepted:
+            x, cursor = _normal_slow(high, words, cursor, rng, k, w, f)
+        out[2 * m + 1] = x
+    if n & 1:
+        low = np.int64(words[n >> 1] & np.uint64(0xFFFFFFFF))
+        x, accepted = _fast_normal(low, signed_k, signed_w)
+        if not accepted:
+            x, cursor = _normal_slow(low, words, cursor, rng, k, w, f)
+        out[n - 1] = x
+
+
+# ----------------------------------------------------------------------------------------------
+# Prediction and the altimeter
+# ----------------------------------------------------------------------------------------------
+
+
+#: Particles per block of the blocked kernels: the block's rows (the cloud's six, the prediction's six, the
+#: normals') stay in the 32 KiB level-1 cache between the steps that read them.
+BLOCK = 256
+
+
+@njit(cache=True, inline="always")
+def _predict_block(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
+                   normals: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
+    """``out[r, l] = (B u)_r + Σ_c A[r, c] x_c,l + Σ_c G[r, c] ε_c,l`` for ``start <= l < stop``, row by row, one
+    term at a time over the block (``out[r] += a x_c``: a loop over the block's row slices, which LLVM vectorises;
+    indexed as ``out[r, l]`` on the whole arrays it did not, measured),
+    skipping the terms whose coefficient is exactly 0 (the plant's ``A`` has 9 of 36, its ``G`` 5 or 6 of
+    30 or 36: skipping ``0 · x`` changes no value, the cloud and the normals being finite). The terms are added
+    in the order ``B u``, ``A`` by column, ``G`` by column."""
+    m = stop - start
+    for r in range(6):
+        row = out[r, start:stop]
+        d = drift[r]
+        for l in range(m):  # noqa: E741
+            row[l] = d
+        for c in range(6):
+            a = transition[r, c]
+            if a != 0.0:
+                x = state[c, start:stop]
+                for l in range(m):  # noqa: E741
+                    row[l] += a * x[l]
+        for c in range(normals.shape[0]):
+            g = noise_map[r, c]
+            if g != 0.0:
+                e = normals[c, start:stop]
+                for l in range(m):  # noqa: E741
+                    row[l] += g * e[l]
+
+
+@njit(cache=True)
+def predict(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
+            normals: np.ndarray, out: np.ndarray) -> None:
+    """``out = A state + B u 1ᵀ + G E`` on the (6, N) cloud, ``E`` (q, N) standard normal. ``G`` (6, q) places the
+    process-noise factor: ``G = S L`` with ``L Lᵀ = Q`` on the q rows that get noise and ``S`` the (6, q) selection of
+    those rows, plus, with the marginalised down position (``d`` not among them), the row
+    ``G[2] = (Q_dv/Q_vv) G[5]`` (the down mean's ``E[w_d | w_vd]``); see :func:`noise_map`. By blocks of
+    :data:`BLOCK` particles (:func:`_predict_block`)."""
+    n = state.shape[1]
+    for start in range(0, n, BLOCK):
+        _predict_block(state, transition, drift, noise_map, normals, out, start, min(start + BLOCK, n))
+
+
+def noise_map(factor: np.ndarray, noise_rows: np.ndarray, down_ratio: float) -> np.ndarray:
+    """``G`` (6, q) of :func:`predict`: row ``noise_rows[i]`` is ``factor[i]`` (L, q x q); with ``2`` not a noise row,
+    row 2 is ``down_ratio`` times row 5 (0 for ``down_ratio = 0``)."""
+    g = np.zeros((6, noise_rows.size))
+    g[noise_rows] = factor
+    if 2 not in noise_rows:
+        g[2] = down_ratio * g[5]
+    return g
+
+
+@njit(cache=True, inline="always")
+def _weigh_particle(state: np.ndarray, l: int, height: float, reading: float, innovation_var: float,  # noqa: E741
+                    gain: float, log_weights: np.ndarray, candidate: np.ndarray,
+                    means: np.ndarray) -> tuple[float, float]:
+    """Candidate log weight ``c_l = log w_l - r²/(2S)``, ``r = y + d_l + h_l`` (``-inf`` for a NaN ``h_l``), and
+    ``means[l] = m_l - gain r`` (``m_l`` unchanged off the map; the caller uses it only with the marginalised down,
+    and passes gain 0 otherwise: a flag tested inside the loop made it ten times slower, measured). Returns
+    ``(c_l, r_l)`` (``r_l`` NaN off the map)."""
+    down = state[2, l]
+    residual = reading + down + height
+    if residual != residual:  # NaN terrain: off the map
+        value = -math.inf
+        means[l] = down
+    else:
+        value = log_weights[l] - 0.5 * residual * residual / innovation_var
+        means[l] = down - gain * residual
+    candidate[l] = value
+    return value, residual
+
+
+@njit(cache=True)
+def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma: float, down_var: float,
+                   marginal: bool, log_weights: np.ndarray, weights: np.ndarray, candidate: np.ndarray,
+                   means: np.ndarray, residual_sums: np.ndarray) -> float:
+    """The altimeter correction on given terrain heights ``h_l`` (NaN off the map); see :func:`_weigh_particle`,
+    with ``S = σ²`` (sampled ``d``) or ``S = P + σ²``, gain ``P/S`` (marginalised). Returns ``max_l c_l``;
+    ``residual_sums`` (3,) gets the prior-weighted sums of the residuals over the particles on the map,
+    ``(Σ w_l, Σ w_l r_l, Σ w_l r_l²)`` (the predicted reading's moments, :func:`companion.observation_models.
+    predicted_reading_moments`)."""
+    innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
+    gain = down_var / innovation_var if marginal else 0.0
+    peak = -math.inf
+    s0 = s1 = s2 = 0.0
+    for l in range(state.shape[1]):  # noqa: E741
+        value, residual = _weigh_particle(state, l, heights[l], reading, innovation_var, gain, log_weights,
+                                          candidate, means)
+        if value > peak:
+            peak = value
+        if residual == residual:
+            wl = weights[l]
+            s0 += wl
+            s1 += wl * residual
+            s2 += wl * residual * residual
+    residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
+    return peak
+
+
+@njit(cache=True)
+def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
+                               normals: np.ndarray, coefficients: np.ndarray, grid: np.ndarray, reading: float,
+                               sigma: float, down_var: float, marginal: bool, log_weights: np.ndarray,
+                               weights: np.ndarray, out: np.ndarray, candidate: np.ndarray, means: np.ndarray,
+                               residual_sums: np.ndarray) -> float:
+    """:func:`predict` into ``out`` (``A = I``, ``B u = 0``, ``G = 0`` copy the cloud exactly), the bicubic terrain
+    lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_point`) and :func:`weigh_altitude`, block
+    by block (:data:`BLOCK` particles: the prediction of a block, vectorised, then its lookups and weights while
+    its rows are in the level-1 cache). ``down_var`` is ``P`` after the prediction. Returns ``max_l c_l``; the
+    residuals' prior-weighted sums go to ``residual_sums`` as in :func:`weigh_altitude`.
+
+    Fused particle by particle instead (the first version) it was slower than its three parts in sequence:
+    the prediction's inner loop over the q noise columns has a run-time trip count, so LLVM neither unrolled it
+    nor vectorised across particles (without ``fastmath`` a sum is a serial chain of adds), the bicubic was a
+    call (not inlined into the larger loop body), and the body spilled registers; measured 8 ms against
+    2.7 + 3.1 + 0.15 ms at N = 10⁵."""
+    innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
+    gain = down_var / innovation_var if marginal else 0.0
+    peak = -math.inf
+    n = out.shape[1]
+    n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
+    last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
+    s0 = s1 = s2 = 0.0
+    for start in range(0, n, BLOCK):
+        stop = min(start + BLOCK, n)
+        _predict_block(state, transition, drift, noise_map, normals, out, start, stop)
+        for l in range(start, stop):  # noqa: E741
+            height = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
+                                   out[0, l], out[1, l])
+            value, residual = _weigh_particle(out, l, height, reading, innovation_var, gain, log_weights, candidate,
+                                              means)
+            if value > peak:
+                peak = value
+            if residual == residual:
+                wl = weights[l]
+                s0 += wl
+                s1 += wl * residual
+                s2 += wl * residual * residual
+    residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
+    return peak
+
+
+# ----------------------------------------------------------------------------------------------
+# Weights, resampling, regularisation, moments, velocity
+# ----------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weights: np.ndarray) -> float:
+    """``e_l = exp(c_l - peak)`` (0 where ``c_l - peak < log(tiny) + log N``), ``w = e/Σe``,
+    ``log w_l = c_l - peak - log Σe``; returns ``ESS = (Σe)²/Σe²``."""
+    n = candidate.size
+    flush_below = LOG_SMALLEST_NORMAL + math.log(n)
+    total = 0.0
+    squares = 0.0
+    for l in range(n):  # noqa: E741
+        shifted = candidate[l] - peak
+        e = math.exp(shifted) if shifted >= flush_below else 0.0
+        weights[l] = e
+        total += e
+        squares += e * e
+    log_total = math.log(total)
+    for l in range(n):  # noqa: E741
+        weights[l] /= total
+        log_weights[l] = candidate[l] - peak - log_total
+    return total * total / squares
+
+
+@njit(cache=True, inline="always")
+def _shifted_moments(sums: tuple, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``mean = s + δ``, ``cov = S₂/E - δ δᵀ`` with ``δ = S₁/E`` from the shifted sums ``S₁ = Σ e_l (x_l - s)`` (6) and
+    ``S₂ = Σ e_l (x_l - s)(x_l - s)ᵀ`` (21, lower triangle row by row), ``E = Σ e_l``
+    (see :func:`normalise_and_moments`)."""
+    d0, d1, d2, d3, d4, d5 = (sums[0] / total, sums[1] / total, sums[2] / total, sums[3] / total, sums[4] / total,
+                              sums[5] / total)
+    delta = (d0, d1, d2, d3, d4, d5)
+    for r in range(6):
+        mean[r] = shift[r] + delta[r]
+    k = 6
+    for r in range(6):
+        for c in range(r + 1):
+            cov[r, c] = cov[c, r] = sums[k] / total - delta[r] * delta[c]
+            k += 1
+
+
+@njit(cache=True)
+def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray, shift: np.ndarray,
+                          weights: np.ndarray, log_weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:
+    """:func:`normalise` and the moments of ``state`` under the new weights in the same pass over the cloud, about a
+    shift ``s`` (6,) near the mean (the caller's predicted mean): with ``e_l = exp(c_l - peak)``, ``E = Σ e_l``,
+    ``δ = Σ e_l (x_l - s)/E``, the mean is ``s + δ`` and the covariance ``Σ e_l (x_l - s)(x_l - s)ᵀ/E - δ δᵀ``
+    (the same quantities as :func:`weighted_moments`; the shifted sums lose only ``ε |δ|²`` to the subtraction,
+    negligible while ``|δ|`` is of the order of the spread: a shift anywhere inside the cloud will do). Two passes:
+    the exponentials and their sums, then the normalisation with the 27 moment sums (one pass over the cloud
+    instead of the two of :func:`weighted_moments`). Not the exponentials in the moments' pass: ``exp`` is a
+    call, and every call spills the live sums (no vector register survives a call), measured 25 % slower.
+    Returns the ESS."""
+    n = candidate.size
+    flush_below = LOG_SMALLEST_NORMAL + math.log(n)
+    total = 0.0
+    squares = 0.0
+    for l in range(n):  # noqa: E741
+        shifted = candidate[l] - peak
+        e = math.exp(shifted) if shifted >= flush_below else 0.0
+        weights[l] = e
+        total += e
+        squares += e * e
+    log_total = math.log(total)
+    s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
+    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
+    c00 = c10 = c11 = c20 = c21 = c22 = c30 = c31 = c32 = c33 = 0.0
+    c40 = c41 = c42 = c43 = c44 = c50 = c51 = c52 = c53 = c54 = c55 = 0.0
+    for l in range(n):  # noqa: E741
+        e = weights[l]
+        weights[l] = e / total
+        log_weights[l] = candidate[l] - peak - log_total
+        x0, x1, x2 = state[0, l] - s0, state[1, l] - s1, state[2, l] - s2
+        x3, x4, x5 = state[3, l] - s3, state[4, l] - s4, state[5, l] - s5
+        y0, y1, y2, y3, y4, y5 = e * x0, e * x1, e * x2, e * x3, e * x4, e * x5
+        m0 += y0
+        m1 += y1
+        m2 += y2
+        m3 += y3
+        m4 += y4
+        m5 += y5
+        c00 += y0 * x0
+        c10 += y1 * x0
+        c11 += y1 * x1
+        c20 += y2 * x0
+        c21 += y2 * x1
+        c22 += y2 * x2
+        c30 += y3 * x0
+        c31 += y3 * x1
+        c32 += y3 * x2
+        c33 += y3 * x3
+        c40 += y4 * x0
+        c41 += y4 * x1
+        c42 += y4 * x2
+        c43 += y4 * x3
+        c44 += y4 * x4
+        c50 += y5 * x0
+        c51 += y5 * x1
+        c52 += y5 * x2
+        c53 += y5 * x3
+        c54 += y5 * x4
+        c55 += y5 * x5
+    _shifted_moments((m0, m1, m2, m3, m4, m5, c00, c10, c11, c20, c21, c22, c30, c31, c32, c33, c40, c41, c42, c43,
+                      c44, c50, c51, c52, c53, c54, c55), total, shift, mean, cov)
+    return total * total / squares
+
+
+@njit(cache=True)
+def systematic_ancestors(weights: np.ndarray, uniform: float, out: np.ndarray) -> None:
+    """Systematic resampling: ``out[k]`` = the ``i`` with ``C_{i-1} <= (k + U)/M < C_i``, ``M = out.size``,
+    ``C`` the cumulative weights divided by their sum, ``C_i = +inf`` from the last positive weight on (so no
+    zero-weight particle and no index ``>= N`` is ever chosen); the points are increasing, so one merge."""
+    n = weights.size
+    cumulative = np.empty(n)
+    running = 0.0
+    last_positive = 0
+    for i in range(n):
+        running += weights[i]
+        cumulative[i] = running
+        if weights[i] > 0.0:
+            last_positive = i
+    for i in range(n):
+        cumulative[i] /= running
+    for i in range(last_positive, n):
+        cumulative[i] = math.inf
+    m = out.size
+    i = 0
+    for j in range(m):
+        point = (j + uniform) / m
+        while cumulative[i] <= point:
+            i += 1
+        out[j] = i
+
+
+@njit(cache=True)
+def gather_and_jitter(state: np.ndarray, ancestors: np.ndarray, factor: np.ndarray, normals: np.ndarray,
+                      out: np.ndarray) -> None:
+    """``out[:, j] = state[:, a_j]``, then ``out[r, j] += Σ_c F[r, c] E[c, j]`` for ``r < q``, ``F`` (q, q) and ``E``
+    (q, M) standard normal (``q = 0``: a plain gather)."""
+    q = normals.shape[0]
+    for j in range(ancestors.size):
+        a = ancestors[j]
+        for r in range(6):
+            out[r, j] = state[r, a]
+        for r in range(q):
+            total = 0.0
+            for c in range(q):
+                total += factor[r, c] * normals[c, j]
+            out[r, j] += total
+
+
+@njit(cache=True, inline="always")
+def _weighted_covariance(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``cov = Σ_l w_l (x_l - m)(x_l - m)ᵀ`` (6, 6) about the given ``mean``; the 21 sums are scalars (accumulating
+    into ``cov`` itself, memory the compiler cannot keep in registers, was three times slower, measured)."""
+    n = state.shape[1]
+    m0, m1, m2, m3, m4, m5 = mean[0], mean[1], mean[2], mean[3], mean[4], mean[5]
+    c00 = c10 = c11 = c20 = c21 = c22 = c30 = c31 = c32 = c33 = 0.0
+    c40 = c41 = c42 = c43 = c44 = c50 = c51 = c52 = c53 = c54 = c55 = 0.0
+    for l in range(n):  # noqa: E741
+        wl = weights[l]
+        x0, x1, x2 = state[0, l] - m0, state[1, l] - m1, state[2, l] - m2
+        x3, x4, x5 = state[3, l] - m3, state[4, l] - m4, state[5, l] - m5
+        y0, y1, y2, y3, y4, y5 = wl * x0, wl * x1, wl * x2, wl * x3, wl * x4, wl * x5
+        c00 += y0 * x0
+        c10 += y1 * x0
+        c11 += y1 * x1
+        c20 += y2 * x0
+        c21 += y2 * x1
+        c22 += y2 * x2
+        c30 += y3 * x0
+        c31 += y3 * x1
+        c32 += y3 * x2
+        c33 += y3 * x3
+        c40 += y4 * x0
+        c41 += y4 * x1
+        c42 += y4 * x2
+        c43 += y4 * x3
+        c44 += y4 * x4
+        c50 += y5 * x0
+        c51 += y5 * x1
+        c52 += y5 * x2
+        c53 += y5 * x3
+        c54 += y5 * x4
+        c55 += y5 * x5
+    lower = (c00, c10, c11, c20, c21, c22, c30, c31, c32, c33, c40, c41, c42, c43, c44,
+             c50, c51, c52, c53, c54, c55)  # row by row: (r, c) is entry r (r + 1)/2 + c
+    for r in range(6):
+        for c in range(r + 1):
+            cov[r, c] = cov[c, r] = lower[r * (r + 1) // 2 + c]
+
+
+@njit(cache=True)
+def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``mean = Σ_l w_l x_l`` (6,) and ``cov = Σ_l w_l (x_l - mean)(x_l - mean)ᵀ`` (6, 6) of the (6, N) cloud (weights
+    normalised), in two passes (:func:`_weighted_covariance` the second)."""
+    n = state.shape[1]
+    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
+    for l in range(n):  # noqa: E741
+        wl = weights[l]
+        m0 += wl * state[0, l]
+        m1 += wl * state[1, l]
+        m2 += wl * state[2, l]
+        m3 += wl * state[3, l]
+        m4 += wl * state[4, l]
+        m5 += wl * state[5, l]
+    mean[0], mean[1], mean[2], mean[3], mean[4], mean[5] = m0, m1, m2, m3, m4, m5
+    _weighted_covariance(state, weights, mean, cov)
+
+
+@njit(cache=True)
+def velocity_update(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
+                    normals: np.ndarray, out: np.ndarray) -> None:
+    """Ensemble Kalman step on the velocities: ``out = state`` except ``out[3 + r, l] = v_r,l + Σ_c G[r, c]
+    (y_c + (R^{1/2} ε_l)_c - v_c,l)``, ``G`` (3, 3) the gain's velocity rows, ``R^{1/2}`` the lower triangular
+    ``factor``, ``ε_l = normals[:, l]``. The 9 + 6 coefficients are scalars before the loop (read from the
+    arrays inside it, they were reloaded for every particle: the compiler cannot rule out that ``out`` is
+    one of them), so the loop over particles vectorises."""
+    g00, g01, g02 = gain[0, 0], gain[0, 1], gain[0, 2]
+    g10, g11, g12 = gain[1, 0], gain[1, 1], gain[1, 2]
+    g20, g21, g22 = gain[2, 0], gain[2, 1], gain[2, 2]
+    f00, f10, f11, f20, f21, f22 = factor[0, 0], factor[1, 0], factor[1, 1], factor[2, 0], factor[2, 1], factor[2, 2]
+    y0, y1, y2 = reading[0], reading[1], reading[2]
+    n = state.shape[1]
+    for r in range(3):
+        for l in range(n):  # noqa: E741
+            out[r, l] = state[r, l]
+    for l in range(n):  # noqa: E741
+        e0, e1, e2 = normals[0, l], normals[1, l], normals[2, l]
+        v0, v1, v2 = state[3, l], state[4, l], state[5, l]
+        i0 = y0 + f00 * e0 - v0
+        i1 = y1 + (f10 * e0 + f11 * e1) - v1
+        i2 = y2 + (f20 * e0 + f21 * e1 + f22 * e2) - v2
+        out[3, l] = v0 + (g00 * i0 + g01 * i1 + g02 * i2)
+        out[4, l] = v1 + (g10 * i0 + g11 * i1 + g12 * i2)
+        out[5, l] = v2 + (g20 * i0 + g21 * i1 + g22 * i2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Compile (or load from the cache) before the first reading
+# ----------------------------------------------------------------------------------------------
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def warm_up(terrain=None) -> float:
+    """Run every kernel once on a few particles with the argument types the filters pass (the published cloud
+    and log weights read-only, the map's coefficients read-only), so that a flight's first reading never waits
+    for a compile; returns the wall time, s (a first start compiles, seconds; later starts load the cache)."""
+    start = time.perf_counter()
+    rng = np.random.default_rng(0)
+    n = 8
+    state = np.zeros((6, n))
+    state[0] = state[1] = np.linspace(0.0, 30.0, n)
+    state = _read_only(state)
+    out = np.empty((6, n))
+    log_w = _read_only(np.full(n, -math.log(n)))
+    weights = _read_only(np.full(n, 1.0 / n))
+    candidate, means, new_weights, new_log_w = np.empty(n), np.empty(n), np.full(n, 1.0 / n), np.empty(n)
+    sums = np.empty(3)
+    if terrain is not None and hasattr(terrain, "bspline_coefficients"):
+        coefficients, grid = terrain.bspline_coefficients, grid_parameters(terrain)
+    else:
+        coefficients = _read_only(np.zeros((6, 6)))
+        grid = np.array([0.0, 30.0, 0.0, 30.0, 10.0, 10.0, 4.0, 4.0, math.nan])
+    transition, drift = np.eye(6), np.zeros(6)
+    for rows in (np.arange(6, dtype=np.int64), np.array([0, 1, 3, 4, 5], dtype=np.int64)):
+        normals = standard_normals(rng, np.empty((rows.size, n)))
+        g = noise_map(np.eye(rows.size), rows, 0.0)
+        predict(state, transition, drift, g, normals, out)
+        for prior_weights in (weights, new_weights):  # the filter's read-only weights, the bootstrap's own
+            predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
+                                       rows.size == 5, log_w, prior_weights, out, candidate, means, sums)
+    peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
+    weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
+    mean, cov = np.empty(6), np.empty((6, 6))
+    for cloud in (state, out):
+        normalise_and_moments(candidate, peak, cloud, np.zeros(6), new_weights, new_log_w, mean, cov)
+    ess = normalise(candidate, peak, new_weights, new_log_w)
+    ancestors = np.empty(n, dtype=np.int64)
+    systematic_ancestors(weights, 0.5, ancestors)
+    systematic_ancestors(new_weights, 0.5, ancestors)
+    for q in (0, 2, 3):
+        gather_and_jitter(state, ancestors, np.eye(max(q, 1)), standard_normals(rng, np.empty((q, n))), out)
+    weighted_moments(state, weights, mean, cov)
+    weighted_moments(state, new_weights, mean, cov)
+    velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)
+
+    elapsed = time.perf_counter() - start
+    logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)
+    return elapsed
