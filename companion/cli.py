@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     # Heavy imports after argument parsing so that --help is fast.
+    one_thread_per_pool()  # numpy's BLAS, now loaded by the mission's imports
     from dualnav.companion.mavlink_io import CompanionLink
     from dualnav.companion.service import CompanionService
     from dualnav.companion.startup import StartupAnnouncer
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         if tlog is not None:
             tlog.close()
         return 2
+    one_thread_per_pool()  # and any pool the map, the solver or the kernels loaded since
     signal.signal(signal.SIGTERM, lambda *_: service.stop())
     signal.signal(signal.SIGINT, lambda *_: service.stop())
     log.info("companion up: mission %s, policy %s, %d particles, link %s", mission.name, service.policy.name,
@@ -127,6 +129,21 @@ def main(argv: list[str] | None = None) -> int:
         if tlog is not None:
             tlog.close()
     return 0
+
+
+def one_thread_per_pool() -> None:
+    """Limit every native thread pool loaded in the process (numpy's OpenBLAS, OpenMP) to one thread.
+
+    The companion's work is single-threaded by design (a companion computer shares its cores), and its BLAS
+    calls are small: a second OpenBLAS thread does nothing useful but spins between calls. Measured on
+    jacksboro at ``--realtime 1`` (alpha, 25 s): the companion took a median 107 % of a core per control
+    period with numpy's default two threads, 12 % with one (``OPENBLAS_NUM_THREADS=1``): the idle worker
+    span a whole core. One thread also loads a large map faster (docs/results.md, start-up). The limit
+    applies to the pools loaded when it is called (threadpoolctl), so the CLI calls it after the imports and
+    again once the service is built."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
 
 
 def _log_file_handler(path: Path, append: bool) -> logging.Handler:

@@ -37,3 +37,16 @@ def test_a_real_process_share_is_between_zero_and_the_cores():
         pass
     share = meter.tick()
     assert 0.0 < share <= 100.0 * (os.cpu_count() or 1) + 5.0
+
+
+def test_the_companion_runs_its_native_thread_pools_on_one_thread():
+    import numpy as np
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from dualnav.companion.cli import one_thread_per_pool
+
+    np.ones((64, 64)) @ np.ones((64, 64))  # numpy's BLAS loaded
+    with threadpool_limits(limits=None):  # restored at the end, whatever one_thread_per_pool set
+        one_thread_per_pool()
+        pools = threadpool_info()
+        assert pools and all(pool["num_threads"] == 1 for pool in pools), pools
