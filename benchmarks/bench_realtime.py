@@ -77,7 +77,7 @@ def acquisition_row(summary: dict, factor: float) -> dict:
     """The acquisition figures of one flight."""
     counts = summary.get("companion_counts") or {}
     return {"seed": summary["seed"], "factor": factor, "error_m": summary["final_horizontal_error_m"],
-            "filter_2sigma_m": summary["final_filter_2sigma_m"], "cpu_pct": summary["companion_cpu_pct"],
+            "filter_2sigma_m": summary["final_filter_2sigma_m"], "cpu_pct": summary.get("companion_cpu_pct"),
             "stale_measurements": counts.get("stale_measurements"), "fallbacks": summary["fallbacks"],
             "load_average_at_start": summary["load_average_at_start"]}
 
