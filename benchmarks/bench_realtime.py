@@ -88,7 +88,7 @@ def with_ratios(rows: list[dict]) -> list[dict]:
     for row in rows:
         reference = base.get(row["seed"])
         row["error_over_1x"] = (round(row["error_m"] / reference, 2)
-                                if reference is not None and reference > 0 else None)
+                                if reference is not None and reference > 0 and row["error_m"] is not None else None)
     return rows
 
 
@@ -99,10 +99,14 @@ def print_tables(result: dict) -> None:
               "by real-time factor")
         print(f"{'seed':>5}{'factor':>8}{'error m':>10}{'2σ m':>9}{'/ 1x':>7}{'cpu% med':>10}{'p95':>7}"
               f"{'stale':>7}{'load':>6}")
+        def number(value) -> float:  # None (no estimate at the end: the companion never caught up) as nan
+            return float("nan") if value is None else float(value)
+
         for row in rows:
             ratio = "" if row["error_over_1x"] is None else f"{row['error_over_1x']:.2f}"
             cpu = row["cpu_pct"] or {}
-            print(f"{row['seed']:>5}{row['factor']:>7g}x{row['error_m']:>10.1f}{row['filter_2sigma_m']:>9.1f}"
+            print(f"{row['seed']:>5}{row['factor']:>7g}x{number(row['error_m']):>10.1f}"
+                  f"{number(row['filter_2sigma_m']):>9.1f}"
                   f"{ratio:>7}{cpu.get('median', float('nan')):>10.1f}{cpu.get('p95', float('nan')):>7.1f}"
                   f"{row['stale_measurements'] or 0:>7}{row['load_average_at_start']:>6.2f}")
         for factor in sorted({row["factor"] for row in rows}):
@@ -137,7 +141,7 @@ def main(argv=None) -> int:
                           seed=seed)
             row = acquisition_row(summary, factor)
             result["acquisition"].append(row)
-            logger.info("      error %.1f m (2σ %.1f m) in %.0f s", row["error_m"], row["filter_2sigma_m"],
+            logger.info("      error %s m (2σ %s m) in %.0f s", row["error_m"], row["filter_2sigma_m"],
                         time.monotonic() - started)
         with_ratios(result["acquisition"])
         if args.cpu_s > 0:
