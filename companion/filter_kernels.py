@@ -306,6 +306,23 @@ def _weigh_particle(state: np.ndarray, l: int, height: float, reading: float, in
     return value, residual
 
 
+@njit(cache=True, inline="always")
+def _weigh_and_sum(state: np.ndarray, l: int, height: float, reading: float, innovation_var: float,  # noqa: E741
+                   gain: float, log_weights: np.ndarray, weights: np.ndarray, candidate: np.ndarray, means: np.ndarray,
+                   peak: float, s0: float, s1: float, s2: float) -> tuple[float, float, float, float]:
+    """:func:`_weigh_particle` for particle ``l``, then the running maximum of the candidates and the running
+    prior-weighted residual sums ``(Σ w, Σ w r, Σ w r²)`` over the particles on the map; returns the four."""
+    value, residual = _weigh_particle(state, l, height, reading, innovation_var, gain, log_weights, candidate, means)
+    if value > peak:
+        peak = value
+    if residual == residual:
+        wl = weights[l]
+        s0 += wl
+        s1 += wl * residual
+        s2 += wl * residual * residual
+    return peak, s0, s1, s2
+
+
 @njit(cache=True)
 def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma: float, down_var: float,
                    marginal: bool, log_weights: np.ndarray, weights: np.ndarray, candidate: np.ndarray,
@@ -320,15 +337,8 @@ def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma
     peak = -math.inf
     s0 = s1 = s2 = 0.0
     for l in range(state.shape[1]):  # noqa: E741
-        value, residual = _weigh_particle(state, l, heights[l], reading, innovation_var, gain, log_weights,
-                                          candidate, means)
-        if value > peak:
-            peak = value
-        if residual == residual:
-            wl = weights[l]
-            s0 += wl
-            s1 += wl * residual
-            s2 += wl * residual * residual
+        peak, s0, s1, s2 = _weigh_and_sum(state, l, heights[l], reading, innovation_var, gain, log_weights, weights,
+                                          candidate, means, peak, s0, s1, s2)
     residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
     return peak
 
@@ -363,15 +373,8 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
         for l in range(start, stop):  # noqa: E741
             height = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
                                    out[0, l], out[1, l])
-            value, residual = _weigh_particle(out, l, height, reading, innovation_var, gain, log_weights, candidate,
-                                              means)
-            if value > peak:
-                peak = value
-            if residual == residual:
-                wl = weights[l]
-                s0 += wl
-                s1 += wl * residual
-                s2 += wl * residual * residual
+            peak, s0, s1, s2 = _weigh_and_sum(out, l, height, reading, innovation_var, gain, log_weights, weights,
+                                              candidate, means, peak, s0, s1, s2)
     residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
     return peak
 
@@ -400,6 +403,22 @@ def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weigh
         weights[l] /= total
         log_weights[l] = candidate[l] - peak - log_total
     return total * total / squares
+
+
+#: The 21 sums of :func:`_add_outer` at the start.
+_ZERO_SUMS = (0.0,) * 21
+
+
+@njit(cache=True, inline="always")
+def _add_outer(c: tuple, y0: float, y1: float, y2: float, y3: float, y4: float, y5: float, x0: float, x1: float,
+               x2: float, x3: float, x4: float, x5: float) -> tuple:
+    """``c_rc + y_r x_c`` for the 21 entries ``c ≥ r`` of the lower triangle, row by row (entry ``r (r + 1)/2 + c``):
+    one particle's term of a weighted covariance, ``y = w (x - m)``. A tuple of scalars, which the compiler keeps in
+    registers once inlined (accumulating into the ``cov`` array itself was three times slower, measured)."""
+    return (c[0] + y0 * x0, c[1] + y1 * x0, c[2] + y1 * x1, c[3] + y2 * x0, c[4] + y2 * x1, c[5] + y2 * x2,
+            c[6] + y3 * x0, c[7] + y3 * x1, c[8] + y3 * x2, c[9] + y3 * x3, c[10] + y4 * x0, c[11] + y4 * x1,
+            c[12] + y4 * x2, c[13] + y4 * x3, c[14] + y4 * x4, c[15] + y5 * x0, c[16] + y5 * x1, c[17] + y5 * x2,
+            c[18] + y5 * x3, c[19] + y5 * x4, c[20] + y5 * x5)
 
 
 @njit(cache=True, inline="always")
@@ -444,8 +463,7 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
     log_total = math.log(total)
     s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
     m0 = m1 = m2 = m3 = m4 = m5 = 0.0
-    c00 = c10 = c11 = c20 = c21 = c22 = c30 = c31 = c32 = c33 = 0.0
-    c40 = c41 = c42 = c43 = c44 = c50 = c51 = c52 = c53 = c54 = c55 = 0.0
+    c = _ZERO_SUMS
     for l in range(n):  # noqa: E741
         e = weights[l]
         weights[l] = e / total
@@ -459,29 +477,8 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
         m3 += y3
         m4 += y4
         m5 += y5
-        c00 += y0 * x0
-        c10 += y1 * x0
-        c11 += y1 * x1
-        c20 += y2 * x0
-        c21 += y2 * x1
-        c22 += y2 * x2
-        c30 += y3 * x0
-        c31 += y3 * x1
-        c32 += y3 * x2
-        c33 += y3 * x3
-        c40 += y4 * x0
-        c41 += y4 * x1
-        c42 += y4 * x2
-        c43 += y4 * x3
-        c44 += y4 * x4
-        c50 += y5 * x0
-        c51 += y5 * x1
-        c52 += y5 * x2
-        c53 += y5 * x3
-        c54 += y5 * x4
-        c55 += y5 * x5
-    _shifted_moments((m0, m1, m2, m3, m4, m5, c00, c10, c11, c20, c21, c22, c30, c31, c32, c33, c40, c41, c42, c43,
-                      c44, c50, c51, c52, c53, c54, c55), total, shift, mean, cov)
+        c = _add_outer(c, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
+    _shifted_moments((m0, m1, m2, m3, m4, m5, *c), total, shift, mean, cov)
     return total * total / squares
 
 
@@ -535,36 +532,14 @@ def _weighted_covariance(state: np.ndarray, weights: np.ndarray, mean: np.ndarra
     into ``cov`` itself, memory the compiler cannot keep in registers, was three times slower, measured)."""
     n = state.shape[1]
     m0, m1, m2, m3, m4, m5 = mean[0], mean[1], mean[2], mean[3], mean[4], mean[5]
-    c00 = c10 = c11 = c20 = c21 = c22 = c30 = c31 = c32 = c33 = 0.0
-    c40 = c41 = c42 = c43 = c44 = c50 = c51 = c52 = c53 = c54 = c55 = 0.0
+    c = _ZERO_SUMS
     for l in range(n):  # noqa: E741
         wl = weights[l]
         x0, x1, x2 = state[0, l] - m0, state[1, l] - m1, state[2, l] - m2
         x3, x4, x5 = state[3, l] - m3, state[4, l] - m4, state[5, l] - m5
         y0, y1, y2, y3, y4, y5 = wl * x0, wl * x1, wl * x2, wl * x3, wl * x4, wl * x5
-        c00 += y0 * x0
-        c10 += y1 * x0
-        c11 += y1 * x1
-        c20 += y2 * x0
-        c21 += y2 * x1
-        c22 += y2 * x2
-        c30 += y3 * x0
-        c31 += y3 * x1
-        c32 += y3 * x2
-        c33 += y3 * x3
-        c40 += y4 * x0
-        c41 += y4 * x1
-        c42 += y4 * x2
-        c43 += y4 * x3
-        c44 += y4 * x4
-        c50 += y5 * x0
-        c51 += y5 * x1
-        c52 += y5 * x2
-        c53 += y5 * x3
-        c54 += y5 * x4
-        c55 += y5 * x5
-    lower = (c00, c10, c11, c20, c21, c22, c30, c31, c32, c33, c40, c41, c42, c43, c44,
-             c50, c51, c52, c53, c54, c55)  # row by row: (r, c) is entry r (r + 1)/2 + c
+        c = _add_outer(c, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
+    lower = c  # row by row: (r, c) is entry r (r + 1)/2 + c
     for r in range(6):
         for c in range(r + 1):
             cov[r, c] = cov[c, r] = lower[r * (r + 1) // 2 + c]
