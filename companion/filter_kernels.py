@@ -384,10 +384,10 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
 # ----------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
-def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weights: np.ndarray) -> float:
-    """``e_l = exp(c_l - peak)`` (0 where ``c_l - peak < log(tiny) + log N``), ``w = e/Σe``,
-    ``log w_l = c_l - peak - log Σe``; returns ``ESS = (Σe)²/Σe²``."""
+@njit(cache=True, inline="always")
+def _exponentials(candidate: np.ndarray, peak: float, weights: np.ndarray) -> tuple[float, float]:
+    """``weights[l] = e_l = exp(c_l - peak)`` (0 where ``c_l - peak < log(tiny) + log N``: it would not survive the
+    normalisation as a normal double); returns ``(Σ e, Σ e²)``."""
     n = candidate.size
     flush_below = LOG_SMALLEST_NORMAL + math.log(n)
     total = 0.0
@@ -398,6 +398,15 @@ def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weigh
         weights[l] = e
         total += e
         squares += e * e
+    return total, squares
+
+
+@njit(cache=True)
+def normalise(candidate: np.ndarray, peak: float, weights: np.ndarray, log_weights: np.ndarray) -> float:
+    """``e_l = exp(c_l - peak)`` (0 where ``c_l - peak < log(tiny) + log N``), ``w = e/Σe``,
+    ``log w_l = c_l - peak - log Σe``; returns ``ESS = (Σe)²/Σe²``."""
+    n = candidate.size
+    total, squares = _exponentials(candidate, peak, weights)
     log_total = math.log(total)
     for l in range(n):  # noqa: E741
         weights[l] /= total
@@ -451,15 +460,7 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
     call, and every call spills the live sums (no vector register survives a call), measured 25 % slower.
     Returns the ESS."""
     n = candidate.size
-    flush_below = LOG_SMALLEST_NORMAL + math.log(n)
-    total = 0.0
-    squares = 0.0
-    for l in range(n):  # noqa: E741
-        shifted = candidate[l] - peak
-        e = math.exp(shifted) if shifted >= flush_below else 0.0
-        weights[l] = e
-        total += e
-        squares += e * e
+    total, squares = _exponentials(candidate, peak, weights)
     log_total = math.log(total)
     s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
     m0 = m1 = m2 = m3 = m4 = m5 = 0.0
