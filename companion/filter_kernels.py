@@ -464,7 +464,7 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
     log_total = math.log(total)
     s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
     m0 = m1 = m2 = m3 = m4 = m5 = 0.0
-    c = _ZERO_SUMS
+    sums = _ZERO_SUMS
     for l in range(n):  # noqa: E741
         e = weights[l]
         weights[l] = e / total
@@ -478,8 +478,8 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
         m3 += y3
         m4 += y4
         m5 += y5
-        c = _add_outer(c, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
-    _shifted_moments((m0, m1, m2, m3, m4, m5, *c), total, shift, mean, cov)
+        sums = _add_outer(sums, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
+    _shifted_moments((m0, m1, m2, m3, m4, m5, *sums), total, shift, mean, cov)
     return total * total / squares
 
 
@@ -533,14 +533,14 @@ def _weighted_covariance(state: np.ndarray, weights: np.ndarray, mean: np.ndarra
     into ``cov`` itself, memory the compiler cannot keep in registers, was three times slower, measured)."""
     n = state.shape[1]
     m0, m1, m2, m3, m4, m5 = mean[0], mean[1], mean[2], mean[3], mean[4], mean[5]
-    c = _ZERO_SUMS
+    sums = _ZERO_SUMS
     for l in range(n):  # noqa: E741
         wl = weights[l]
         x0, x1, x2 = state[0, l] - m0, state[1, l] - m1, state[2, l] - m2
         x3, x4, x5 = state[3, l] - m3, state[4, l] - m4, state[5, l] - m5
         y0, y1, y2, y3, y4, y5 = wl * x0, wl * x1, wl * x2, wl * x3, wl * x4, wl * x5
-        c = _add_outer(c, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
-    lower = c  # row by row: (r, c) is entry r (r + 1)/2 + c
+        sums = _add_outer(sums, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
+    lower = sums  # row by row: (r, c) is entry r (r + 1)/2 + c
     for r in range(6):
         for c in range(r + 1):
             cov[r, c] = cov[c, r] = lower[r * (r + 1) // 2 + c]
