@@ -381,6 +381,9 @@ class SimSpec:
 
     mode: str = setting("lockstep", "`lockstep` or `realtime`")
     realtime_factor: float = setting(1.0, "sim seconds per wall second in real time")
+    lockstep_max_speed: float | None = setting(
+        None, "in lockstep, never more sim seconds per wall second than this (to watch a lockstep flight from a "
+        "ground station, or to give a test's senders wall time); none: as fast as the companion answers")
     jsbsim_dt_s: float = setting(0.01, "JSBSim step (s); sensor and control periods must be whole multiples")
     origin_lat_deg: float | None = setting(
         None, "geodetic origin of the local NED frame, latitude (none: the map's, else 45° N)")

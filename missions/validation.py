@@ -181,6 +181,8 @@ def validate_mission(m, source: str) -> None:
     _check(m.sim.mode in ("lockstep", "realtime"), source, "sim.mode",
            f"must be 'lockstep' or 'realtime' (got {m.sim.mode!r})")
     _check(m.sim.realtime_factor > 0, source, "sim.realtime_factor", f"must be > 0 (got {m.sim.realtime_factor})")
+    _check(m.sim.lockstep_max_speed is None or m.sim.lockstep_max_speed > 0, source, "sim.lockstep_max_speed",
+           f"must be > 0 or none (got {m.sim.lockstep_max_speed})")
     _check((m.sim.origin_lat_deg is None) == (m.sim.origin_lon_deg is None), source, "sim.origin_lat_deg",
            "give both origin_lat_deg and origin_lon_deg or neither")
     if m.sim.origin_lat_deg is not None:

@@ -39,8 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--out", type=Path, help="output folder (default: flights/MISSION-POLICY-sSEED)")
     fly.add_argument("--seed", type=int, help="override the mission seed")
     fly.add_argument("--policy", choices=POLICY_NAMES, help="override the mission policy")
-    fly.add_argument("--realtime", type=float, metavar="FACTOR",
-                     help="fly in real time at this speed factor instead of lockstep")
+    pace = fly.add_mutually_exclusive_group()
+    pace.add_argument("--realtime", type=float, metavar="FACTOR",
+                      help="fly in real time at this speed factor instead of lockstep")
+    pace.add_argument("--max-speed", type=float, metavar="FACTOR",
+                      help="lockstep, but never faster than this speed factor (watch it from a ground station)")
     fly.add_argument("--time-limit", type=float, metavar="S", help="override the mission time limit")
     fly.add_argument("--gcs", metavar="URL", help="GCS output, e.g. udpout:127.0.0.1:14550 (MAVProxy, QGC)")
     fly.add_argument("--external-companion", action="store_true",
@@ -117,7 +120,8 @@ def _fly(args) -> int:
         realtime = args.realtime is not None
         mission = load_mission(args.mission).with_overrides(
             seed=args.seed, policy__name=args.policy, time_limit_s=args.time_limit,
-            sim__mode="realtime" if realtime else None, sim__realtime_factor=args.realtime)
+            sim__mode="realtime" if realtime else None, sim__realtime_factor=args.realtime,
+            sim__lockstep_max_speed=args.max_speed)
         mission = with_fault_settings(with_settings(mission, args.settings), fault_settings(args))
         if args.signing_key_file:
             mission = mission.with_overrides(link__signing_key_file=str(Path(args.signing_key_file).resolve()))

@@ -15,7 +15,9 @@ by default). At the start of each frame, at sim time ``t``:
    the target set ``C``, if the vehicle hit the ground, or at the time limit;
 4. let the autopilot choose the acceleration (setpoint, or the failsafe's brake and hold), let
    JSBSim integrate the frame, and add the frame's process noise ``ξ ~ N(0, (δ/Δ) diag(σp², σv²))``
-   to the state (see :mod:`sim.disturbance`).
+   to the state (see :mod:`sim.disturbance`);
+5. in real time, wait until the wall clock reaches the frame's end over ``sim.realtime_factor``; in
+   lockstep with ``sim.lockstep_max_speed``, likewise over that cap (lockstep, but never faster).
 
 A companion that misses a lockstep deadline is flown around: the sim stops waiting until the
 companion answers again, and the failsafes do their work in sim time. In ``LAND`` (a failsafe's, a
@@ -425,8 +427,9 @@ class Flight:
             mark = clock()
             u_prev_frame_start = t
             t_ms += frame_ms
-            if not lockstep:
-                target_wall = wall_start + (t_ms / 1000.0) / m.sim.realtime_factor
+            pace = m.sim.lockstep_max_speed if lockstep else m.sim.realtime_factor
+            if pace is not None:  # real time at its factor; lockstep no faster than its cap
+                target_wall = wall_start + (t_ms / 1000.0) / pace
                 while (remaining := target_wall - time.monotonic()) > 0:
                     self.poll(remaining)
                 prof["realtime_wait"] += clock() - mark

@@ -2,9 +2,9 @@
 processes (``python -m dualnav.sim.cli fly`` spawning the real companion, real JSBSim, UDP on 127.0.0.1) and a
 hostile sender of our own (:mod:`hostile_sender`, bounded in packets and time).
 
-Two flights. The first (lockstep) takes, in order: before the companion's first packet, one setpoint
-stamped ``0xFFFFFFFF`` and one each of the setpoints the vehicle rejects (NaN, frame, mask, addressee)
-from ids 1/191; mid-flight, from second endpoints, the ``0xFFFFFFFF`` setpoint again, a stale one, the
+Two flights. The first (lockstep, at most 10x real time) takes, in order: before the companion's first
+packet, one setpoint stamped ``0xFFFFFFFF`` and one each of the setpoints the vehicle rejects (NaN, frame, mask,
+addressee) from ids 1/191; mid-flight, from second endpoints, the ``0xFFFFFFFF`` setpoint again, a stale one, the
 rejectable ones and a bare HEARTBEAT; one ALTITUDE stamped (2³² − 2) ms to the companion's own port;
 then a stray second "companion" streaming setpoints and heartbeats for 3 s. The second flight (real
 time, 2x) has the companion SIGSTOPped for 1.5 s: after SIGCONT it sends the backlog of setpoints,
@@ -33,6 +33,7 @@ STALE = "stamped longer ago than FS_SP_TIMEOUT"
 SETPOINT = "SET_POSITION_TARGET_LOCAL_NED"
 STRAY_U = (1.2, -1.2, 0.0)  # the stray's acceleration: never flown
 ATTACKED_TIME_LIMIT_S = 45
+ATTACKED_MAX_SPEED = 10
 STOPPED_TIME_LIMIT_S = 30
 
 
@@ -101,7 +102,10 @@ def attacked(tmp_path_factory):
     """The lockstep flight under every attack but the SIGSTOP; what each sender sent."""
     out = tmp_path_factory.mktemp("attacked")
     port = free_udp_port()
-    sim = SimProcess(out, port, "--time-limit", ATTACKED_TIME_LIMIT_S, *LIGHT_FILTER)
+    # Lockstep, paced: the attacks take ~2 s of wall time after t = 5 s, and an unpaced flight can be
+    # over by then (it was, in CI at 091fb74); at 10x the 45 s flight lasts at least 4.5 s.
+    sim = SimProcess(out, port, "--time-limit", ATTACKED_TIME_LIMIT_S, "--max-speed", ATTACKED_MAX_SPEED,
+                     *LIGHT_FILTER)
     senders = {}
     started = time.monotonic()
     try:

@@ -125,13 +125,17 @@ def test_stock_mavlogdump_reads_the_tlog(jacksboro_flight):
 
 
 def test_same_seed_same_truth(tmp_path):
+    """Lockstep reproduces its truth log, also when paced (``--max-speed``: never faster than 15x)."""
     outs = []
-    for name in ("a", "b"):
+    for name, pace in (("a", ()), ("b", ("--max-speed", 15))):
         out = tmp_path / name
-        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 30, "--no-plots", *LIGHT_FILTER)
+        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 30, "--no-plots", *LIGHT_FILTER,
+                       *pace)
         assert proc.returncode == 0, proc.stderr[-3000:]
         outs.append((out / "truth.csv").read_bytes())
     assert outs[0] == outs[1]
+    paced = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert paced["realtime_factor"] <= 15.01  # the wall clock waited for every frame
     assert outs[0].count(b"\n") > 25
     other = tmp_path / "c"
     proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 30, "--no-plots", *LIGHT_FILTER)
@@ -208,7 +212,13 @@ def test_companion_killed_mid_flight_triggers_failsafe(tmp_path):
     rows = (out / "truth.csv").read_text().strip().splitlines()
     last = [float(v) for v in rows[-1].split(",")]
     assert last[-1] <= 1.0 and last[-2] == 3  # on the ground, in LAND
-    assert np.linalg.norm(last[4:6]) < 0.5  # horizontally held
+    # Horizontally held: the process noise moves the vehicle (|v| ~ Rayleigh, sigma ~0.21 m/s, over a 565 s
+    # descent: > 0.5 m/s in 6 % of frames), so the hold is judged on where it went, not on the last speed.
+    table = np.loadtxt(out / "truth.csv", delimiter=",", skiprows=1)
+    landing = table[table[:, 10] == 3]
+    drift_m = np.hypot(*(landing[:, 1:3] - landing[0, 1:3]).T)
+    assert drift_m.max() < 25.0 and np.linalg.norm(landing[:, 4:6].mean(axis=0)) < 0.1
+    assert np.linalg.norm(last[4:6]) < 1.2  # ~5.7 sigma
 
 
 def test_default_mission_flies(tmp_path):

@@ -196,6 +196,9 @@ def test_overrides_are_validated():
     assert mission.with_overrides(seed=None, sim__mode=None) == mission  # None keeps the value
     with pytest.raises(MissionError, match="sim.mode"):
         mission.with_overrides(sim__mode="warp")
+    with pytest.raises(MissionError, match=r"sim.lockstep_max_speed: must be > 0 or none \(got 0.0\)"):
+        mission.with_overrides(sim__lockstep_max_speed=0.0)
+    assert mission.with_overrides(sim__lockstep_max_speed=10.0).sim.lockstep_max_speed == 10.0
 
 
 def test_seed_streams_are_independent_and_reproducible():
