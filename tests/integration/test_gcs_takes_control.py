@@ -41,7 +41,7 @@ def test_a_ground_station_takes_control_and_gives_it_back(tmp_path):
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
                                      dialect="common")
     sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "detour", "--policy", "alpha",
-                            "--time-limit", "60",
+                            "--time-limit", "60", "--max-speed", "10",  # lockstep, as slow as a GCS may need
                             "--gcs", f"udpout:127.0.0.1:{port}", "--no-plots", "--out", str(out)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     acks = []
