@@ -234,14 +234,16 @@ class OurFilter:
     """``BootstrapFilter`` or the flown ``ParticleFilter``; ``step(k)`` is one cycle (see the module docstring)."""
 
     def __init__(self, terrain, model: PlantModel, flight: dict, n_particles: int, seed: int, as_flown: bool,
-                 kernels: str = "numba"):
+                 kernels: str = "numba", threads: int = 1):
         self.label = ("ours-as-flown" if as_flown else "ours-bootstrap") + ("" if kernels == "numba" else f"-{kernels}")
+        self.label += "" if threads == 1 else f"-{threads}-threads"
         self.terrain, self.flight, self.n_particles = terrain, flight, n_particles
         self.seed, self.as_flown = seed, as_flown
         rng = np.random.default_rng(seed)
         if as_flown:
             self.pf = ParticleFilter(model, terrain, n_particles, flight["truth"][0], PRIOR_STD, rng,
-                                     sigma_alt_m=SIGMA_ALT_M, marginalise_down=True, kernels=kernels)
+                                     sigma_alt_m=SIGMA_ALT_M, marginalise_down=True, kernels=kernels,
+                                     threads=threads)
         else:
             self.pf = BootstrapFilter(model, AltimeterModel(terrain, SIGMA_ALT_M), n_particles, flight["truth"][0],
                                       PRIOR_STD, rng, resample_threshold=0.5, resampling="systematic", kernels=kernels)

@@ -28,6 +28,7 @@ HERE = Path(__file__).resolve().parent
 #: name -> (script, full arguments, quick arguments)
 BENCHMARKS = {
     "particle_filter": ("bench_particle_filter.py", [], ["--n", "1000", "10000", "100000", "--steps", "20"]),
+    "filter_threads": ("bench_filter_threads.py", [], ["--n", "100000", "--steps", "10"]),
     "terrain": ("bench_terrain.py", [], ["--points", "100000", "--repeats", "3"]),
     "mpc": ("bench_mpc.py", ["--flight", "{mpc_flight}"],
             ["--flight", "{mpc_flight}", "--stride", "10", "--n-scenarios", "20", "--horizons", "10"]),

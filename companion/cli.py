@@ -120,8 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     one_thread_per_pool()  # and any pool the map, the solver or the kernels loaded since
     signal.signal(signal.SIGTERM, lambda *_: service.stop())
     signal.signal(signal.SIGINT, lambda *_: service.stop())
-    log.info("companion up: mission %s, policy %s, %d particles, link %s", mission.name, service.policy.name,
-             mission.filter.n_particles, args.connect)
+    log.info("companion up: mission %s, policy %s, %d particles (filter on %d thread%s), link %s", mission.name,
+             service.policy.name, mission.filter.n_particles, mission.filter.threads,
+             "" if mission.filter.threads == 1 else "s", args.connect)
     try:
         service.run(idle_timeout_s=args.idle_timeout)
     finally:

@@ -68,7 +68,7 @@ def build_filter(mission: Mission, terrain, rng: np.random.Generator) -> Particl
                           regularise=f.regularise, resampling=f.resampling, jitter_cap=f.jitter_cap,
                           n_acquisition=max(f.n_particles_acquisition, f.n_particles),
                           acquisition_radius_m=f.acquisition_radius_m, acquisition_max_s=f.acquisition_max_s,
-                          marginalise_down=f.marginalise_down)
+                          marginalise_down=f.marginalise_down, threads=f.threads)
 
 
 def build_health_monitor(mission: Mission) -> FilterHealthMonitor | None:

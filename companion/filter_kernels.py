@@ -36,7 +36,9 @@ same calls give the same cloud; the stream differs from the numpy path's (``stan
 required to match bit for bit.
 
 All kernels are ``@njit(cache=True)`` (compiled once per install, then loaded from ``__pycache__``; see
-:func:`warm_up`), without ``fastmath`` (the off-map NaN must stay a NaN), single-threaded.
+:func:`warm_up`), without ``fastmath`` (the off-map NaN must stay a NaN), single-threaded. The ``*_range``
+kernels do their part on a range of particles and release the GIL: :mod:`companion.kernel_threads` runs them
+on fixed chunks of the cloud, on threads if the mission asks (``filter.threads``).
 """
 
 from __future__ import annotations
@@ -53,8 +55,9 @@ from dualnav.terrain.spline_kernels import bicubic_point, grid_parameters
 __all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "noise_map",
            "weigh_altitude", "BLOCK", "signed_tables", "ZIGGURAT_SIGNED",
            "predict_and_weigh_altitude", "normalise", "normalise_and_moments", "systematic_ancestors",
-           "gather_and_jitter",
-           "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL"]
+           "gather_and_jitter", "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL",
+           "predict_and_weigh_altitude_range", "exponential_sums_range", "normalise_and_sum_moments_range",
+           "moments_from_sums", "gather_and_jitter_range", "velocity_update_range"]
 
 logger = logging.getLogger(__name__)
 
@@ -343,6 +346,34 @@ def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma
     return peak
 
 
+@njit(cache=True, nogil=True)
+def predict_and_weigh_altitude_range(state: np.ndarray, transition: np.ndarray, drift: np.ndarray,
+                                     noise_map: np.ndarray, normals: np.ndarray, coefficients: np.ndarray,
+                                     grid: np.ndarray, reading: float, sigma: float, down_var: float, marginal: bool,
+                                     log_weights: np.ndarray, weights: np.ndarray, out: np.ndarray,
+                                     candidate: np.ndarray, means: np.ndarray, residual_sums: np.ndarray,
+                                     start: int, stop: int) -> float:
+    """:func:`predict_and_weigh_altitude` on the particles ``start <= l < stop`` only (``start`` a multiple of
+    :data:`BLOCK`): their columns of ``out``, ``candidate``, ``means`` and their maximum and residual sums.
+    Releases the GIL: threads may run it on disjoint ranges of the same arrays (:mod:`companion.kernel_threads`)."""
+    innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
+    gain = down_var / innovation_var if marginal else 0.0
+    peak = -math.inf
+    n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
+    last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
+    s0 = s1 = s2 = 0.0
+    for block in range(start, stop, BLOCK):
+        block_stop = min(block + BLOCK, stop)
+        _predict_block(state, transition, drift, noise_map, normals, out, block, block_stop)
+        for l in range(block, block_stop):  # noqa: E741
+            height = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
+                                   out[0, l], out[1, l])
+            peak, s0, s1, s2 = _weigh_and_sum(out, l, height, reading, innovation_var, gain, log_weights, weights,
+                                              candidate, means, peak, s0, s1, s2)
+    residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
+    return peak
+
+
 @njit(cache=True)
 def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
                                normals: np.ndarray, coefficients: np.ndarray, grid: np.ndarray, reading: float,
@@ -360,23 +391,9 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
     nor vectorised across particles (without ``fastmath`` a sum is a serial chain of adds), the bicubic was a
     call (not inlined into the larger loop body), and the body spilled registers; measured 8 ms against
     2.7 + 3.1 + 0.15 ms at N = 10⁵."""
-    innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
-    gain = down_var / innovation_var if marginal else 0.0
-    peak = -math.inf
-    n = out.shape[1]
-    n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
-    last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
-    s0 = s1 = s2 = 0.0
-    for start in range(0, n, BLOCK):
-        stop = min(start + BLOCK, n)
-        _predict_block(state, transition, drift, noise_map, normals, out, start, stop)
-        for l in range(start, stop):  # noqa: E741
-            height = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
-                                   out[0, l], out[1, l])
-            peak, s0, s1, s2 = _weigh_and_sum(out, l, height, reading, innovation_var, gain, log_weights, weights,
-                                              candidate, means, peak, s0, s1, s2)
-    residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
-    return peak
+    return predict_and_weigh_altitude_range(state, transition, drift, noise_map, normals, coefficients, grid, reading,
+                                            sigma, down_var, marginal, log_weights, weights, out, candidate, means,
+                                            residual_sums, 0, out.shape[1])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -388,11 +405,17 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
 def _exponentials(candidate: np.ndarray, peak: float, weights: np.ndarray) -> tuple[float, float]:
     """``weights[l] = e_l = exp(c_l - peak)`` (0 where ``c_l - peak < log(tiny) + log N``: it would not survive the
     normalisation as a normal double); returns ``(Σ e, Σ e²)``."""
-    n = candidate.size
-    flush_below = LOG_SMALLEST_NORMAL + math.log(n)
+    return _exponentials_range(candidate, peak, weights, 0, candidate.size)
+
+
+@njit(cache=True, inline="always")
+def _exponentials_range(candidate: np.ndarray, peak: float, weights: np.ndarray, start: int,
+                        stop: int) -> tuple[float, float]:
+    """:func:`_exponentials` on the particles ``start <= l < stop`` (the flush threshold from the whole cloud's N)."""
+    flush_below = LOG_SMALLEST_NORMAL + math.log(candidate.size)
     total = 0.0
     squares = 0.0
-    for l in range(n):  # noqa: E741
+    for l in range(start, stop):  # noqa: E741
         shifted = candidate[l] - peak
         e = math.exp(shifted) if shifted >= flush_below else 0.0
         weights[l] = e
@@ -431,7 +454,7 @@ def _add_outer(c: tuple, y0: float, y1: float, y2: float, y3: float, y4: float, 
 
 
 @njit(cache=True, inline="always")
-def _shifted_moments(sums: tuple, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+def _shifted_moments(sums: np.ndarray, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
     """``mean = s + δ``, ``cov = S₂/E - δ δᵀ`` with ``δ = S₁/E`` from the shifted sums ``S₁ = Σ e_l (x_l - s)`` (6) and
     ``S₂ = Σ e_l (x_l - s)(x_l - s)ᵀ`` (21, lower triangle row by row), ``E = Σ e_l``
     (see :func:`normalise_and_moments`)."""
@@ -459,13 +482,52 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
     instead of the two of :func:`weighted_moments`). Not the exponentials in the moments' pass: ``exp`` is a
     call, and every call spills the live sums (no vector register survives a call), measured 25 % slower.
     Returns the ESS."""
-    n = candidate.size
     total, squares = _exponentials(candidate, peak, weights)
+    moment_sums = np.empty(27)
+    _normalise_and_sum_moments(candidate, peak, state, shift, weights, log_weights, total, 0, candidate.size,
+                               moment_sums)
+    _shifted_moments(moment_sums, total, shift, mean, cov)
+    return total * total / squares
+
+
+@njit(cache=True, nogil=True)
+def exponential_sums_range(candidate: np.ndarray, peak: float, weights: np.ndarray, start: int,
+                           stop: int) -> tuple[float, float]:
+    """The first pass of :func:`normalise_and_moments` on the particles ``start <= l < stop``:
+    ``weights[l] = e_l``; returns their ``(Σ e, Σ e²)``. Releases the GIL."""
+    return _exponentials_range(candidate, peak, weights, start, stop)
+
+
+@njit(cache=True, nogil=True)
+def normalise_and_sum_moments_range(candidate: np.ndarray, peak: float, state: np.ndarray, shift: np.ndarray,
+                                    weights: np.ndarray, log_weights: np.ndarray, total: float, start: int, stop: int,
+                                    moment_sums: np.ndarray) -> None:
+    """The second pass of :func:`normalise_and_moments` on the particles ``start <= l < stop``, given the whole
+    cloud's ``E = Σ e``: their normalised weights and log weights, and their 27 shifted moment sums into
+    ``moment_sums`` (``S₁`` then ``S₂``'s lower triangle, as :func:`moments_from_sums` reads them). Releases the
+    GIL."""
+    _normalise_and_sum_moments(candidate, peak, state, shift, weights, log_weights, total, start, stop, moment_sums)
+
+
+@njit(cache=True, nogil=True)
+def moments_from_sums(moment_sums: np.ndarray, total: float, shift: np.ndarray, mean: np.ndarray,
+                      cov: np.ndarray) -> None:
+    """``mean = s + δ``, ``cov = S₂/E - δ δᵀ``, ``δ = S₁/E`` from the 27 shifted sums (see
+    :func:`normalise_and_moments`)."""
+    _shifted_moments(moment_sums, total, shift, mean, cov)
+
+
+@njit(cache=True, inline="always")
+def _normalise_and_sum_moments(candidate: np.ndarray, peak: float, state: np.ndarray, shift: np.ndarray,
+                               weights: np.ndarray, log_weights: np.ndarray, total: float, start: int, stop: int,
+                               moment_sums: np.ndarray) -> None:
+    """The second pass of :func:`normalise_and_moments` on ``start <= l < stop`` (the 27 sums into
+    ``moment_sums``)."""
     log_total = math.log(total)
     s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
     m0 = m1 = m2 = m3 = m4 = m5 = 0.0
     sums = _ZERO_SUMS
-    for l in range(n):  # noqa: E741
+    for l in range(start, stop):  # noqa: E741
         e = weights[l]
         weights[l] = e / total
         log_weights[l] = candidate[l] - peak - log_total
@@ -479,8 +541,10 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
         m4 += y4
         m5 += y5
         sums = _add_outer(sums, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
-    _shifted_moments((m0, m1, m2, m3, m4, m5, *sums), total, shift, mean, cov)
-    return total * total / squares
+    moment_sums[0], moment_sums[1], moment_sums[2] = m0, m1, m2
+    moment_sums[3], moment_sums[4], moment_sums[5] = m3, m4, m5
+    for k in range(21):
+        moment_sums[6 + k] = sums[k]
 
 
 @njit(cache=True)
@@ -515,8 +579,15 @@ def gather_and_jitter(state: np.ndarray, ancestors: np.ndarray, factor: np.ndarr
                       out: np.ndarray) -> None:
     """``out[:, j] = state[:, a_j]``, then ``out[r, j] += Σ_c F[r, c] E[c, j]`` for ``r < q``, ``F`` (q, q) and ``E``
     (q, M) standard normal (``q = 0``: a plain gather)."""
+    gather_and_jitter_range(state, ancestors, factor, normals, out, 0, ancestors.size)
+
+
+@njit(cache=True, nogil=True)
+def gather_and_jitter_range(state: np.ndarray, ancestors: np.ndarray, factor: np.ndarray, normals: np.ndarray,
+                            out: np.ndarray, start: int, stop: int) -> None:
+    """:func:`gather_and_jitter` on the columns ``start <= j < stop`` of ``out``. Releases the GIL."""
     q = normals.shape[0]
-    for j in range(ancestors.size):
+    for j in range(start, stop):
         a = ancestors[j]
         for r in range(6):
             out[r, j] = state[r, a]
@@ -572,16 +643,22 @@ def velocity_update(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, fa
     ``factor``, ``ε_l = normals[:, l]``. The 9 + 6 coefficients are scalars before the loop (read from the
     arrays inside it, they were reloaded for every particle: the compiler cannot rule out that ``out`` is
     one of them), so the loop over particles vectorises."""
+    velocity_update_range(state, gain, reading, factor, normals, out, 0, state.shape[1])
+
+
+@njit(cache=True, nogil=True)
+def velocity_update_range(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
+                          normals: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
+    """:func:`velocity_update` on the particles ``start <= l < stop``. Releases the GIL."""
     g00, g01, g02 = gain[0, 0], gain[0, 1], gain[0, 2]
     g10, g11, g12 = gain[1, 0], gain[1, 1], gain[1, 2]
     g20, g21, g22 = gain[2, 0], gain[2, 1], gain[2, 2]
     f00, f10, f11, f20, f21, f22 = factor[0, 0], factor[1, 0], factor[1, 1], factor[2, 0], factor[2, 1], factor[2, 2]
     y0, y1, y2 = reading[0], reading[1], reading[2]
-    n = state.shape[1]
     for r in range(3):
-        for l in range(n):  # noqa: E741
+        for l in range(start, stop):  # noqa: E741
             out[r, l] = state[r, l]
-    for l in range(n):  # noqa: E741
+    for l in range(start, stop):  # noqa: E741
         e0, e1, e2 = normals[0, l], normals[1, l], normals[2, l]
         v0, v1, v2 = state[3, l], state[4, l], state[5, l]
         i0 = y0 + f00 * e0 - v0
@@ -630,20 +707,32 @@ def warm_up(terrain=None) -> float:
         for prior_weights in (weights, new_weights):  # the filter's read-only weights, the bootstrap's own
             predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
                                        rows.size == 5, log_w, prior_weights, out, candidate, means, sums)
+            predict_and_weigh_altitude_range(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0,
+                                             1.0, rows.size == 5, log_w, prior_weights, out, candidate, means,
+                                             np.empty((1, 3))[0], 0, n)
     peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
     weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
     mean, cov = np.empty(6), np.empty((6, 6))
     for cloud in (state, out):
         normalise_and_moments(candidate, peak, cloud, np.zeros(6), new_weights, new_log_w, mean, cov)
+        total, _ = exponential_sums_range(candidate, peak, new_weights, 0, n)  # the chunked path's kernels
+        moment_sums = np.empty((1, 27))[0]
+        normalise_and_sum_moments_range(candidate, peak, cloud, np.zeros(6), new_weights, new_log_w, total, 0, n,
+                                        moment_sums)
+        moments_from_sums(moment_sums, total, np.zeros(6), mean, cov)
     ess = normalise(candidate, peak, new_weights, new_log_w)
     ancestors = np.empty(n, dtype=np.int64)
     systematic_ancestors(weights, 0.5, ancestors)
     systematic_ancestors(new_weights, 0.5, ancestors)
     for q in (0, 2, 3):
         gather_and_jitter(state, ancestors, np.eye(max(q, 1)), standard_normals(rng, np.empty((q, n))), out)
+        gather_and_jitter_range(state, ancestors, np.eye(max(q, 1)), standard_normals(rng, np.empty((q, n))), out,
+                                0, n)
     weighted_moments(state, weights, mean, cov)
     weighted_moments(state, new_weights, mean, cov)
     velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)
+    velocity_update_range(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out, 0,
+                          n)
 
     elapsed = time.perf_counter() - start
     logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)

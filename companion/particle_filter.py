@@ -104,6 +104,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualnav.companion import filter_kernels
+from dualnav.companion.kernel_threads import KernelThreads
 from dualnav.companion.observation_models import (AltimeterModel, TerrainLike, altimeter_residual_sums,
                                                   predicted_reading_moments)
 from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
@@ -357,6 +358,9 @@ class ParticleFilter:
             streams differ (the kernels' normals are drawn by their own ziggurat from the same generator,
             and with ``marginalise_down`` the overwritten down noise is not drawn), so the two paths give
             different clouds for one seed, each reproducible.
+        threads: threads for the compiled kernels (:mod:`companion.kernel_threads`; 1, the default: all on the
+            calling thread). The cloud is cut into the same chunks whatever the count, so the results do not
+            depend on it; the normals and the resampling's ancestors stay on the calling thread.
 
     Attributes:
         time_s: time of the current cloud, s.
@@ -386,6 +390,7 @@ class ParticleFilter:
         acquisition_max_s: float = FilterSpec.acquisition_max_s,
         marginalise_down: bool = FilterSpec.marginalise_down,
         kernels: str = "numba",
+        threads: int = FilterSpec.threads,
     ) -> None:
         if not isinstance(model, PlantModel):
             raise ParticleFilterError(f"model: expected a PlantModel (got {type(model).__name__})")
@@ -431,6 +436,11 @@ class ParticleFilter:
         self._resample_scheme = RESAMPLING_SCHEMES[resampling]
         self.kernels = kernels
         self._compiled = kernels == "numba"
+        try:
+            self._chunked = KernelThreads(threads)
+        except ValueError as exc:
+            raise ParticleFilterError(str(exc)) from None
+        self.threads = self._chunked.threads
         # The compiled path's map: the B-spline itself when the terrain is a TerrainMap, else None (then it
         # calls terrain.elevation between the prediction and the weighting kernels).
         self._spline = None
@@ -479,6 +489,10 @@ class ParticleFilter:
         self._prior_std = std
         self._velocity_from_prior = bool(np.all(std[3:] > 0.0))
         self._down_from_prior = bool(std[2] > 0.0) and not self.marginalise_down
+
+    def close(self) -> None:
+        """End the kernels' threads (with ``threads > 1``; idempotent). The filter still works on the calling thread."""
+        self._chunked.close()
 
     # -- state -----------------------------------------------------------------------------------
 
@@ -734,7 +748,7 @@ class ParticleFilter:
         shift = self._predicted_mean(transition, drift)
         sums = np.empty(3)
         if self._spline is not None:
-            peak = filter_kernels.predict_and_weigh_altitude(
+            peak = self._chunked.predict_and_weigh_altitude(
                 self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
                 sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums)
         else:
@@ -755,7 +769,7 @@ class ParticleFilter:
         self._state = _read_only(out)
         weights, log_weights = np.empty(n), np.empty(n)
         mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
-        ess = filter_kernels.normalise_and_moments(candidate, peak, out, shift, weights, log_weights, mean, cov)
+        ess = self._chunked.normalise_and_moments(candidate, peak, out, shift, weights, log_weights, mean, cov)
         _read_only(weights)
         self._remember_moments(self._state, weights, mean, cov)
         return self._accept(weights, log_weights, ess)
@@ -866,8 +880,8 @@ class ParticleFilter:
         if self._compiled:
             normals = filter_kernels.standard_normals(self.rng, np.empty((3, self.n_particles)))
             out = np.empty((STATE_DIM, self.n_particles))
-            filter_kernels.velocity_update(self._state, np.ascontiguousarray(gain[3:]), reading,
-                                           np.ascontiguousarray(noise_factor), normals, out)
+            self._chunked.velocity_update(self._state, np.ascontiguousarray(gain[3:]), reading,
+                                          np.ascontiguousarray(noise_factor), normals, out)
             self._state = _read_only(out)
             self.n_updates += 1
             self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
@@ -1026,7 +1040,7 @@ class ParticleFilter:
         normals = filter_kernels.standard_normals(self.rng, np.empty((jd, n_out)))
         factor = np.ascontiguousarray(kernel_factor) if kernel_factor is not None else np.eye(1)
         resampled = np.empty((STATE_DIM, n_out))
-        filter_kernels.gather_and_jitter(self._state, ancestors, factor, normals, resampled)
+        self._chunked.gather_and_jitter(self._state, ancestors, factor, normals, resampled)
         self._state = _read_only(resampled)
         self._set_uniform_weights()
         self._last_resample_time = self.time_s

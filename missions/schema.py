@@ -212,6 +212,8 @@ class FilterSpec:
     acquisition_max_s: float = setting(60.0, "... or after this time (s)")
     marginalise_down: bool = setting(
         True, "carry the down position as a per-particle Gaussian (Rao-Blackwellised) instead of sampling it")
+    threads: int = setting(
+        1, "threads for the filter's compiled kernels (a board's spare cores; the results do not depend on it)")
     health_check: bool = setting(True, "declare the filter lost and redraw its cloud (companion/filter_health.py)")
     health_degenerate_s: float = setting(3.0, "lost: every update skipped for this long (s)")
     health_ess_floor: float = setting(0.002, "lost: ESS/N under this for `health_ess_collapse_s`")

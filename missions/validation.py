@@ -89,6 +89,7 @@ def validate_mission(m, source: str) -> None:
            f"dynamics allow) (got {f.jitter_cap:g})")
     _check(f.n_particles_acquisition >= 1, source, "filter.n_particles_acquisition",
            f"must be >= 1 (got {f.n_particles_acquisition})")
+    _check(1 <= f.threads <= 256, source, "filter.threads", f"must be in 1..256 (got {f.threads})")
     _check(f.acquisition_radius_m > 0, source, "filter.acquisition_radius_m",
            f"must be > 0 (got {f.acquisition_radius_m})")
     _check(f.acquisition_max_s >= 0, source, "filter.acquisition_max_s", f"must be >= 0 (got {f.acquisition_max_s})")

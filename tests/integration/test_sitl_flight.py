@@ -125,20 +125,23 @@ def test_stock_mavlogdump_reads_the_tlog(jacksboro_flight):
 
 
 def test_same_seed_same_truth(tmp_path):
-    """Lockstep reproduces its truth log, also when paced (``--max-speed``: never faster than 15x)."""
+    """Lockstep reproduces its truth log, also when paced (``--max-speed``: never faster than 15x) and with the
+    filter on two threads (20 000 particles: two chunks, companion/kernel_threads.py)."""
     outs = []
-    for name, pace in (("a", ()), ("b", ("--max-speed", 15))):
+    two_chunks = ("--set", "filter.n_particles_acquisition=20000")
+    for name, options in (("a", two_chunks), ("b", (*two_chunks, "--max-speed", 15, "--set", "filter.threads=2"))):
         out = tmp_path / name
-        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 30, "--no-plots", *LIGHT_FILTER,
-                       *pace)
+        proc = run_sim("fly", "jacksboro", "--out", out, "--seed", 4, "--time-limit", 30, "--no-plots", *options)
         assert proc.returncode == 0, proc.stderr[-3000:]
         outs.append((out / "truth.csv").read_bytes())
+        assert (out / "estimates.csv").read_bytes() == (tmp_path / "a" / "estimates.csv").read_bytes()
     assert outs[0] == outs[1]
+    assert "(filter on 2 threads)" in (tmp_path / "b" / "companion.log").read_text()
     paced = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert paced["realtime_factor"] <= 15.01  # the wall clock waited for every frame
     assert outs[0].count(b"\n") > 25
     other = tmp_path / "c"
-    proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 30, "--no-plots", *LIGHT_FILTER)
+    proc = run_sim("fly", "jacksboro", "--out", other, "--seed", 5, "--time-limit", 30, "--no-plots", *two_chunks)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (other / "truth.csv").read_bytes() != outs[0]
 
