@@ -137,6 +137,7 @@ class Estimator:
         self.resumed_from: str | None = None
         self._checkpoint = checkpoint
         self._notify = notify or (lambda text, severity: None)
+        self._last_valid_cov: np.ndarray | None = None  # the previous reading's covariance, if it passed
 
     def step(self, reading: AltimeterReading | VelocityReading, u_in_force: np.ndarray,
              wall_s: float) -> Posterior | None:
@@ -197,8 +198,12 @@ class Estimator:
             self.counts.stale_measurements += 1
             return None
         cov = 0.5 * (cov + cov.T)
-        if not is_covariance(cov):
-            cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
+        if self._last_valid_cov is None or not np.array_equal(cov, self._last_valid_cov):
+            # the check costs ~0.1 ms; a sensor's covariance seldom changes from one reading to the next
+            if is_covariance(cov):
+                self._last_valid_cov = cov
+            else:
+                cov = np.eye(3) * self.mission.sensors.velocity_sigma_m_s ** 2
         self.last_vel_us = reading.stamp_us
         try:
             self.posterior = self.filter.update_velocity(reading.time_s, v, cov, u_in_force)

@@ -24,12 +24,14 @@ particle, without temporaries:
 
 **Random numbers.** Every draw comes from the filter's seeded ``numpy.random.Generator``: the kernels take a
 block of raw 64-bit words drawn from its bit generator (``rng.bit_generator.random_raw``, one word per two
-normals) and the generator itself, which numba calls for the rare rejections. Each 32-bit half-word is
+normals, plus the spare words the rare rejections use: :func:`spare_half_words`). Each 32-bit half-word is
 turned into a standard normal by the 256-layer ziggurat of Marsaglia and Tsang (2000) (:func:`ziggurat_tables`;
 8 bits choose the layer, 1 the sign, 23 the abscissa, as numpy's float32 ziggurat): ``x = j w_i``, accepted at
 once when ``j < k_i`` (98.8 %), else the wedge test ``f_i + U (f_{i-1} - f_i) < exp(-x²/2)`` or, in the base
-layer, the tail ``x = r + ξ`` with ``ξ = -log(1-U_1)/r`` accepted when ``-2 log(1-U_2) > ξ²``, each ``U`` one
-``rng.random()``; a rejected half-word is replaced by ``floor(2³² rng.random())``. The abscissa has 23
+layer, the tail ``x = r + ξ`` with ``ξ = -log(1-U_1)/r`` accepted when ``-2 log(1-U_2) > ξ²``, each ``U`` the top
+24 bits of the next spare half-word; a rejected half-word is replaced by the next spare one. If the spares run
+out (beyond 100 standard deviations of their use at N = 10⁵), a larger block is drawn and the fill done again
+(:func:`standard_normals`). The abscissa has 23
 bits: normals are multiples of ``w_i ≈ 4e-7`` (the float32 precision the issue allows where it does not
 matter; that it does not is tested against the exact moments and the Kalman reference). The same seed and the
 same calls give the same cloud; the stream differs from the numpy path's (``standard_normal``), which is not
@@ -124,11 +126,15 @@ ZIGGURAT_SIGNED = signed_tables(ZIGGURAT[0], ZIGGURAT[1])
 def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
     """Fill ``out`` (any shape, C-contiguous float64) with standard normals from ``rng`` (module docstring):
     one block of ``ceil((n + spare)/2)`` raw words from its bit generator, turned into normals by
-    :func:`fill_standard_normals`. Returns ``out``."""
+    :func:`fill_standard_normals`; in the (astronomically rare) case that the rejections use up the spare
+    half-words, a new block with four times the spares is drawn and the fill done again. Returns ``out``."""
     n = out.size
-    words = rng.bit_generator.random_raw((n + spare_half_words(n) + 1) // 2)
+    spare = spare_half_words(n)
     k, w, f = ZIGGURAT
-    fill_standard_normals(words, n, rng, k, w, f, ZIGGURAT_SIGNED[0], ZIGGURAT_SIGNED[1], out.reshape(-1))
+    flat = out.reshape(-1)
+    while not fill_standard_normals(rng.bit_generator.random_raw((n + spare + 1) // 2), n, k, w, f,
+                                    ZIGGURAT_SIGNED[0], ZIGGURAT_SIGNED[1], flat):
+        spare = max(4 * spare, 256)
     return out
 
 
@@ -147,24 +153,25 @@ def _half_word(words: np.ndarray, index: int) -> np.int64:
 
 
 @njit(cache=True, inline="always")
-def _next_uniform(words: np.ndarray, cursor: int, rng) -> tuple[float, int]:
-    """A uniform in [0, 1): ``(bits >> 8) 2⁻²⁴`` from the next spare half-word, or ``rng.random()`` once they
-    are used up; returns it and the advanced cursor."""
+def _next_uniform(words: np.ndarray, cursor: int) -> tuple[float, int]:
+    """A uniform in [0, 1): ``(bits >> 8) 2⁻²⁴`` from the next spare half-word, and the advanced cursor. Once they
+    are used up, 0.5 and a cursor past the end (the caller's fill is then void and done again)."""
     if cursor < 2 * words.size:
         return (_half_word(words, cursor) >> 8) * (1.0 / 16777216.0), cursor + 1
-    return rng.random(), cursor
+    return 0.5, cursor + 1
 
 
 @njit(cache=True, inline="always")
-def _next_bits(words: np.ndarray, cursor: int, rng) -> tuple[np.int64, int]:
-    """The next spare half-word (32 bits), or ``floor(2³² rng.random())`` once they are used up."""
+def _next_bits(words: np.ndarray, cursor: int) -> tuple[np.int64, int]:
+    """The next spare half-word (32 bits), and the advanced cursor. Once they are used up, 0 (accepted at once:
+    layer 0, abscissa 0, so no rejection loop can spin) and a cursor past the end."""
     if cursor < 2 * words.size:
         return _half_word(words, cursor), cursor + 1
-    return np.int64(rng.random() * 4294967296.0), cursor
+    return np.int64(0), cursor + 1
 
 
 @njit(cache=True)
-def _normal_slow(bits: int | np.int64, words: np.ndarray, cursor: int, rng, k: np.ndarray, w: np.ndarray,
+def _normal_slow(bits: int | np.int64, words: np.ndarray, cursor: int, k: np.ndarray, w: np.ndarray,
                  f: np.ndarray) -> tuple[float, int]:
     """The ziggurat's rare path for a half-word not accepted at once (module docstring); the uniforms and
     replacement half-words come from the spare ones at ``cursor``. Returns the normal and the new cursor."""
@@ -177,16 +184,16 @@ def _normal_slow(bits: int | np.int64, words: np.ndarray, cursor: int, rng, k: n
             return (-x if negative else x), cursor
         if layer == 0:  # the tail beyond r
             while True:
-                u1, cursor = _next_uniform(words, cursor, rng)
-                u2, cursor = _next_uniform(words, cursor, rng)
+                u1, cursor = _next_uniform(words, cursor)
+                u2, cursor = _next_uniform(words, cursor)
                 xi = -math.log1p(-u1) / _ZIGGURAT_R
                 if -2.0 * math.log1p(-u2) > xi * xi:
                     x = _ZIGGURAT_R + xi
                     return (-x if negative else x), cursor
-        u, cursor = _next_uniform(words, cursor, rng)
+        u, cursor = _next_uniform(words, cursor)
         if f[layer] + u * (f[layer - 1] - f[layer]) < math.exp(-0.5 * x * x):
             return (-x if negative else x), cursor
-        bits, cursor = _next_bits(words, cursor, rng)
+        bits, cursor = _next_bits(words, cursor)
 
 
 @njit(cache=True, inline="always")
@@ -198,14 +205,16 @@ def _fast_normal(bits: np.int64, signed_k: np.ndarray, signed_w: np.ndarray) -> 
 
 
 @njit(cache=True)
-def fill_standard_normals(words: np.ndarray, n: int, rng, k: np.ndarray, w: np.ndarray, f: np.ndarray,
-                          signed_k: np.ndarray, signed_w: np.ndarray, out: np.ndarray) -> None:
+def fill_standard_normals(words: np.ndarray, n: int, k: np.ndarray, w: np.ndarray, f: np.ndarray,
+                          signed_k: np.ndarray, signed_w: np.ndarray, out: np.ndarray) -> bool:
     """``out[i]`` (1-D, ``n`` entries) = the ziggurat normal of half-word ``i`` of ``words`` (half-word ``2m`` the
     low half of word ``m``, ``2m + 1`` its high half); the half-words from ``n`` on are the spare ones the
     rejections use, in the order of the rejected entries. One pass over the words, two normals each: the fast
     path (:func:`_fast_normal`) and, for the 1.2 % not accepted at once, :func:`_normal_slow` in place (a
     per-half-word branch on ``i & 1`` and a second pass over a byte mask of the rejections, as before, took
-    twice as long, measured)."""
+    twice as long, measured). Returns False if the rejections needed more spare half-words than there are (then
+    ``out`` is void: draw a larger block and fill again, as :func:`standard_normals` does). No generator is passed
+    in: unboxing a ``numpy.random.Generator`` cost 20 µs per call, measured."""
     cursor = n
     for m in range(n >> 1):
         word = words[m]
@@ -213,18 +222,19 @@ def fill_standard_normals(words: np.ndarray, n: int, rng, k: np.ndarray, w: np.n
         high = np.int64(word >> np.uint64(32))
         x, accepted = _fast_normal(low, signed_k, signed_w)
         if not accepted:
-            x, cursor = _normal_slow(low, words, cursor, rng, k, w, f)
+            x, cursor = _normal_slow(low, words, cursor, k, w, f)
         out[2 * m] = x
         x, accepted = _fast_normal(high, signed_k, signed_w)
         if not accepted:
-            x, cursor = _normal_slow(high, words, cursor, rng, k, w, f)
+            x, cursor = _normal_slow(high, words, cursor, k, w, f)
         out[2 * m + 1] = x
     if n & 1:
         low = np.int64(words[n >> 1] & np.uint64(0xFFFFFFFF))
         x, accepted = _fast_normal(low, signed_k, signed_w)
         if not accepted:
-            x, cursor = _normal_slow(low, words, cursor, rng, k, w, f)
+            x, cursor = _normal_slow(low, words, cursor, k, w, f)
         out[n - 1] = x
+    return cursor <= 2 * words.size
 
 
 # ----------------------------------------------------------------------------------------------

@@ -449,6 +449,10 @@ class ParticleFilter:
         # Rows that get process noise in the compiled prediction: all, or all but d with the marginalised down.
         self._noise_rows = (np.array([0, 1, 3, 4, 5], dtype=np.int64) if self.marginalise_down
                             else np.arange(STATE_DIM, dtype=np.int64))
+        # The last interval's prediction terms (A, B, G, down increment) and the last velocity covariance with its
+        # Cholesky factor: the readings come at fixed rates, so both repeat (each cost ~50-100 µs per call).
+        self._terms_for_dt: tuple | None = None
+        self._velocity_noise: tuple[np.ndarray, np.ndarray] | None = None
         self.bandwidth = regularisation_bandwidth(self.n_particles, self._jitter_dim)
         self.time_s = _as_finite(time_s, "time_s")
         self._start_time_s = self.time_s
@@ -701,19 +705,23 @@ class ParticleFilter:
         """The compiled prediction's inputs over ``dt > 0``: ``A``, ``B u``, the noise map ``G``
         (:func:`companion.filter_kernels.noise_map`: ``L Lᵀ = Q`` on the noise rows and, with the marginalised down,
         the down mean's ``Q_dv/Q_vv`` row), the standard normals (rows, N), and the increment
-        ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0 without it)."""
-        transition, control = self.model.transition(dt)
-        process_cov = self.model.process_noise_cov(dt)
+        ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0 without it). All but ``B u`` and the normals depend on
+        ``dt`` alone and are kept for the next call with the same ``dt``."""
         rows = self._noise_rows
-        factor = psd_factor(process_cov[np.ix_(rows, rows)])
-        ratio, down_increment = 0.0, 0.0
-        if self.marginalise_down:
-            q_dd, q_dv, q_vv = process_cov[2, 2], process_cov[2, 5], process_cov[5, 5]
-            ratio = q_dv / q_vv if q_vv > 0.0 else 0.0
-            down_increment = max(q_dd - ratio * q_dv, 0.0)
+        if self._terms_for_dt is None or self._terms_for_dt[0] != dt:
+            transition, control = self.model.transition(dt)
+            process_cov = self.model.process_noise_cov(dt)
+            factor = psd_factor(process_cov[np.ix_(rows, rows)])
+            ratio, down_increment = 0.0, 0.0
+            if self.marginalise_down:
+                q_dd, q_dv, q_vv = process_cov[2, 2], process_cov[2, 5], process_cov[5, 5]
+                ratio = q_dv / q_vv if q_vv > 0.0 else 0.0
+                down_increment = max(q_dd - ratio * q_dv, 0.0)
+            self._terms_for_dt = (dt, np.ascontiguousarray(transition), control,
+                                  filter_kernels.noise_map(factor, rows, ratio), down_increment)
+        _, transition, control, noise_map, down_increment = self._terms_for_dt
         normals = filter_kernels.standard_normals(self.rng, np.empty((rows.size, self.n_particles)))
-        return (np.ascontiguousarray(transition), np.ascontiguousarray(control @ u),
-                filter_kernels.noise_map(factor, rows, ratio), normals, down_increment)
+        return transition, np.ascontiguousarray(control @ u), noise_map, normals, down_increment
 
     def _predict_compiled(self, dt: float, u: np.ndarray) -> np.ndarray:
         """The prediction by :func:`companion.filter_kernels.predict` into a new (6, N) array (the shared down
@@ -835,14 +843,20 @@ class ParticleFilter:
         (symmetric positive definite) by moving the particles' velocities (:meth:`_ensemble_velocity_update`)."""
         reading = _as_vector(v_ned, 3, "v_ned")
         covariance = np.asarray(cov, dtype=float)
-        if covariance.shape != (3, 3) or not np.all(np.isfinite(covariance)):
-            raise ParticleFilterError(f"cov: expected a finite (3, 3) matrix (got {cov!r})")
-        if not np.allclose(covariance, covariance.T, rtol=1e-6, atol=0.0):
-            raise ParticleFilterError("cov: must be symmetric")
-        try:
-            cholesky = np.linalg.cholesky(0.5 * (covariance + covariance.T))
-        except np.linalg.LinAlgError:
-            raise ParticleFilterError("cov: must be positive definite") from None
+        known = self._velocity_noise
+        if known is not None and covariance.shape == (3, 3) and np.array_equal(covariance, known[0]):
+            covariance, cholesky = known  # the sensor's covariance of the previous reading, checked then
+        else:
+            if covariance.shape != (3, 3) or not np.all(np.isfinite(covariance)):
+                raise ParticleFilterError(f"cov: expected a finite (3, 3) matrix (got {cov!r})")
+            if not np.allclose(covariance, covariance.T, rtol=1e-6, atol=0.0):
+                raise ParticleFilterError("cov: must be symmetric")
+            try:
+                cholesky = np.linalg.cholesky(0.5 * (covariance + covariance.T))
+            except np.linalg.LinAlgError:
+                raise ParticleFilterError("cov: must be positive definite") from None
+            covariance = covariance.copy()
+            self._velocity_noise = (covariance, cholesky)
         self.predict(time_s, u_ned)
         if self._velocity_from_prior:
             return self._first_velocity_update(reading, covariance)

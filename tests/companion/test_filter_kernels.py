@@ -44,6 +44,24 @@ def test_same_seed_gives_the_same_normals_and_the_generator_moves_on():
     assert not np.array_equal(first, fk.standard_normals(rng, np.empty(1000)))
 
 
+def test_normals_are_drawn_again_when_the_rejections_use_up_the_spares(monkeypatch):
+    """With no spare half-words, the ~1.2 % rejections of 1000 candidates run out: the fill says so, and
+    standard_normals draws a second block with 256 spares and fills from it (the same as doing it by hand)."""
+    k, w, f = fk.ZIGGURAT
+    signed = fk.ZIGGURAT_SIGNED
+    out = np.empty(1000)
+    assert not fk.fill_standard_normals(np.random.default_rng(3).bit_generator.random_raw(500), 1000, k, w, f,
+                                        *signed, out)
+    monkeypatch.setattr(fk, "spare_half_words", lambda n: 0)
+    got = fk.standard_normals(np.random.default_rng(3), np.empty(1000))
+    by_hand = np.random.default_rng(3)
+    by_hand.bit_generator.random_raw(500)  # the void first block
+    assert fk.fill_standard_normals(by_hand.bit_generator.random_raw((1000 + 256 + 1) // 2), 1000, k, w, f, *signed,
+                                    out)
+    np.testing.assert_array_equal(got, out)
+    assert np.all(np.isfinite(got)) and abs(got.mean()) < 0.2 and abs(got.std() - 1.0) < 0.1
+
+
 def test_normalise_matches_the_numpy_weights_and_ess():
     rng = np.random.default_rng(2)
     candidate = -0.5 * rng.standard_normal(5000) ** 2 * 40.0

@@ -139,6 +139,13 @@ def test_bad_velocity_covariance_falls_back_to_the_mission_sigma(service):
     assert service.handle(velocity(0.0, (1.0, 0.0, 0.0), cov=(1, 5, 0, 0, 1, 0, 0, 0, 1))) is True
     assert service.handle(velocity(0.1, (1.0, 0.0, 0.0), cov=(float("nan"),) * 9)) is True
     assert service.estimator.counts.velocity_updates == 2
+    # After a good covariance (kept so that the next equal one is not checked again), a bad one still falls back.
+    good, sent = (0.04, 0, 0, 0, 0.04, 0, 0, 0, 0.04), float(np.float32(0.04))  # MAVLink's float32
+    sigma2 = service.mission.sensors.velocity_sigma_m_s ** 2
+    singular, not_definite = (0.04,) * 9, (-0.04, 0, 0, 0, 0.04, 0, 0, 0, 0.04)
+    for k, (cov, used) in enumerate([(good, sent), (singular, sigma2), (good, sent), (not_definite, sigma2)]):
+        assert service.handle(velocity(0.2 + 0.1 * k, (1.0, 0.0, 0.0), cov=cov)) is True
+        np.testing.assert_array_equal(service.estimator.filter._velocity_noise[0], used * np.eye(3))
 
 
 def test_non_finite_policy_output_falls_back_to_alpha(service):
