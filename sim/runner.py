@@ -45,7 +45,6 @@ from dualnav.link.log_files import reserve_file, rewrite_reserved
 from dualnav.missions import Mission, dump_mission
 from dualnav.sim.flight import Flight
 from dualnav.sim.flight_report import estimation_errors, read_particle_snapshots
-from dualnav.sim.plots import plot_errors, plot_trajectory
 
 __all__ = ["fly", "FlightError", "write_plots", "last_error_line", "die_with_parent", "CompanionProcess",
            "wait_until_ready", "strict_json", "SUMMARY_RESERVE_BYTES"]
@@ -583,6 +582,9 @@ def peak_rss_mb() -> dict:
 
 def write_plots(out_dir: Path, mission: Mission, terrain, flight: Flight) -> None:
     """``trajectory.png`` and ``errors.png`` of one flight."""
+    # matplotlib only when there are plots to draw: its import cost a flight without plots 0.4-0.8 s of CPU
+    from dualnav.sim.plots import plot_errors, plot_trajectory
+
     truth, est_mean, series = _errors_of(flight)
     snapshots = read_particle_snapshots(out_dir / "particles")
     title = f"{mission.name}: policy {mission.policy.name}, seed {mission.seed}"
