@@ -17,10 +17,12 @@ by default). At the start of each frame, at sim time ``t``:
    JSBSim integrate the frame, and add the frame's process noise ``ξ ~ N(0, (δ/Δ) diag(σp², σv²))``
    to the state (see :mod:`sim.disturbance`);
 5. in real time, wait until the wall clock reaches the frame's end over ``sim.realtime_factor``; in
-   lockstep with ``sim.lockstep_max_speed``, likewise over that cap (lockstep, but never faster).
+   lockstep with ``sim.lockstep_max_speed``, likewise over that cap (lockstep, but never faster), and over
+   :data:`CATCH_UP_SPEED` while the sim flies around a companion that missed a deadline.
 
 A companion that misses a lockstep deadline is flown around: the sim stops waiting until the
-companion answers again, and the failsafes do their work in sim time. In ``LAND`` (a failsafe's, a
+companion answers again (at most :data:`CATCH_UP_SPEED` times real time meanwhile, so that it can
+catch up), and the failsafes do their work in sim time. In ``LAND`` (a failsafe's, a
 ground station's or RETURN's last leg) the vehicle is on the ground within ``TOUCHDOWN_M`` of it
 (``end_reason = "landed"``): it stays there, telemetry going on, until it is disarmed (a
 MAV_CMD_COMPONENT_ARM_DISARM, or ``COM_DISARM_LAND`` seconds after touchdown, 2 s by default, as PX4),
@@ -60,6 +62,7 @@ from dualnav.sim.vehicle import OBSERVER_MSGIDS, SetpointTap, VehicleProtocol
 from dualnav.terrain.terrain_map import GeodeticOrigin
 
 __all__ = ["Flight", "FlightOutcome", "true_start_state", "mission_items", "TRUTH_COLUMNS", "ESTIMATE_COLUMNS",
+           "CATCH_UP_SPEED", "frame_pace",
            "TOUCHDOWN_M"]
 
 #: Height above the terrain at which a landing vehicle is on the ground, m.
@@ -111,6 +114,25 @@ def true_start_state(mission: Mission, rng: np.random.Generator) -> np.ndarray:
         return mission.prior.mean + mission.prior.std * rng.standard_normal(6)
     assert mission.start.position_ned_m is not None  # given unless drawn from the prior (missions.validation)
     return np.array(mission.start.position_ned_m + mission.start.velocity_ned_m_s, dtype=float)
+
+#: Sim seconds per wall second, at most, while a lockstep flight flies around a companion that missed its
+#: deadline: unpaced, the sim ran ahead faster than the companion could answer (each of its setpoints then
+#: stamped too long ago to fly), so lockstep never re-engaged; the companion needs well under 0.2 s of wall
+#: time per sim second (ten readings and a control step).
+CATCH_UP_SPEED = 5.0
+
+
+def frame_pace(mode: str, realtime_factor: float, lockstep_max_speed: float | None,
+               flying_around: bool) -> float | None:
+    """Sim seconds per wall second for the next frame (None: as fast as the companion answers): the real-time
+    factor in real time; in lockstep ``sim.lockstep_max_speed`` (None: no cap), and at most
+    :data:`CATCH_UP_SPEED` while flying around a companion that missed a lockstep deadline."""
+    if mode != "lockstep":
+        return realtime_factor
+    if flying_around:
+        return CATCH_UP_SPEED if lockstep_max_speed is None else min(lockstep_max_speed, CATCH_UP_SPEED)
+    return lockstep_max_speed
+
 
 
 @dataclass
@@ -310,6 +332,7 @@ class Flight:
         last_heartbeat_s = -1
         companion_running = True
         clock = time.perf_counter
+        pace_origin: tuple[float, int, float | None] = (wall_start, 0, None)  # (wall, t_ms): where the pace counts from
         prof = self.profile_s
         while True:
             mark = clock()
@@ -427,9 +450,12 @@ class Flight:
             mark = clock()
             u_prev_frame_start = t
             t_ms += frame_ms
-            pace = m.sim.lockstep_max_speed if lockstep else m.sim.realtime_factor
+            pace = frame_pace(m.sim.mode, m.sim.realtime_factor, m.sim.lockstep_max_speed,
+                              flying_around=lockstep and companion_running and not lockstep_engaged)
+            if pace != pace_origin[2]:  # a new pace counts from the end of this frame
+                pace_origin = (wall_start, 0, pace) if t_ms == frame_ms else (time.monotonic(), t_ms, pace)
             if pace is not None:  # real time at its factor; lockstep no faster than its cap
-                target_wall = wall_start + (t_ms / 1000.0) / pace
+                target_wall = pace_origin[0] + ((t_ms - pace_origin[1]) / 1000.0) / pace
                 while (remaining := target_wall - time.monotonic()) > 0:
                     self.poll(remaining)
                 prof["realtime_wait"] += clock() - mark

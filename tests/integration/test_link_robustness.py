@@ -126,7 +126,8 @@ def test_signed_link_refuses_unsigned_wrong_key_and_replayed_setpoints(tmp_path)
     out = tmp_path / "signed"
     sim = subprocess.Popen([sys.executable, "-m", "dualnav.sim.cli", "fly", "jacksboro", "--out", str(out), "--port",
                             str(port),
-                            "--time-limit", "150", "--no-plots", "--signing-key-file", str(key_file), *LIGHT_FILTER,
+                            "--time-limit", "150", "--max-speed", "10",  # at least 15 s: the attack takes 4 s
+                            "--no-plots", "--signing-key-file", str(key_file), *LIGHT_FILTER,
                             "--gcs", f"udpout:127.0.0.1:{gcs.getsockname()[1]}"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
