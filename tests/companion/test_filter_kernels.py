@@ -17,6 +17,7 @@ from dualnav.companion.particle_filter import ParticleFilter, weighted_mean_and_
 from dualnav.companion.plant_model import PlantModel
 from dualnav.companion.resampling import effective_sample_size, normalise_log_weights, systematic_resample
 from dualnav.terrain import load_map
+from straight_flight import PRIOR_STD, centre_truth, fly_straight
 
 EPS = np.finfo(float).eps
 
@@ -118,18 +119,10 @@ def test_off_map_particles_get_weight_exactly_zero_on_the_spline_path():
 
 
 def _run(kernels: str, seed: int, terrain, n=3000):
-    n0, n1, e0, e1 = terrain.extent
-    centre = (0.5 * (n0 + n1), 0.5 * (e0 + e1))
-    truth = np.array([*centre, -float(terrain.elevation(*centre)) - 500.0, 5.0, 5.0, 0.0])
-    pf = ParticleFilter(PlantModel(), terrain, n, truth, [300.0, 300.0, 20.0, 1.0, 1.0, 1.0],
-                        np.random.default_rng(seed), sigma_alt_m=2.0, kernels=kernels, n_acquisition=2 * n)
-    model = PlantModel()
-    state = truth.copy()
-    for k in range(1, 41):
-        state = model.predict_mean(state, np.zeros(3), 0.1)
-        reading = -state[2] - float(terrain.elevation(state[0], state[1]))
-        pf.update_altitude(0.1 * k, reading, np.zeros(3))
-        posterior = pf.update_velocity(0.1 * k, state[3:], 0.01 * np.eye(3), np.zeros(3))
+    truth = centre_truth(terrain)
+    pf = ParticleFilter(PlantModel(), terrain, n, truth, PRIOR_STD, np.random.default_rng(seed), sigma_alt_m=2.0,
+                        kernels=kernels, n_acquisition=2 * n)
+    posterior, state = fly_straight(pf, terrain, truth, 40)
     return pf, posterior, state
 
 

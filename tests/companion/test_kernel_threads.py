@@ -12,6 +12,7 @@ from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterErro
 from dualnav.companion.plant_model import PlantModel
 from dualnav.terrain import load_map
 from dualnav.terrain.spline_kernels import grid_parameters
+from straight_flight import PRIOR_STD, centre_truth, fly_straight
 
 
 def test_chunks_cover_the_cloud_in_order():
@@ -114,18 +115,10 @@ def test_velocity_update_and_gather_by_chunks_are_the_single_calls():
 
 def _flight(threads: int, seed: int = 21, n: int = 3 * CHUNK):
     terrain = load_map("jacksboro")
-    n0, n1, e0, e1 = terrain.extent
-    centre = (0.5 * (n0 + n1), 0.5 * (e0 + e1))
-    truth = np.array([*centre, -float(terrain.elevation(*centre)) - 500.0, 5.0, 5.0, 0.0])
-    pf = ParticleFilter(PlantModel(), terrain, 2000, truth, [300.0, 300.0, 20.0, 1.0, 1.0, 1.0],
-                        np.random.default_rng(seed), n_acquisition=n, threads=threads)
-    model = PlantModel()
-    state = truth.copy()
-    for k in range(1, 16):
-        state = model.predict_mean(state, np.zeros(3), 0.1)
-        reading = -state[2] - float(terrain.elevation(state[0], state[1]))
-        pf.update_altitude(0.1 * k, reading, np.zeros(3))
-        posterior = pf.update_velocity(0.1 * k, state[3:], 0.01 * np.eye(3), np.zeros(3))
+    truth = centre_truth(terrain)
+    pf = ParticleFilter(PlantModel(), terrain, 2000, truth, PRIOR_STD, np.random.default_rng(seed), n_acquisition=n,
+                        threads=threads)
+    posterior, _ = fly_straight(pf, terrain, truth, 15)
     return pf, posterior
 
 
