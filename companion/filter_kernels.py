@@ -415,13 +415,15 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
 def _exponentials(candidate: np.ndarray, peak: float, weights: np.ndarray) -> tuple[float, float]:
     """``weights[l] = e_l = exp(c_l - peak)`` (0 where ``c_l - peak < log(tiny) + log N``: it would not survive the
     normalisation as a normal double); returns ``(Σ e, Σ e²)``."""
-    return _exponentials_range(candidate, peak, weights, 0, candidate.size)
+    return exponential_sums_range(candidate, peak, weights, 0, candidate.size)
 
 
-@njit(cache=True, inline="always")
-def _exponentials_range(candidate: np.ndarray, peak: float, weights: np.ndarray, start: int,
-                        stop: int) -> tuple[float, float]:
-    """:func:`_exponentials` on the particles ``start <= l < stop`` (the flush threshold from the whole cloud's N)."""
+@njit(cache=True, inline="always", nogil=True)
+def exponential_sums_range(candidate: np.ndarray, peak: float, weights: np.ndarray, start: int,
+                           stop: int) -> tuple[float, float]:
+    """The first pass of :func:`normalise_and_moments` (:func:`_exponentials`) on the particles ``start <= l < stop``
+    (the flush threshold from the whole cloud's N): ``weights[l] = e_l``; returns their ``(Σ e, Σ e²)``. Releases
+    the GIL; inlined where a kernel calls it."""
     flush_below = LOG_SMALLEST_NORMAL + math.log(candidate.size)
     total = 0.0
     squares = 0.0
@@ -463,11 +465,11 @@ def _add_outer(c: tuple, y0: float, y1: float, y2: float, y3: float, y4: float, 
             c[18] + y5 * x3, c[19] + y5 * x4, c[20] + y5 * x5)
 
 
-@njit(cache=True, inline="always")
-def _shifted_moments(sums: np.ndarray, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
-    """``mean = s + δ``, ``cov = S₂/E - δ δᵀ`` with ``δ = S₁/E`` from the shifted sums ``S₁ = Σ e_l (x_l - s)`` (6) and
-    ``S₂ = Σ e_l (x_l - s)(x_l - s)ᵀ`` (21, lower triangle row by row), ``E = Σ e_l``
-    (see :func:`normalise_and_moments`)."""
+@njit(cache=True, inline="always", nogil=True)
+def moments_from_sums(sums: np.ndarray, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+    """``mean = s + δ``, ``cov = S₂/E - δ δᵀ`` with ``δ = S₁/E`` from the 27 shifted sums ``S₁ = Σ e_l (x_l - s)`` (6)
+    and ``S₂ = Σ e_l (x_l - s)(x_l - s)ᵀ`` (21, lower triangle row by row), ``E = Σ e_l``
+    (see :func:`normalise_and_moments`). Releases the GIL."""
     d0, d1, d2, d3, d4, d5 = (sums[0] / total, sums[1] / total, sums[2] / total, sums[3] / total, sums[4] / total,
                               sums[5] / total)
     delta = (d0, d1, d2, d3, d4, d5)
@@ -494,45 +496,20 @@ def normalise_and_moments(candidate: np.ndarray, peak: float, state: np.ndarray,
     Returns the ESS."""
     total, squares = _exponentials(candidate, peak, weights)
     moment_sums = np.empty(27)
-    _normalise_and_sum_moments(candidate, peak, state, shift, weights, log_weights, total, 0, candidate.size,
-                               moment_sums)
-    _shifted_moments(moment_sums, total, shift, mean, cov)
+    normalise_and_sum_moments_range(candidate, peak, state, shift, weights, log_weights, total, 0, candidate.size,
+                                    moment_sums)
+    moments_from_sums(moment_sums, total, shift, mean, cov)
     return total * total / squares
 
 
-@njit(cache=True, nogil=True)
-def exponential_sums_range(candidate: np.ndarray, peak: float, weights: np.ndarray, start: int,
-                           stop: int) -> tuple[float, float]:
-    """The first pass of :func:`normalise_and_moments` on the particles ``start <= l < stop``:
-    ``weights[l] = e_l``; returns their ``(Σ e, Σ e²)``. Releases the GIL."""
-    return _exponentials_range(candidate, peak, weights, start, stop)
-
-
-@njit(cache=True, nogil=True)
+@njit(cache=True, inline="always", nogil=True)
 def normalise_and_sum_moments_range(candidate: np.ndarray, peak: float, state: np.ndarray, shift: np.ndarray,
                                     weights: np.ndarray, log_weights: np.ndarray, total: float, start: int, stop: int,
                                     moment_sums: np.ndarray) -> None:
     """The second pass of :func:`normalise_and_moments` on the particles ``start <= l < stop``, given the whole
     cloud's ``E = Σ e``: their normalised weights and log weights, and their 27 shifted moment sums into
     ``moment_sums`` (``S₁`` then ``S₂``'s lower triangle, as :func:`moments_from_sums` reads them). Releases the
-    GIL."""
-    _normalise_and_sum_moments(candidate, peak, state, shift, weights, log_weights, total, start, stop, moment_sums)
-
-
-@njit(cache=True, nogil=True)
-def moments_from_sums(moment_sums: np.ndarray, total: float, shift: np.ndarray, mean: np.ndarray,
-                      cov: np.ndarray) -> None:
-    """``mean = s + δ``, ``cov = S₂/E - δ δᵀ``, ``δ = S₁/E`` from the 27 shifted sums (see
-    :func:`normalise_and_moments`)."""
-    _shifted_moments(moment_sums, total, shift, mean, cov)
-
-
-@njit(cache=True, inline="always")
-def _normalise_and_sum_moments(candidate: np.ndarray, peak: float, state: np.ndarray, shift: np.ndarray,
-                               weights: np.ndarray, log_weights: np.ndarray, total: float, start: int, stop: int,
-                               moment_sums: np.ndarray) -> None:
-    """The second pass of :func:`normalise_and_moments` on ``start <= l < stop`` (the 27 sums into
-    ``moment_sums``)."""
+    GIL; inlined where a kernel calls it."""
     log_total = math.log(total)
     s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
     m0 = m1 = m2 = m3 = m4 = m5 = 0.0

@@ -621,14 +621,19 @@ class ParticleFilter:
     def _moments(self) -> tuple[np.ndarray, np.ndarray]:
         """Weighted mean (6,) and covariance (6, 6) of the cloud (the kernel or the numpy reference)."""
         if self._compiled:
-            cached = self._moment_cache
-            if cached is not None and cached[0] is self._state and cached[1] is self._weights:
-                return cached[2], cached[3]
-            mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
-            filter_kernels.weighted_moments(self._state, self._weights, mean, cov)
-            self._remember_moments(self._state, self._weights, mean, cov)
-            return mean, cov
+            return self._compiled_moments(self._weights)
         return weighted_mean_and_covariance(self.particles, self._weights, self._workspace)
+
+    def _compiled_moments(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and covariance of the cloud under ``weights`` by :func:`companion.filter_kernels.weighted_moments`,
+        unless they are kept for this (cloud, weights) pair already; kept for the next call."""
+        cached = self._moment_cache
+        if cached is not None and cached[0] is self._state and cached[1] is weights:
+            return cached[2], cached[3]
+        mean, cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
+        filter_kernels.weighted_moments(self._state, weights, mean, cov)
+        self._remember_moments(self._state, weights, mean, cov)
+        return mean, cov
 
     def _predicted_mean(self, transition: np.ndarray, drift: np.ndarray) -> np.ndarray:
         """``A m + B u`` from the moments of the current cloud if they are known (the shift of
@@ -979,11 +984,8 @@ class ParticleFilter:
             reason,
             self.n_degenerate_updates,
         )
-        self._posterior = self._summarise(resampled=False, ess=self._current_ess())
+        self._posterior = self._summarise(resampled=False, ess=effective_sample_size(self._weights))
         return self._posterior
-
-    def _current_ess(self) -> float:
-        return effective_sample_size(self._weights)
 
     def _accept(self, weights: np.ndarray, log_weights: np.ndarray, ess: float) -> Posterior:
         """New normalised weights with their ESS: resample if ``ESS < threshold · N``, else keep them; summarise."""
@@ -1004,13 +1006,7 @@ class ParticleFilter:
             jd = self._jitter_dim
             workspace = (self._workspace[0][:jd], self._workspace[1][:jd])
             if self._compiled:
-                cached = self._moment_cache
-                if cached is not None and cached[0] is self._state and cached[1] is weights:
-                    full_cov = cached[3]
-                else:
-                    full_cov = np.empty((STATE_DIM, STATE_DIM))
-                    filter_kernels.weighted_moments(self._state, weights, np.empty(STATE_DIM), full_cov)
-                position_cov = full_cov[:jd, :jd]
+                position_cov = self._compiled_moments(weights)[1][:jd, :jd]
             else:
                 _, position_cov = weighted_mean_and_covariance(self.particles[:, :jd], weights, workspace)
         if acquiring:

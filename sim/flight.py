@@ -115,6 +115,7 @@ def true_start_state(mission: Mission, rng: np.random.Generator) -> np.ndarray:
     assert mission.start.position_ned_m is not None  # given unless drawn from the prior (missions.validation)
     return np.array(mission.start.position_ned_m + mission.start.velocity_ned_m_s, dtype=float)
 
+
 #: Sim seconds per wall second, at most, while a lockstep flight flies around a companion that missed its
 #: deadline: unpaced, the sim ran ahead faster than the companion could answer (each of its setpoints then
 #: stamped too long ago to fly), so lockstep never re-engaged; the companion needs well under 0.2 s of wall
@@ -132,7 +133,6 @@ def frame_pace(mode: str, realtime_factor: float, lockstep_max_speed: float | No
     if flying_around:
         return CATCH_UP_SPEED if lockstep_max_speed is None else min(lockstep_max_speed, CATCH_UP_SPEED)
     return lockstep_max_speed
-
 
 
 @dataclass
@@ -332,7 +332,7 @@ class Flight:
         last_heartbeat_s = -1
         companion_running = True
         clock = time.perf_counter
-        pace_origin: tuple[float, int, float | None] = (wall_start, 0, None)  # (wall, t_ms): where the pace counts from
+        pace_origin: tuple[float, int, float | None] = (wall_start, 0, None)  # (wall, t_ms) it counts from, pace
         prof = self.profile_s
         while True:
             mark = clock()
