@@ -1,10 +1,11 @@
-r"""A fixed-size window of the information field around the vehicle, for the MPC, as NLP parameters.
+r"""A fixed-size window of the information field around the vehicle, for the MPC.
 
 The MPC reads the smoothed slope moments ``E[m](n, e; b)`` of :mod:`companion.information_field` at
 its scenario points. Instead of tabulating them over the whole map (on a 1201 × 1201 SRTM tile that
 was 134 s and 9 GB to build a solver with the tables baked in as constants), the field is kept on a
 window of ``n_cells × n_cells`` nodes around the cloud, per blur level, and the window's bicubic
-B-spline coefficients are *parameters* of the NLP: the solver is built once per flight, its size
+B-spline coefficients are the state of a CasADi function of the scenario points
+(:class:`companion.field_window_function.WindowMoments`): the solver is built once per flight, its size
 independent of the map, and the window is recomputed in numpy (milliseconds) when the cloud drifts
 towards its edge or the blur moves to another pair of levels.
 
@@ -16,17 +17,20 @@ window. A uniform B-spline restricted to a sub-grid is the B-spline of the cropp
 inside the window the field is that spline exactly; the margin's end conditions reach the window only
 through the spline's decay factor ``2 - √3`` per node, ``(2 - √3)^10 ≈ 2e-6`` of the field.
 
-In the NLP each of two slots holds one level (level ``k`` in slot ``k mod 2``, so that moving up or
-down one level keeps the other slot's window), with its origin, inverse spacing and blend weight:
+Each of two slots holds one level (level ``k`` in slot ``k mod 2``, so that moving up or down one level
+keeps the other slot's window), with its origin, inverse spacing and blend weight:
 
 .. math::  E[m](n, e; b) = (1 - w) S_k(n, e) + w S_{k+1}(n, e),
 
 ``S_k`` evaluated as ``w(u)ᵀ C[i:i+4, j:j+4] w(v)`` with the cell ``(i, j)`` and the local coordinates
-``(u, v)`` computed from the point and gathered from the coefficient parameters by a symbolic index
-(CasADi ``GetNonzerosParam``; derivatives flow through ``u, v`` only). Points outside the window are
-clamped to it (constant extension, as points outside the map were). CasADi 3.8's parametric
-``casadi.bspline(x, coeffs_MX, ...)`` was measured first: 52 ms per evaluation of 200 points of a
-100 × 100 window (the coefficient vector is copied per point), against 0.29 ms for the gather.
+``(u, v)`` of the point (:mod:`companion.field_window_kernels`, which also gives the derivatives). Points
+outside the window are clamped to it (constant extension, as points outside the map were).
+
+How it was evaluated before (``benchmarks/mpc_solver_variants.py`` keeps it, the ``gather`` field): the
+coefficients as NLP parameters, gathered by a symbolic index in the MX graph (CasADi ``GetNonzerosParam``),
+0.3 ms per objective evaluation of 200 points and 0.75 ms with its gradient, most of both, against 0.04 and
+0.08 ms for the compiled function. CasADi 3.8's parametric ``casadi.bspline(x, coeffs_MX, ...)`` was measured
+before that: 52 ms per evaluation of 200 points of a 100 × 100 window (the coefficient vector is copied per point).
 """
 
 from __future__ import annotations
@@ -37,21 +41,19 @@ import time
 from dataclasses import dataclass
 from typing import cast
 
-import casadi
 import numpy as np
 
 from dualnav.companion.information_field import (N_MOMENTS, NODES_PER_BLUR, SAMPLES_PER_BLUR, FieldLevels,
                                                   blur_interpolation, smoothed_moments)
-from dualnav.terrain.terrain_map import CUBIC_BSPLINE_POWER_MATRIX, TerrainMap
+from dualnav.terrain.terrain_map import TerrainMap
 
-__all__ = ["InformationWindow", "WindowLevel", "window_cells", "casadi_window_spline", "SPLINE_MARGIN",
-           "SLOT_PARAMETERS"]
+__all__ = ["InformationWindow", "WindowLevel", "window_cells", "SPLINE_MARGIN", "SLOT_PARAMETERS"]
 
 log = logging.getLogger(__name__)
 
 #: Extra nodes on each side of a window whose not-a-knot ends are cropped away: ``(2 - √3)^10 ≈ 2e-6``.
 SPLINE_MARGIN = 10
-#: Parameters per slot in the NLP: origin north, origin east (m, the window's node 0), 1/spacing (1/m), weight.
+#: Parameters per slot: origin north, origin east (m, the window's node 0), 1/spacing (1/m), weight.
 SLOT_PARAMETERS = 4
 #: Scenario spread covered by the window, in the cloud's horizontal standard deviations.
 SPREAD_STDS = 3.0
@@ -123,33 +125,6 @@ class WindowLevel:
         return cls(level, blur, spacing, centre, n_cells, coefficients, maps)
 
 
-def casadi_window_spline(xi_n, xi_e, coefficients, n_cells: int):
-    """The bicubic B-spline of coefficients ``C[m, a, b]`` (flat ``m K² + a K + b``, ``K = n + 3``) at local node
-    coordinates ``ξ`` (MX rows (1, S)), clamped to ``[0, n]``: ``(5, S)``. Cell ``i = min(⌊ξ⌋, n - 1)`` uses
-    ``C[i:i+4]`` with the uniform cubic weights ``w(u) = (1, u, u², u³) P``
-    (:data:`terrain.terrain_map.CUBIC_BSPLINE_POWER_MATRIX`).
-
-    An expression, not a ``Function``: a call node copies its inputs into its own work vector, ~10⁵
-    coefficients per call (measured: 0.63 ms per objective evaluation with a call per stage, against
-    0.10 ms for the old baked-in spline)."""
-    k = n_cells + 3
-    n_points = xi_n.shape[1]
-    power = casadi.DM(CUBIC_BSPLINE_POWER_MATRIX.T)
-
-    def cell_and_weights(xi):
-        cell = casadi.fmin(casadi.fmax(casadi.floor(xi), 0), n_cells - 1)
-        u = casadi.fmin(casadi.fmax(xi - cell, 0), 1)
-        return cell, casadi.mtimes(power, casadi.vertcat(casadi.DM.ones(1, n_points), u, u * u, u * u * u))
-
-    row, wu = cell_and_weights(xi_n)
-    col, wv = cell_and_weights(xi_e)
-    offsets = np.array([[m * k * k + a * k + b] for m in range(N_MOMENTS) for a in range(4) for b in range(4)], float)
-    index = casadi.repmat(casadi.DM(offsets), 1, n_points) + casadi.repmat(row * k + col, offsets.size, 1)
-    weights = casadi.vertcat(*[wu[a, :] * wv[b, :] for a in range(4) for b in range(4)])
-    products = coefficients[index] * casadi.repmat(weights, N_MOMENTS, 1)
-    return casadi.mtimes(casadi.sparsify(casadi.DM(np.kron(np.eye(N_MOMENTS), np.ones((1, 16))))), products)
-
-
 class InformationWindow:
     """The MPC's view of the information field: two level slots of a fixed-size window (see the module docstring).
 
@@ -170,15 +145,14 @@ class InformationWindow:
         self.slots: list[WindowLevel | None] = [None, None]
         self.weights = np.zeros(2)
         self.recomputations = 0
+        #: The slots as :mod:`companion.field_window_kernels` reads them: the coefficients (2, 5 (n + 3)²), row per
+        #: slot (zeros while empty), and :meth:`slot_parameters`; kept up to date by :meth:`update`.
+        self.kernel_coefficients = np.zeros((2, self.coefficients_per_slot))
+        self.kernel_slots = np.zeros(2 * SLOT_PARAMETERS)
 
     @property
     def coefficients_per_slot(self) -> int:
         return N_MOMENTS * (self.n_cells + 3) ** 2
-
-    @property
-    def n_parameters(self) -> int:
-        """Length of the field's part of the NLP parameters: ``2 × SLOT_PARAMETERS`` then two coefficient blocks."""
-        return 2 * SLOT_PARAMETERS + 2 * self.coefficients_per_slot
 
     def update(self, mean_ne, spread_m: float, blur_m: float) -> list[int]:
         """Point the slots at the two levels around ``blur_m`` (:func:`blur_interpolation`), re-centring a level's
@@ -196,11 +170,13 @@ class InformationWindow:
                 started = time.perf_counter()
                 window = WindowLevel.compute(self.terrain, self.levels, level, mean_ne, self.n_cells)
                 self.slots[slot] = window
+                self.kernel_coefficients[slot] = window.coefficients.ravel()
                 self.recomputations += 1
                 changed.append(slot)
                 log.debug("information window: level %d (b = %.0f m) centred at %s in %.1f ms", level,
                           self.levels.blur_m[level], window.origin_m, 1e3 * (time.perf_counter() - started))
         self.weights[k % 2], self.weights[(k + 1) % 2] = 1.0 - w, w
+        self.kernel_slots[:] = self.slot_parameters()
         return changed
 
     def slot_parameters(self) -> np.ndarray:
@@ -213,7 +189,7 @@ class InformationWindow:
         return values
 
     def slot_coefficients(self, slot: int) -> np.ndarray:
-        """The slot's coefficients, flat as the NLP reads them."""
+        """The slot's coefficients, flat (``m (n + 3)² + a (n + 3) + b``)."""
         level = self.slots[slot]
         return np.zeros(self.coefficients_per_slot) if level is None else level.coefficients.ravel()
 
@@ -223,17 +199,4 @@ class InformationWindow:
         for slot, level in enumerate(self.slots):
             if level is not None and self.weights[slot] != 0.0:
                 total += self.weights[slot] * level.values(north, east)
-        return total
-
-    def casadi_moments(self, north, east, slot_parameters, coefficients_a, coefficients_b, slots=(0, 1)):
-        """CasADi ``E[m]`` (5, S) at rows ``north``, ``east`` (1, S) from the field's NLP parameters (MX), summed
-        over ``slots`` (the others left out: right when their weight is 0)."""
-        total = 0
-        for slot, coefficients in enumerate((coefficients_a, coefficients_b)):
-            if slot not in slots:
-                continue
-            origin_n, origin_e, inverse_spacing, weight = (slot_parameters[slot * SLOT_PARAMETERS + i]
-                                                           for i in range(4))
-            total += weight * casadi_window_spline((north - origin_n) * inverse_spacing,
-                                                   (east - origin_e) * inverse_spacing, coefficients, self.n_cells)
         return total

@@ -23,26 +23,25 @@ At each control period, with the filter's posterior:
     credited hovering on a ramp with that 25 m;
 
   the scenario information uses the smoothed slope moments of :mod:`companion.information_field`,
-  read from a fixed-size window around the cloud whose B-spline coefficients are NLP parameters
-  (:mod:`companion.field_window`): the solver's size and build time do not depend on the map's;
+  read from a fixed-size window around the cloud (:mod:`companion.field_window`) by a compiled CasADi
+  function of the scenario points (:class:`companion.field_window_function.WindowMoments`): the solver's
+  size and build time do not depend on the map's;
 - the cost is the policy's stage terms (:class:`companion.mpc_fisher.FisherDriftMpc`,
   :class:`companion.mpc_fisher_distance.FisherDistanceMpc`) plus ``w_eco Σ_i ‖u_i‖²/U_max²``, subject to
   ``‖u_i‖ ≤ U_max`` and the policy's own constraints.
 
-The NLP is built once per flight (CasADi MX, Ipopt with a limited-memory Hessian) with the scenarios,
-``x̂``, ``J_0``, the normalisers, the policy's own parameters and the field window as parameters, and
-warm-started from the previous plan shifted by one step. A solve that fails, runs out of its budget
+The NLP is built once per flight (a CasADi SX graph around the field's function, Ipopt with a limited-memory
+Hessian) with the scenarios, ``x̂``, ``J_0``, the normalisers and the policy's own parameters as parameters,
+and warm-started from the previous plan shifted by one step. A solve that fails, runs out of its budget
 (Ipopt's 100 iterations; in real time also the wall-clock ``solve_deadline_s``, ``solve_budget``) or
 returns a ``u0`` the policy's own check refuses is reported as a failure, and the service applies ``α(x̂)``.
 
-The solver is Ipopt (MUMPS) with a limited-memory Hessian (20 pairs, the extended augmented system) on an
-MX graph that uses the scenarios' independence (:meth:`ScenarioMpc._problem`: the controls' common effect
+The solver is Ipopt (MUMPS) with a limited-memory Hessian (20 pairs, the extended augmented system) on a
+graph that uses the scenarios' independence (:meth:`ScenarioMpc._problem`: the controls' common effect
 added to parameter free trajectories, the field read once on all ``N_s T`` points, each scenario's
-recursion one SX function mapped over the scenarios, the drift constraint one SX call), with one NLP per
-set of field slots in use (:class:`SlotSolvers`), ``calc_lam_p = False``. Other graphs, Hessians, solvers
-and C code generation were measured (``benchmarks/mpc_solver_variants.py``, timed by
-``benchmarks/bench_mpc.py --variants``) and are kept there. C code of this graph was measured no faster
-(its evaluations are the field's gathers and products, not the virtual machine's dispatch).
+recursion one SX function mapped over the scenarios, the drift constraint one SX call), ``calc_lam_p =
+False``. Other graphs, fields, Hessians, solvers and C code generation were measured
+(``benchmarks/mpc_solver_variants.py``, timed by ``benchmarks/bench_mpc.py --variants``) and are kept there.
 """
 
 from __future__ import annotations
@@ -54,7 +53,9 @@ import casadi
 import numpy as np
 
 from dualnav.companion.fisher import casadi_g_fish, casadi_information_step, g_fish, initial_information
-from dualnav.companion.field_window import SLOT_PARAMETERS, InformationWindow, window_cells
+from dualnav.companion.field_window import InformationWindow, window_cells
+from dualnav.companion.field_window_function import WindowMoments
+from dualnav.companion import field_window_kernels
 from dualnav.companion.information_field import casadi_moment_measurement_information, field_levels, stage_distance_m
 from dualnav.companion.ipopt_budget import ipopt_budget_options, ipopt_failure_cause
 from dualnav.companion.localisation import Localisation
@@ -65,7 +66,7 @@ from dualnav.companion.policy_result import PolicyResult
 from dualnav.companion.resampling import systematic_resample
 from dualnav.missions.schema import PolicySpec
 
-__all__ = ["ScenarioMpc", "SlotSolvers", "PREPARATION_RESERVE_S", "INFORMATION_AVERAGES",
+__all__ = ["ScenarioMpc", "PREPARATION_RESERVE_S", "INFORMATION_AVERAGES",
            "scenario_horizontal_criterion", "scenario_position_criterion", "scenario_horizontal_covariance_step",
            "scenario_position_covariance_step"]
 
@@ -153,36 +154,6 @@ def scenario_horizontal_covariance_step(p_nn, p_ne, p_ee, q, k, m_nn, m_ne, m_ee
     return c / det, -b / det, a / det, (a + c) / det
 
 
-class SlotSolvers:
-    """The scenario MPC's solver, as a CasADi solver is called: ``solver(**arguments)``, ``solver.stats()``.
-
-    One NLP per set of the field's slots in use (:class:`companion.field_window.InformationWindow`: the blend
-    ``(1 - w) S_k + w S_{k+1}``): both, or one when the other's weight is exactly 0, which is whenever the blur
-    is at the floor ``b_min`` (a localised cloud) or on a level. The field is most of an evaluation's cost,
-    and a slot of weight 0 adds exactly 0, so the one-slot NLP gives the same solutions at about half the
-    field's cost. Each is built at its first use (``build(slots)``)."""
-
-    def __init__(self, build, field: InformationWindow):
-        self._build, self._field = build, field
-        self.solvers: dict[tuple[int, ...], casadi.Function] = {(0, 1): build((0, 1))}
-        self._last: casadi.Function = self.solvers[(0, 1)]
-
-    def active_slots(self) -> tuple[int, ...]:
-        """The slots of nonzero weight now (both if neither is, as before the first window)."""
-        return tuple(slot for slot in (0, 1) if self._field.weights[slot] != 0.0) or (0, 1)
-
-    def __call__(self, **arguments):
-        slots = self.active_slots()
-        if slots not in self.solvers:
-            self.solvers[slots] = self._build(slots)
-        self._last = self.solvers[slots]
-        return self._last(**arguments)
-
-    def stats(self) -> dict:
-        """The stats of the solver called last."""
-        return self._last.stats()
-
-
 class ScenarioMpc:
     """The shared scenario MPC (see the module docstring): ``result = policy.step(posterior, localisation)``.
 
@@ -230,7 +201,9 @@ class ScenarioMpc:
                              f"(got {information_average!r})")
         self.information_average = information_average
         self._field = information_field if information_field is not None else self._window(terrain)
-        self._parameters: casadi.DM | None = None  # the NLP's parameter vector, built at the first step
+        field_window_kernels.warm_up()
+        #: The field at the scenario points, a function of theirs (kept: the solver calls it).
+        self._moments = WindowMoments("information_window", self._field, self.horizon * self.n_scenarios)
         self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
         #: The last successful plan ``u_0 .. u_{T-1}`` (T, 3), m/s² (None before one).
@@ -282,11 +255,11 @@ class ScenarioMpc:
 
     # -- the shared machinery ---------------------------------------------------------------------
 
-    def _problem(self, w_eco: float, sym=casadi.MX, moments_of=None, slots: tuple[int, ...] = (0, 1)):
+    def _problem(self, w_eco: float, sym=casadi.SX, moments_of=None):
         """The NLP ``{x, p, f, g}`` on ``sym`` symbols; ``moments_of(north (1, P), east (1, P), field) -> (5, P)``
-        evaluates the information field at ``P`` points from the field's parameters (None: the window's
-        B-spline on whole rows of the field ``slots``, as flown; ``benchmarks/mpc_solver_variants.py`` passes
-        others).
+        evaluates the information field at ``P`` points from the symbols ``field`` of :meth:`_field_symbols`, the
+        last NLP parameters (None: the window's compiled function, :class:`WindowMoments`, as flown;
+        ``benchmarks/mpc_solver_variants.py`` passes others).
 
         The structure uses that the scenarios differ only by their start and noise, not by their controls.
         The dynamics are affine, so scenario ``l``'s state after stage ``i`` splits into a free part and
@@ -307,19 +280,17 @@ class ScenarioMpc:
         free = sym.sym("free", 6, S * T)  # F_{i+1}^l in column l T + i
         j0 = sym.sym("j0", 6, 6)
         scale = sym.sym("scale")
-        field = [sym.sym("field_slots", 2 * SLOT_PARAMETERS)] + [
-            sym.sym(f"field_{label}", self._field.coefficients_per_slot) for label in ("a", "b")]
+        field = self._field_symbols(sym)
         ph0 = sym.sym("ph0", 3)  # horizontal covariance of the posterior: (P_nn, P_ne, P_ee)
         pp0 = sym.sym("pp0", 6)  # position covariance of the posterior: (P_nn, P_ne, P_nd, P_ee, P_ed, P_dd)
         scale_h = sym.sym("scale_h")  # tr of the posterior's horizontal covariance
         own = self._own_symbols(sym)
         A, Q = casadi.DM(self.A), casadi.DM(self.Q)
-        window = self._field
         response = casadi.sparsify(casadi.DM(self.control_response()))
         common = casadi.reshape(casadi.mtimes(response, casadi.vec(u)), 6, T)  # C_1..C_T
         points = free[0:2, :] + casadi.repmat(common[0:2, :], 1, S)
         if moments_of is None:
-            moments = window.casadi_moments(points[0, :], points[1, :], field[0], field[1], field[2], slots=slots)
+            moments = self._moments(points[0, :], points[1, :])
         else:
             moments = moments_of(points[0, :], points[1, :], field)
         if self.information_average == "information":
@@ -417,34 +388,30 @@ class ScenarioMpc:
             path.append(x)
         return np.array(path)
 
-    def _field_parameters(self, posterior: Posterior, step_parameters: np.ndarray,
-                          blur_floor_m: float = 0.0) -> casadi.DM:
-        """The NLP's parameter vector: this step's ``step_parameters`` then the field's (:mod:`companion.field_window`).
+    def _field_symbols(self, sym) -> list:
+        """The field's NLP parameters (symbols), last in the parameter vector: none for the compiled window
+        function, whose coefficients are its own state (``benchmarks/mpc_solver_variants.py`` has others)."""
+        return []
+
+    def _parameters(self, posterior: Posterior, step_parameters: np.ndarray, blur_floor_m: float = 0.0):
+        """Point the field's window at the cloud, then return the NLP's parameter vector (this step's
+        ``step_parameters``, then the field's: none here).
 
         The blur is ``b = information_blur × σ_h`` (σ_h the cloud's horizontal std per axis), clamped to the
-        field's levels; the window is re-centred or re-levelled when needed. The vector is one ``casadi.DM``
-        kept between steps, only its changed parts written (a fresh numpy vector of the field's ~10⁵ values
-        costs ~10 ms to convert per solve; a slice of it, 0.2 ms).
+        field's levels; the window is re-centred or re-levelled when needed (:meth:`InformationWindow.update`).
         """
+        self._update_field(posterior, blur_floor_m)
+        return step_parameters
+
+    def _update_field(self, posterior: Posterior, blur_floor_m: float) -> list[int]:
+        """:meth:`InformationWindow.update` for this posterior; returns the slots recomputed."""
         cov = np.asarray(posterior.cov, dtype=float)
         sigma_h = float(np.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0)))
-        changed = self._field.update(np.asarray(posterior.mean, dtype=float)[:2], sigma_h,
-                                     max(self.information_blur * sigma_h, blur_floor_m))
-        n_step, n_coefficients = step_parameters.size, self._field.coefficients_per_slot
-        parameters = self._parameters
-        if parameters is None:
-            parameters = self._parameters = casadi.DM.zeros(n_step + self._field.n_parameters, 1)
-            changed = [0, 1]
-        slots = np.concatenate([step_parameters, self._field.slot_parameters()])
-        parameters[:slots.size] = slots
-        for slot in changed:
-            first = slots.size + slot * n_coefficients
-            parameters[first:first + n_coefficients] = self._field.slot_coefficients(slot)
-        return parameters
+        return self._field.update(np.asarray(posterior.mean, dtype=float)[:2], sigma_h,
+                                  max(self.information_blur * sigma_h, blur_floor_m))
 
-    def _build(self, w_eco: float, solve_deadline_s: float) -> SlotSolvers:
-        """The solvers, one per set of field slots in use (:class:`SlotSolvers`); the two-slot one now, the
-        one-slot ones at their first use. Ipopt's options (measured, ``benchmarks/bench_mpc.py``): an L-BFGS
+    def _build(self, w_eco: float, solve_deadline_s: float):
+        """The solver. Ipopt's options (measured, ``benchmarks/bench_mpc.py``): an L-BFGS
         history of 20 pairs instead of 6 (14.9 instead of 18.5 iterations on average, p95 25 instead of 33)
         and the step from one factorisation of the extended augmented system instead of Sherman-Morrison
         updates over the history (``limited_memory_aug_solver = "extended"``: Ipopt's own time per
@@ -456,18 +423,12 @@ class ScenarioMpc:
                    "ipopt.max_iter": 100,
                    **ipopt_budget_options(self.solve_budget, solve_deadline_s, PREPARATION_RESERVE_S),
                    "calc_lam_p": False}  # the parameters' multipliers are never used
-        name = self.name.replace("-", "_") + "_mpc"
-
-        def build(slots: tuple[int, ...]):
-            started = time.perf_counter()
-            solver = self._nlp_solver(name if slots == (0, 1) else f"{name}_slot{slots[0]}",
-                                      self._problem(w_eco, slots=slots), options)
-            log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d, field slots %s)", self.name,
-                     time.perf_counter() - started, T, self.stage_periods, S, slots)
-            return solver
-
         self._ubg = np.concatenate([np.full(T, self.feedback.u_max**2 * (1 - 1e-6)), self._own_upper_bounds()])
-        return SlotSolvers(build, self._field)
+        started = time.perf_counter()
+        solver = self._nlp_solver(self.name.replace("-", "_") + "_mpc", self._problem(w_eco), options)
+        log.info("%s MPC built in %.2f s (T=%d x %d periods, N_s=%d)", self.name, time.perf_counter() - started, T,
+                 self.stage_periods, S)
+        return solver
 
     def _nlp_solver(self, name: str, nlp: dict, options: dict):
         """Ipopt on ``nlp`` with ``options`` (``benchmarks/mpc_solver_variants.py`` builds others)."""
@@ -492,7 +453,7 @@ class ScenarioMpc:
         cov = np.asarray(posterior.cov, dtype=float)
         horizontal = cov[:2, :2] + 1e-6 * np.eye(2)
         position = cov[:3, :3] + 1e-6 * np.eye(3)
-        params = self._field_parameters(posterior, np.concatenate([
+        params = self._parameters(posterior, np.concatenate([
             x_hat, self.free_states(x0, noise).ravel(order="F"), j0.ravel(order="F"),
             [scale, horizontal[0, 0], horizontal[0, 1], horizontal[1, 1], position[0, 0], position[0, 1],
              position[0, 2], position[1, 1], position[1, 2], position[2, 2],

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from dualnav.companion.field_window import InformationWindow, WindowLevel, window_cells
+from dualnav.companion.field_window_function import WindowMoments
 from dualnav.companion.information_field import field_levels, smoothed_moments
 from dualnav.terrain import load_map
 
@@ -80,36 +81,65 @@ def test_recentring_changes_nothing_where_the_windows_overlap(terrain):
     assert not np.array_equal(a.coefficients, b.coefficients)
 
 
-def casadi_field(field, n_points):
+def casadi_field(field, n_points, mode):
+    """The window's CasADi function at ``n_points`` points: its values and its Jacobian by CasADi from the
+    function's forward (``mode="forward"``) or reverse derivatives."""
     north, east = casadi.MX.sym("north", 1, n_points), casadi.MX.sym("east", 1, n_points)
-    slots = casadi.MX.sym("slots", 8)
-    blocks = [casadi.MX.sym(f"c{i}", field.coefficients_per_slot) for i in range(2)]
-    moments = field.casadi_moments(north, east, slots, *blocks)
-    jacobian = casadi.jacobian(casadi.vec(moments), casadi.vertcat(casadi.vec(north), casadi.vec(east)))
-    function = casadi.Function("field", [north, east, slots, *blocks], [moments, jacobian])
-    return lambda n, e: [np.array(out) for out in function(n[None, :], e[None, :], field.slot_parameters(),
-                                                             field.slot_coefficients(0), field.slot_coefficients(1))]
+    function = WindowMoments("field", field, n_points)
+    moments = function(north, east)
+    points = casadi.vertcat(casadi.vec(north), casadi.vec(east))
+    jacobian = casadi.jacobian(casadi.vec(moments), points, {"compact": False} if mode == "forward" else {})
+    if mode == "reverse":  # the rows one by one from the adjoint of each output, as a gradient is computed
+        seeds = casadi.MX.sym("seeds", 5 * n_points)
+        jacobian = casadi.jtimes(casadi.vec(moments), points, seeds, True)
+        wrapped = casadi.Function("field", [north, east, seeds], [moments, jacobian])
+        identity = np.eye(5 * n_points)
+        return lambda n, e, keep=function: [np.array(wrapped(n[None, :], e[None, :], 0)[0]),
+                             np.column_stack([np.array(wrapped(n[None, :], e[None, :], identity[:, r])[1])
+                                              for r in range(5 * n_points)]).T]
+    wrapped = casadi.Function("field", [north, east], [moments, jacobian])
+    return lambda n, e, keep=function: [np.array(out) for out in wrapped(n[None, :], e[None, :])]  # keep: alive
 
 
-def test_casadi_values_and_gradients_equal_numpy(terrain):
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_casadi_values_and_gradients_equal_numpy(terrain, mode):
     field = InformationWindow(terrain, LEVELS, N_CELLS, 1000.0)
     field.update((3000.0, 4700.0), 250.0, 250.0)  # between levels 2 and 3
     assert 0.0 < field.weights[1] < 1.0
     rng = np.random.default_rng(1)
     north, east = rng.uniform(0.0, 6000.0, 30), rng.uniform(2500.0, 7000.0, 30)  # inside and beyond the windows
-    values, jacobian = casadi_field(field, 30)(north, east)
+    values, jacobian = casadi_field(field, 30, mode)(north, east)
     assert np.allclose(values, field.values(north, east), rtol=0, atol=1e-12 * np.abs(values).max())
-    # d/dn of slot s: its moment splines' gradients (zero beyond the window, where the point is clamped)
-    expected_dn = np.zeros((5, 30))
-    for slot, level in enumerate(field.slots):
-        n0, e0 = level.origin_m
-        width = N_CELLS * level.spacing_m
-        inside = (north > n0) & (north < n0 + width)
-        cn, ce = np.clip(north, n0, n0 + width), np.clip(east, e0, e0 + width)
-        for m, spline in enumerate(level.moment_maps):
-            expected_dn[m] += field.weights[slot] * np.where(inside, spline.elevation_and_gradient(cn, ce)[1], 0.0)
-    dn = np.array([[jacobian[m + 5 * p, p] for p in range(30)] for m in range(5)])
-    assert np.allclose(dn, expected_dn, rtol=1e-9, atol=1e-12 * np.abs(expected_dn).max())
+    # d/dn and d/de of slot s: its moment splines' gradients (zero beyond the window, where the point is clamped)
+    for axis, coordinate in ((1, north), (2, east)):
+        expected = np.zeros((5, 30))
+        for slot, level in enumerate(field.slots):
+            low = level.origin_m[axis - 1]
+            width = N_CELLS * level.spacing_m
+            inside = (coordinate > low) & (coordinate < low + width)
+            n0, e0 = level.origin_m
+            cn, ce = np.clip(north, n0, n0 + width), np.clip(east, e0, e0 + width)
+            for m, spline in enumerate(level.moment_maps):
+                expected[m] += field.weights[slot] * np.where(inside, spline.elevation_and_gradient(cn, ce)[axis], 0.0)
+        column = (axis - 1) * 30
+        derivative = np.array([[jacobian[m + 5 * p, column + p] for p in range(30)] for m in range(5)])
+        assert np.allclose(derivative, expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())
+        off_diagonal = jacobian[:, column:column + 30].copy()  # moment m of point k moves with point k only
+        off_diagonal[np.arange(150), np.repeat(np.arange(30), 5)] = 0.0
+        assert np.all(off_diagonal == 0.0)
+
+
+def test_the_window_function_reads_the_window_as_it_is_now(terrain):
+    """The coefficients are the function's state: after the window moves, the same function gives the new field."""
+    field = InformationWindow(terrain, LEVELS, N_CELLS, 1000.0)
+    field.update((3000.0, 4700.0), 250.0, 250.0)
+    function = WindowMoments("field", field, 4)
+    north, east = np.array([3000.0, 3100.0, 3200.0, 9000.0]), np.array([4700.0, 4800.0, 4600.0, 4700.0])
+    before = np.array(function(north[None, :], east[None, :]))
+    assert field.update((3000.0, 4700.0), 250.0, 120.0)  # another pair of levels
+    after = np.array(function(north[None, :], east[None, :]))
+    assert not np.allclose(before, after)
+    assert np.allclose(after, field.values(north, east), rtol=0, atol=1e-12 * np.abs(after).max())
 
 
 def test_the_window_follows_the_cloud_and_keeps_the_other_level(terrain):

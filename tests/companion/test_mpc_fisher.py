@@ -257,14 +257,3 @@ def test_free_states_and_the_control_response_give_the_scenarios_recursion(polic
         x = policy.A @ x + (policy.B @ u[:, i])[:, None] + noise[:, i * S:(i + 1) * S]
         np.testing.assert_allclose(free[:, :, i] + common[:, i:i + 1], x, rtol=1e-12, atol=1e-9)
 
-
-def test_the_one_slot_solver_gives_the_two_slot_solvers_plan_when_a_weight_is_zero(fisher_drift_factory):
-    mean = np.array([6000.0, 5000.0, -1150.0, 3.0, 2.0, 0.0])
-    posterior = cloud_posterior(mean, np.array([30.0, 30.0, 20.0, 1.0, 1.0, 1.0]))  # blur at the floor
-    one, two = fisher_drift_factory(), fisher_drift_factory()
-    one_result = one.step(posterior)
-    assert one._solver.active_slots() in ((0,), (1,))
-    two._solver.active_slots = lambda: (0, 1)  # the two-slot NLP on the same instance
-    two_result = two.step(posterior)
-    assert one_result.success and two_result.success
-    np.testing.assert_allclose(one_result.u_ned, two_result.u_ned, atol=1e-9)

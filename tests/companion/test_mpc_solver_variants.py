@@ -1,5 +1,6 @@
 """The benchmarks' solver variants of ``fisher-drift`` (``benchmarks/mpc_solver_variants.py``) against the flown
-solver: the per-point field evaluation (the previous path) gives the flown solutions, and a bad name is refused."""
+solver: the previous path (the field gathered from NLP parameters, point by point, in an MX graph) gives the flown
+solutions, and a bad name is refused."""
 
 import sys
 from pathlib import Path
@@ -27,25 +28,27 @@ def build(cls, terrain, feedback):
                solve_budget="iterations", horizon=6, n_scenarios=8)
 
 
-def test_the_flown_solver_gives_the_wrapped_paths_solutions_to_rounding():
-    """The mapped B-spline (flown) against the field's own function per point (the previous path)."""
+@pytest.mark.parametrize("variant", ["ipopt-lbfgs-mx-wrapped", "ipopt-lbfgs-mx"])
+def test_the_flown_solver_gives_the_gather_paths_solutions_to_rounding(variant):
+    """The compiled field in an SX graph (flown) against the field gathered from NLP parameters in an MX graph,
+    point by point (``-wrapped``) or on whole rows (flown until 2026-12-22)."""
     terrain = load_map("jacksboro")
     feedback = StabilisingFeedback.from_parameters(TARGET, 0.1, 1.0, 2.0, 20.0)
     flown = build(FisherDriftMpc, terrain, feedback)
-    wrapped = build(variant_class(FisherDriftMpc, "ipopt-lbfgs-mx-wrapped"), terrain, feedback)
+    gather = build(variant_class(FisherDriftMpc, variant), terrain, feedback)
     for seed, offset in ((3, [-4000.0, -3000.0, 0.0]), (4, [-2500.0, 1500.0, 0.0])):
         rng = np.random.default_rng(seed)
         mean = np.concatenate([TARGET + offset, [2.0, 1.0, 0.0]])
         cloud = mean + np.array([150.0, 150.0, 10.0, 0.5, 0.5, 0.2]) * rng.standard_normal((2000, 6))
         posterior = Posterior.from_particles(0.0, cloud)
-        a, b = flown.step(posterior), wrapped.step(posterior)
-        # Bit for bit until the seek-set constraints joined the graph; since then to rounding (measured 1.1e-16).
+        a, b = flown.step(posterior), gather.step(posterior)
+        # The same operations in another order (the field's sums, the SX graph): to rounding, measured 1-7e-15.
         assert a.success and a.success == b.success and a.iterations == b.iterations
         np.testing.assert_allclose(a.u_ned, b.u_ned, rtol=0, atol=1e-12)
 
 
 def test_the_flown_variant_is_listed_and_an_unknown_one_is_refused():
-    assert SOLVER_VARIANTS[FLOWN_VARIANT] == {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory",
-                                              "options": {"calc_lam_p": False}}
+    assert SOLVER_VARIANTS[FLOWN_VARIANT] == {"graph": "SX", "field": "callback", "solver": "ipopt",
+                                              "hessian": "limited-memory", "options": {"calc_lam_p": False}}
     with pytest.raises(ValueError, match="solver variant"):
         variant_class(FisherDriftMpc, "fastest-please")
