@@ -11,7 +11,8 @@ a symbolic index in an MX graph (:func:`gather_window_spline`; here always both 
 then had a one-slot NLP for a slot of weight 0: the same solutions, at up to twice the field's cost). With the
 callback: median 31.7 -> 21.5 ms on the 419 states of a jacksboro flight, the same mean iterations (13.9); the
 field went from 0.3 to 0.04 ms of an objective evaluation, and the rest of the NLP became an SX graph (MX
-with the callback: 26 ms).
+with the callback: 26 ms). Then the scenarios' recursion compiled too (``recursion``): 21.5 -> 14.2 ms, the
+objective and its gradient 11.6 -> 3.6 ms per solve.
 
 The entries below without ``field`` predate it and use ``gather``:
 
@@ -73,6 +74,9 @@ log = logging.getLogger(__name__)
 #:
 #: - ``graph``: ``MX``, or ``SX`` (a ``gather`` field window stays a call node: its symbolic index is MX only);
 #: - ``field``: ``callback`` (flown) or ``gather`` (the default of the entries without it; module docstring);
+#: - ``recursion``: the scenarios' ``"criterion"`` recursion ``compiled`` (flown,
+#:   :class:`companion.scenario_criterion_function.ScenarioCriteria`) or an SX function mapped over the scenarios
+#:   in the ``graph`` (the default of the entries without it);
 #: - ``wrapped``: the field window evaluated once per scenario point (a call node each), as the map's
 #:   B-spline was before; otherwise the same spline is evaluated on whole rows, the clamping too
 #:   done on whole rows (the same values, bit for bit);
@@ -84,10 +88,12 @@ log = logging.getLogger(__name__)
 #: - ``warm_multipliers``: also warm-start the constraint multipliers (Ipopt's warm-start point).
 _LEAN = {"calc_lam_p": False}
 SOLVER_VARIANTS = {
-    "ipopt-lbfgs-sx-callback": {"graph": "SX", "field": "callback", "solver": "ipopt", "hessian": "limited-memory",
-                                "options": _LEAN},
+    "ipopt-lbfgs-sx-callback": {"graph": "SX", "field": "callback", "recursion": "compiled", "solver": "ipopt",
+                                "hessian": "limited-memory", "options": _LEAN},
     "ipopt-lbfgs-mx-callback": {"graph": "MX", "field": "callback", "solver": "ipopt", "hessian": "limited-memory",
                                 "options": _LEAN},
+    "ipopt-lbfgs-sx-callback-graph": {"graph": "SX", "field": "callback", "recursion": "graph", "solver": "ipopt",
+                                      "hessian": "limited-memory", "options": _LEAN},
     "ipopt-lbfgs-mx-wrapped": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "wrapped": True},
     "ipopt-lbfgs-mx": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory", "options": _LEAN},
     "ipopt-lbfgs-mx-extended": {"graph": "MX", "solver": "ipopt", "hessian": "limited-memory",
@@ -125,6 +131,7 @@ def variant_class(base: type[FisherDriftMpc], variant: str, codegen_dir: Path | 
 
     class WithVariant(base):
         solver_variant = variant
+        compiled_recursion = spec.get("recursion", "graph") == "compiled"
         _parameter_vector: casadi.DM | None = None
 
         def _problem(self, w_eco: float, sym=casadi.SX, moments_of=None):

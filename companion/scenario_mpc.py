@@ -55,7 +55,8 @@ import numpy as np
 from dualnav.companion.fisher import casadi_g_fish, casadi_information_step, g_fish, initial_information
 from dualnav.companion.field_window import InformationWindow, window_cells
 from dualnav.companion.field_window_function import WindowMoments
-from dualnav.companion import field_window_kernels
+from dualnav.companion import field_window_kernels, scenario_criterion_kernels
+from dualnav.companion.scenario_criterion_function import ScenarioCriteria
 from dualnav.companion.information_field import casadi_moment_measurement_information, field_levels, stage_distance_m
 from dualnav.companion.ipopt_budget import ipopt_budget_options, ipopt_failure_cause
 from dualnav.companion.localisation import Localisation
@@ -166,6 +167,9 @@ class ScenarioMpc:
     """
 
     name = "scenario-mpc"
+    #: The ``"criterion"`` recursion by :class:`ScenarioCriteria` (compiled) rather than as an SX function mapped
+    #: over the scenarios (:meth:`_scenario_recursion`, the reference; ``benchmarks/mpc_solver_variants.py``).
+    compiled_recursion = True
 
     def __init__(self, feedback: StabilisingFeedback, terrain, model: PlantModel, sigma_alt_m: float,
                  sigma_vel_m_s: float, rng: np.random.Generator, *, solve_budget: str,
@@ -204,6 +208,10 @@ class ScenarioMpc:
         field_window_kernels.warm_up()
         #: The field at the scenario points, a function of theirs (kept: the solver calls it).
         self._moments = WindowMoments("information_window", self._field, self.horizon * self.n_scenarios)
+        scenario_criterion_kernels.warm_up()
+        #: The scenarios' position recursion (``information_average = "criterion"``), compiled (kept alive likewise).
+        self._criteria = ScenarioCriteria("scenario_criteria", self.n_scenarios, self.horizon, float(self.Q[0, 0]),
+                                          self.stage_periods / self.R[0, 0])
         self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
         #: The last successful plan ``u_0 .. u_{T-1}`` (T, 3), m/s² (None before one).
@@ -301,6 +309,9 @@ class ScenarioMpc:
                 info = self.stage_periods * casadi_moment_measurement_information(means[:, i], self.R)
                 J = casadi_information_step(J, A, Q, info)
                 terms.append(casadi_g_fish(J, self.fisher_kind) / scale)
+        elif self.information_average == "criterion" and self.compiled_recursion:
+            traces = self._criteria(pp0, moments)  # (1, T): Σ_l tr([J_{i+1}^l]⁻¹_ne)
+            terms = [traces[0, i] / (S * scale_h) for i in range(T)]
         else:
             position = self.information_average == "criterion"
             recursion = self._scenario_recursion(position).map("scenario_information", "serial", S, [0], [0])

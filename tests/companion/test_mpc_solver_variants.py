@@ -42,13 +42,16 @@ def test_the_flown_solver_gives_the_gather_paths_solutions_to_rounding(variant):
         cloud = mean + np.array([150.0, 150.0, 10.0, 0.5, 0.5, 0.2]) * rng.standard_normal((2000, 6))
         posterior = Posterior.from_particles(0.0, cloud)
         a, b = flown.step(posterior), gather.step(posterior)
-        # The same operations in another order (the field's sums, the SX graph): to rounding, measured 1-7e-15.
+        # The same operations in another order (the field's sums, the SX graph, the compiled recursion): to rounding,
+        # measured 3e-16 to 4e-14.
         assert a.success and a.success == b.success and a.iterations == b.iterations
         np.testing.assert_allclose(a.u_ned, b.u_ned, rtol=0, atol=1e-12)
 
 
 def test_the_flown_variant_is_listed_and_an_unknown_one_is_refused():
-    assert SOLVER_VARIANTS[FLOWN_VARIANT] == {"graph": "SX", "field": "callback", "solver": "ipopt",
-                                              "hessian": "limited-memory", "options": {"calc_lam_p": False}}
+    assert SOLVER_VARIANTS[FLOWN_VARIANT] == {"graph": "SX", "field": "callback", "recursion": "compiled",
+                                              "solver": "ipopt", "hessian": "limited-memory",
+                                              "options": {"calc_lam_p": False}}
+    assert variant_class(FisherDriftMpc, FLOWN_VARIANT).compiled_recursion and FisherDriftMpc.compiled_recursion
     with pytest.raises(ValueError, match="solver variant"):
         variant_class(FisherDriftMpc, "fastest-please")
