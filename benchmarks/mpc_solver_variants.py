@@ -300,6 +300,10 @@ def compiled_solver(codegen_dir: Path, name: str, variant: dict, nlp: dict, opti
     ``gcc -O1``, a 200 MB library. Returns None (the caller builds the usual solver) when no
     compiler works.
     """
+    if variant.get("field", "gather") == "callback" or variant.get("recursion") == "compiled":
+        log.warning("%s: a CasADi callback (the compiled field or recursion) has no C code: solving without code "
+                    "generation", name)
+        return None
     key = hashlib.sha256()
     key.update(f"{casadi.__version__} {variant['solver']} {variant['hessian']}".encode())
     key.update(casadi.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize().encode())
