@@ -20,6 +20,7 @@ import numpy as np
 
 from dualnav.companion.field_window_kernels import window_moments, window_moments_and_gradient
 from dualnav.companion.information_field import N_MOMENTS
+from dualnav.companion.kernel_callback import KernelCallback, KernelDerivative, buffer_array
 
 __all__ = ["WindowMoments"]
 
@@ -47,20 +48,12 @@ def _vector(buffer) -> np.ndarray:
     return np.frombuffer(buffer, dtype=np.float64)
 
 
-def _seeds(buffer, size: int) -> np.ndarray:
-    """A seed input: CasADi passes no buffer for a seed that is structurally zero."""
-    return np.zeros(size) if buffer is None else _vector(buffer)
-
-
-class WindowMoments(casadi.Callback):
+class WindowMoments(KernelCallback):
     """``(north (1, P), east (1, P)) -> E[m] (5, P)`` (module docstring). Keep a reference to it while any function
     built on it may be called (a CasADi callback dies with its Python object)."""
 
     def __init__(self, name: str, window, n_points: int):
-        casadi.Callback.__init__(self)
-        self._state = _State(window, n_points)
-        self._derivatives: list[casadi.Callback] = []  # kept alive with this object
-        self.construct(name, {"enable_fd": False})
+        super().__init__(name, _State(window, n_points))
 
     def get_n_in(self) -> int:
         return 2
@@ -75,18 +68,16 @@ class WindowMoments(casadi.Callback):
         return "moments"
 
     def get_sparsity_in(self, i: int) -> casadi.Sparsity:
-        return casadi.Sparsity.dense(1, self._state.n_points)
+        return casadi.Sparsity.dense(1, self.shared.n_points)
 
     def get_sparsity_out(self, i: int) -> casadi.Sparsity:
-        return casadi.Sparsity.dense(N_MOMENTS, self._state.n_points)
-
-    def has_eval_buffer(self) -> bool:
-        return True
+        return casadi.Sparsity.dense(N_MOMENTS, self.shared.n_points)
 
     def eval_buffer(self, arg, res) -> int:
         if res[0] is not None:
-            p = self._state.n_points
-            self._state.evaluate(_seeds(arg[0], p), _seeds(arg[1], p), _vector(res[0]).reshape(p, N_MOMENTS))
+            p = self.shared.n_points
+            out = _vector(res[0]).reshape(p, N_MOMENTS)
+            self.shared.evaluate(buffer_array(arg[0], p), buffer_array(arg[1], p), out)
         return 0
 
     def has_jacobian_sparsity(self) -> bool:
@@ -94,36 +85,15 @@ class WindowMoments(casadi.Callback):
 
     def get_jacobian_sparsity(self) -> casadi.Sparsity:
         """Rows ``m + 5k`` (the moments, column-major), columns ``k`` (north) and ``P + k`` (east)."""
-        p = self._state.n_points
+        p = self.shared.n_points
         rows = np.repeat(np.arange(N_MOMENTS * p), 2)
         columns = np.column_stack([np.repeat(np.arange(p), N_MOMENTS), p + np.repeat(np.arange(p), N_MOMENTS)]).ravel()
         return casadi.Sparsity.triplet(N_MOMENTS * p, 2 * p, rows.tolist(), columns.tolist())
 
-    def has_forward(self, nfwd: int) -> bool:
-        return True
 
-    def get_forward(self, nfwd: int, name: str, inames, onames, opts) -> casadi.Function:
-        derivative = _Forward(name, self._state, nfwd)
-        self._derivatives.append(derivative)
-        return derivative
-
-    def has_reverse(self, nadj: int) -> bool:
-        return True
-
-    def get_reverse(self, nadj: int, name: str, inames, onames, opts) -> casadi.Function:
-        derivative = _Reverse(name, self._state, nadj)
-        self._derivatives.append(derivative)
-        return derivative
-
-
-class _Forward(casadi.Callback):
+class _Forward(KernelDerivative):
     """``(north, east, moments, seeds north (1, P d), seeds east (1, P d)) -> sensitivities (5, P d)``:
     ``δE[m]_k = ∂_n E[m]_k δn_k + ∂_e E[m]_k δe_k`` for each of the ``d`` directions."""
-
-    def __init__(self, name: str, state: _State, directions: int):
-        casadi.Callback.__init__(self)
-        self._state, self._directions = state, int(directions)
-        self.construct(name, {"enable_fd": False})
 
     def get_n_in(self) -> int:
         return 5
@@ -132,36 +102,28 @@ class _Forward(casadi.Callback):
         return 1
 
     def get_sparsity_in(self, i: int) -> casadi.Sparsity:
-        p = self._state.n_points
+        p = self.shared.n_points
         return {0: casadi.Sparsity.dense(1, p), 1: casadi.Sparsity.dense(1, p),
-                2: casadi.Sparsity.dense(N_MOMENTS, p)}.get(i, casadi.Sparsity.dense(1, p * self._directions))
+                2: casadi.Sparsity.dense(N_MOMENTS, p)}.get(i, casadi.Sparsity.dense(1, p * self.directions))
 
     def get_sparsity_out(self, i: int) -> casadi.Sparsity:
-        return casadi.Sparsity.dense(N_MOMENTS, self._state.n_points * self._directions)
-
-    def has_eval_buffer(self) -> bool:
-        return True
+        return casadi.Sparsity.dense(N_MOMENTS, self.shared.n_points * self.directions)
 
     def eval_buffer(self, arg, res) -> int:
-        state, p, d = self._state, self._state.n_points, self._directions
-        state.gradient(_seeds(arg[0], p), _seeds(arg[1], p))
+        state, p, d = self.shared, self.shared.n_points, self.directions
         if res[0] is None:
             return 0
-        seeds_n, seeds_e = _seeds(arg[3], d * p).reshape(d, p, 1), _seeds(arg[4], d * p).reshape(d, p, 1)
+        state.gradient(buffer_array(arg[0], p), buffer_array(arg[1], p))
+        seeds_n, seeds_e = buffer_array(arg[3], d * p).reshape(d, p, 1), buffer_array(arg[4], d * p).reshape(d, p, 1)
         out = _vector(res[0]).reshape(d, p, N_MOMENTS)
         np.multiply(state.d_north, seeds_n, out=out)
         out += state.d_east * seeds_e
         return 0
 
 
-class _Reverse(casadi.Callback):
+class _Reverse(KernelDerivative):
     """``(north, east, moments, seeds (5, P d)) -> (adjoint north (1, P d), adjoint east (1, P d))``:
     ``n̄_k = Σ_m ∂_n E[m]_k Ē[m]_k`` (and ``ē_k``) for each of the ``d`` directions."""
-
-    def __init__(self, name: str, state: _State, directions: int):
-        casadi.Callback.__init__(self)
-        self._state, self._directions = state, int(directions)
-        self.construct(name, {"enable_fd": False})
 
     def get_n_in(self) -> int:
         return 4
@@ -170,21 +132,21 @@ class _Reverse(casadi.Callback):
         return 2
 
     def get_sparsity_in(self, i: int) -> casadi.Sparsity:
-        p = self._state.n_points
+        p = self.shared.n_points
         return {0: casadi.Sparsity.dense(1, p), 1: casadi.Sparsity.dense(1, p),
-                2: casadi.Sparsity.dense(N_MOMENTS, p)}.get(i, casadi.Sparsity.dense(N_MOMENTS, p * self._directions))
+                2: casadi.Sparsity.dense(N_MOMENTS, p)}.get(i, casadi.Sparsity.dense(N_MOMENTS, p * self.directions))
 
     def get_sparsity_out(self, i: int) -> casadi.Sparsity:
-        return casadi.Sparsity.dense(1, self._state.n_points * self._directions)
-
-    def has_eval_buffer(self) -> bool:
-        return True
+        return casadi.Sparsity.dense(1, self.shared.n_points * self.directions)
 
     def eval_buffer(self, arg, res) -> int:
-        state, p, d = self._state, self._state.n_points, self._directions
-        state.gradient(_seeds(arg[0], p), _seeds(arg[1], p))
-        seeds = _seeds(arg[3], d * p * N_MOMENTS).reshape(d, p, N_MOMENTS)
+        state, p, d = self.shared, self.shared.n_points, self.directions
+        state.gradient(buffer_array(arg[0], p), buffer_array(arg[1], p))
+        seeds = buffer_array(arg[3], d * p * N_MOMENTS).reshape(d, p, N_MOMENTS)
         for buffer, derivative in ((res[0], state.d_north), (res[1], state.d_east)):
             if buffer is not None:
                 np.einsum("km,dkm->dk", derivative, seeds, out=_vector(buffer).reshape(d, p))
         return 0
+
+
+WindowMoments.forward_class, WindowMoments.reverse_class = _Forward, _Reverse
