@@ -61,9 +61,10 @@ class ScenarioCriteria(KernelCallback):
         return casadi.Sparsity.dense(1, self.shared.horizon)
 
     def eval_buffer(self, arg, res) -> int:
-        shape = self.shared
+        shape: _Shape = self.shared
         if res[0] is not None:
-            position_criteria(*shape.nominal(arg), shape.q, shape.k, shape.n_scenarios, shape.horizon,
+            p0, moments = shape.nominal(arg)
+            position_criteria(p0, moments, shape.q, shape.k, shape.n_scenarios, shape.horizon,
                               np.frombuffer(res[0], dtype=np.float64))
         return 0
 
