@@ -189,9 +189,9 @@ class InformationWindow:
         return values
 
     def slot_coefficients(self, slot: int) -> np.ndarray:
-        """The slot's coefficients, flat (``m (n + 3)² + a (n + 3) + b``)."""
-        level = self.slots[slot]
-        return np.zeros(self.coefficients_per_slot) if level is None else level.coefficients.ravel()
+        """The slot's coefficients, flat (``m (n + 3)² + a (n + 3) + b``; zeros while empty): a view of
+        :attr:`kernel_coefficients`."""
+        return self.kernel_coefficients[slot]
 
     def values(self, north, east) -> np.ndarray:
         """numpy ``E[m]`` at the points for the current slots and weights: ``(5,) + shape``."""

@@ -210,8 +210,8 @@ class ScenarioMpc:
         self._moments = WindowMoments("information_window", self._field, self.horizon * self.n_scenarios)
         scenario_criterion_kernels.warm_up()
         #: The scenarios' position recursion (``information_average = "criterion"``), compiled (kept alive likewise).
-        self._criteria = ScenarioCriteria("scenario_criteria", self.n_scenarios, self.horizon, float(self.Q[0, 0]),
-                                          self.stage_periods / self.R[0, 0])
+        self._criteria = ScenarioCriteria("scenario_criteria", self.n_scenarios, self.horizon,
+                                          *self._recursion_constants())
         self._solver = self._build(w_eco, solve_deadline_s)
         self._warm: np.ndarray | None = None
         #: The last successful plan ``u_0 .. u_{T-1}`` (T, 3), m/s² (None before one).
@@ -328,6 +328,10 @@ class ScenarioMpc:
         params = casadi.vertcat(x_hat, casadi.vec(free), casadi.vec(j0), scale, ph0, pp0, scale_h, *own, *field)
         return {"x": casadi.vec(u), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
 
+    def _recursion_constants(self) -> tuple[float, float]:
+        """``(q, k)`` of the scenarios' recursion: the position process noise over a stage, ``stage_periods/σ_alt²``."""
+        return float(self.Q[0, 0]), self.stage_periods / self.R[0, 0]
+
     def _scenario_recursion(self, position: bool) -> casadi.Function:
         """One scenario's information recursion along the plan, an SX function
         ``(P_0 entries, moments (5, T)) -> (1, T)`` of ``tr([J_{i+1}⁻¹]_ne)``, ``i = 0..T-1``, on the covariance
@@ -336,7 +340,7 @@ class ScenarioMpc:
         stage and ``k = stage_periods/σ_alt²``."""
         T = self.horizon
         moments = casadi.SX.sym("moments", 5, T)
-        q, k_alt = float(self.Q[0, 0]), self.stage_periods / self.R[0, 0]
+        q, k_alt = self._recursion_constants()
         p0 = casadi.SX.sym("p0", 6 if position else 3)
         entries = [p0[i] for i in range(p0.shape[0])]
         traces = []
