@@ -30,13 +30,19 @@ for one seed, each reproducible.
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 from dualnav.companion import filter_kernels
+from dualnav.companion.kernel_normals import BorrowedStream, lendable, standard_normals
 from dualnav.companion.observation_models import AltimeterModel, VelocitySensorModel
 from dualnav.companion.plant_model import STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 from dualnav.terrain.spline_kernels import grid_parameters
+
+#: The ``with`` of a kernel call that reads pre-drawn normals (no stream lent).
+_NOT_LENT = contextlib.nullcontext(None)
 
 __all__ = ["BootstrapFilter"]
 
@@ -126,10 +132,14 @@ class BootstrapFilter:
         self._cloud = self._cloud @ transition.T + control @ np.asarray(u_ned, dtype=float) + noise @ factor.T
         self.time_s = float(to_time_s)
 
-    def _prediction_terms(self, transition: np.ndarray, control: np.ndarray, factor: np.ndarray, u_ned) -> tuple:
+    def _prediction_terms(self, transition: np.ndarray, control: np.ndarray, factor: np.ndarray, u_ned,
+                          draw: bool = True) -> tuple:
         """The compiled prediction's ``A``, ``B u``, noise map ``G = L`` (all six rows get noise) and the (6, N)
-        standard normals (:func:`dualnav.companion.filter_kernels.predict`)."""
-        normals = filter_kernels.standard_normals(self.rng, np.empty((STATE_DIM, self.n_particles)))
+        standard normals (:func:`dualnav.companion.filter_kernels.predict`; with ``draw`` False an empty (6, 0):
+        the kernel draws them)."""
+        normals = np.empty((STATE_DIM, self.n_particles if draw else 0))
+        if draw:
+            standard_normals(self.rng, normals)
         return (np.ascontiguousarray(transition), np.ascontiguousarray(control @ np.asarray(u_ned, dtype=float)),
                 np.ascontiguousarray(factor), normals)
 
@@ -154,20 +164,22 @@ class BootstrapFilter:
         if dt < 0.0:
             raise ValueError(f"to_time_s: {time_s} s is before the filter's time {self.time_s} s")
         n = self.n_particles
+        in_kernel = dt > 0.0 and lendable(self.rng)  # the kernel draws the normals (companion.kernel_normals)
         if dt > 0.0:
             transition, control = self.model.transition(dt)
             factor = np.linalg.cholesky(self.model.process_noise_cov(dt))
-            terms = self._prediction_terms(transition, control, factor, u_ned)
+            terms = self._prediction_terms(transition, control, factor, u_ned, draw=not in_kernel)
         else:  # no prediction: A = I, B u = 0, G = 0 copy the cloud exactly
             terms = (np.eye(STATE_DIM), np.zeros(STATE_DIM), np.zeros((STATE_DIM, 1)), np.zeros((1, n)))
         predicted, candidate, means = np.empty((STATE_DIM, n)), np.empty(n), np.empty(n)
         sigma = float(self.altimeter.sigma_m)
         assert self._spline is not None
         a, drift, noise_map, normals = terms
-        peak = filter_kernels.predict_and_weigh_altitude(
-            self._cloud, a, drift, noise_map, normals, self._spline[0], self._spline[1], reading, sigma, 0.0, False,
-            np.ascontiguousarray(self.log_weights), np.ascontiguousarray(self.weights), predicted, candidate, means,
-            np.empty(3))
+        with BorrowedStream(self.rng) if in_kernel else _NOT_LENT as stream:
+            peak = filter_kernels.predict_and_weigh_altitude(
+                self._cloud, a, drift, noise_map, normals, self._spline[0], self._spline[1], reading, sigma, 0.0,
+                False, np.ascontiguousarray(self.log_weights), np.ascontiguousarray(self.weights), predicted,
+                candidate, means, np.empty(3), filter_kernels.NO_STREAM if stream is None else stream)
         self._cloud = predicted
         self._moments = None
         self.time_s = float(time_s)

@@ -22,20 +22,11 @@ particle, without temporaries:
 - :func:`weighted_moments`: ``m = Σ w_l x_l``, ``P = Σ w_l (x_l - m)(x_l - m)ᵀ`` (two passes);
 - :func:`velocity_update`: the ensemble Kalman step ``v_l <- v_l + G (y + R^{1/2} ε_l - v_l)``.
 
-**Random numbers.** Every draw comes from the filter's seeded ``numpy.random.Generator``: the kernels take a
-block of raw 64-bit words drawn from its bit generator (``rng.bit_generator.random_raw``, one word per two
-normals, plus the spare words the rare rejections use: :func:`spare_half_words`). Each 32-bit half-word is
-turned into a standard normal by the 256-layer ziggurat of Marsaglia and Tsang (2000) (:func:`ziggurat_tables`;
-8 bits choose the layer, 1 the sign, 23 the abscissa, as numpy's float32 ziggurat): ``x = j w_i``, accepted at
-once when ``j < k_i`` (98.8 %), else the wedge test ``f_i + U (f_{i-1} - f_i) < exp(-x²/2)`` or, in the base
-layer, the tail ``x = r + ξ`` with ``ξ = -log(1-U_1)/r`` accepted when ``-2 log(1-U_2) > ξ²``, each ``U`` the top
-24 bits of the next spare half-word; a rejected half-word is replaced by the next spare one. If the spares run
-out (beyond 100 standard deviations of their use at N = 10⁵), a larger block is drawn and the fill done again
-(:func:`standard_normals`). The abscissa has 23
-bits: normals are multiples of ``w_i ≈ 4e-7`` (the float32 precision the issue allows where it does not
-matter; that it does not is tested against the exact moments and the Kalman reference). The same seed and the
-same calls give the same cloud; the stream differs from the numpy path's (``standard_normal``), which is not
-required to match bit for bit.
+**Random numbers.** Every draw comes from the filter's seeded ``numpy.random.Generator``, by the ziggurat of
+:mod:`companion.kernel_normals`: a kernel that takes a lent ``stream`` (:class:`companion.kernel_normals.
+BorrowedStream`, the generator's PCG64 state) draws each block's normals itself, into a scratch block in the
+level-1 cache; else it reads a (q, N) array drawn before it (:func:`companion.kernel_normals.standard_normals`,
+in the same block-major order, so the two give the same cloud).
 
 All kernels are ``@njit(cache=True)`` (compiled once per install, then loaded from ``__pycache__``; see
 :func:`warm_up`), without ``fastmath`` (the off-map NaN must stay a NaN), single-threaded. The ``*_range``
@@ -52,11 +43,12 @@ import time
 import numpy as np
 from numba import njit
 
+from dualnav.companion.kernel_normals import (BLOCK, ZIGGURAT, ZIGGURAT_SIGNED, BorrowedStream, fill_block,
+                                              standard_normals)
 from dualnav.terrain.spline_kernels import bicubic_point, grid_parameters
 
-__all__ = ["ziggurat_tables", "ZIGGURAT", "standard_normals", "fill_standard_normals", "predict", "noise_map",
-           "weigh_altitude", "BLOCK", "signed_tables", "ZIGGURAT_SIGNED",
-           "predict_and_weigh_altitude", "normalise", "normalise_and_moments", "systematic_ancestors",
+__all__ = ["predict", "noise_map", "weigh_altitude", "BLOCK", "NO_STREAM", "predict_and_weigh_altitude", "normalise",
+           "normalise_and_moments", "systematic_ancestors",
            "gather_and_jitter", "weighted_moments", "velocity_update", "warm_up", "LOG_SMALLEST_NORMAL",
            "predict_and_weigh_altitude_range", "exponential_sums_range", "normalise_and_sum_moments_range",
            "moments_from_sums", "gather_and_jitter_range", "velocity_update_range"]
@@ -66,191 +58,20 @@ logger = logging.getLogger(__name__)
 #: ``log(2.2e-308)``, the log of the smallest normal double.
 LOG_SMALLEST_NORMAL = math.log(np.finfo(float).tiny)
 
-#: Ziggurat layers and the base layer's right edge ``r`` and area ``v`` (Marsaglia and Tsang 2000, 256 layers).
-_LAYERS = 256
-_ZIGGURAT_R = 3.6541528853610088
-_ZIGGURAT_V = 0.00492867323399
-_ABSCISSA_BITS = 23
-
-
-def ziggurat_tables(bits: int = _ABSCISSA_BITS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The ziggurat's tables for ``bits``-bit abscissae: ``k`` (int64), ``w``, ``f`` (float64), each (256,).
-
-    With the layer edges ``x_255 = r > x_254 > ... > x_1``, ``x_{i-1} = sqrt(-2 log(v/x_i + exp(-x_i²/2)))``
-    (every layer and the base with its tail has area ``v``), ``f_i = exp(-x_i²/2)``, ``w_i = x_i / 2^bits``,
-    ``k_i = floor(2^bits x_{i-1}/x_i)`` (the fraction of layer i under the curve's rectangle), and for the base
-    ``q = v/f(r)``, ``w_0 = q/2^bits``, ``k_0 = floor(2^bits r/q)``, ``f_0 = 1``.
-    """
-    scale = float(2**bits)
-    k = np.zeros(_LAYERS, dtype=np.int64)
-    w = np.zeros(_LAYERS)
-    f = np.zeros(_LAYERS)
-    edge = previous = _ZIGGURAT_R
-    q = _ZIGGURAT_V / math.exp(-0.5 * edge * edge)
-    k[0] = int(edge / q * scale)
-    w[0] = q / scale
-    w[_LAYERS - 1] = edge / scale
-    f[0] = 1.0
-    f[_LAYERS - 1] = math.exp(-0.5 * edge * edge)
-    for i in range(_LAYERS - 2, 0, -1):
-        edge = math.sqrt(-2.0 * math.log(_ZIGGURAT_V / edge + math.exp(-0.5 * edge * edge)))
-        k[i + 1] = int(edge / previous * scale)
-        previous = edge
-        f[i] = math.exp(-0.5 * edge * edge)
-        w[i] = edge / scale
-    return k, w, f
-
-
-#: The tables for 23-bit abscissae (``k``, ``w``, ``f``).
-ZIGGURAT = ziggurat_tables()
-
-
-def spare_half_words(n_normals: int) -> int:
-    """Half-words drawn beyond one per normal for the ziggurat's rejections: ``n/16 + 256`` (a rejection,
-    1.5 % of the candidates, takes 1 to 3 more: about ``0.03 n`` are used, and the margin is 100 standard
-    deviations at N = 10⁵; past it the rare rejection falls back to ``rng.random()``)."""
-    return n_normals // 16 + 256
-
-
-def signed_tables(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The fast path's tables indexed by the low 9 bits of a half-word (layer ``b & 255``, sign bit 8):
-    ``k_s[b & 511] = k_{b & 255}`` and ``w_s[b & 511] = ±w_{b & 255}`` (minus with the sign bit set), so that
-    ``x = (b >> 9) w_s[b & 511]`` is the signed normal in one look-up and one product."""
-    return np.concatenate([k, k]), np.concatenate([w, -w])
-
-
-#: :func:`signed_tables` of :data:`ZIGGURAT` (``k_s``, ``w_s``).
-ZIGGURAT_SIGNED = signed_tables(ZIGGURAT[0], ZIGGURAT[1])
-
-
-def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
-    """Fill ``out`` (any shape, C-contiguous float64) with standard normals from ``rng`` (module docstring):
-    one block of ``ceil((n + spare)/2)`` raw words from its bit generator, turned into normals by
-    :func:`fill_standard_normals`; in the (astronomically rare) case that the rejections use up the spare
-    half-words, a new block with four times the spares is drawn and the fill done again. Returns ``out``."""
-    n = out.size
-    spare = spare_half_words(n)
-    k, w, f = ZIGGURAT
-    flat = out.reshape(-1)
-    while not fill_standard_normals(rng.bit_generator.random_raw((n + spare + 1) // 2), n, k, w, f,
-                                    ZIGGURAT_SIGNED[0], ZIGGURAT_SIGNED[1], flat):
-        spare = max(4 * spare, 256)
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Standard normals
-# ----------------------------------------------------------------------------------------------
-
-
-@njit(cache=True, inline="always")
-def _half_word(words: np.ndarray, index: int) -> np.int64:
-    """32-bit half ``index`` of the word block: the low half of word ``index // 2`` first, then its high half."""
-    word = words[index >> 1]
-    if index & 1:
-        return np.int64(word >> np.uint64(32))
-    return np.int64(word & np.uint64(0xFFFFFFFF))
-
-
-@njit(cache=True, inline="always")
-def _next_uniform(words: np.ndarray, cursor: int) -> tuple[float, int]:
-    """A uniform in [0, 1): ``(bits >> 8) 2⁻²⁴`` from the next spare half-word, and the advanced cursor. Once they
-    are used up, 0.5 and a cursor past the end (the caller's fill is then void and done again)."""
-    if cursor < 2 * words.size:
-        return (_half_word(words, cursor) >> 8) * (1.0 / 16777216.0), cursor + 1
-    return 0.5, cursor + 1
-
-
-@njit(cache=True, inline="always")
-def _next_bits(words: np.ndarray, cursor: int) -> tuple[np.int64, int]:
-    """The next spare half-word (32 bits), and the advanced cursor. Once they are used up, 0 (accepted at once:
-    layer 0, abscissa 0, so no rejection loop can spin) and a cursor past the end."""
-    if cursor < 2 * words.size:
-        return _half_word(words, cursor), cursor + 1
-    return np.int64(0), cursor + 1
-
-
-@njit(cache=True)
-def _normal_slow(bits: int | np.int64, words: np.ndarray, cursor: int, k: np.ndarray, w: np.ndarray,
-                 f: np.ndarray) -> tuple[float, int]:
-    """The ziggurat's rare path for a half-word not accepted at once (module docstring); the uniforms and
-    replacement half-words come from the spare ones at ``cursor``. Returns the normal and the new cursor."""
-    while True:
-        layer = bits & 0xFF
-        negative = (bits >> 8) & 1
-        abscissa = bits >> 9
-        x = abscissa * w[layer]
-        if abscissa < k[layer]:
-            return (-x if negative else x), cursor
-        if layer == 0:  # the tail beyond r
-            while True:
-                u1, cursor = _next_uniform(words, cursor)
-                u2, cursor = _next_uniform(words, cursor)
-                xi = -math.log1p(-u1) / _ZIGGURAT_R
-                if -2.0 * math.log1p(-u2) > xi * xi:
-                    x = _ZIGGURAT_R + xi
-                    return (-x if negative else x), cursor
-        u, cursor = _next_uniform(words, cursor)
-        if f[layer] + u * (f[layer - 1] - f[layer]) < math.exp(-0.5 * x * x):
-            return (-x if negative else x), cursor
-        bits, cursor = _next_bits(words, cursor)
-
-
-@njit(cache=True, inline="always")
-def _fast_normal(bits: np.int64, signed_k: np.ndarray, signed_w: np.ndarray) -> tuple[float, bool]:
-    """The ziggurat's fast path for one half-word: ``(± (b >> 9) w_layer, accepted)``, accepted when the
-    abscissa ``b >> 9`` is below ``k_layer`` (:func:`signed_tables`)."""
-    abscissa = bits >> 9
-    return abscissa * signed_w[bits & 0x1FF], abscissa < signed_k[bits & 0x1FF]
-
-
-@njit(cache=True)
-def fill_standard_normals(words: np.ndarray, n: int, k: np.ndarray, w: np.ndarray, f: np.ndarray,
-                          signed_k: np.ndarray, signed_w: np.ndarray, out: np.ndarray) -> bool:
-    """``out[i]`` (1-D, ``n`` entries) = the ziggurat normal of half-word ``i`` of ``words`` (half-word ``2m`` the
-    low half of word ``m``, ``2m + 1`` its high half); the half-words from ``n`` on are the spare ones the
-    rejections use, in the order of the rejected entries. One pass over the words, two normals each: the fast
-    path (:func:`_fast_normal`) and, for the 1.2 % not accepted at once, :func:`_normal_slow` in place (a
-    per-half-word branch on ``i & 1`` and a second pass over a byte mask of the rejections, as before, took
-    twice as long, measured). Returns False if the rejections needed more spare half-words than there are (then
-    ``out`` is void: draw a larger block and fill again, as :func:`standard_normals` does). No generator is passed
-    in: unboxing a ``numpy.random.Generator`` cost 20 µs per call, measured."""
-    cursor = n
-    for m in range(n >> 1):
-        word = words[m]
-        low = np.int64(word & np.uint64(0xFFFFFFFF))
-        high = np.int64(word >> np.uint64(32))
-        x, accepted = _fast_normal(low, signed_k, signed_w)
-        if not accepted:
-            x, cursor = _normal_slow(low, words, cursor, k, w, f)
-        out[2 * m] = x
-        x, accepted = _fast_normal(high, signed_k, signed_w)
-        if not accepted:
-            x, cursor = _normal_slow(high, words, cursor, k, w, f)
-        out[2 * m + 1] = x
-    if n & 1:
-        low = np.int64(words[n >> 1] & np.uint64(0xFFFFFFFF))
-        x, accepted = _fast_normal(low, signed_k, signed_w)
-        if not accepted:
-            x, cursor = _normal_slow(low, words, cursor, k, w, f)
-        out[n - 1] = x
-    return cursor <= 2 * words.size
-
-
 # ----------------------------------------------------------------------------------------------
 # Prediction and the altimeter
 # ----------------------------------------------------------------------------------------------
 
 
-#: Particles per block of the blocked kernels: the block's rows (the cloud's six, the prediction's six, the
-#: normals') stay in the 32 KiB level-1 cache between the steps that read them.
-BLOCK = 256
+#: The ``stream`` argument of a kernel that is to read its normals from the array it is given (no lent stream).
+NO_STREAM = np.zeros(0, dtype=np.uint64)
 
 
 @njit(cache=True, inline="always")
 def _predict_block(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
-                   normals: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
-    """``out[r, l] = (B u)_r + Σ_c A[r, c] x_c,l + Σ_c G[r, c] ε_c,l`` for ``start <= l < stop``, row by row, one
+                   normals: np.ndarray, out: np.ndarray, start: int, stop: int, normal_column: int = 0) -> None:
+    """``out[r, l] = (B u)_r + Σ_c A[r, c] x_c,l + Σ_c G[r, c] ε_c,l`` for ``start <= l < stop``, ``ε_c,l`` =
+    ``normals[c, l - normal_column]`` (0 for a (q, N) array, ``start`` for a block's own scratch), row by row, one
     term at a time over the block (``out[r] += a x_c``: a loop over the block's row slices, which LLVM vectorises;
     indexed as ``out[r, l]`` on the whole arrays it did not, measured),
     skipping the terms whose coefficient is exactly 0 (the plant's ``A`` has 9 of 36, its ``G`` 5 or 6 of
@@ -271,7 +92,7 @@ def _predict_block(state: np.ndarray, transition: np.ndarray, drift: np.ndarray,
         for c in range(normals.shape[0]):
             g = noise_map[r, c]
             if g != 0.0:
-                e = normals[c, start:stop]
+                e = normals[c, start - normal_column:stop - normal_column]
                 for l in range(m):  # noqa: E741
                     row[l] += g * e[l]
 
@@ -356,54 +177,103 @@ def weigh_altitude(state: np.ndarray, heights: np.ndarray, reading: float, sigma
     return peak
 
 
+@njit(cache=True, inline="always")
+def _weigh_block(out: np.ndarray, heights: np.ndarray, reading: float, innovation_var: float, gain: float,
+                 log_weights: np.ndarray, weights: np.ndarray, candidate: np.ndarray, means: np.ndarray, start: int,
+                 stop: int, peak: float, s0: float, s1: float, s2: float) -> tuple[float, float, float, float]:
+    """:func:`_weigh_and_sum` on the block ``start <= l < stop`` (``heights[l - start] = h_l``), the same values and
+    sums in the same order, written without branches (the off-map case as selects: an off-map particle adds 0 to
+    the sums) and with the running maximum in a second loop over the block's candidates. As one loop with branches
+    (:func:`_weigh_and_sum` per particle) the fused kernel took 5.0 ms at N = 10⁵ against 3.1 ms so, measured."""
+    m = stop - start
+    down_row, log_row, weight_row = out[2, start:stop], log_weights[start:stop], weights[start:stop]
+    candidate_row, means_row = candidate[start:stop], means[start:stop]
+    for k in range(m):
+        down = down_row[k]
+        residual = reading + down + heights[k]
+        on_map = residual == residual
+        candidate_row[k] = log_row[k] - 0.5 * residual * residual / innovation_var if on_map else -math.inf
+        means_row[k] = down - gain * residual if on_map else down
+        wl = weight_row[k] if on_map else 0.0
+        r = residual if on_map else 0.0
+        s0 += wl
+        s1 += wl * r
+        s2 += wl * r * r
+    for k in range(m):
+        value = candidate_row[k]
+        peak = value if value > peak else peak
+    return peak, s0, s1, s2
+
+
 @njit(cache=True, nogil=True)
 def predict_and_weigh_altitude_range(state: np.ndarray, transition: np.ndarray, drift: np.ndarray,
                                      noise_map: np.ndarray, normals: np.ndarray, coefficients: np.ndarray,
                                      grid: np.ndarray, reading: float, sigma: float, down_var: float, marginal: bool,
                                      log_weights: np.ndarray, weights: np.ndarray, out: np.ndarray,
                                      candidate: np.ndarray, means: np.ndarray, residual_sums: np.ndarray,
-                                     start: int, stop: int) -> float:
+                                     start: int, stop: int, stream: np.ndarray) -> float:
     """:func:`predict_and_weigh_altitude` on the particles ``start <= l < stop`` only (``start`` a multiple of
     :data:`BLOCK`): their columns of ``out``, ``candidate``, ``means`` and their maximum and residual sums.
-    Releases the GIL: threads may run it on disjoint ranges of the same arrays (:mod:`companion.kernel_threads`)."""
+    With a lent ``stream`` (uint64 (4,), advanced) each block's ``q = normals.shape[0]`` rows of normals are
+    drawn from it here (:func:`companion.kernel_normals.fill_block`; ``normals`` only gives q, e.g. (q, 0)); with
+    :data:`NO_STREAM` they are read from ``normals`` (q, N). (No default for ``stream``: numba keys an omitted
+    argument by its default value, and an array's key differs in every process, so the cache was never hit.)
+    Releases the GIL: threads may run it on disjoint ranges of the same arrays (:mod:`companion.kernel_threads`),
+    with pre-drawn normals."""
     innovation_var = down_var + sigma * sigma if marginal else sigma * sigma
     gain = down_var / innovation_var if marginal else 0.0
     peak = -math.inf
     n0, n1, e0, e1, d_north, d_east = grid[0], grid[1], grid[2], grid[3], grid[4], grid[5]
     last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
     s0 = s1 = s2 = 0.0
+    heights = np.empty(BLOCK)
+    drawing = stream.size > 0
+    rows = normals.shape[0]
+    block_normals = np.empty((rows, BLOCK)) if drawing else np.empty((0, 0))
+    rejected = np.empty((2, rows * BLOCK + 1), dtype=np.int64) if drawing else np.empty((2, 0), dtype=np.int64)
+    layer_k, layer_w, layer_f = ZIGGURAT
+    signed_k, signed_w = ZIGGURAT_SIGNED
     for block in range(start, stop, BLOCK):
         block_stop = min(block + BLOCK, stop)
-        _predict_block(state, transition, drift, noise_map, normals, out, block, block_stop)
-        for l in range(block, block_stop):  # noqa: E741
-            height = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
-                                   out[0, l], out[1, l])
-            peak, s0, s1, s2 = _weigh_and_sum(out, l, height, reading, innovation_var, gain, log_weights, weights,
-                                              candidate, means, peak, s0, s1, s2)
+        if drawing:
+            fill_block(stream, block_normals, rows, 0, block_stop - block, layer_k, layer_w, layer_f, signed_k,
+                       signed_w, rejected)
+            _predict_block(state, transition, drift, noise_map, block_normals, out, block, block_stop, block)
+        else:
+            _predict_block(state, transition, drift, noise_map, normals, out, block, block_stop)
+        north_row, east_row = out[0, block:block_stop], out[1, block:block_stop]
+        for k in range(block_stop - block):
+            heights[k] = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
+                                       north_row[k], east_row[k])
+        peak, s0, s1, s2 = _weigh_block(out, heights, reading, innovation_var, gain, log_weights, weights, candidate,
+                                        means, block, block_stop, peak, s0, s1, s2)
     residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
     return peak
 
 
-@njit(cache=True)
 def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift: np.ndarray, noise_map: np.ndarray,
                                normals: np.ndarray, coefficients: np.ndarray, grid: np.ndarray, reading: float,
                                sigma: float, down_var: float, marginal: bool, log_weights: np.ndarray,
                                weights: np.ndarray, out: np.ndarray, candidate: np.ndarray, means: np.ndarray,
-                               residual_sums: np.ndarray) -> float:
+                               residual_sums: np.ndarray, stream: np.ndarray) -> float:
     """:func:`predict` into ``out`` (``A = I``, ``B u = 0``, ``G = 0`` copy the cloud exactly), the bicubic terrain
     lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_point`) and :func:`weigh_altitude`, block
-    by block (:data:`BLOCK` particles: the prediction of a block, vectorised, then its lookups and weights while
-    its rows are in the level-1 cache). ``down_var`` is ``P`` after the prediction. Returns ``max_l c_l``; the
-    residuals' prior-weighted sums go to ``residual_sums`` as in :func:`weigh_altitude`.
+    by block (:data:`BLOCK` particles: the block's normals (drawn here from a lent ``stream``, see
+    :func:`predict_and_weigh_altitude_range`), its prediction, vectorised, then its lookups, then its weights
+    (:func:`_weigh_block`), while its rows are in the level-1 cache). ``down_var`` is ``P`` after the prediction.
+    Returns ``max_l c_l``; the residuals' prior-weighted sums go to ``residual_sums`` as in :func:`weigh_altitude`.
 
     Fused particle by particle instead (the first version) it was slower than its three parts in sequence:
     the prediction's inner loop over the q noise columns has a run-time trip count, so LLVM neither unrolled it
     nor vectorised across particles (without ``fastmath`` a sum is a serial chain of adds), the bicubic was a
     call (not inlined into the larger loop body), and the body spilled registers; measured 8 ms against
-    2.7 + 3.1 + 0.15 ms at N = 10⁵."""
+    2.7 + 3.1 + 0.15 ms at N = 10⁵.
+
+    A Python call of the range kernel over the whole cloud (compiled as a kernel of its own, it took seconds more
+    of the first start's compile for nothing)."""
     return predict_and_weigh_altitude_range(state, transition, drift, noise_map, normals, coefficients, grid, reading,
                                             sigma, down_var, marginal, log_weights, weights, out, candidate, means,
-                                            residual_sums, 0, out.shape[1])
+                                            residual_sums, 0, out.shape[1], stream)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -561,11 +431,10 @@ def systematic_ancestors(weights: np.ndarray, uniform: float, out: np.ndarray) -
         out[j] = i
 
 
-@njit(cache=True)
 def gather_and_jitter(state: np.ndarray, ancestors: np.ndarray, factor: np.ndarray, normals: np.ndarray,
                       out: np.ndarray) -> None:
     """``out[:, j] = state[:, a_j]``, then ``out[r, j] += Σ_c F[r, c] E[c, j]`` for ``r < q``, ``F`` (q, q) and ``E``
-    (q, M) standard normal (``q = 0``: a plain gather)."""
+    (q, M) standard normal (``q = 0``: a plain gather). A Python call of :func:`gather_and_jitter_range`."""
     gather_and_jitter_range(state, ancestors, factor, normals, out, 0, ancestors.size)
 
 
@@ -622,14 +491,13 @@ def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, c
     _weighted_covariance(state, weights, mean, cov)
 
 
-@njit(cache=True)
 def velocity_update(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
                     normals: np.ndarray, out: np.ndarray) -> None:
     """Ensemble Kalman step on the velocities: ``out = state`` except ``out[3 + r, l] = v_r,l + Σ_c G[r, c]
     (y_c + (R^{1/2} ε_l)_c - v_c,l)``, ``G`` (3, 3) the gain's velocity rows, ``R^{1/2}`` the lower triangular
     ``factor``, ``ε_l = normals[:, l]``. The 9 + 6 coefficients are scalars before the loop (read from the
     arrays inside it, they were reloaded for every particle: the compiler cannot rule out that ``out`` is
-    one of them), so the loop over particles vectorises."""
+    one of them), so the loop over particles vectorises. A Python call of :func:`velocity_update_range`."""
     velocity_update_range(state, gain, reading, factor, normals, out, 0, state.shape[1])
 
 
@@ -691,12 +559,20 @@ def warm_up(terrain=None) -> float:
         normals = standard_normals(rng, np.empty((rows.size, n)))
         g = noise_map(np.eye(rows.size), rows, 0.0)
         predict(state, transition, drift, g, normals, out)
-        for prior_weights in (weights, new_weights):  # the filter's read-only weights, the bootstrap's own
+        for prior_weights in (weights,):  # the filter's weights are read-only (the bootstrap's, a benchmark's, not)
             predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
-                                       rows.size == 5, log_w, prior_weights, out, candidate, means, sums)
+                                       rows.size == 5, log_w, prior_weights, out, candidate, means, sums, NO_STREAM)
             predict_and_weigh_altitude_range(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0,
                                              1.0, rows.size == 5, log_w, prior_weights, out, candidate, means,
-                                             np.empty((1, 3))[0], 0, n)
+                                             np.empty((1, 3))[0], 0, n, NO_STREAM)
+            with BorrowedStream(rng) as stream:  # the kernels drawing their own normals
+                assert stream is not None
+                predict_and_weigh_altitude(state, transition, drift, g, normals[:, :0], coefficients, grid, 100.0,
+                                           2.0, 1.0, rows.size == 5, log_w, prior_weights, out, candidate, means, sums,
+                                           stream)
+                predict_and_weigh_altitude_range(state, transition, drift, g, normals[:, :0], coefficients, grid,
+                                                 100.0, 2.0, 1.0, rows.size == 5, log_w, prior_weights, out, candidate,
+                                                 means, np.empty((1, 3))[0], 0, n, stream)
     peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
     weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
     mean, cov = np.empty(6), np.empty((6, 6))
@@ -720,6 +596,7 @@ def warm_up(terrain=None) -> float:
     velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)
     velocity_update_range(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out, 0,
                           n)
+    standard_normals(np.random.Generator(np.random.Philox(0)), np.empty((3, n)))  # a bit generator not lent
 
     elapsed = time.perf_counter() - start
     logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)

@@ -9,8 +9,9 @@ and write only their own columns of the shared arrays; with ``threads > 1`` each
 contiguous run of chunks, of about ``N / threads`` particles (a task per chunk cost more in dispatch than it
 saved).
 
-What stays on the calling thread: the normals (the ziggurat's spare half-words are one stream), the
-systematic ancestors (one running sum) and the small algebra between the kernels.
+What stays on the calling thread: the normals (one stream, drawn in order: by the fused kernel itself on one
+thread, beforehand with more, in the same block-major order so the cloud is the same), the systematic
+ancestors (one running sum) and the small algebra between the kernels.
 """
 
 from __future__ import annotations
@@ -80,16 +81,20 @@ class KernelThreads:
 
     def predict_and_weigh_altitude(self, state, transition, drift, noise_map, normals, coefficients, grid,
                                    reading: float, sigma: float, down_var: float, marginal: bool, log_weights,
-                                   weights, out, candidate, means, residual_sums) -> float:
+                                   weights, out, candidate, means, residual_sums, stream: np.ndarray) -> float:
         """:func:`companion.filter_kernels.predict_and_weigh_altitude` by chunks: the maximum of the chunks'
-        maxima, the residual sums added in chunk order. Returns ``max_l c_l``."""
+        maxima, the residual sums added in chunk order. Returns ``max_l c_l``. A lent ``stream`` (the kernel draws
+        the normals, chunk after chunk) only on one thread: with more, draw ``normals`` beforehand and pass
+        :data:`companion.filter_kernels.NO_STREAM`."""
         n = out.shape[1]
+        if stream.size and self._pool is not None:
+            raise ValueError("a lent stream is drawn from in order: on one thread only (draw the normals first)")
         partial = np.empty((len(chunk_bounds(n)), 3))
 
         def run(start: int, stop: int) -> float:
             return filter_kernels.predict_and_weigh_altitude_range(
                 state, transition, drift, noise_map, normals, coefficients, grid, reading, sigma, down_var, marginal,
-                log_weights, weights, out, candidate, means, partial[start // CHUNK], start, stop)
+                log_weights, weights, out, candidate, means, partial[start // CHUNK], start, stop, stream)
 
         peaks = self._map(n, run)
         residual_sums[:] = _in_order(partial)

@@ -104,6 +104,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualnav.companion import filter_kernels
+from dualnav.companion.kernel_normals import BorrowedStream, lendable, standard_normals
 from dualnav.companion.kernel_threads import KernelThreads
 from dualnav.companion.observation_models import (AltimeterModel, TerrainLike, altimeter_residual_sums,
                                                   predicted_reading_moments)
@@ -706,12 +707,13 @@ class ParticleFilter:
         self.time_s = to_time
         self._posterior = None
 
-    def _prediction_terms(self, dt: float, u: np.ndarray) -> tuple:
+    def _prediction_terms(self, dt: float, u: np.ndarray, draw: bool = True) -> tuple:
         """The compiled prediction's inputs over ``dt > 0``: ``A``, ``B u``, the noise map ``G``
         (:func:`companion.filter_kernels.noise_map`: ``L Lᵀ = Q`` on the noise rows and, with the marginalised down,
-        the down mean's ``Q_dv/Q_vv`` row), the standard normals (rows, N), and the increment
-        ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0 without it). All but ``B u`` and the normals depend on
-        ``dt`` alone and are kept for the next call with the same ``dt``."""
+        the down mean's ``Q_dv/Q_vv`` row), the standard normals (rows, N) (with ``draw`` False an empty
+        (rows, 0): the kernel draws them), and the increment ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0
+        without it). All but ``B u`` and the normals depend on ``dt`` alone and are kept for the next call with the
+        same ``dt``."""
         rows = self._noise_rows
         if self._terms_for_dt is None or self._terms_for_dt[0] != dt:
             transition, control = self.model.transition(dt)
@@ -725,7 +727,9 @@ class ParticleFilter:
             self._terms_for_dt = (dt, np.ascontiguousarray(transition), control,
                                   filter_kernels.noise_map(factor, rows, ratio), down_increment)
         _, transition, control, noise_map, down_increment = self._terms_for_dt
-        normals = filter_kernels.standard_normals(self.rng, np.empty((rows.size, self.n_particles)))
+        normals = np.empty((rows.size, self.n_particles if draw else 0))
+        if draw:
+            standard_normals(self.rng, normals)
         return transition, np.ascontiguousarray(control @ u), noise_map, normals, down_increment
 
     def _predict_compiled(self, dt: float, u: np.ndarray) -> np.ndarray:
@@ -750,8 +754,11 @@ class ParticleFilter:
         out = np.empty((STATE_DIM, n))
         candidate, means = np.empty(n), np.empty(n)
         marginal = self.marginalise_down
+        # The fused kernel draws its normals itself from the generator's lent stream when it runs on one thread
+        # (companion.kernel_normals; the same normals as drawn beforehand, which threads need).
+        in_kernel = dt > 0.0 and self._spline is not None and self.threads == 1 and lendable(self.rng)
         if dt > 0.0:
-            transition, drift, noise_map, normals, increment = self._prediction_terms(dt, u)
+            transition, drift, noise_map, normals, increment = self._prediction_terms(dt, u, draw=not in_kernel)
             self._velocity_from_prior = False
             self._down_from_prior = False
         else:  # no prediction: A = I, B u = 0, G = 0 reproduce the cloud exactly
@@ -760,10 +767,18 @@ class ParticleFilter:
         predicted_var = self._down_var + increment
         shift = self._predicted_mean(transition, drift)
         sums = np.empty(3)
-        if self._spline is not None:
+        if in_kernel and self._spline is not None:
+            with BorrowedStream(self.rng) as stream:
+                assert stream is not None  # lendable(self.rng)
+                peak = self._chunked.predict_and_weigh_altitude(
+                    self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
+                    sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums,
+                    stream)
+        elif self._spline is not None:
             peak = self._chunked.predict_and_weigh_altitude(
                 self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
-                sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums)
+                sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums,
+                filter_kernels.NO_STREAM)
         else:
             filter_kernels.predict(self._state, transition, drift, noise_map, normals, out)
             heights = np.ascontiguousarray(self.altimeter.terrain_height(out[0], out[1]))
@@ -897,7 +912,7 @@ class ParticleFilter:
         mean, cov = self._moments()
         gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3); its velocity rows are applied
         if self._compiled:
-            normals = filter_kernels.standard_normals(self.rng, np.empty((3, self.n_particles)))
+            normals = standard_normals(self.rng, np.empty((3, self.n_particles)))
             out = np.empty((STATE_DIM, self.n_particles))
             self._chunked.velocity_update(self._state, np.ascontiguousarray(gain[3:]), reading,
                                           np.ascontiguousarray(noise_factor), normals, out)
@@ -1047,7 +1062,7 @@ class ParticleFilter:
         if n_out != self.n_particles:
             self._resize(n_out)
         jd = self._jitter_dim if kernel_factor is not None else 0
-        normals = filter_kernels.standard_normals(self.rng, np.empty((jd, n_out)))
+        normals = standard_normals(self.rng, np.empty((jd, n_out)))
         factor = np.ascontiguousarray(kernel_factor) if kernel_factor is not None else np.eye(1)
         resampled = np.empty((STATE_DIM, n_out))
         self._chunked.gather_and_jitter(self._state, ancestors, factor, normals, resampled)

@@ -2,12 +2,9 @@
 
 Exact where the arithmetic is the same (the systematic ancestors: the same cumulative sums and points), to rounding
 where only the order of operations differs (weights and ESS: a handful of roundings per entry, so a relative
-``16 ε`` bound), statistically where the random stream differs (the ziggurat normals: moments of 10⁶ draws within
-5 standard errors, so a false failure has probability below 1e-6 per moment), and the whole filter against the
-Kalman reference in tests/companion/test_particle_filter.py (which runs the default, compiled path).
+``16 ε`` bound), and the whole filter against the Kalman reference in tests/companion/test_particle_filter.py
+(which runs the default, compiled path). The normals: tests/companion/test_kernel_normals.py.
 """
-
-import math
 
 import numpy as np
 import pytest
@@ -20,47 +17,6 @@ from dualnav.terrain import load_map
 from straight_flight import PRIOR_STD, centre_truth, fly_straight
 
 EPS = np.finfo(float).eps
-
-
-def test_ziggurat_normals_have_standard_moments():
-    """Mean 0, variance 1, skewness 0, kurtosis 3 of 10⁶ draws, each within 5 standard errors
-    (``sqrt(m_2k - m_k²)/sqrt(n)``: 1, sqrt(2), sqrt(15), sqrt(96) over sqrt(n)), and the tail beyond 4."""
-    n = 1_000_000
-    x = fk.standard_normals(np.random.default_rng(1), np.empty(n))
-    se = 1.0 / math.sqrt(n)
-    assert abs(x.mean()) < 5 * se
-    assert abs(np.mean(x**2) - 1.0) < 5 * math.sqrt(2.0) * se
-    assert abs(np.mean(x**3)) < 5 * math.sqrt(15.0) * se
-    assert abs(np.mean(x**4) - 3.0) < 5 * math.sqrt(96.0) * se
-    tail = np.mean(np.abs(x) > 4.0)  # 6.33e-5: 63 expected, Poisson sd 8
-    assert abs(tail - 6.334e-5) < 5 * math.sqrt(6.334e-5 / n)
-
-
-def test_same_seed_gives_the_same_normals_and_the_generator_moves_on():
-    a = fk.standard_normals(np.random.default_rng(7), np.empty((5, 1000)))
-    b = fk.standard_normals(np.random.default_rng(7), np.empty((5, 1000)))
-    np.testing.assert_array_equal(a, b)
-    rng = np.random.default_rng(7)
-    first = fk.standard_normals(rng, np.empty(1000)).copy()
-    assert not np.array_equal(first, fk.standard_normals(rng, np.empty(1000)))
-
-
-def test_normals_are_drawn_again_when_the_rejections_use_up_the_spares(monkeypatch):
-    """With no spare half-words, the ~1.2 % rejections of 1000 candidates run out: the fill says so, and
-    standard_normals draws a second block with 256 spares and fills from it (the same as doing it by hand)."""
-    k, w, f = fk.ZIGGURAT
-    signed = fk.ZIGGURAT_SIGNED
-    out = np.empty(1000)
-    assert not fk.fill_standard_normals(np.random.default_rng(3).bit_generator.random_raw(500), 1000, k, w, f,
-                                        *signed, out)
-    monkeypatch.setattr(fk, "spare_half_words", lambda n: 0)
-    got = fk.standard_normals(np.random.default_rng(3), np.empty(1000))
-    by_hand = np.random.default_rng(3)
-    by_hand.bit_generator.random_raw(500)  # the void first block
-    assert fk.fill_standard_normals(by_hand.bit_generator.random_raw((1000 + 256 + 1) // 2), 1000, k, w, f, *signed,
-                                    out)
-    np.testing.assert_array_equal(got, out)
-    assert np.all(np.isfinite(got)) and abs(got.mean()) < 0.2 and abs(got.std() - 1.0) < 0.1
 
 
 def test_normalise_matches_the_numpy_weights_and_ess():

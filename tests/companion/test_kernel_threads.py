@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from dualnav.companion import filter_kernels as fk
+from dualnav.companion import kernel_normals as kn
 from dualnav.companion.kernel_threads import CHUNK, KernelThreads, chunk_bounds
 from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterError
 from dualnav.companion.plant_model import PlantModel
@@ -42,7 +43,7 @@ def _cycle_inputs(n: int, seed: int = 3):
     state[3:] = rng.normal(0.0, 1.0, (3, n))
     log_w = rng.normal(-math.log(n), 0.3, n)
     weights = np.exp(log_w) / np.exp(log_w).sum()
-    normals = fk.standard_normals(rng, np.empty((5, n)))
+    normals = kn.standard_normals(rng, np.empty((5, n)))
     g = fk.noise_map(np.diag([1.0, 1.0, 0.1, 0.1, 0.1]), np.array([0, 1, 3, 4, 5], dtype=np.int64), 0.5)
     transition = PlantModel().transition(0.1)[0]
     return (state, np.ascontiguousarray(transition), np.full(6, 0.01), g, normals,
@@ -53,7 +54,7 @@ def _fused(chunked: KernelThreads | None, inputs, n: int):
     state, transition, drift, g, normals, coefficients, grid, log_w, weights = inputs
     out, candidate, means, sums = np.empty((6, n)), np.empty(n), np.empty(n), np.empty(3)
     args = (state, transition, drift, g, normals, coefficients, grid, 640.0, 2.0, 4.0, True, log_w, weights, out,
-            candidate, means, sums)
+            candidate, means, sums, fk.NO_STREAM)
     peak = (fk.predict_and_weigh_altitude(*args) if chunked is None else chunked.predict_and_weigh_altitude(*args))
     new_w, new_log_w, mean, cov = np.empty(n), np.empty(n), np.empty(6), np.empty((6, 6))
     shift = state.mean(axis=1)

@@ -196,11 +196,17 @@ def test_ensemble_velocity_update_keeps_weights_and_ess():
                         marginalise_down=False)
     pf.predict(0.5, np.zeros(3))
     weights = pf.weights.copy()
-    before = pf.posterior().mean[3:].copy()
-    posterior = pf.update_velocity(0.5, PRIOR_MEAN[3:] + 0.5, np.eye(3) * 0.01, np.zeros(3))
+    prior = pf.posterior()
+    before, spread = prior.mean[3:].copy(), prior.cov[3:, 3:].copy()
+    reading, noise = PRIOR_MEAN[3:] + 0.5, np.eye(3) * 0.01
+    posterior = pf.update_velocity(0.5, reading, noise, np.zeros(3))
     np.testing.assert_array_equal(pf.weights, weights)
     assert pf.n_resamples == 0 and posterior.ess == pytest.approx(3000)
-    assert np.all(posterior.mean[3:] - before > 0.4)  # moved most of the way to the reading
+    # The mean moves by K (y - m), K = P (P + R)^-1 (about 0.9 here), plus K times the mean of the N perturbations
+    # (each component's sd at most 0.1/sqrt(N)): within 5 of those sds.
+    gain = spread @ np.linalg.inv(spread + noise)
+    np.testing.assert_allclose(posterior.mean[3:] - before, gain @ (reading - before), rtol=0.0,
+                               atol=5 * 0.1 / math.sqrt(3000))
 
 
 def test_regularised_filter_mean_matches_kalman(measurements, kalman):
