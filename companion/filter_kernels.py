@@ -492,36 +492,100 @@ def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, c
 
 
 def velocity_update(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
-                    normals: np.ndarray, out: np.ndarray) -> None:
+                    normals: np.ndarray, out: np.ndarray, stream: np.ndarray = NO_STREAM,
+                    weights: np.ndarray | None = None, shift: np.ndarray | None = None) -> np.ndarray:
     """Ensemble Kalman step on the velocities: ``out = state`` except ``out[3 + r, l] = v_r,l + Σ_c G[r, c]
     (y_c + (R^{1/2} ε_l)_c - v_c,l)``, ``G`` (3, 3) the gain's velocity rows, ``R^{1/2}`` the lower triangular
-    ``factor``, ``ε_l = normals[:, l]``. The 9 + 6 coefficients are scalars before the loop (read from the
-    arrays inside it, they were reloaded for every particle: the compiler cannot rule out that ``out`` is
-    one of them), so the loop over particles vectorises. A Python call of :func:`velocity_update_range`."""
-    velocity_update_range(state, gain, reading, factor, normals, out, 0, state.shape[1])
+    ``factor``, ``ε_l = normals[:, l]`` (or drawn from a lent ``stream``, :func:`velocity_update_range`). Returns the
+    28 moment sums of ``out`` under ``weights`` about ``shift`` (:func:`velocity_update_range`; uniform weights and
+    the origin if not given). A Python call of :func:`velocity_update_range`."""
+    n = state.shape[1]
+    weights = np.full(n, 1.0 / max(n, 1)) if weights is None else weights
+    shift = np.zeros(6) if shift is None else shift
+    moment_sums = np.empty(28)
+    velocity_update_range(state, gain, reading, factor, normals, out, 0, n, stream, weights, shift, moment_sums)
+    return moment_sums
 
 
 @njit(cache=True, nogil=True)
 def velocity_update_range(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
-                          normals: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
-    """:func:`velocity_update` on the particles ``start <= l < stop``. Releases the GIL."""
+                          normals: np.ndarray, out: np.ndarray, start: int, stop: int, stream: np.ndarray,
+                          weights: np.ndarray, shift: np.ndarray, moment_sums: np.ndarray) -> None:
+    """:func:`velocity_update` on the particles ``start <= l < stop`` (``start`` a multiple of :data:`BLOCK`), block by
+    block: the block's three rows of normals (drawn here from a lent ``stream``, block-major as
+    :func:`companion.kernel_normals.fill_normals`, or read from ``normals`` (3, N) with :data:`NO_STREAM`), its
+    velocities, its positions copied, then the moment sums of its new columns under ``weights`` about ``shift``
+    (:func:`_sum_moments_block`): ``moment_sums`` (28,) gets ``S₁`` (6), ``S₂``'s lower triangle (21) and ``Σ w``, as
+    :func:`moments_from_sums` reads them (so the posterior's moments need no pass of their own over the updated
+    cloud). The 9 + 6 coefficients are scalars before the loop (read from the arrays inside it, they were reloaded
+    for every particle: the compiler cannot rule out that ``out`` is one of them), so the loop over a block's
+    particles vectorises. Releases the GIL."""
     g00, g01, g02 = gain[0, 0], gain[0, 1], gain[0, 2]
     g10, g11, g12 = gain[1, 0], gain[1, 1], gain[1, 2]
     g20, g21, g22 = gain[2, 0], gain[2, 1], gain[2, 2]
     f00, f10, f11, f20, f21, f22 = factor[0, 0], factor[1, 0], factor[1, 1], factor[2, 0], factor[2, 1], factor[2, 2]
     y0, y1, y2 = reading[0], reading[1], reading[2]
-    for r in range(3):
-        for l in range(start, stop):  # noqa: E741
-            out[r, l] = state[r, l]
+    drawing = stream.size > 0
+    block_normals = np.empty((3, BLOCK)) if drawing else np.empty((3, 0))
+    rejected = np.empty((2, 3 * BLOCK + 1), dtype=np.int64) if drawing else np.empty((2, 0), dtype=np.int64)
+    layer_k, layer_w, layer_f = ZIGGURAT
+    signed_k, signed_w = ZIGGURAT_SIGNED
+    first, second, total = (0.0,) * 6, _ZERO_SUMS, 0.0
+    for block in range(start, stop, BLOCK):
+        block_stop = min(block + BLOCK, stop)
+        m = block_stop - block
+        if drawing:
+            fill_block(stream, block_normals, 3, 0, m, layer_k, layer_w, layer_f, signed_k, signed_w, rejected)
+            e0_row, e1_row, e2_row = block_normals[0, :m], block_normals[1, :m], block_normals[2, :m]
+        else:
+            e0_row, e1_row = normals[0, block:block_stop], normals[1, block:block_stop]
+            e2_row = normals[2, block:block_stop]
+        for r in range(3):
+            source, target = state[r, block:block_stop], out[r, block:block_stop]
+            for k in range(m):
+                target[k] = source[k]
+        v0_row, v1_row, v2_row = state[3, block:block_stop], state[4, block:block_stop], state[5, block:block_stop]
+        o0_row, o1_row, o2_row = out[3, block:block_stop], out[4, block:block_stop], out[5, block:block_stop]
+        for k in range(m):
+            e0, e1, e2 = e0_row[k], e1_row[k], e2_row[k]
+            v0, v1, v2 = v0_row[k], v1_row[k], v2_row[k]
+            i0 = y0 + f00 * e0 - v0
+            i1 = y1 + (f10 * e0 + f11 * e1) - v1
+            i2 = y2 + (f20 * e0 + f21 * e1 + f22 * e2) - v2
+            o0_row[k] = v0 + (g00 * i0 + g01 * i1 + g02 * i2)
+            o1_row[k] = v1 + (g10 * i0 + g11 * i1 + g12 * i2)
+            o2_row[k] = v2 + (g20 * i0 + g21 * i1 + g22 * i2)
+        first, second, total = _sum_moments_block(out, weights, shift, block, block_stop, first, second, total)
+    for r in range(6):
+        moment_sums[r] = first[r]
+    for k in range(21):
+        moment_sums[6 + k] = second[k]
+    moment_sums[27] = total
+
+
+@njit(cache=True, inline="always")
+def _sum_moments_block(state: np.ndarray, weights: np.ndarray, shift: np.ndarray, start: int, stop: int,
+                       first: tuple, second: tuple, total: float) -> tuple[tuple, tuple, float]:
+    """The running shifted moment sums ``S₁ += Σ w_l (x_l - s)`` (6), ``S₂ += Σ w_l (x_l - s)(x_l - s)ᵀ`` (21, by
+    :func:`_add_outer`) and ``Σ w_l`` over the particles ``start <= l < stop``, as scalars (tuples) the compiler keeps
+    in registers."""
+    s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
+    m0, m1, m2, m3, m4, m5 = first
+    sums = second
     for l in range(start, stop):  # noqa: E741
-        e0, e1, e2 = normals[0, l], normals[1, l], normals[2, l]
-        v0, v1, v2 = state[3, l], state[4, l], state[5, l]
-        i0 = y0 + f00 * e0 - v0
-        i1 = y1 + (f10 * e0 + f11 * e1) - v1
-        i2 = y2 + (f20 * e0 + f21 * e1 + f22 * e2) - v2
-        out[3, l] = v0 + (g00 * i0 + g01 * i1 + g02 * i2)
-        out[4, l] = v1 + (g10 * i0 + g11 * i1 + g12 * i2)
-        out[5, l] = v2 + (g20 * i0 + g21 * i1 + g22 * i2)
+        e = weights[l]
+        x0, x1, x2 = state[0, l] - s0, state[1, l] - s1, state[2, l] - s2
+        x3, x4, x5 = state[3, l] - s3, state[4, l] - s4, state[5, l] - s5
+        y0, y1, y2, y3, y4, y5 = e * x0, e * x1, e * x2, e * x3, e * x4, e * x5
+        m0 += y0
+        m1 += y1
+        m2 += y2
+        m3 += y3
+        m4 += y4
+        m5 += y5
+        total += e
+        sums = _add_outer(sums, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
+    return (m0, m1, m2, m3, m4, m5), sums, total
 
 
 # ----------------------------------------------------------------------------------------------
@@ -593,9 +657,11 @@ def warm_up(terrain=None) -> float:
                                 0, n)
     weighted_moments(state, weights, mean, cov)
     weighted_moments(state, new_weights, mean, cov)
-    velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out)
-    velocity_update_range(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out, 0,
-                          n)
+    velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out,
+                    NO_STREAM, weights, np.zeros(6))
+    with BorrowedStream(rng) as stream:
+        assert stream is not None
+        velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), np.empty((3, 0)), out, stream, weights, np.zeros(6))
     standard_normals(np.random.Generator(np.random.Philox(0)), np.empty((3, n)))  # a bit generator not lent
 
     elapsed = time.perf_counter() - start

@@ -116,10 +116,16 @@ class KernelThreads:
         filter_kernels.moments_from_sums(_in_order(partial), total, shift, mean, cov)
         return total * total / squares
 
-    def velocity_update(self, state, gain, reading, factor, normals, out) -> None:
-        """:func:`companion.filter_kernels.velocity_update` by chunks (no sums: each particle on its own)."""
-        self._map(state.shape[1], lambda start, stop: filter_kernels.velocity_update_range(
-            state, gain, reading, factor, normals, out, start, stop))
+    def velocity_update(self, state, gain, reading, factor, normals, out, stream, weights, shift) -> np.ndarray:
+        """:func:`companion.filter_kernels.velocity_update` by chunks; returns the 28 moment sums of ``out`` added in
+        chunk order. A lent ``stream`` on one thread only, as :meth:`predict_and_weigh_altitude`."""
+        n = state.shape[1]
+        if stream.size and self._pool is not None:
+            raise ValueError("a lent stream is drawn from in order: on one thread only (draw the normals first)")
+        partial = np.empty((len(chunk_bounds(n)), 28))
+        self._map(n, lambda start, stop: filter_kernels.velocity_update_range(
+            state, gain, reading, factor, normals, out, start, stop, stream, weights, shift, partial[start // CHUNK]))
+        return _in_order(partial)
 
     def gather_and_jitter(self, state, ancestors, factor, normals, out) -> None:
         """:func:`companion.filter_kernels.gather_and_jitter` by chunks of the new cloud's columns."""

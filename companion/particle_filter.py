@@ -96,6 +96,7 @@ Usage::
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import numbers
@@ -125,6 +126,9 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+#: The ``with`` of a kernel call that reads pre-drawn normals (no stream lent).
+_NOT_LENT = contextlib.nullcontext(None)
 
 #: log of the smallest normal double: below it every ``w_l rho_l`` underflows.
 LOG_WEIGHT_UNDERFLOW = math.log(np.finfo(float).tiny)
@@ -912,11 +916,21 @@ class ParticleFilter:
         mean, cov = self._moments()
         gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3); its velocity rows are applied
         if self._compiled:
-            normals = standard_normals(self.rng, np.empty((3, self.n_particles)))
+            # The kernel draws its normals from the lent stream on one thread (as the altimeter update), and sums the
+            # updated cloud's moments in the same pass, about the mean before the update (inside the cloud).
+            in_kernel = self.threads == 1 and lendable(self.rng)
+            normals = np.empty((3, 0 if in_kernel else self.n_particles))
+            if not in_kernel:
+                standard_normals(self.rng, normals)
             out = np.empty((STATE_DIM, self.n_particles))
-            self._chunked.velocity_update(self._state, np.ascontiguousarray(gain[3:]), reading,
-                                          np.ascontiguousarray(noise_factor), normals, out)
+            with BorrowedStream(self.rng) if in_kernel else _NOT_LENT as stream:
+                sums = self._chunked.velocity_update(
+                    self._state, np.ascontiguousarray(gain[3:]), reading, np.ascontiguousarray(noise_factor), normals,
+                    out, filter_kernels.NO_STREAM if stream is None else stream, weights, mean)
             self._state = _read_only(out)
+            new_mean, new_cov = np.empty(STATE_DIM), np.empty((STATE_DIM, STATE_DIM))
+            filter_kernels.moments_from_sums(sums, sums[27], mean, new_mean, new_cov)
+            self._remember_moments(self._state, weights, new_mean, new_cov)
             self.n_updates += 1
             self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
             return self._posterior

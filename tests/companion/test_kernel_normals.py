@@ -137,3 +137,22 @@ def test_a_whole_array_fill_and_the_fused_kernel_draw_the_same_normals():
     for a, b in zip(got[1:], want[1:]):
         np.testing.assert_array_equal(a, b)
     assert in_kernel.bit_generator.state == drawn_first.bit_generator.state
+
+
+def test_the_velocity_update_drawing_its_own_normals_gives_the_cloud_and_sums_of_pre_drawn_ones():
+    n = 2 * fk.BLOCK + 5
+    rng = np.random.default_rng(8)
+    state = rng.normal(size=(6, n))
+    gain = np.ascontiguousarray(rng.normal(size=(3, 3)) * 0.1)
+    factor = np.tril(rng.uniform(0.1, 1.0, (3, 3)))
+    weights = np.full(n, 1.0 / n)
+    shift = state[:, 0].copy()
+    drawn_first, in_kernel = np.random.default_rng(3), np.random.default_rng(3)
+    want_out, got_out = np.empty((6, n)), np.empty((6, n))
+    want = fk.velocity_update(state, gain, np.ones(3), factor, kn.standard_normals(drawn_first, np.empty((3, n))),
+                              want_out, fk.NO_STREAM, weights, shift)
+    with kn.BorrowedStream(in_kernel) as stream:
+        got = fk.velocity_update(state, gain, np.ones(3), factor, np.empty((3, 0)), got_out, stream, weights, shift)
+    np.testing.assert_array_equal(got_out, want_out)
+    np.testing.assert_array_equal(got, want)
+    assert in_kernel.bit_generator.state == drawn_first.bit_generator.state

@@ -9,7 +9,7 @@ import pytest
 from dualnav.companion import filter_kernels as fk
 from dualnav.companion import kernel_normals as kn
 from dualnav.companion.kernel_threads import CHUNK, KernelThreads, chunk_bounds
-from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterError
+from dualnav.companion.particle_filter import ParticleFilter, ParticleFilterError, weighted_mean_and_covariance
 from dualnav.companion.plant_model import PlantModel
 from dualnav.terrain import load_map
 from dualnav.terrain.spline_kernels import grid_parameters
@@ -99,11 +99,26 @@ def test_velocity_update_and_gather_by_chunks_are_the_single_calls():
     gain = np.ascontiguousarray(rng.normal(size=(3, 3)) * 0.1)
     factor = np.tril(rng.uniform(0.1, 1.0, (3, 3)))
     normals = rng.normal(size=(3, n))
-    expected, got = np.empty((6, n)), np.empty((6, n))
-    fk.velocity_update(state, gain, np.ones(3), factor, normals, expected)
+    weights = rng.uniform(0.0, 1.0, n)
+    weights /= weights.sum()
+    shift = state[:, 7].copy()
+    expected, got, one_thread = np.empty((6, n)), np.empty((6, n)), np.empty((6, n))
+    fk.velocity_update(state, gain, np.ones(3), factor, normals, expected, fk.NO_STREAM, weights, shift)
     threads = KernelThreads(2)
-    threads.velocity_update(state, gain, np.ones(3), factor, normals, got)
+    sums = threads.velocity_update(state, gain, np.ones(3), factor, normals, got, fk.NO_STREAM, weights, shift)
     np.testing.assert_array_equal(got, expected)
+    alone = KernelThreads(1)
+    np.testing.assert_array_equal(
+        alone.velocity_update(state, gain, np.ones(3), factor, normals, one_thread, fk.NO_STREAM, weights, shift), sums)
+    with pytest.raises(ValueError, match="one thread only"):
+        threads.velocity_update(state, gain, np.ones(3), factor, normals, got, np.zeros(4, dtype=np.uint64), weights,
+                                shift)
+    # The sums give the updated cloud's weighted moments (to rounding: 10⁴ terms of size ~1).
+    mean, cov = np.empty(6), np.empty((6, 6))
+    fk.moments_from_sums(sums, sums[27], shift, mean, cov)
+    want_mean, want_cov = weighted_mean_and_covariance(expected.T, weights)
+    np.testing.assert_allclose(mean, want_mean, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(cov, want_cov, rtol=0.0, atol=1e-12)
     ancestors = np.sort(rng.integers(0, n, n))
     jitter = np.tril(rng.uniform(0.1, 1.0, (2, 2)))
     normals = rng.normal(size=(2, n))
