@@ -26,7 +26,7 @@ particle, without temporaries:
 :mod:`companion.kernel_normals`: a kernel that takes a lent ``stream`` (:class:`companion.kernel_normals.
 BorrowedStream`, the generator's PCG64 state) draws each block's normals itself, into a scratch block in the
 level-1 cache; else it reads a (q, N) array drawn before it (:func:`companion.kernel_normals.standard_normals`,
-in the same block-major order, so the two give the same cloud).
+in the same block-major order, so the two give the same cloud; with threads, or a bit generator other than PCG64).
 
 All kernels are ``@njit(cache=True)`` (compiled once per install, then loaded from ``__pycache__``; see
 :func:`warm_up`), without ``fastmath`` (the off-map NaN must stay a NaN), single-threaded. The ``*_range``
@@ -335,6 +335,19 @@ def _add_outer(c: tuple, y0: float, y1: float, y2: float, y3: float, y4: float, 
             c[18] + y5 * x3, c[19] + y5 * x4, c[20] + y5 * x5)
 
 
+@njit(cache=True, inline="always")
+def _add_moments(state: np.ndarray, l: int, e: float, shift: tuple, first: tuple,  # noqa: E741
+                 second: tuple) -> tuple[tuple, tuple]:
+    """One particle's terms of the shifted moment sums: ``S₁ + e (x_l - s)`` (6) and ``S₂ + e (x_l - s)(x_l - s)ᵀ``
+    (21, :func:`_add_outer`), scalars in tuples (kept in registers once inlined)."""
+    x0, x1, x2 = state[0, l] - shift[0], state[1, l] - shift[1], state[2, l] - shift[2]
+    x3, x4, x5 = state[3, l] - shift[3], state[4, l] - shift[4], state[5, l] - shift[5]
+    y0, y1, y2, y3, y4, y5 = e * x0, e * x1, e * x2, e * x3, e * x4, e * x5
+    m0, m1, m2, m3, m4, m5 = first
+    return ((m0 + y0, m1 + y1, m2 + y2, m3 + y3, m4 + y4, m5 + y5),
+            _add_outer(second, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5))
+
+
 @njit(cache=True, inline="always", nogil=True)
 def moments_from_sums(sums: np.ndarray, total: float, shift: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
     """``mean = s + δ``, ``cov = S₂/E - δ δᵀ`` with ``δ = S₁/E`` from the 27 shifted sums ``S₁ = Σ e_l (x_l - s)`` (6)
@@ -381,27 +394,17 @@ def normalise_and_sum_moments_range(candidate: np.ndarray, peak: float, state: n
     ``moment_sums`` (``S₁`` then ``S₂``'s lower triangle, as :func:`moments_from_sums` reads them). Releases the
     GIL; inlined where a kernel calls it."""
     log_total = math.log(total)
-    s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
-    m0 = m1 = m2 = m3 = m4 = m5 = 0.0
-    sums = _ZERO_SUMS
+    origin = (shift[0], shift[1], shift[2], shift[3], shift[4], shift[5])
+    first, second = (0.0,) * 6, _ZERO_SUMS
     for l in range(start, stop):  # noqa: E741
         e = weights[l]
         weights[l] = e / total
         log_weights[l] = candidate[l] - peak - log_total
-        x0, x1, x2 = state[0, l] - s0, state[1, l] - s1, state[2, l] - s2
-        x3, x4, x5 = state[3, l] - s3, state[4, l] - s4, state[5, l] - s5
-        y0, y1, y2, y3, y4, y5 = e * x0, e * x1, e * x2, e * x3, e * x4, e * x5
-        m0 += y0
-        m1 += y1
-        m2 += y2
-        m3 += y3
-        m4 += y4
-        m5 += y5
-        sums = _add_outer(sums, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
-    moment_sums[0], moment_sums[1], moment_sums[2] = m0, m1, m2
-    moment_sums[3], moment_sums[4], moment_sums[5] = m3, m4, m5
+        first, second = _add_moments(state, l, e, origin, first, second)
+    for k in range(6):
+        moment_sums[k] = first[k]
     for k in range(21):
-        moment_sums[6 + k] = sums[k]
+        moment_sums[6 + k] = second[k]
 
 
 @njit(cache=True)
@@ -567,25 +570,14 @@ def velocity_update_range(state: np.ndarray, gain: np.ndarray, reading: np.ndarr
 def _sum_moments_block(state: np.ndarray, weights: np.ndarray, shift: np.ndarray, start: int, stop: int,
                        first: tuple, second: tuple, total: float) -> tuple[tuple, tuple, float]:
     """The running shifted moment sums ``S₁ += Σ w_l (x_l - s)`` (6), ``S₂ += Σ w_l (x_l - s)(x_l - s)ᵀ`` (21, by
-    :func:`_add_outer`) and ``Σ w_l`` over the particles ``start <= l < stop``, as scalars (tuples) the compiler keeps
-    in registers."""
-    s0, s1, s2, s3, s4, s5 = shift[0], shift[1], shift[2], shift[3], shift[4], shift[5]
-    m0, m1, m2, m3, m4, m5 = first
-    sums = second
+    :func:`_add_moments`) and ``Σ w_l`` over the particles ``start <= l < stop``, as scalars (tuples) the compiler
+    keeps in registers."""
+    origin = (shift[0], shift[1], shift[2], shift[3], shift[4], shift[5])
     for l in range(start, stop):  # noqa: E741
         e = weights[l]
-        x0, x1, x2 = state[0, l] - s0, state[1, l] - s1, state[2, l] - s2
-        x3, x4, x5 = state[3, l] - s3, state[4, l] - s4, state[5, l] - s5
-        y0, y1, y2, y3, y4, y5 = e * x0, e * x1, e * x2, e * x3, e * x4, e * x5
-        m0 += y0
-        m1 += y1
-        m2 += y2
-        m3 += y3
-        m4 += y4
-        m5 += y5
         total += e
-        sums = _add_outer(sums, y0, y1, y2, y3, y4, y5, x0, x1, x2, x3, x4, x5)
-    return (m0, m1, m2, m3, m4, m5), sums, total
+        first, second = _add_moments(state, l, e, origin, first, second)
+    return first, second, total
 
 
 # ----------------------------------------------------------------------------------------------
@@ -662,7 +654,6 @@ def warm_up(terrain=None) -> float:
     with BorrowedStream(rng) as stream:
         assert stream is not None
         velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), np.empty((3, 0)), out, stream, weights, np.zeros(6))
-    standard_normals(np.random.Generator(np.random.Philox(0)), np.empty((3, n)))  # a bit generator not lent
 
     elapsed = time.perf_counter() - start
     logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)

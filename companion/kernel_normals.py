@@ -1,19 +1,15 @@
-"""Standard normals for the compiled kernels: the ziggurat, fed by numpy's PCG64 stepped inside the kernels
-or by raw words drawn beforehand.
+"""Standard normals for the compiled kernels: the ziggurat, fed by numpy's PCG64 stepped inside the kernels.
 
-Every draw comes from the filter's seeded ``numpy.random.Generator``. Two ways:
-
-- **In-kernel, from the generator's own stream** (its bit generator a ``numpy.random.PCG64``, numpy's default and
-  what the missions make): the bit generator's state is lent to the kernels (:class:`BorrowedStream`) and given
-  back advanced, so the generator goes on exactly as if the same words had been drawn by
-  ``bit_generator.random_raw`` (tested word for word). A blocked kernel then draws a block's normals into a
-  scratch block in the level-1 cache (:func:`fill_block`) instead of reading a (q, N) array drawn before it:
-  that array is 8 q N bytes written and read again (4.8 MB per prediction at N = 10⁵), and ``random_raw`` writes
-  the raw words to memory once more. :func:`standard_normals` fills a whole array the same way
-  (:func:`fill_normals`), in the order a blocked kernel consumes them, so both give the same normals from the
-  same state.
-- **From raw words** (any other bit generator): one block of ``random_raw`` words with spare ones for the
-  rejections (:func:`fill_standard_normals`).
+Every draw comes from the filter's seeded ``numpy.random.Generator``. When its bit generator is a
+``numpy.random.PCG64`` (numpy's default, and what the missions make), the bit generator's state is lent to the
+kernels (:class:`BorrowedStream`) and given back advanced, so the generator goes on exactly as if the same words
+had been drawn by ``bit_generator.random_raw`` (tested word for word). A blocked kernel draws a block's normals
+into a scratch block in the level-1 cache (:func:`fill_block`) instead of reading a (q, N) array drawn before it:
+that array is 8 q N bytes written and read again (4.8 MB per prediction at N = 10⁵), and ``random_raw`` would
+write the raw words to memory once more. :func:`standard_normals` fills a whole array the same way
+(:func:`fill_normals`), in the order a blocked kernel consumes them, so both give the same normals from the same
+state. Any other bit generator gets numpy's own ``standard_normal`` (slower, 12 ns a normal here, but nothing
+flies with one).
 
 **PCG64** (O'Neill 2014; numpy's: the 128-bit LCG ``s ← s M + c mod 2¹²⁸``,
 ``M = 2549297995355413924 · 2⁶⁴ + 4865540595714422341``, ``c`` odd, output XSL-RR ``rotr₆₄(s_hi ⊕ s_lo, s_hi >> 58)``
@@ -27,18 +23,14 @@ layer, 1 the sign, 23 the abscissa, as numpy's float32 ziggurat): ``x = j w_i``,
 ``x = r + ξ`` with ``ξ = -log(1-U_1)/r`` accepted when ``-2 log(1-U_2) > ξ²``, each ``U`` the top 24 bits of a
 further half-word; a rejected half-word is replaced by a further one. The abscissa has 23 bits: normals are
 multiples of ``w_i ≈ 4e-7`` (the float32 precision the filter allows where it does not matter; that it does not is
-tested against the exact moments and the Kalman reference). Where the further half-words come from:
-
-- in-kernel (:func:`fill_block`, a block of ``rows × m`` normals): every candidate of the block first, row by
-  row, one word per two (with an odd ``m`` the last of a row takes the low half of a word of its own); then the
-  rejected ones in order, each on the half-words of the words that follow. A (q, N) array is filled
-  *block-major*: the columns in blocks of :data:`BLOCK`, each row by row (:func:`fill_normals`). Nothing can run
-  out, and every call uses whole words (a half-word left over at the end of a block is dropped);
-- from raw words (:func:`fill_standard_normals`): the spare half-words after the first ``n``; if the spares run
-  out (beyond 100 standard deviations of their use at N = 10⁵), a larger block is drawn and the fill done again.
+tested against the exact moments and the Kalman reference). A block of ``rows × m`` normals (:func:`fill_block`)
+takes every candidate first, row by row, one word per two (with an odd ``m`` the last of a row takes the low half
+of a word of its own); then the rejected ones in order, each on the half-words of the words that follow. A (q, N)
+array is filled *block-major*: the columns in blocks of :data:`BLOCK`, each row by row (:func:`fill_normals`).
+Nothing can run out, and every block uses whole words (a half-word left over at its end is dropped).
 
 The same seed and the same calls give the same normals; the stream differs from numpy's ``standard_normal``
-(not required to match bit for bit) and between the two ways.
+(not required to match bit for bit).
 """
 
 from __future__ import annotations
@@ -52,8 +44,8 @@ from llvmlite import ir  # type: ignore[import-untyped]
 from numba import njit, types
 from numba.extending import intrinsic
 
-__all__ = ["ziggurat_tables", "ZIGGURAT", "signed_tables", "ZIGGURAT_SIGNED", "spare_half_words", "BLOCK",
-           "standard_normals", "fill_standard_normals", "MULTIPLIER_HIGH", "MULTIPLIER_LOW", "mul_high",
+__all__ = ["ziggurat_tables", "ZIGGURAT", "signed_tables", "ZIGGURAT_SIGNED", "BLOCK", "standard_normals",
+           "MULTIPLIER_HIGH", "MULTIPLIER_LOW", "mul_high",
            "pcg64_step", "next_half_word", "fill_block", "fill_normals", "pcg64_words", "BorrowedStream",
            "STREAM_SIZE", "lendable"]
 
@@ -109,13 +101,6 @@ def ziggurat_tables(bits: int = _ABSCISSA_BITS) -> tuple[np.ndarray, np.ndarray,
 ZIGGURAT = ziggurat_tables()
 
 
-def spare_half_words(n_normals: int) -> int:
-    """Half-words drawn beyond one per normal for the ziggurat's rejections: ``n/16 + 256`` (a rejection,
-    1.5 % of the candidates, takes 1 to 3 more: about ``0.03 n`` are used, and the margin is 100 standard
-    deviations at N = 10⁵; past it the rare rejection falls back to ``rng.random()``)."""
-    return n_normals // 16 + 256
-
-
 def signed_tables(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The fast path's tables indexed by the low 9 bits of a half-word (layer ``b & 255``, sign bit 8):
     ``k_s[b & 511] = k_{b & 255}`` and ``w_s[b & 511] = ±w_{b & 255}`` (minus with the sign bit set), so that
@@ -129,77 +114,16 @@ ZIGGURAT_SIGNED = signed_tables(ZIGGURAT[0], ZIGGURAT[1])
 
 def standard_normals(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
     """Fill ``out`` (C-contiguous float64, (q, N), or (N,) taken as (1, N)) with standard normals from ``rng``
-    (module docstring): with a PCG64 bit generator block-major from its stream (:func:`fill_normals`), else from
-    one block of ``ceil((n + spare)/2)`` raw words (:func:`fill_standard_normals`; in the astronomically rare case
-    that the rejections use up the spare half-words, a new block with four times the spares is drawn and the fill
-    done again). Returns ``out``."""
+    (module docstring): with a PCG64 bit generator block-major from its stream (:func:`fill_normals`), else by
+    ``rng.standard_normal``. Returns ``out``."""
     with BorrowedStream(rng) as stream:
         if stream is not None:
             k, w, f = ZIGGURAT
             fill_normals(stream, out.reshape(1, -1) if out.ndim == 1 else out, BLOCK, k, w, f, ZIGGURAT_SIGNED[0],
                          ZIGGURAT_SIGNED[1])
             return out
-    n = out.size
-    spare = spare_half_words(n)
-    k, w, f = ZIGGURAT
-    flat = out.reshape(-1)
-    while not fill_standard_normals(rng.bit_generator.random_raw((n + spare + 1) // 2), n, k, w, f,
-                                    ZIGGURAT_SIGNED[0], ZIGGURAT_SIGNED[1], flat):
-        spare = max(4 * spare, 256)
+    rng.standard_normal(out=out.reshape(-1))
     return out
-
-
-@njit(cache=True, inline="always")
-def _half_word(words: np.ndarray, index: int) -> np.int64:
-    """32-bit half ``index`` of the word block: the low half of word ``index // 2`` first, then its high half."""
-    word = words[index >> 1]
-    if index & 1:
-        return np.int64(word >> np.uint64(32))
-    return np.int64(word & np.uint64(0xFFFFFFFF))
-
-
-@njit(cache=True, inline="always")
-def _next_uniform(words: np.ndarray, cursor: int) -> tuple[float, int]:
-    """A uniform in [0, 1): ``(bits >> 8) 2⁻²⁴`` from the next spare half-word, and the advanced cursor. Once they
-    are used up, 0.5 and a cursor past the end (the caller's fill is then void and done again)."""
-    if cursor < 2 * words.size:
-        return (_half_word(words, cursor) >> 8) * (1.0 / 16777216.0), cursor + 1
-    return 0.5, cursor + 1
-
-
-@njit(cache=True, inline="always")
-def _next_bits(words: np.ndarray, cursor: int) -> tuple[np.int64, int]:
-    """The next spare half-word (32 bits), and the advanced cursor. Once they are used up, 0 (accepted at once:
-    layer 0, abscissa 0, so no rejection loop can spin) and a cursor past the end."""
-    if cursor < 2 * words.size:
-        return _half_word(words, cursor), cursor + 1
-    return np.int64(0), cursor + 1
-
-
-@njit(cache=True)
-def _normal_slow_words(bits: int | np.int64, words: np.ndarray, cursor: int, k: np.ndarray, w: np.ndarray,
-                 f: np.ndarray) -> tuple[float, int]:
-    """The ziggurat's rare path for a half-word not accepted at once (module docstring); the uniforms and
-    replacement half-words come from the spare ones at ``cursor``. Returns the normal and the new cursor."""
-    while True:
-        layer = bits & 0xFF
-        negative = (bits >> 8) & 1
-        abscissa = bits >> 9
-        x = abscissa * w[layer]
-        if abscissa < k[layer]:
-            return (-x if negative else x), cursor
-        if layer == 0:  # the tail beyond r
-            while True:
-                u1, cursor = _next_uniform(words, cursor)
-                u2, cursor = _next_uniform(words, cursor)
-                xi = -math.log1p(-u1) / _ZIGGURAT_R
-                if -2.0 * math.log1p(-u2) > xi * xi:
-                    x = _ZIGGURAT_R + xi
-                    return (-x if negative else x), cursor
-        u, cursor = _next_uniform(words, cursor)
-        if f[layer] + u * (f[layer - 1] - f[layer]) < math.exp(-0.5 * x * x):
-            return (-x if negative else x), cursor
-        bits, cursor = _next_bits(words, cursor)
 
 
 @njit(cache=True, inline="always")
@@ -208,39 +132,6 @@ def _fast_normal(bits: np.int64, signed_k: np.ndarray, signed_w: np.ndarray) -> 
     abscissa ``b >> 9`` is below ``k_layer`` (:func:`signed_tables`)."""
     abscissa = bits >> 9
     return abscissa * signed_w[bits & 0x1FF], abscissa < signed_k[bits & 0x1FF]
-
-
-@njit(cache=True)
-def fill_standard_normals(words: np.ndarray, n: int, k: np.ndarray, w: np.ndarray, f: np.ndarray,
-                          signed_k: np.ndarray, signed_w: np.ndarray, out: np.ndarray) -> bool:
-    """``out[i]`` (1-D, ``n`` entries) = the ziggurat normal of half-word ``i`` of ``words`` (half-word ``2m`` the
-    low half of word ``m``, ``2m + 1`` its high half); the half-words from ``n`` on are the spare ones the
-    rejections use, in the order of the rejected entries. One pass over the words, two normals each: the fast
-    path (:func:`_fast_normal`) and, for the 1.2 % not accepted at once, :func:`_normal_slow_words` in place (a
-    per-half-word branch on ``i & 1`` and a second pass over a byte mask of the rejections, as before, took
-    twice as long, measured). Returns False if the rejections needed more spare half-words than there are (then
-    ``out`` is void: draw a larger block and fill again, as :func:`standard_normals` does). No generator is passed
-    in: unboxing a ``numpy.random.Generator`` cost 20 µs per call, measured."""
-    cursor = n
-    for m in range(n >> 1):
-        word = words[m]
-        low = np.int64(word & np.uint64(0xFFFFFFFF))
-        high = np.int64(word >> np.uint64(32))
-        x, accepted = _fast_normal(low, signed_k, signed_w)
-        if not accepted:
-            x, cursor = _normal_slow_words(low, words, cursor, k, w, f)
-        out[2 * m] = x
-        x, accepted = _fast_normal(high, signed_k, signed_w)
-        if not accepted:
-            x, cursor = _normal_slow_words(high, words, cursor, k, w, f)
-        out[2 * m + 1] = x
-    if n & 1:
-        low = np.int64(words[n >> 1] & np.uint64(0xFFFFFFFF))
-        x, accepted = _fast_normal(low, signed_k, signed_w)
-        if not accepted:
-            x, cursor = _normal_slow_words(low, words, cursor, k, w, f)
-        out[n - 1] = x
-    return cursor <= 2 * words.size
 
 
 def _mul_high_typing(typingctx, a, b):
@@ -291,7 +182,7 @@ def next_half_word(high: np.uint64, low: np.uint64, inc_high: np.uint64, inc_low
 def _normal_slow_stream(bits: np.int64, high: np.uint64, low: np.uint64, inc_high: np.uint64, inc_low: np.uint64,
                  pending: np.int64, has_pending: bool, k: np.ndarray, w: np.ndarray,
                  f: np.ndarray) -> tuple[float, np.uint64, np.uint64, np.int64, bool]:
-    """The ziggurat's rare path for a candidate not accepted at once (as :func:`_normal_slow_words`), its uniforms
+    """The ziggurat's rare path for a candidate not accepted at once (module docstring), its uniforms
     ``(b >> 8) 2⁻²⁴`` and replacement candidates the next half-words of the stream. Returns the normal
     and the advanced stream."""
     while True:

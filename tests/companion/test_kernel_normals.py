@@ -1,7 +1,7 @@
 """The kernels' standard normals (companion/kernel_normals.py): PCG64 stepped in-kernel against numpy's own words,
 the lent stream given back so that the generator goes on as numpy would, the ziggurat's moments (of 10⁶ draws,
 within 5 standard errors, so a false failure has probability below 1e-6 per moment), the block-major order shared
-by a whole-array fill and the fused kernel's own draws, and the raw-word path of other bit generators."""
+by a whole-array fill and the kernels' own draws, and numpy's normals for other bit generators."""
 
 import math
 
@@ -65,7 +65,7 @@ def test_a_lent_generator_cannot_be_lent_twice_and_others_are_not_lent():
 
 
 @pytest.mark.parametrize("make", [np.random.default_rng, lambda seed: np.random.Generator(np.random.Philox(seed))],
-                         ids=["pcg64-in-kernel", "philox-raw-words"])
+                         ids=["pcg64-in-kernel", "philox-numpy"])
 def test_ziggurat_normals_have_standard_moments(make):
     _assert_standard_moments(kn.standard_normals(make(1), np.empty(1_000_000)))
     _assert_standard_moments(kn.standard_normals(make(2), np.empty((5, 200_001))))  # a short last block
