@@ -649,11 +649,14 @@ def warm_up(terrain=None) -> float:
                                 0, n)
     weighted_moments(state, weights, mean, cov)
     weighted_moments(state, new_weights, mean, cov)
-    velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out,
-                    NO_STREAM, weights, np.zeros(6))
+    published_mean = _read_only(np.zeros(6))  # the filter's shift: the cached (read-only) mean
+    sums = velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), standard_normals(rng, np.empty((3, n))), out,
+                           NO_STREAM, weights, published_mean)
     with BorrowedStream(rng) as stream:
         assert stream is not None
-        velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), np.empty((3, 0)), out, stream, weights, np.zeros(6))
+        velocity_update(state, np.eye(3), np.zeros(3), np.eye(3), np.empty((3, 0)), out, stream, weights,
+                        published_mean)
+    moments_from_sums(sums, sums[27], published_mean, mean, cov)
 
     elapsed = time.perf_counter() - start
     logger.info("particle-filter kernels ready in %.2f s (ESS check %.1f)", elapsed, ess)

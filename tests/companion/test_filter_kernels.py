@@ -157,3 +157,46 @@ def test_the_updates_predicted_reading_is_the_predicted_clouds_height_moments(ke
         got = pf.predicted_reading
         assert got[0] == pytest.approx(want[0], abs=1e-6) and got[1] == pytest.approx(want[1], rel=1e-6), (k, got, want)
         twin.update_altitude(t, reading, np.zeros(3))
+
+
+_FLIGHT_AFTER_WARM_UP = r"""
+import sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from dualnav.companion import filter_kernels, kernel_normals
+from dualnav.companion.estimator import build_filter
+from dualnav.missions import load_mission
+from dualnav.terrain import load_map, spline_kernels
+sys.path.insert(0, sys.argv[1])
+from straight_flight import centre_truth, fly_straight
+
+def signatures():
+    return {(module.__name__, name): len(obj.signatures) for module in (filter_kernels, kernel_normals, spline_kernels)
+            for name, obj in vars(module).items() if isinstance(obj, CPUDispatcher)}
+
+mission = load_mission("jacksboro").with_overrides(filter__n_particles=1500, filter__n_particles_acquisition=3000,
+                                                  filter__acquisition_max_s=2.0)
+terrain = load_map(mission.resolve_map_path())
+filter_kernels.warm_up(terrain)
+before = signatures()
+pf = build_filter(mission, terrain, np.random.default_rng(0))
+fly_straight(pf, terrain, centre_truth(terrain), 120)
+assert pf.n_resamples > 0 and pf.n_particles == 1500, (pf.n_resamples, pf.n_particles)
+after = signatures()
+print(sorted(key for key in after if after[key] != before.get(key, 0)))
+"""
+
+
+def test_a_flight_after_warm_up_compiles_nothing(tmp_path):
+    """The flown filter (the mission's settings: RB down, regularised resampling, the acquisition's cut) after
+    :func:`warm_up`, in a fresh interpreter so that no other test has compiled anything for it: no kernel gains a
+    specialisation during the flight (one would be a compile of seconds at its first reading on a first start)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    script = tmp_path / "flight_after_warm_up.py"
+    script.write_text(_FLIGHT_AFTER_WARM_UP)
+    done = subprocess.run([sys.executable, str(script), str(Path(__file__).parent)], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout
