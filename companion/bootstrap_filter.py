@@ -30,8 +30,6 @@ for one seed, each reproducible.
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 
 from dualnav.companion import filter_kernels
@@ -40,9 +38,6 @@ from dualnav.companion.observation_models import AltimeterModel, VelocitySensorM
 from dualnav.companion.plant_model import STATE_DIM, PlantModel
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 from dualnav.terrain.spline_kernels import grid_parameters
-
-#: The ``with`` of a kernel call that reads pre-drawn normals (no stream lent).
-_NOT_LENT = contextlib.nullcontext(None)
 
 __all__ = ["BootstrapFilter"]
 
@@ -175,7 +170,7 @@ class BootstrapFilter:
         sigma = float(self.altimeter.sigma_m)
         assert self._spline is not None
         a, drift, noise_map, normals = terms
-        with BorrowedStream(self.rng) if in_kernel else _NOT_LENT as stream:
+        with BorrowedStream(self.rng, lend=in_kernel) as stream:
             peak = filter_kernels.predict_and_weigh_altitude(
                 self._cloud, a, drift, noise_map, normals, self._spline[0], self._spline[1], reading, sigma, 0.0,
                 False, np.ascontiguousarray(self.log_weights), np.ascontiguousarray(self.weights), predicted,

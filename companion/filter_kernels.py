@@ -495,16 +495,14 @@ def weighted_moments(state: np.ndarray, weights: np.ndarray, mean: np.ndarray, c
 
 
 def velocity_update(state: np.ndarray, gain: np.ndarray, reading: np.ndarray, factor: np.ndarray,
-                    normals: np.ndarray, out: np.ndarray, stream: np.ndarray = NO_STREAM,
-                    weights: np.ndarray | None = None, shift: np.ndarray | None = None) -> np.ndarray:
+                    normals: np.ndarray, out: np.ndarray, stream: np.ndarray, weights: np.ndarray,
+                    shift: np.ndarray) -> np.ndarray:
     """Ensemble Kalman step on the velocities: ``out = state`` except ``out[3 + r, l] = v_r,l + Σ_c G[r, c]
     (y_c + (R^{1/2} ε_l)_c - v_c,l)``, ``G`` (3, 3) the gain's velocity rows, ``R^{1/2}`` the lower triangular
     ``factor``, ``ε_l = normals[:, l]`` (or drawn from a lent ``stream``, :func:`velocity_update_range`). Returns the
-    28 moment sums of ``out`` under ``weights`` about ``shift`` (:func:`velocity_update_range`; uniform weights and
-    the origin if not given). A Python call of :func:`velocity_update_range`."""
+    28 moment sums of ``out`` under ``weights`` about ``shift`` (:func:`velocity_update_range`). A Python call of
+    :func:`velocity_update_range`."""
     n = state.shape[1]
-    weights = np.full(n, 1.0 / max(n, 1)) if weights is None else weights
-    shift = np.zeros(6) if shift is None else shift
     moment_sums = np.empty(28)
     velocity_update_range(state, gain, reading, factor, normals, out, 0, n, stream, weights, shift, moment_sums)
     return moment_sums
@@ -615,20 +613,15 @@ def warm_up(terrain=None) -> float:
         normals = standard_normals(rng, np.empty((rows.size, n)))
         g = noise_map(np.eye(rows.size), rows, 0.0)
         predict(state, transition, drift, g, normals, out)
-        for prior_weights in (weights,):  # the filter's weights are read-only (the bootstrap's, a benchmark's, not)
-            predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
-                                       rows.size == 5, log_w, prior_weights, out, candidate, means, sums, NO_STREAM)
-            predict_and_weigh_altitude_range(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0,
-                                             1.0, rows.size == 5, log_w, prior_weights, out, candidate, means,
-                                             np.empty((1, 3))[0], 0, n, NO_STREAM)
-            with BorrowedStream(rng) as stream:  # the kernels drawing their own normals
-                assert stream is not None
-                predict_and_weigh_altitude(state, transition, drift, g, normals[:, :0], coefficients, grid, 100.0,
-                                           2.0, 1.0, rows.size == 5, log_w, prior_weights, out, candidate, means, sums,
-                                           stream)
-                predict_and_weigh_altitude_range(state, transition, drift, g, normals[:, :0], coefficients, grid,
-                                                 100.0, 2.0, 1.0, rows.size == 5, log_w, prior_weights, out, candidate,
-                                                 means, np.empty((1, 3))[0], 0, n, stream)
+        # (the range kernel through its Python wrapper; the filter's weights are read-only, the bootstrap's, a
+        # benchmark's, are not: compiled when it runs)
+        predict_and_weigh_altitude(state, transition, drift, g, normals, coefficients, grid, 100.0, 2.0, 1.0,
+                                   rows.size == 5, log_w, weights, out, candidate, means, sums, NO_STREAM)
+        with BorrowedStream(rng) as stream:  # the kernels drawing their own normals
+            assert stream is not None
+            predict_and_weigh_altitude(state, transition, drift, g, normals[:, :0], coefficients, grid, 100.0,
+                                       2.0, 1.0, rows.size == 5, log_w, weights, out, candidate, means, sums,
+                                       stream)
     peak = weigh_altitude(state, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
     weigh_altitude(out, np.zeros(n), 0.0, 2.0, 1.0, True, log_w, weights, candidate, means, sums)
     mean, cov = np.empty(6), np.empty((6, 6))

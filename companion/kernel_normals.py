@@ -289,22 +289,24 @@ class BorrowedStream:
     """The state of ``rng``'s PCG64 bit generator lent to compiled kernels for the span of a ``with`` block.
 
     ``with BorrowedStream(rng) as stream:`` gives the uint64 (4,) state the kernels advance (``None`` if the bit
-    generator is not a ``numpy.random.PCG64`` (:func:`lendable`): then draw the normals beforehand); on leaving,
+    generator is not a ``numpy.random.PCG64`` (:func:`lendable`), or with ``lend`` False, the caller's choice: then
+    draw the normals beforehand); on leaving,
     the generator is set to the advanced state (numpy's own buffered 32-bit value kept as it was), so its next
     draws follow the words the kernels used. Reading and setting the state cost about 5 µs, measured. While it is
     lent, no other draw may be made from ``rng`` (it would be overwritten on leaving): a second loan of the same
     generator raises ``RuntimeError``.
     """
 
-    __slots__ = ("_rng", "_saved", "stream")
+    __slots__ = ("_rng", "_lend", "_saved", "stream")
 
-    def __init__(self, rng: np.random.Generator) -> None:
+    def __init__(self, rng: np.random.Generator, lend: bool = True) -> None:
         self._rng = rng
+        self._lend = lend
         self._saved: Mapping[str, Any] | None = None
         self.stream: np.ndarray | None = None
 
     def __enter__(self) -> np.ndarray | None:
-        if not lendable(self._rng):
+        if not (self._lend and lendable(self._rng)):
             return None
         bit_generator = self._rng.bit_generator
         if id(bit_generator) in _LENT:

@@ -96,7 +96,6 @@ Usage::
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import numbers
@@ -126,9 +125,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-#: The ``with`` of a kernel call that reads pre-drawn normals (no stream lent).
-_NOT_LENT = contextlib.nullcontext(None)
 
 #: log of the smallest normal double: below it every ``w_l rho_l`` underflows.
 LOG_WEIGHT_UNDERFLOW = math.log(np.finfo(float).tiny)
@@ -771,18 +767,12 @@ class ParticleFilter:
         predicted_var = self._down_var + increment
         shift = self._predicted_mean(transition, drift)
         sums = np.empty(3)
-        if in_kernel and self._spline is not None:
-            with BorrowedStream(self.rng) as stream:
-                assert stream is not None  # lendable(self.rng)
+        if self._spline is not None:
+            with BorrowedStream(self.rng, lend=in_kernel) as stream:
                 peak = self._chunked.predict_and_weigh_altitude(
                     self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
                     sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums,
-                    stream)
-        elif self._spline is not None:
-            peak = self._chunked.predict_and_weigh_altitude(
-                self._state, transition, drift, noise_map, normals, self._spline[0], self._spline[1], reading,
-                sigma, predicted_var, marginal, self._log_weights, self._weights, out, candidate, means, sums,
-                filter_kernels.NO_STREAM)
+                    filter_kernels.NO_STREAM if stream is None else stream)
         else:
             filter_kernels.predict(self._state, transition, drift, noise_map, normals, out)
             heights = np.ascontiguousarray(self.altimeter.terrain_height(out[0], out[1]))
@@ -923,7 +913,7 @@ class ParticleFilter:
             if not in_kernel:
                 standard_normals(self.rng, normals)
             out = np.empty((STATE_DIM, self.n_particles))
-            with BorrowedStream(self.rng) if in_kernel else _NOT_LENT as stream:
+            with BorrowedStream(self.rng, lend=in_kernel) as stream:
                 sums = self._chunked.velocity_update(
                     self._state, np.ascontiguousarray(gain[3:]), reading, np.ascontiguousarray(noise_factor), normals,
                     out, filter_kernels.NO_STREAM if stream is None else stream, weights, mean)
