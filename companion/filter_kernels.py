@@ -45,7 +45,7 @@ from numba import njit
 
 from dualnav.companion.kernel_normals import (BLOCK, ZIGGURAT, ZIGGURAT_SIGNED, BorrowedStream, fill_block,
                                               standard_normals)
-from dualnav.terrain.spline_kernels import bicubic_point, grid_parameters
+from dualnav.terrain.spline_kernels import bicubic_block, grid_parameters
 
 __all__ = ["predict", "noise_map", "weigh_altitude", "BLOCK", "NO_STREAM", "predict_and_weigh_altitude", "normalise",
            "normalise_and_moments", "systematic_ancestors",
@@ -227,6 +227,9 @@ def predict_and_weigh_altitude_range(state: np.ndarray, transition: np.ndarray, 
     last_row, last_col, sea = grid[6] - 2.0, grid[7] - 2.0, grid[8]
     s0 = s1 = s2 = 0.0
     heights = np.empty(BLOCK)
+    flat, columns = coefficients.reshape(-1), coefficients.shape[1]
+    lookup_weights, lookup_inside = np.empty((8, BLOCK)), np.empty(BLOCK)  # terrain.spline_kernels.bicubic_block's
+    lookup_offsets = np.empty(BLOCK, dtype=np.int64)
     drawing = stream.size > 0
     rows = normals.shape[0]
     block_normals = np.empty((rows, BLOCK)) if drawing else np.empty((0, 0))
@@ -241,10 +244,9 @@ def predict_and_weigh_altitude_range(state: np.ndarray, transition: np.ndarray, 
             _predict_block(state, transition, drift, noise_map, block_normals, out, block, block_stop, block)
         else:
             _predict_block(state, transition, drift, noise_map, normals, out, block, block_stop)
-        north_row, east_row = out[0, block:block_stop], out[1, block:block_stop]
-        for k in range(block_stop - block):
-            heights[k] = bicubic_point(coefficients, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea,
-                                       north_row[k], east_row[k])
+        bicubic_block(flat, columns, n0, n1, e0, e1, d_north, d_east, last_row, last_col, sea, out[0, block:block_stop],
+                      out[1, block:block_stop], block_stop - block, lookup_weights, lookup_offsets, lookup_inside,
+                      heights)
         peak, s0, s1, s2 = _weigh_block(out, heights, reading, innovation_var, gain, log_weights, weights, candidate,
                                         means, block, block_stop, peak, s0, s1, s2)
     residual_sums[0], residual_sums[1], residual_sums[2] = s0, s1, s2
@@ -257,7 +259,7 @@ def predict_and_weigh_altitude(state: np.ndarray, transition: np.ndarray, drift:
                                weights: np.ndarray, out: np.ndarray, candidate: np.ndarray, means: np.ndarray,
                                residual_sums: np.ndarray, stream: np.ndarray) -> float:
     """:func:`predict` into ``out`` (``A = I``, ``B u = 0``, ``G = 0`` copy the cloud exactly), the bicubic terrain
-    lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_point`) and :func:`weigh_altitude`, block
+    lookup ``h_l = h_m(n_l, e_l)`` (:func:`terrain.spline_kernels.bicubic_block`) and :func:`weigh_altitude`, block
     by block (:data:`BLOCK` particles: the block's normals (drawn here from a lent ``stream``, see
     :func:`predict_and_weigh_altitude_range`), its prediction, vectorised, then its lookups, then its weights
     (:func:`_weigh_block`), while its rows are in the level-1 cache). ``down_var`` is ``P`` after the prediction.

@@ -11,6 +11,7 @@ other (gradient 0 on one side only): the gradients are compared away from those 
 
 import numpy as np
 import pytest
+from numba import njit
 
 from dualnav.terrain import TerrainMap, load_map
 from dualnav.terrain import spline_kernels as sk
@@ -66,3 +67,29 @@ def test_sea_level_floor_and_flat_water():
     reference = np.array(terrain.elevation_and_gradient(points, points[::-1]))
     np.testing.assert_allclose(out, reference, rtol=0, atol=1e-12)
     assert out[0].min() >= 0.0
+
+
+@njit
+def _pointwise(coefficients, grid, north, east, out):
+    """bicubic_point in a loop: the reference of bicubic_block (the one-loop form elevation() had)."""
+    for k in range(north.size):
+        out[k] = sk.bicubic_point(coefficients, grid[0], grid[1], grid[2], grid[3], grid[4], grid[5], grid[6] - 2.0,
+                                  grid[7] - 2.0, grid[8], north[k], east[k])
+
+
+@pytest.mark.parametrize("sea_level", [None, "median"])
+def test_blocked_lookup_is_the_pointwise_one_bit_for_bit(jacksboro, sea_level):
+    """elevation() by blocks (bicubic_block) gives bicubic_point's values exactly: on the map, on its edges, off it
+    (NaN, also for NaN and infinite coordinates, which must not index outside the coefficients), over water, and
+    for a length that is not a multiple of the block."""
+    terrain = jacksboro if sea_level is None else jacksboro.with_sea_level(float(np.median(jacksboro.elevation_m)))
+    north, east = _points(terrain, 3 * sk.ELEVATION_BLOCK + 37, np.random.default_rng(5), margin=300.0)
+    north[4:8] = [np.nan, np.inf, -np.inf, 1e300]
+    east[8:11] = [np.nan, -np.inf, np.inf]
+    coefficients, grid = np.ascontiguousarray(terrain.bspline_coefficients), sk.grid_parameters(terrain)
+    blocked, pointwise = np.empty(north.size), np.empty(north.size)
+    sk.elevation(coefficients, grid, north, east, blocked)
+    _pointwise(coefficients, grid, north, east, pointwise)
+    np.testing.assert_array_equal(blocked, pointwise)
+    assert np.isnan(blocked[4:11]).all() and np.isfinite(blocked[:4]).all()
+    assert 0 < np.isnan(blocked).sum() < north.size // 2
