@@ -4,10 +4,10 @@ The N particles are cut into chunks of :data:`CHUNK` particles (the last one sho
 count. A kernel that sums over the particles returns one partial sum per chunk, and the partials are added
 in chunk order: ``Σ_l f_l = Σ_c (Σ_{l ∈ c} f_l)``, ``max_l c_l = max_c (max_{l ∈ c} c_l)``. So the filter's
 results are the same bit for bit with one thread or eight (tested), and for ``N ≤ CHUNK`` they are those of
-one kernel call over the whole cloud. The range kernels of :mod:`companion.filter_kernels` release the GIL
-and write only their own columns of the shared arrays; with ``threads > 1`` each call gives each thread one
-contiguous run of chunks, of about ``N / threads`` particles (a task per chunk cost more in dispatch than it
-saved).
+one kernel call over the whole cloud (which is what runs then: the chunks' bookkeeping cost ~30 µs a cycle). The
+range kernels of :mod:`companion.filter_kernels` release the GIL and write only their own columns of the shared
+arrays; with ``threads > 1`` each call gives each thread one contiguous run of chunks, of about ``N / threads``
+particles (a task per chunk cost more in dispatch than it saved).
 
 What stays on the calling thread: the normals (one stream, drawn in order: by the fused kernel itself on one
 thread, beforehand with more, in the same block-major order so the cloud is the same), the systematic
@@ -89,6 +89,10 @@ class KernelThreads:
         n = out.shape[1]
         if stream.size and self._pool is not None:
             raise ValueError("a lent stream is drawn from in order: on one thread only (draw the normals first)")
+        if n <= CHUNK:  # one chunk: the range kernel on the whole cloud, without the chunks' bookkeeping
+            return filter_kernels.predict_and_weigh_altitude_range(
+                state, transition, drift, noise_map, normals, coefficients, grid, reading, sigma, down_var, marginal,
+                log_weights, weights, out, candidate, means, residual_sums, 0, n, stream)
         partial = np.empty((len(chunk_bounds(n)), 3))
 
         def run(start: int, stop: int) -> float:
@@ -104,6 +108,8 @@ class KernelThreads:
         """:func:`companion.filter_kernels.normalise_and_moments` by chunks: the exponentials' sums, then the
         normalisation and the 27 moment sums, each added in chunk order. Returns the ESS."""
         n = candidate.size
+        if n <= CHUNK:  # one chunk: the same passes in one compiled call
+            return filter_kernels.normalise_and_moments(candidate, peak, state, shift, weights, log_weights, mean, cov)
         exponential = self._map(n, lambda start, stop: filter_kernels.exponential_sums_range(
             candidate, peak, weights, start, stop))
         total = squares = 0.0
@@ -122,6 +128,11 @@ class KernelThreads:
         n = state.shape[1]
         if stream.size and self._pool is not None:
             raise ValueError("a lent stream is drawn from in order: on one thread only (draw the normals first)")
+        if n <= CHUNK:
+            sums = np.empty(28)
+            filter_kernels.velocity_update_range(state, gain, reading, factor, normals, out, 0, n, stream, weights,
+                                                 shift, sums)
+            return sums
         partial = np.empty((len(chunk_bounds(n)), 28))
         self._map(n, lambda start, stop: filter_kernels.velocity_update_range(
             state, gain, reading, factor, normals, out, start, stop, stream, weights, shift, partial[start // CHUNK]))
@@ -129,6 +140,9 @@ class KernelThreads:
 
     def gather_and_jitter(self, state, ancestors, factor, normals, out) -> None:
         """:func:`companion.filter_kernels.gather_and_jitter` by chunks of the new cloud's columns."""
+        if ancestors.size <= CHUNK:
+            filter_kernels.gather_and_jitter_range(state, ancestors, factor, normals, out, 0, ancestors.size)
+            return
         self._map(ancestors.size, lambda start, stop: filter_kernels.gather_and_jitter_range(
             state, ancestors, factor, normals, out, start, stop))
 

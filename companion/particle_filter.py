@@ -132,6 +132,10 @@ LOG_WEIGHT_UNDERFLOW = math.log(np.finfo(float).tiny)
 #: Dimension jittered by the regularisation: position (n, e, d).
 _JITTERED_DIM = 3
 
+#: The compiled prediction's interval is rounded to this many decimals of a second (a nanosecond) before its terms
+#: (``A``, ``G``) are computed or looked up (:meth:`ParticleFilter._prediction_terms`).
+INTERVAL_DECIMALS = 9
+
 #: The implementations of the cycle: compiled kernels (:mod:`companion.filter_kernels`) or the numpy reference.
 KERNELS = ("numba", "numpy")
 
@@ -224,7 +228,7 @@ def psd_factor(cov: np.ndarray) -> np.ndarray:
 def _as_vector(value, size: int, name: str) -> np.ndarray:
     """``value`` as a finite float array of shape (size,), or :class:`ParticleFilterError`."""
     array = np.asarray(value, dtype=float)
-    if array.shape != (size,) or not np.all(np.isfinite(array)):
+    if array.shape != (size,) or not np.isfinite(array).all():
         raise ParticleFilterError(f"{name}: expected {size} finite numbers (got {value!r})")
     return array
 
@@ -713,8 +717,12 @@ class ParticleFilter:
         the down mean's ``Q_dv/Q_vv`` row), the standard normals (rows, N) (with ``draw`` False an empty
         (rows, 0): the kernel draws them), and the increment ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0
         without it). All but ``B u`` and the normals depend on ``dt`` alone and are kept for the next call with the
-        same ``dt``."""
+        ``dt`` rounded to the nanosecond (:data:`INTERVAL_DECIMALS`), and they are computed for that rounded
+        interval: time stamps such as ``0.1 k`` are ``0.1`` apart only up to rounding, and with the exact ``dt`` as
+        the key the kept terms missed on 57 % of a straight flight's cycles (measured); the rounding moves a
+        particle by at most ``5e-10 s`` times its speed."""
         rows = self._noise_rows
+        dt = round(dt, INTERVAL_DECIMALS)
         if self._terms_for_dt is None or self._terms_for_dt[0] != dt:
             transition, control = self.model.transition(dt)
             process_cov = self.model.process_noise_cov(dt)
@@ -905,6 +913,8 @@ class ParticleFilter:
         weights = self._weights
         mean, cov = self._moments()
         gain = cov[:, 3:] @ np.linalg.inv(cov[3:, 3:] + covariance)  # (6, 3); its velocity rows are applied
+        previous = self._posterior  # the weights do not move: the ESS of the posterior before, if it is of them
+        ess = previous.ess if previous is not None and previous.weights is weights else effective_sample_size(weights)
         if self._compiled:
             # The kernel draws its normals from the lent stream on one thread (as the altimeter update), and sums the
             # updated cloud's moments in the same pass, about the mean before the update (inside the cloud).
@@ -922,7 +932,7 @@ class ParticleFilter:
             filter_kernels.moments_from_sums(sums, sums[27], mean, new_mean, new_cov)
             self._remember_moments(self._state, weights, new_mean, new_cov)
             self.n_updates += 1
-            self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
+            self._posterior = self._summarise(resampled=False, ess=ess)
             return self._posterior
         perturbation = noise_factor @ self.rng.standard_normal((3, self.n_particles))
         innovation = reading[:, None] + perturbation - self._state[3:]
@@ -930,7 +940,7 @@ class ParticleFilter:
         state[3:] += gain[3:] @ innovation
         self._state = _read_only(state)
         self.n_updates += 1
-        self._posterior = self._summarise(resampled=False, ess=effective_sample_size(weights))
+        self._posterior = self._summarise(resampled=False, ess=ess)
         return self._posterior
 
     def _first_velocity_update(self, reading: np.ndarray, covariance: np.ndarray) -> Posterior:
