@@ -95,6 +95,17 @@ def _wait_for_rows(proc: subprocess.Popen, path: Path, rows: int, timeout_s: flo
         time.sleep(0.01)
 
 
+def _wait_for_progress(proc: subprocess.Popen, stderr: Path, sim_time_s: int, timeout_s: float = 90.0) -> None:
+    """Until the sim's progress line for ``sim_time_s`` (``t=    30/60 s  distance to target ...``, every 30 s of
+    sim time) is in its ``stderr``: a sign of the flight's progress outside its output folder."""
+    deadline = time.monotonic() + timeout_s
+    pattern = re.compile(rf"t=\s*{sim_time_s}/\d+ s  distance to target")
+    while not pattern.search(stderr.read_text()):
+        assert proc.poll() is None, "the flight ended early"
+        assert time.monotonic() < deadline, f"no progress line for t = {sim_time_s} s within {timeout_s:.0f} s"
+        time.sleep(0.01)
+
+
 def _companion_pid(stderr: Path) -> int:
     for _ in range(200):
         found = re.search(r"companion started \(pid (\d+)\)", stderr.read_text())
@@ -134,23 +145,25 @@ def test_a_read_only_snapshot_folder_costs_the_snapshots_only(tmp_path):
 
 def test_a_folder_made_read_only_mid_flight_costs_checkpoints_then_they_resume(tmp_path):
     out = tmp_path / "ro-mid-flight"
-    proc, err = _spawn(out, "--time-limit", 40, "--no-plots")
+    proc, err = _spawn(out, "--time-limit", 60, "--no-plots")
     try:
         _wait_for_rows(proc, out / "truth.csv", 6)  # t = 5 s
         with read_only(out, tmp_path):  # as root a mount over it: the open files write on, unseen
-            time.sleep(1.0)  # about 10 s of sim time in lockstep
+            # Until t = 30 s of sim time (a wall-clock second was ~10 s of it once, and all 35 s once the filter
+            # got faster): read-only from t = 5 s to t = 30 s, then 30 s of flight to write in again.
+            _wait_for_progress(proc, err, 30)
         assert proc.wait(120) == 0, err.read_text()[-3000:]
     finally:
         if proc.poll() is None:
             proc.kill()
     s = _summary(out)
     assert s["end_reason"] == "time_limit" and s["failsafes"] == 0 and s["companion_died"] is None
-    assert s["control_steps"] >= 40
+    assert s["control_steps"] >= 60
     assert s["log_write_failures"]["companion"] >= 3  # checkpoints, one per control step while read-only
     assert s["log_write_failures"]["sim"] == {}  # the sim's files were open before: they write on
     with np.load(out / "checkpoint.npz") as checkpoint:  # written again once the folder was writable
-        assert float(checkpoint["filter_time_s"]) >= 39.0
-    assert len(_rows(out / "truth.csv")) == 41
+        assert float(checkpoint["filter_time_s"]) >= 59.0
+    assert len(_rows(out / "truth.csv")) == 61
 
 
 def test_a_full_disk_is_counted_and_the_flight_completes(tmp_path):
