@@ -35,8 +35,9 @@ _INV_LN2 = 1.44269504088896338700e00
 _SHIFTER = 6755399441055744.0
 #: The exponent bias in place: ``1023 << 52``.
 _BIAS = np.int64(1023 << 52)
-#: ``1/j!`` for ``j = 0 .. 13``.
-_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10, _C11, _C12, _C13 = (1.0 / math.factorial(j) for j in range(14))
+#: ``1/13!`` and the rest of Horner's coefficients, ``1/j!`` for ``j = 12 .. 0``.
+_C13 = 1.0 / math.factorial(13)
+_HORNER = tuple(1.0 / math.factorial(j) for j in range(12, -1, -1))
 #: The lowest ``floor`` :func:`exponential_block` takes (``log`` of the smallest normal double).
 SMALLEST_FLOOR = math.log(np.finfo(float).tiny)
 
@@ -55,18 +56,8 @@ def exponential_block(x: np.ndarray, out: np.ndarray, scale: np.ndarray, m: int,
         value = x[k]
         whole = (value * _INV_LN2 + _SHIFTER) - _SHIFTER
         r = (value - whole * _LN2_HI) - whole * _LN2_LO
-        p = _C13 * r + _C12
-        p = p * r + _C11
-        p = p * r + _C10
-        p = p * r + _C9
-        p = p * r + _C8
-        p = p * r + _C7
-        p = p * r + _C6
-        p = p * r + _C5
-        p = p * r + _C4
-        p = p * r + _C3
-        p = p * r + _C2
-        p = p * r + _C1
-        p = p * r + _C0
+        p = _C13
+        for coefficient in _HORNER:  # 1/12!, ..., 1/0!: unrolled (a tuple of constants)
+            p = p * r + coefficient
         result = p * scale[k]
         out[k] = result if value >= floor else 0.0
