@@ -100,6 +100,19 @@ class BootstrapFilter:
         self.n_resamples = 0
         self.n_degenerate_updates = 0
         self._moments: tuple[np.ndarray, np.ndarray] | None = None  # compiled: (mean, cov) of the current cloud
+        self._terms_for_dt: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None  # see _transition_terms
+
+    def _transition_terms(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``A(δ)``, ``B(δ)`` and ``L`` with ``L Lᵀ = Q(δ)`` for ``δ = dt`` rounded to the nanosecond, kept for the
+        next call with the same rounded interval (a cycle's readings come at one period: building them took
+        about 50 µs a cycle, a third of the cycle at N = 10³; the rounding moves a particle by at most
+        ``5e-10 s`` times its speed)."""
+        dt = round(dt, 9)
+        if self._terms_for_dt is None or self._terms_for_dt[0] != dt:
+            transition, control = self.model.transition(dt)
+            factor = np.linalg.cholesky(self.model.process_noise_cov(dt))
+            self._terms_for_dt = (dt, np.ascontiguousarray(transition), control, np.ascontiguousarray(factor))
+        return self._terms_for_dt[1], self._terms_for_dt[2], self._terms_for_dt[3]
 
     @property
     def particles(self) -> np.ndarray:
@@ -113,8 +126,7 @@ class BootstrapFilter:
             raise ValueError(f"to_time_s: {to_time_s} s is before the filter's time {self.time_s} s")
         if dt == 0.0:
             return
-        transition, control = self.model.transition(dt)
-        factor = np.linalg.cholesky(self.model.process_noise_cov(dt))
+        transition, control, factor = self._transition_terms(dt)
         if self._compiled:
             a, drift, noise_map, normals = self._prediction_terms(transition, control, factor, u_ned)
             predicted = np.empty((STATE_DIM, self.n_particles))
@@ -161,8 +173,7 @@ class BootstrapFilter:
         n = self.n_particles
         in_kernel = dt > 0.0 and lendable(self.rng)  # the kernel draws the normals (companion.kernel_normals)
         if dt > 0.0:
-            transition, control = self.model.transition(dt)
-            factor = np.linalg.cholesky(self.model.process_noise_cov(dt))
+            transition, control, factor = self._transition_terms(dt)
             terms = self._prediction_terms(transition, control, factor, u_ned, draw=not in_kernel)
         else:  # no prediction: A = I, B u = 0, G = 0 copy the cloud exactly
             terms = (np.eye(STATE_DIM), np.zeros(STATE_DIM), np.zeros((STATE_DIM, 1)), np.zeros((1, n)))
