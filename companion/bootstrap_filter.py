@@ -35,7 +35,7 @@ import numpy as np
 from dualnav.companion import filter_kernels
 from dualnav.companion.kernel_normals import BorrowedStream, lendable, standard_normals
 from dualnav.companion.observation_models import AltimeterModel, VelocitySensorModel
-from dualnav.companion.plant_model import STATE_DIM, PlantModel
+from dualnav.companion.plant_model import STATE_DIM, PlantModel, kept_interval
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 from dualnav.terrain.spline_kernels import grid_parameters
 
@@ -104,10 +104,9 @@ class BootstrapFilter:
 
     def _transition_terms(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``A(δ)``, ``B(δ)`` and ``L`` with ``L Lᵀ = Q(δ)`` for ``δ = dt`` rounded to the nanosecond, kept for the
-        next call with the same rounded interval (a cycle's readings come at one period: building them took
-        about 50 µs a cycle, a third of the cycle at N = 10³; the rounding moves a particle by at most
-        ``5e-10 s`` times its speed)."""
-        dt = round(dt, 9)
+        next call with the same rounded interval (:func:`dualnav.companion.plant_model.kept_interval`; building them
+        took about 50 µs a cycle, a third of the cycle at N = 10³)."""
+        dt = kept_interval(dt)
         if self._terms_for_dt is None or self._terms_for_dt[0] != dt:
             transition, control = self.model.transition(dt)
             factor = np.linalg.cholesky(self.model.process_noise_cov(dt))

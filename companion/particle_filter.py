@@ -108,7 +108,7 @@ from dualnav.companion.kernel_normals import BorrowedStream, lendable, standard_
 from dualnav.companion.kernel_threads import KernelThreads
 from dualnav.companion.observation_models import (AltimeterModel, TerrainLike, altimeter_residual_sums,
                                                   predicted_reading_moments)
-from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel
+from dualnav.companion.plant_model import CONTROL_DIM, STATE_DIM, PlantModel, kept_interval
 from dualnav.companion.resampling import RESAMPLING_SCHEMES, effective_sample_size, normalise_log_weights
 from dualnav.missions.schema import FilterSpec, SensorSpec
 from dualnav.terrain.spline_kernels import grid_parameters
@@ -131,10 +131,6 @@ LOG_WEIGHT_UNDERFLOW = math.log(np.finfo(float).tiny)
 
 #: Dimension jittered by the regularisation: position (n, e, d).
 _JITTERED_DIM = 3
-
-#: The compiled prediction's interval is rounded to this many decimals of a second (a nanosecond) before its terms
-#: (``A``, ``G``) are computed or looked up (:meth:`ParticleFilter._prediction_terms`).
-INTERVAL_DECIMALS = 9
 
 #: The implementations of the cycle: compiled kernels (:mod:`companion.filter_kernels`) or the numpy reference.
 KERNELS = ("numba", "numpy")
@@ -716,13 +712,11 @@ class ParticleFilter:
         (:func:`companion.filter_kernels.noise_map`: ``L Lᵀ = Q`` on the noise rows and, with the marginalised down,
         the down mean's ``Q_dv/Q_vv`` row), the standard normals (rows, N) (with ``draw`` False an empty
         (rows, 0): the kernel draws them), and the increment ``Q_dd - Q_dv²/Q_vv`` of the shared down variance (0
-        without it). All but ``B u`` and the normals depend on ``dt`` alone and are kept for the next call with the
-        ``dt`` rounded to the nanosecond (:data:`INTERVAL_DECIMALS`), and they are computed for that rounded
-        interval: time stamps such as ``0.1 k`` are ``0.1`` apart only up to rounding, and with the exact ``dt`` as
-        the key the kept terms missed on 57 % of a straight flight's cycles (measured); the rounding moves a
-        particle by at most ``5e-10 s`` times its speed."""
+        without it). All but ``B u`` and the normals depend on ``dt`` alone: they are computed for ``dt`` rounded to
+        the nanosecond and kept for the next call with the same rounded interval
+        (:func:`companion.plant_model.kept_interval`)."""
         rows = self._noise_rows
-        dt = round(dt, INTERVAL_DECIMALS)
+        dt = kept_interval(dt)
         if self._terms_for_dt is None or self._terms_for_dt[0] != dt:
             transition, control = self.model.transition(dt)
             process_cov = self.model.process_noise_cov(dt)
